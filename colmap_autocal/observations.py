@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+import logging
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
+
+from colmap_autocal.errors import AutocalError
+
+logger = logging.getLogger(__name__)
+
+MIN_IMAGES = 3
+MIN_TRACK_LENGTH = 2
 
 
 @dataclass(frozen=True)
@@ -37,3 +49,241 @@ class Observations:
     @property
     def num_points(self) -> int:
         return len(self.point_ids)
+
+
+def _camera_signature(camera: pycolmap.Camera) -> tuple:
+    return (camera.model_name, int(camera.width), int(camera.height), tuple(np.asarray(camera.params, float)))
+
+
+def observations_from_reconstruction(
+    reconstruction: pycolmap.Reconstruction,
+    *,
+    source: str | Path | None = None,
+    single_camera: bool = False,
+) -> Observations:
+    """Registered images and their tracks of length >= 2 as arrays.
+
+    Several COLMAP cameras that differ (model, size or parameters) are refused
+    unless ``single_camera`` says they are one physical camera; identical
+    duplicates are accepted silently. Errors name ``source``.
+    """
+    image_ids = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
+    if len(image_ids) < MIN_IMAGES:
+        raise AutocalError(
+            f"the model has {len(image_ids)} registered image(s); self-calibration needs at least {MIN_IMAGES}",
+            source,
+        )
+    images = [reconstruction.image(int(i)) for i in image_ids]
+    cameras = {int(im.camera_id): reconstruction.camera(int(im.camera_id)) for im in images}
+    signatures = {cid: _camera_signature(cam) for cid, cam in cameras.items()}
+    if len(set(signatures.values())) > 1:
+        sizes = {sig[1:3] for sig in signatures.values()}
+        if not single_camera:
+            raise AutocalError(
+                f"the model has {len(cameras)} different cameras (ids {sorted(cameras)}) but one physical camera "
+                "is assumed; if they are one camera, use single_camera=True (CLI: --single-camera)",
+                source,
+            )
+        if len(sizes) > 1:
+            raise AutocalError(
+                f"single_camera was asked for but the images have different sizes {sorted(sizes)}", source
+            )
+        logger.info("treating %d COLMAP cameras as one physical camera", len(cameras))
+    for cid, cam in cameras.items():
+        extra = np.asarray(cam.params, float)[np.asarray(cam.extra_params_idxs(), dtype=np.int64)]
+        if np.any(np.abs(extra) > 0):
+            logger.warning(
+                "camera %d (%s) has distortion parameters %s; observations are used as measured (not undistorted)",
+                cid,
+                cam.model_name,
+                np.round(extra, 6).tolist(),
+            )
+
+    index_of_image = {int(i): k for k, i in enumerate(image_ids)}
+    point_ids = []
+    for pid, point in reconstruction.points3D.items():
+        # Count only observations in registered images: a track may still name deregistered ones.
+        if sum(1 for el in point.track.elements if int(el.image_id) in index_of_image) >= MIN_TRACK_LENGTH:
+            point_ids.append(int(pid))
+    point_ids = np.array(sorted(point_ids), dtype=np.int64)
+    if len(point_ids) == 0:
+        raise AutocalError("the model has no 3D points seen by at least two registered images", source)
+    index_of_point = {int(p): k for k, p in enumerate(point_ids)}
+
+    obs_image, obs_point, obs_xy = [], [], []
+    for k, im in enumerate(images):
+        for p2d in im.points2D:
+            if p2d.has_point3D() and int(p2d.point3D_id) in index_of_point:
+                obs_image.append(k)
+                obs_point.append(index_of_point[int(p2d.point3D_id)])
+                obs_xy.append(np.asarray(p2d.xy, float))
+
+    return Observations(
+        image_ids=image_ids,
+        image_names=tuple(im.name for im in images),
+        camera_ids=np.array([int(im.camera_id) for im in images], dtype=np.int64),
+        image_sizes=np.array([[cameras[int(im.camera_id)].width, cameras[int(im.camera_id)].height] for im in images]),
+        point_ids=point_ids,
+        obs_image=np.array(obs_image, dtype=np.int64),
+        obs_point=np.array(obs_point, dtype=np.int64),
+        obs_xy=np.array(obs_xy, dtype=float).reshape(-1, 2),
+        cam_from_world=np.array([im.cam_from_world().matrix() for im in images]),
+        K=np.array([cameras[int(im.camera_id)].calibration_matrix() for im in images]),
+        points_xyz=np.array([reconstruction.point3D(int(p)).xyz for p in point_ids]).reshape(-1, 3),
+        source=None if source is None else Path(source),
+    )
+
+
+def read_model(path: str | Path, *, single_camera: bool = False) -> Observations:
+    """Read a COLMAP model folder (binary or text) into :class:`Observations`."""
+    path = Path(path)
+    if path.suffix == ".db":
+        raise AutocalError(
+            "a database input is not handled yet; run COLMAP's mapper and give the model folder (e.g. sparse/0)", path
+        )
+    if not path.exists():
+        raise AutocalError("no such model folder", path)
+    if not path.is_dir():
+        raise AutocalError("not a folder; expected a COLMAP model folder (cameras, images, points3D)", path)
+    try:
+        reconstruction = pycolmap.Reconstruction(str(path))
+    except Exception as error:  # pycolmap raises ValueError/RuntimeError with C++ file:line prefixes
+        raise AutocalError(f"cannot read a COLMAP model here ({error})", path) from error
+    return observations_from_reconstruction(reconstruction, source=path, single_camera=single_camera)
+
+
+def build_reconstruction(
+    observations: Observations,
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    points_xyz: np.ndarray,
+    *,
+    skew_warning_tol: float = 1e-3,
+) -> pycolmap.Reconstruction:
+    """A pycolmap Reconstruction with one PINHOLE camera K, the given poses and points.
+
+    Image ids and names, image sizes and tracks come from ``observations``;
+    ``cam_from_world[i]`` must be a rotation and translation (metric). PINHOLE has
+    no skew: a skew above ``skew_warning_tol`` * fx is dropped with a warning.
+    """
+    K = np.asarray(K, float) / K[2, 2]
+    cam_from_world = np.asarray(cam_from_world, float)
+    points_xyz = np.asarray(points_xyz, float)
+    m, n = observations.num_images, observations.num_points
+    if cam_from_world.shape != (m, 3, 4) or points_xyz.shape != (n, 3):
+        raise ValueError(f"expected poses ({m},3,4) and points ({n},3), got {cam_from_world.shape}, {points_xyz.shape}")
+    if abs(K[0, 1]) > skew_warning_tol * abs(K[0, 0]):
+        logger.warning("skew %.3g px is dropped: a COLMAP PINHOLE camera has none", K[0, 1])
+    sizes = np.unique(observations.image_sizes, axis=0)
+    if len(sizes) > 1:
+        raise AutocalError(
+            f"one camera is written but the images have different sizes {sizes.tolist()}", observations.source
+        )
+    width, height = (int(v) for v in sizes[0])
+
+    reconstruction = pycolmap.Reconstruction()
+    camera_id = 1
+    camera = pycolmap.Camera(
+        model="PINHOLE", width=width, height=height, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=camera_id
+    )
+    reconstruction.add_camera_with_trivial_rig(camera)
+    point2d_index = np.empty(len(observations.obs_image), dtype=np.int64)
+    for i, image_id in enumerate(observations.image_ids):
+        rows = np.flatnonzero(observations.obs_image == i)
+        point2d_index[rows] = np.arange(len(rows))
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(cam_from_world[i, :, :3]), cam_from_world[i, :, 3])
+        image = pycolmap.Image(
+            name=observations.image_names[i],
+            keypoints=observations.obs_xy[rows],
+            camera_id=camera_id,
+            image_id=int(image_id),
+        )
+        reconstruction.add_image_with_trivial_frame(image, pose)
+    order = np.argsort(observations.obs_point, kind="stable")
+    starts = np.searchsorted(observations.obs_point[order], np.arange(n + 1))
+    for j, point_id in enumerate(observations.point_ids):
+        track = pycolmap.Track()
+        for k in order[starts[j] : starts[j + 1]]:
+            track.add_element(int(observations.image_ids[observations.obs_image[k]]), int(point2d_index[k]))
+        reconstruction.add_point3D_with_id(int(point_id), pycolmap.Point3D(xyz=points_xyz[j], track=track))
+    return reconstruction
+
+
+MODEL_FILES = frozenset(
+    f"{stem}.{ext}" for stem in ("cameras", "images", "points3D", "rigs", "frames") for ext in ("bin", "txt")
+)
+
+
+def _check_output(output_dir: Path, source: Path | None) -> None:
+    output = output_dir.resolve()
+    if source is not None:
+        source = Path(source).resolve()
+        if output == source or output in source.parents:
+            raise AutocalError(
+                f"refusing to write over the input model {source}; choose another output folder", output_dir
+            )
+    if output.exists():
+        if not output.is_dir():
+            raise AutocalError("the output exists and is not a folder", output_dir)
+        foreign = sorted(p.name for p in output.iterdir() if p.name not in MODEL_FILES)
+        if foreign:
+            raise AutocalError(
+                f"the output folder holds files that are not a COLMAP model ({', '.join(foreign[:3])}); "
+                "refusing to replace it",
+                output_dir,
+            )
+
+
+def write_metric_model(
+    observations: Observations,
+    K: np.ndarray,
+    cam_from_world: np.ndarray,
+    points_xyz: np.ndarray,
+    output_dir: str | Path,
+    *,
+    skew_warning_tol: float = 1e-3,
+    text: bool = False,
+) -> pycolmap.Reconstruction:
+    """Write the metric model (one PINHOLE camera K, pixels) to ``output_dir`` atomically.
+
+    The model is written into a temporary sibling folder and renamed into place,
+    so a reader never sees half a model. An existing output folder is replaced
+    only when it holds nothing but COLMAP model files; the input model
+    (``observations.source``) or a folder containing it is never written over.
+    Binary unless ``text``. Returns the written reconstruction.
+    """
+    output_dir = Path(output_dir)
+    _check_output(output_dir, observations.source)
+    reconstruction = build_reconstruction(
+        observations, K, cam_from_world, points_xyz, skew_warning_tol=skew_warning_tol
+    )
+    parent = output_dir.resolve().parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=parent))
+        # mkdtemp makes the folder private; the model should get the user's usual permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(staging, 0o777 & ~umask)
+    except OSError as error:
+        raise AutocalError(f"cannot create the output folder ({error.strerror})", output_dir) from error
+    try:
+        if text:
+            reconstruction.write_text(str(staging))
+        else:
+            reconstruction.write_binary(str(staging))
+        target = output_dir.resolve()
+        if target.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.old-", dir=parent))
+            os.replace(target, old / "model")
+            os.replace(staging, target)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, target)
+    except OSError as error:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise AutocalError(f"cannot write the model ({error.strerror})", output_dir) from error
+    logger.info(
+        "wrote metric model with %d images and %d points to %s", observations.num_images, observations.num_points, output_dir
+    )
+    return reconstruction
