@@ -246,17 +246,33 @@ def write_metric_model(
 ) -> pycolmap.Reconstruction:
     """Write the metric model (one PINHOLE camera K, pixels) to ``output_dir`` atomically.
 
-    The model is written into a temporary sibling folder and renamed into place,
-    so a reader never sees half a model. An existing output folder is replaced
-    only when it holds nothing but COLMAP model files; the input model
-    (``observations.source``) or a folder containing it is never written over.
-    Binary unless ``text``. Returns the written reconstruction.
+    See :func:`write_reconstruction` for the rules on the output folder. Binary
+    unless ``text``. Returns the written reconstruction.
     """
-    output_dir = Path(output_dir)
-    _check_output(output_dir, observations.source)
+    _check_output(Path(output_dir), observations.source)
     reconstruction = build_reconstruction(
         observations, K, cam_from_world, points_xyz, skew_warning_tol=skew_warning_tol
     )
+    return write_reconstruction(reconstruction, output_dir, source=observations.source, text=text)
+
+
+def write_reconstruction(
+    reconstruction: pycolmap.Reconstruction,
+    output_dir: str | Path,
+    *,
+    source: str | Path | None = None,
+    text: bool = False,
+) -> pycolmap.Reconstruction:
+    """Write any pycolmap model to ``output_dir`` atomically (e.g. after bundle adjustment).
+
+    The model is written into a temporary sibling folder and renamed into place,
+    so a reader never sees half a model. An existing output folder is replaced
+    only when it holds nothing but COLMAP model files; the input model
+    (``source``) or a folder containing it is never written over.
+    Binary unless ``text``. Returns ``reconstruction``.
+    """
+    output_dir = Path(output_dir)
+    _check_output(output_dir, source)
     parent = output_dir.resolve().parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -284,6 +300,7 @@ def write_metric_model(
         shutil.rmtree(staging, ignore_errors=True)
         raise AutocalError(f"cannot write the model ({error.strerror})", output_dir) from error
     logger.info(
-        "wrote metric model with %d images and %d points to %s", observations.num_images, observations.num_points, output_dir
+        "wrote model with %d images and %d points to %s",
+        reconstruction.num_reg_images(), reconstruction.num_points3D(), output_dir,
     )
     return reconstruction

@@ -3,19 +3,163 @@
 from __future__ import annotations
 
 import argparse
+import math
+from pathlib import Path
+
+import numpy as np
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.report import upgrade_report, write_json_atomic
+from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
+from colmap_autocal_cli.progress import GapProgress
 
 DESCRIPTION = "upgrade an uncalibrated COLMAP model to metric with certified intrinsics"
 
+EPILOG = """\
+Ranges of the intrinsics (the search region of the metric stage; the result is
+globally optimal within it):
+  --focal-range MIN MAX      pixels, e.g. 500 3000; or factors of the larger image
+                             side with an x suffix, e.g. 0.3x 10x (the default)
+  --principal-point-range X0 X1 Y0 Y1
+                             pixels; default: the central half of the image
+  --skew-max S               |K_12| <= S * fx (default 0.01)
+--max-nodes and --max-seconds apply to each stage; a stage that stops on a limit
+still gives a model, reported with certified: false and the gap it reached.
+"""
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("upgrade", help=DESCRIPTION, description=DESCRIPTION)
+    parser = subparsers.add_parser(
+        "upgrade",
+        help=DESCRIPTION,
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("input", help="COLMAP model folder (bin or txt) or database.db")
-    parser.add_argument("output", help="folder that receives the metric COLMAP model")
-    parser.add_argument("--report", help="write the JSON report to this file")
+    parser.add_argument("output", help="folder that receives the metric COLMAP model (not the input, nor inside it)")
+    parser.add_argument("--report", metavar="FILE.json", help="write the JSON report to this file")
+    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
+    parser.add_argument(
+        "--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
+        help="principal point ranges, pixels",
+    )
+    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    parser.add_argument("--bundle-adjust", action="store_true", help="refine the metric model with pycolmap BA (K too)")
+    parser.add_argument(
+        "--refine-distortion", action="store_true",
+        help="with --bundle-adjust: also refine radial and tangential distortion (OPENCV camera)",
+    )
+    parser.add_argument(
+        "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
+    )
+    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
+    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+    parser.add_argument("--text", action="store_true", help="write the model as text files instead of binary")
     parser.set_defaults(func=run_command)
 
 
+def parse_focal_range(values: list[str]) -> dict:
+    """IntrinsicsBounds arguments from ``--focal-range``: pixels, or factors with an x suffix."""
+    suffixed = [v.strip().lower().endswith("x") for v in values]
+    if any(suffixed) and not all(suffixed):
+        raise AutocalError(f"--focal-range {' '.join(values)}: give both ends in pixels or both as factors (0.3x 10x)")
+    try:
+        numbers = tuple(float(v.strip()[:-1] if s else v) for v, s in zip(values, suffixed))
+    except ValueError:
+        raise AutocalError(f"--focal-range {' '.join(values)}: expected two numbers") from None
+    if not all(math.isfinite(x) and x > 0 for x in numbers) or numbers[0] > numbers[1]:
+        raise AutocalError(f"--focal-range {' '.join(values)}: expected 0 < MIN <= MAX")
+    if all(suffixed):
+        return {"focal_factors": numbers}
+    return {"fx": numbers, "fy": numbers}
+
+
+def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
+    bounds: dict = {}
+    if args.focal_range is not None:
+        bounds.update(parse_focal_range(args.focal_range))
+    if args.principal_point_range is not None:
+        x0, x1, y0, y1 = args.principal_point_range
+        bounds.update(cx=(x0, x1), cy=(y0, y1))
+    if not (math.isfinite(args.skew_max) and args.skew_max >= 0):
+        raise AutocalError(f"--skew-max {args.skew_max}: expected a non-negative number")
+    bounds["skew"] = (-args.skew_max, args.skew_max)
+    limits: dict = {}
+    if args.max_nodes is not None:
+        limits.update(affine_max_nodes=args.max_nodes, metric_max_nodes=args.max_nodes)
+    if args.max_seconds is not None:
+        limits.update(affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds)
+    return UpgradeOptions(
+        bounds=IntrinsicsBounds(**bounds),
+        bundle_adjust=args.bundle_adjust,
+        refine_distortion=args.refine_distortion,
+        single_camera=args.single_camera,
+        text=args.text,
+        **limits,
+    )
+
+
+def check_report_path(report: str, input_path: str, output_path: str) -> None:
+    """The report goes neither over or into the input nor into the output model folder."""
+    path = Path(report).resolve()
+    source, output = Path(input_path).resolve(), Path(output_path).resolve()
+    if path == source or source in path.parents:
+        raise AutocalError("the report must not be written into the input model", report)
+    if path == output or output in path.parents:
+        raise AutocalError("the report must not be written into the output model folder (it holds only the model)", report)
+    if path.is_dir():
+        raise AutocalError("the report path is a folder; give a file name such as report.json", report)
+
+
+def _stage_line(name: str, stage, epsilon: float) -> str:
+    gap = stage.upper_bound - stage.lower_bound
+    status = "certified" if stage.certified else f"NOT certified ({stage.stop_reason})"
+    return (
+        f"  {name:<7} {status}: objective {stage.upper_bound:.6g}, gap {gap:.2e} (tolerance {epsilon:.0e}), "
+        f"{stage.nodes} nodes, {stage.seconds:.2f} s"
+    )
+
+
+def summary(result: UpgradeResult) -> str:
+    K = result.K
+    lines = [
+        f"metric model: {result.num_images} images, {result.num_points} points -> {result.output_path}",
+        f"  K (pixels): fx {K[0, 0]:.3f}  fy {K[1, 1]:.3f}  cx {K[0, 2]:.3f}  cy {K[1, 2]:.3f}  "
+        f"(skew {result.skew:.3g} px dropped: COLMAP cameras have none)",
+    ]
+    bundle = result.bundle_adjustment
+    if bundle is not None:
+        Kc = result.K_certified
+        lines.append(
+            f"  K of the metric stage, before bundle adjustment: fx {Kc[0, 0]:.3f}  fy {Kc[1, 1]:.3f}  cx {Kc[0, 2]:.3f}  "
+            f"cy {Kc[1, 2]:.3f}"
+        )
+    lines.append("  plane at infinity (input frame): " + np.array2string(result.plane_at_infinity, precision=6))
+    lines.append(_stage_line("affine", result.affine, result.options.affine_epsilon))
+    lines.append(_stage_line("metric", result.metric, result.options.metric_epsilon))
+    rms = f"  reprojection RMS (px): input {result.rms_input:.3f}, projective {result.rms_projective:.3f}, metric {result.rms_metric:.3f}"
+    if bundle is not None:
+        rms += f", after bundle adjustment {bundle.rms_after:.3f} ({bundle.camera_model})"
+    lines.append(rms)
+    for message in result.warnings:
+        lines.append(f"  warning: {message}")
+    stages = ", ".join(f"{k} {v:.2f}" for k, v in result.stage_seconds.items())
+    lines.append(f"  time: {result.seconds:.2f} s ({stages})")
+    return "\n".join(lines)
+
+
 def run_command(args: argparse.Namespace) -> int:
-    raise AutocalError("not yet available in this version (issue 4)")
+    options = options_from_args(args)
+    check_output_path(args.input, args.output)
+    if args.report is not None:
+        check_report_path(args.report, args.input, args.output)
+    with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
+        result = upgrade_model(args.input, args.output, options, progress=progress)
+    if args.report is not None:
+        write_json_atomic(args.report, upgrade_report(result))
+    print(summary(result))
+    if args.report is not None:
+        print(f"  report: {args.report}")
+    return 0

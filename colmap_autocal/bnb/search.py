@@ -109,9 +109,12 @@ def branch_and_bound(
     nodes = 0
     solver_seconds = 0.0
     history: list[Progress] = []
+    # Lowest lower bound of the boxes closed within tolerance: the certificate's lower
+    # bound is min(open, closed), not the incumbent itself.
+    closed_lower = math.inf
 
     def evaluate(box_lower: np.ndarray, box_upper: np.ndarray) -> None:
-        nonlocal nodes, solver_seconds, best_x, best_value
+        nonlocal nodes, solver_seconds, best_x, best_value, closed_lower
         node = bound(box_lower, box_upper)
         nodes += 1
         solver_seconds += node.solver_seconds
@@ -119,12 +122,17 @@ def branch_and_bound(
             best_x, best_value = np.asarray(node.point, dtype=float), float(node.value)
         # A NaN bound (solver failure) proves nothing: keep the box open at -inf.
         node_lower = -math.inf if math.isnan(node.lower_bound) else node.lower_bound
-        if node_lower < math.inf and not within_tolerance(node_lower, best_value, abs_gap, rel_gap):
+        if node_lower == math.inf:
+            return
+        if within_tolerance(node_lower, best_value, abs_gap, rel_gap):
+            closed_lower = min(closed_lower, node_lower)
+        else:
             heapq.heappush(queue, (node_lower, next(tie), box_lower, box_upper))
 
     def snapshot() -> Progress:
-        open_lower = queue[0][0] if queue else best_value
-        return Progress(nodes, min(open_lower, best_value), best_value, len(queue), time.perf_counter() - start)
+        open_lower = queue[0][0] if queue else math.inf
+        lowest = min(open_lower, closed_lower, best_value)
+        return Progress(nodes, lowest, best_value, len(queue), time.perf_counter() - start)
 
     evaluate(lower, upper)
     stop_reason = "gap"

@@ -1,0 +1,179 @@
+"""JSON reports of an upgrade, and atomic writing of JSON files.
+
+The report follows the contract of DESIGN.md: ``K`` (3x3, pixels), ``plane_at_infinity``
+(4 numbers, input frame), ``affine`` and ``metric`` each with ``lower_bound``,
+``upper_bound``, ``nodes``, ``seconds``, ``certified``; ``seconds`` for the whole run.
+Everything else is added beside those keys.  Non-finite numbers (an upper bound before
+any feasible point) become ``null``, so the file is strict JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from colmap_autocal.bnb.search import Progress
+from colmap_autocal.errors import AutocalError
+
+# Convergence histories longer than this are thinned (first and last kept) for the report.
+MAX_HISTORY_POINTS = 500
+# A JSON list of numbers only (no strings: no quotes in the class), to print on one line.
+_NUMBER_LIST = re.compile(r"\[\s*([-+.\deEnul,\s]*?)\s*\]")
+
+
+def _number(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON types from numpy arrays, dataclasses, paths and tuples; NaN/inf -> None."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return _number(value)
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def history_rows(history: tuple[Progress, ...], limit: int = MAX_HISTORY_POINTS) -> list[list[float | None]]:
+    """[nodes, lower bound, upper bound, seconds] per snapshot, thinned to at most ``limit``."""
+    if len(history) > limit:
+        keep = np.unique(np.linspace(0, len(history) - 1, limit).round().astype(int))
+        history = tuple(history[i] for i in keep)
+    return [[int(h.nodes), _number(h.lower_bound), _number(h.upper_bound), _number(h.seconds)] for h in history]
+
+
+def _stage(result, epsilon: float) -> dict:
+    return {
+        "lower_bound": _number(result.lower_bound),
+        "upper_bound": _number(result.upper_bound),
+        "gap": _number(result.upper_bound - result.lower_bound),
+        "epsilon": float(epsilon),
+        "nodes": int(result.nodes),
+        "seconds": float(result.seconds),
+        "solver_seconds": float(result.solver_seconds),
+        "certified": bool(result.certified),
+        "stop_reason": str(result.stop_reason),
+        "history_columns": ["nodes", "lower_bound", "upper_bound", "seconds"],
+        "history": history_rows(result.history),
+    }
+
+
+def versions() -> dict[str, str]:
+    """Versions of the software that produced a result."""
+    import clarabel
+    import pycolmap
+    import scipy
+
+    import colmap_autocal
+
+    return {
+        "colmap_autocal": colmap_autocal.__version__,
+        "pycolmap": pycolmap.__version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "clarabel": clarabel.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def upgrade_report(result) -> dict:
+    """The JSON-ready report of an :class:`~colmap_autocal.stratified.upgrade.UpgradeResult`."""
+    options = result.options
+    affine = _stage(result.affine, options.affine_epsilon)
+    affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
+    affine["frames_searched"] = len(result.affine.frame_searches)
+    metric = _stage(result.metric, options.metric_epsilon)
+    metric["K_normalized"] = jsonable(result.metric.K_normalized)
+    metric["omega"] = jsonable(result.metric.omega)
+    metric["focal_uncertainty"] = _number(result.metric.focal_uncertainty)
+    metric["message"] = result.metric.message
+    bundle = result.bundle_adjustment
+    report = {
+        "K": jsonable(result.K),
+        "plane_at_infinity": jsonable(result.plane_at_infinity),
+        "affine": affine,
+        "metric": metric,
+        "seconds": float(result.seconds),
+        "certified": bool(result.certified),
+        "K_certified": jsonable(result.K_certified),
+        "skew": float(result.skew),
+        "skew_fraction": float(result.skew / result.K_certified[0, 0]),
+        "image_size": list(result.image_size),
+        "num_images": int(result.num_images),
+        "num_points": int(result.num_points),
+        "num_observations": int(result.num_observations),
+        "reprojection_rms_pixels": {
+            "input": _number(result.rms_input),
+            "projective": _number(result.rms_projective),
+            "metric": _number(result.rms_metric),
+        },
+        "observations_behind_cameras": int(result.behind_cameras),
+        "bundle_adjustment": None
+        if bundle is None
+        else {
+            "rms_before": _number(bundle.rms_before),
+            "rms_after": _number(bundle.rms_after),
+            "K_before": jsonable(bundle.K_before),
+            "K_after": jsonable(bundle.K_after),
+            "camera_model": bundle.camera_model,
+            "distortion": list(bundle.distortion),
+            "seconds": float(bundle.seconds),
+        },
+        "stage_seconds": jsonable(result.stage_seconds),
+        "warnings": list(result.warnings),
+        "input": None if result.input_path is None else str(result.input_path),
+        "output": None if result.output_path is None else str(result.output_path),
+        "options": jsonable(options),
+        "intrinsics_bounds_pixels": jsonable(options.bounds.resolved(result.image_size)),
+        "versions": versions(),
+    }
+    return report
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write ``data`` as strict JSON to ``path``: a temporary file in the same folder, then os.replace."""
+    path = Path(path)
+    text = json.dumps(jsonable(data), indent=2, allow_nan=False)
+    # Matrices and history rows one per line: the file stays short and readable.
+    text = _NUMBER_LIST.sub(lambda match: "[" + re.sub(r"\s*,\s*", ", ", match.group(1)) + "]", text) + "\n"
+    folder = path.resolve().parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as error:
+        raise AutocalError(f"cannot create the report ({error.strerror})", path) from error
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        # mkstemp creates the file private; a report should get the user's usual permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(temporary, 0o666 & ~umask)
+        os.replace(temporary, path)
+    except OSError as error:
+        Path(temporary).unlink(missing_ok=True)
+        raise AutocalError(f"cannot write the report ({error.strerror})", path) from error

@@ -1,0 +1,422 @@
+"""The stratified upgrade, end to end: COLMAP model -> certified K and a metric model.
+
+Stages (each its own module, chained here):
+
+    Observations -> projective_reconstruction -> quasi_affine_frames -> affine_upgrade
+      -> infinite homographies -> metric_upgrade -> H of eq. (4) -> metric poses, points
+      -> (optional) pycolmap bundle adjustment -> pycolmap.Reconstruction
+
+Gauge of the output.  Eq. (4) gives the metric scene with the first camera at the
+origin and an arbitrary scale.  The model written out is moved onto the input model by
+the best similarity of the points (Umeyama), so it keeps the user's placement and
+units; this changes no angle, ratio or intrinsic.
+
+Sign of the metric frame.  Eq. (4) fixes the scene up to a similarity of either sign:
+X -> -X, t -> -t reprojects identically and flips every depth.  The sign that puts the
+majority of the observed points in front is kept; any observation left behind its
+camera is counted and reported (it means the plane at infinity or K is wrong, or the
+track is an outlier).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pycolmap
+
+from colmap_autocal.bnb.search import Progress
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.metrics import model_reprojection_rms
+from colmap_autocal.observations import Observations, build_reconstruction, read_model, write_reconstruction
+from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
+from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
+from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
+from colmap_autocal.stratified.metric_model import (
+    depths,
+    infinite_homographies,
+    metric_points,
+    metric_poses,
+    metric_upgrade_transform,
+)
+
+logger = logging.getLogger(__name__)
+
+# ``progress(stage, state)``: stage is "affine" or "metric", state the search's snapshot,
+# then None once when the stage is over.
+StageProgress = Callable[[str, Progress | None], None]
+
+# Camera model the distortion is refined in: fx, fy, cx, cy, k1, k2, p1, p2.
+DISTORTION_MODEL = "OPENCV"
+
+
+@dataclass(frozen=True)
+class UpgradeOptions:
+    """Everything the user can choose about an upgrade; the paper's values by default.
+
+    ``max_nodes`` and ``max_seconds`` are per stage.  ``chirality_points`` selects
+    the points whose chiral inequalities bound the plane at infinity ("all", None for
+    the camera centres only, an int k for the k best-tracked points; see
+    :func:`colmap_autocal.projective.chirality.select_points`).
+    """
+
+    bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
+    affine_epsilon: float = 1e-7
+    metric_epsilon: float = 1e-5
+    affine_max_nodes: int = 20_000
+    metric_max_nodes: int = 20_000
+    affine_max_seconds: float = 120.0
+    metric_max_seconds: float = 120.0
+    affine_refine: bool = True
+    bundle_adjust: bool = False
+    refine_distortion: bool = False
+    single_camera: bool = False
+    chirality_points: None | str | int = "all"
+    align_to_input: bool = True
+    skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
+    text: bool = False  # write the model as text instead of binary
+
+    def __post_init__(self) -> None:
+        if self.refine_distortion and not self.bundle_adjust:
+            raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
+        for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise AutocalError(f"{name} must be positive, got {value}")
+        for name in ("affine_max_nodes", "metric_max_nodes"):
+            if int(getattr(self, name)) < 1:
+                raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class BundleAdjustment:
+    """pycolmap bundle adjustment of the metric model (intrinsics refined)."""
+
+    rms_before: float  # pixels
+    rms_after: float  # pixels
+    K_before: np.ndarray  # (3, 3)
+    K_after: np.ndarray  # (3, 3)
+    distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
+    camera_model: str
+    seconds: float
+
+
+@dataclass(frozen=True, eq=False)
+class UpgradeResult:
+    """The metric model, its intrinsics and the certificates of both stages.
+
+    ``K`` is the calibration of the model written out (after bundle adjustment when it
+    ran); ``K_certified`` the globally optimal one of the metric stage (pixels, skew
+    included).  ``plane_at_infinity`` is in the input model's frame (unit norm,
+    positive last coordinate).  RMS figures are reprojection errors in pixels (the
+    project's convention: over image coordinates).
+    """
+
+    reconstruction: pycolmap.Reconstruction
+    K: np.ndarray  # (3, 3) pixels, of the written model
+    K_certified: np.ndarray  # (3, 3) pixels, the metric stage's optimum (with skew)
+    skew: float  # K_certified[0, 1] in pixels (dropped in the PINHOLE model)
+    plane_at_infinity: np.ndarray  # (4,) input frame
+    plane_at_infinity_projective: np.ndarray  # (4,) (p, 1) in the projective frame
+    projective: ProjectiveReconstruction
+    affine: AffineResult
+    metric: MetricResult
+    rms_input: float
+    rms_projective: float
+    rms_metric: float  # of the metric model before bundle adjustment
+    behind_cameras: int  # observations with a non-positive depth in the metric model
+    num_observations: int
+    bundle_adjustment: BundleAdjustment | None
+    options: UpgradeOptions
+    seconds: float
+    stage_seconds: dict[str, float]
+    image_size: tuple[int, int]
+    num_images: int
+    num_points: int
+    warnings: tuple[str, ...] = ()
+    input_path: Path | None = None
+    output_path: Path | None = None
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.affine.certified and self.metric.certified)
+
+
+def similarity_alignment(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) minimizing sum ||s R x + t - y||^2 with R a proper rotation (Umeyama 1991)."""
+    mu_x, mu_y = source.mean(axis=0), target.mean(axis=0)
+    x, y = source - mu_x, target - mu_y
+    U, S, Vt = np.linalg.svd(y.T @ x / len(x))
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1.0
+    R = U @ D @ Vt
+    variance = np.mean(np.sum(x**2, axis=1))
+    s = float(np.trace(np.diag(S) @ D) / variance)
+    return s, R, mu_y - s * R @ mu_x
+
+
+def apply_similarity(
+    s: float, R: np.ndarray, t: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move a metric scene by X' = s R X + t: cam_from_world' = [R_c R^T | s t_c - R_c R^T t]."""
+    rotations = cam_from_world[:, :, :3] @ R.T
+    translations = s * cam_from_world[:, :, 3] - rotations @ t
+    return np.concatenate([rotations, translations[:, :, None]], axis=2), points @ (s * R).T + t
+
+
+def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
+    """(k,) depth of each observed point in the camera that observes it."""
+    return depths(poses, points)[obs_image, obs_point]
+
+
+def orient_in_front(
+    poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The sign of the metric frame (X -> -X, t -> -t) with most observations in front.
+
+    Returns (poses, points, number of observations still at non-positive depth).
+    """
+    d = observation_depths(poses, points, obs_image, obs_point)
+    if np.sum(d > 0) < np.sum(d < 0):
+        poses = poses.copy()
+        poses[:, :, 3] *= -1.0
+        points = -points
+        d = -d
+    return poses, points, int(np.sum(d <= 0))
+
+
+def common_image_size(observations: Observations) -> tuple[int, int]:
+    """The one image size of a single physical camera (AutocalError if sizes differ)."""
+    sizes = np.unique(np.asarray(observations.image_sizes), axis=0)
+    if len(sizes) != 1:
+        raise AutocalError(
+            f"the images have different sizes {sizes.tolist()}; one camera with constant intrinsics is assumed",
+            observations.source,
+        )
+    return int(sizes[0][0]), int(sizes[0][1])
+
+
+def _stage_progress(progress: StageProgress | None, stage: str) -> Callable[[Progress], None] | None:
+    if progress is None:
+        return None
+    return lambda state: progress(stage, state)
+
+
+def _final_progress(progress: StageProgress | None, stage: str, result) -> None:
+    """The stage's last snapshot (the search reports only those before each branching), then None."""
+    if progress is not None:
+        if result.history:
+            progress(stage, result.history[-1])
+        progress(stage, None)
+
+
+def _chirality_frames(reconstruction: ProjectiveReconstruction, options: UpgradeOptions):
+    """Quasi-affine frames; delta from the input model's own (quasi-affine) frame when it is one."""
+    try:
+        delta = input_frame_delta(reconstruction)
+    except AutocalError as error:
+        logger.warning("%s; searching both signs of the camera centres", error)
+        delta = None
+    return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
+
+
+def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> BundleAdjustment:
+    """pycolmap bundle adjustment refining poses, points, focal lengths and principal point.
+
+    With ``refine_distortion`` the camera becomes OPENCV (k1, k2, p1, p2 from zero) and
+    those are refined too.  Modifies ``reconstruction`` in place.
+    """
+    start = time.perf_counter()
+    rms_before = model_reprojection_rms(reconstruction)
+    (camera_id,) = reconstruction.cameras.keys()
+    camera = reconstruction.camera(camera_id)
+    K_before = camera.calibration_matrix()
+    if refine_distortion:
+        fx, fy, cx, cy = (float(v) for v in camera.params)
+        camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
+        camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = True
+    options.refine_principal_point = True
+    options.refine_extra_params = refine_distortion
+    options.print_summary = False
+    pycolmap.bundle_adjustment(reconstruction, options)
+    camera = reconstruction.camera(camera_id)
+    params = np.asarray(camera.params, float)
+    result = BundleAdjustment(
+        rms_before=rms_before,
+        rms_after=model_reprojection_rms(reconstruction),
+        K_before=K_before,
+        K_after=camera.calibration_matrix(),
+        distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
+        camera_model=camera.model_name,
+        seconds=time.perf_counter() - start,
+    )
+    logger.info(
+        "bundle adjustment: reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
+        result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
+    )
+    return result
+
+
+def upgrade_observations(
+    observations: Observations,
+    options: UpgradeOptions = UpgradeOptions(),
+    progress: StageProgress | None = None,
+) -> UpgradeResult:
+    """The whole stratified upgrade of one model's tracks; touches no file.
+
+    Raises AutocalError for data that cannot be upgraded (degenerate motion, no
+    quasi-affine frame, bounds excluding every DIAC, ...).  A stage stopped by a node or
+    time limit does not raise: its result says ``certified=False`` with the gap reached
+    and the upgrade continues from its best point.
+    """
+    start = time.perf_counter()
+    warnings: list[str] = []
+    stage_seconds: dict[str, float] = {}
+    image_size = common_image_size(observations)
+
+    clock = time.perf_counter()
+    projective = projective_reconstruction(observations)
+    stage_seconds["projective"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    frames = _chirality_frames(projective, options)
+    stage_seconds["chirality"] = time.perf_counter() - clock
+
+    affine = affine_upgrade(
+        projective,
+        frames,
+        epsilon=options.affine_epsilon,
+        refine=options.affine_refine,
+        max_nodes=options.affine_max_nodes,
+        max_seconds=options.affine_max_seconds,
+        progress=_stage_progress(progress, "affine"),
+    )
+    stage_seconds["affine"] = affine.seconds
+    _final_progress(progress, "affine", affine)
+    if not affine.certified:  # affine_upgrade has logged it already
+        warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
+
+    p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
+    H_inf = infinite_homographies(projective.cameras, p)
+    metric = metric_upgrade(
+        H_inf,
+        image_size,
+        options.bounds,
+        epsilon=options.metric_epsilon,
+        max_nodes=options.metric_max_nodes,
+        max_seconds=options.metric_max_seconds,
+        progress=_stage_progress(progress, "metric"),
+    )
+    stage_seconds["metric"] = metric.seconds
+    _final_progress(progress, "metric", metric)
+    if metric.message:  # metric_upgrade has logged it already
+        warnings.append(f"metric stage: {metric.message}")
+    stage_warnings = len(warnings)
+
+    clock = time.perf_counter()
+    H = metric_upgrade_transform(metric.K_normalized, p)
+    poses = metric_poses(projective.cameras, H, metric.K_normalized)
+    points = metric_points(projective.points, H)
+    poses, points, behind = orient_in_front(poses, points, observations.obs_image, observations.obs_point)
+    if behind:
+        warnings.append(
+            f"{behind} of {len(observations.obs_image)} observations lie behind their camera in the metric model "
+            "(wrong plane at infinity or intrinsics, or outlier tracks)"
+        )
+    if options.align_to_input:
+        poses, points = apply_similarity(*similarity_alignment(points, observations.points_xyz), poses, points)
+
+    K_certified = metric.K
+    skew = float(K_certified[0, 1])
+    if abs(skew) > options.skew_warning_tol * abs(K_certified[0, 0]):
+        warnings.append(
+            f"skew {skew:.3g} px ({skew / K_certified[0, 0]:.2g} of fx) is dropped: a COLMAP PINHOLE camera has none"
+        )
+    reconstruction = build_reconstruction(
+        observations, K_certified, poses, points, skew_warning_tol=math.inf
+    )
+    rms_metric = model_reprojection_rms(reconstruction)
+    stage_seconds["metric_model"] = time.perf_counter() - clock
+
+    bundle = None
+    K_final = reconstruction.camera(next(iter(reconstruction.cameras))).calibration_matrix()
+    if options.bundle_adjust:
+        bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
+        stage_seconds["bundle_adjustment"] = bundle.seconds
+        K_final = bundle.K_after
+
+    for message in warnings[stage_warnings:]:
+        logger.warning("upgrade: %s", message)
+    result = UpgradeResult(
+        reconstruction=reconstruction,
+        K=K_final,
+        K_certified=K_certified,
+        skew=skew,
+        plane_at_infinity=affine.plane_at_infinity_input,
+        plane_at_infinity_projective=affine.plane_at_infinity,
+        projective=projective,
+        affine=affine,
+        metric=metric,
+        rms_input=projective.input_rms_pixels,
+        rms_projective=projective.rms_pixels,
+        rms_metric=rms_metric,
+        behind_cameras=behind,
+        num_observations=len(observations.obs_image),
+        bundle_adjustment=bundle,
+        options=options,
+        seconds=time.perf_counter() - start,
+        stage_seconds=stage_seconds,
+        image_size=image_size,
+        num_images=observations.num_images,
+        num_points=observations.num_points,
+        warnings=tuple(warnings),
+        input_path=observations.source,
+    )
+    logger.info(
+        "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",
+        K_final[0, 0], K_final[1, 1], K_final[0, 2], K_final[1, 2],
+        "certified" if affine.certified else "NOT certified",
+        "certified" if metric.certified else "NOT certified",
+        result.seconds,
+    )
+    return result
+
+
+def check_output_path(input_path: str | Path, output_path: str | Path) -> None:
+    """AutocalError when ``output_path`` is the input, inside it, or contains it."""
+    source, output = Path(input_path).resolve(), Path(output_path).resolve()
+    if output == source or source in output.parents or output in source.parents:
+        raise AutocalError(
+            f"refusing to write the output here: it must not be the input model {input_path}, lie inside it, "
+            "or contain it",
+            output_path,
+        )
+
+
+def upgrade_model(
+    input_path: str | Path,
+    output_dir: str | Path,
+    options: UpgradeOptions = UpgradeOptions(),
+    progress: StageProgress | None = None,
+) -> UpgradeResult:
+    """Read a COLMAP model, upgrade it (:func:`upgrade_observations`), write the metric model.
+
+    The input is only read; the output folder is written atomically (never over the
+    input).  The returned result's ``total seconds`` include reading and writing.
+    """
+    start = time.perf_counter()
+    check_output_path(input_path, output_dir)
+    observations = read_model(input_path, single_camera=options.single_camera)
+    result = upgrade_observations(observations, options, progress)
+    write_reconstruction(result.reconstruction, output_dir, source=observations.source, text=options.text)
+    return replace(result, seconds=time.perf_counter() - start, output_path=Path(output_dir))

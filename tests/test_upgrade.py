@@ -1,0 +1,251 @@
+"""The stratified upgrade end to end (library): accuracy, certificates, frames, failures."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.observations import Observations, observations_from_reconstruction
+from colmap_autocal.report import upgrade_report, write_json_atomic
+from colmap_autocal.stratified.upgrade import (
+    UpgradeOptions,
+    apply_similarity,
+    bundle_adjust_model,
+    orient_in_front,
+    similarity_alignment,
+    upgrade_model,
+    upgrade_observations,
+)
+from colmap_autocal.synthetic import wrong_intrinsics_model
+
+# The metric stage at the default (wide) intrinsics bounds needs far more than a test's
+# budget to close the gap on noisy data; its incumbent is found in the first nodes, so
+# the accuracy tests stop it on time and check K (and that the report says so).
+FAST = dict(affine_max_seconds=10.0, metric_max_seconds=1.5)
+
+
+def homography_dlt(X_from: np.ndarray, X_to: np.ndarray) -> np.ndarray:
+    """H (4x4) with X_to ~ H X_from (homogeneous points), linear least squares."""
+    rows = []
+    for a, b in zip(X_from, X_to):
+        for i in range(4):
+            for j in range(i + 1, 4):
+                row = np.zeros(16)
+                row[4 * j : 4 * j + 4] += b[i] * a
+                row[4 * i : 4 * i + 4] -= b[j] * a
+                rows.append(row)
+    return np.linalg.svd(np.array(rows))[2][-1].reshape(4, 4)
+
+
+def aligned_error(points: np.ndarray, truth: np.ndarray) -> float:
+    """RMS distance after the best similarity, relative to the truth's RMS spread."""
+    s, R, t = similarity_alignment(points, truth)
+    moved = points @ (s * R).T + t
+    spread = np.sqrt(np.mean(np.sum((truth - truth.mean(0)) ** 2, axis=1)))
+    return float(np.sqrt(np.mean(np.sum((moved - truth) ** 2, axis=1))) / spread)
+
+
+@pytest.fixture(scope="module")
+def noise_free():
+    """Noise-free wrong-intrinsics model, principal point off the image centre."""
+    model, scene = wrong_intrinsics_model(10, 0.0, seed=3, principal_point_true=(540.0, 370.0))
+    observations = observations_from_reconstruction(model)
+    return observations, scene, upgrade_observations(observations)
+
+
+def test_noise_free_scene_gives_exact_K_with_both_stages_certified(noise_free):
+    observations, scene, result = noise_free
+    assert result.affine.certified and result.metric.certified and result.certified
+    assert np.max(np.abs(result.K_certified - scene.K)) / scene.K[0, 0] < 1e-5
+    assert np.max(np.abs(result.K - scene.K)) / scene.K[0, 0] < 1e-5
+    assert abs(result.skew) < 1e-5 * scene.K[0, 0]
+    assert result.behind_cameras == 0
+    assert result.rms_metric < 1e-4 and result.rms_input > 1.0  # the wrong model did not fit; the upgrade does
+
+
+def test_noise_free_plane_at_infinity_matches_the_truth(noise_free):
+    observations, scene, result = noise_free
+    projective = result.projective
+    H = homography_dlt(np.hstack([scene.points, np.ones((scene.num_points, 1))]), projective.points)
+    pi_true = np.linalg.solve(H.T, [0.0, 0.0, 0.0, 1.0])
+    p, p_true = result.plane_at_infinity_projective[:3], pi_true[:3] / pi_true[3]
+    assert np.linalg.norm(p - p_true) / np.linalg.norm(p_true) < 1e-5
+    pi_input = projective.from_input.T @ result.plane_at_infinity_projective
+    pi_input /= np.linalg.norm(pi_input)
+    assert abs(np.linalg.norm(result.plane_at_infinity) - 1.0) < 1e-12
+    assert abs(abs(pi_input @ result.plane_at_infinity) - 1.0) < 1e-12
+
+
+def test_noise_free_metric_model_is_the_true_scene_up_to_a_similarity(noise_free):
+    observations, scene, result = noise_free
+    reconstruction = result.reconstruction
+    points = np.array([reconstruction.point3D(int(i)).xyz for i in observations.point_ids])
+    assert aligned_error(points, scene.points) < 1e-6
+    # Gauge of the output: aligned onto the input model (its units and placement).
+    assert aligned_error(points, observations.points_xyz) < 0.05
+    assert np.linalg.norm(points.mean(0) - observations.points_xyz.mean(0)) < 0.05 * np.ptp(observations.points_xyz)
+    (camera,) = reconstruction.cameras.values()
+    assert camera.model_name == "PINHOLE"
+    for image_id, pose in zip(observations.image_ids, scene.cam_from_world):
+        R = reconstruction.image(int(image_id)).cam_from_world().rotation.matrix()
+        assert abs(np.linalg.det(R) - 1.0) < 1e-9
+    depths = [
+        reconstruction.image(int(el.image_id)).cam_from_world() * reconstruction.point3D(pid).xyz
+        for pid in list(reconstruction.points3D)[:20]
+        for el in reconstruction.point3D(pid).track.elements
+    ]
+    assert min(d[2] for d in depths) > 0
+
+
+def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment():
+    """True f = 1000 px, model written with f = 600 px and the principal point 80 px off.
+
+    Noise 0.1 % of the image coordinates (0.512 px), 20 views, seed 0.  Before bundle
+    adjustment: f within 0.5 %, principal point within 5 px.  After it: f within 0.1 %,
+    and K is the maximum-likelihood K (bundle adjustment started from the truth).
+    """
+    model, scene = wrong_intrinsics_model(20, 0.1, seed=0)
+    observations = observations_from_reconstruction(model)
+    result = upgrade_observations(observations, UpgradeOptions(bundle_adjust=True, **FAST))
+    K_true = scene.K
+    K = result.K_certified
+    assert abs(K[0, 0] / K_true[0, 0] - 1) < 5e-3 and abs(K[1, 1] / K_true[1, 1] - 1) < 5e-3
+    assert np.hypot(K[0, 2] - K_true[0, 2], K[1, 2] - K_true[1, 2]) < 5.0
+    assert result.affine.certified  # the affine stage closes within its budget
+
+    K_ba = result.K
+    assert abs(K_ba[0, 0] / K_true[0, 0] - 1) < 1e-3 and abs(K_ba[1, 1] / K_true[1, 1] - 1) < 1e-3
+    ml = pycolmap.Reconstruction(scene.reconstruction)
+    K_ml = bundle_adjust_model(ml, refine_distortion=False).K_after
+    assert np.max(np.abs(K_ba - K_ml)) < 0.05  # pixels: the same optimum
+    bundle = result.bundle_adjustment
+    assert bundle.rms_after < bundle.rms_before
+    assert bundle.rms_after < 1.05 * scene.noise_pixels
+    # The report tells the truth about the metric certificate whatever it is.
+    report = upgrade_report(result)
+    assert report["metric"]["certified"] is result.metric.certified
+    assert report["metric"]["stop_reason"] == result.metric.stop_reason
+    assert report["bundle_adjustment"]["K_after"] == K_ba.tolist()
+
+
+def test_refine_distortion_uses_a_distortion_camera_model(noise_free):
+    observations, scene, _ = noise_free
+    result = upgrade_observations(observations, UpgradeOptions(bundle_adjust=True, refine_distortion=True))
+    (camera,) = result.reconstruction.cameras.values()
+    assert camera.model_name == "OPENCV"
+    assert result.bundle_adjustment.camera_model == "OPENCV"
+    assert np.max(np.abs(result.bundle_adjustment.distortion)) < 1e-6
+    assert np.max(np.abs(result.K - scene.K)) / scene.K[0, 0] < 1e-5
+    with pytest.raises(AutocalError, match="bundle_adjust"):
+        UpgradeOptions(refine_distortion=True)
+
+
+def test_stage_limits_give_uncertified_results_and_still_a_model():
+    model, _ = wrong_intrinsics_model(10, 0.5, seed=1)
+    observations = observations_from_reconstruction(model)
+    result = upgrade_observations(observations, UpgradeOptions(affine_max_nodes=1, metric_max_nodes=1))
+    assert not result.affine.certified and result.affine.stop_reason == "node_limit"
+    assert not result.metric.certified and result.metric.stop_reason == "node_limit"
+    assert not result.certified
+    assert result.affine.upper_bound - result.affine.lower_bound > 1e-7
+    assert result.reconstruction.num_points3D() == observations.num_points
+    report = upgrade_report(result)
+    assert report["certified"] is False and report["affine"]["certified"] is False
+    assert report["affine"]["gap"] == pytest.approx(result.affine.upper_bound - result.affine.lower_bound)
+    assert any("not certified" in w for w in report["warnings"])
+
+
+def _pure_translation_observations(seed: int) -> Observations:
+    rng = np.random.default_rng(seed)
+    K = np.array([[1000.0, 0.0, 512.0], [0.0, 1000.0, 384.0], [0.0, 0.0, 1.0]])
+    m, n = 8, 60
+    points = rng.uniform(-5, 5, (n, 3)) + [0.0, 0.0, 30.0]
+    poses = np.array([np.hstack([np.eye(3), -rng.uniform(-4, 4, (3, 1))]) for _ in range(m)])
+    image, point = np.repeat(np.arange(m), n), np.tile(np.arange(n), m)
+    uvw = np.einsum("ij,kj->ki", K, np.einsum("kij,kj->ki", poses[image], np.append(points[point], np.ones((m * n, 1)), 1)))
+    xy = uvw[:, :2] / uvw[:, 2:] + 0.3 * rng.standard_normal((m * n, 2))
+    return Observations(
+        image_ids=np.arange(1, m + 1), image_names=tuple(f"{i}.png" for i in range(m)),
+        camera_ids=np.ones(m, dtype=np.int64), image_sizes=np.tile([1024, 768], (m, 1)),
+        point_ids=np.arange(1, n + 1), obs_image=image, obs_point=point, obs_xy=xy,
+        cam_from_world=poses, K=np.tile(K, (m, 1, 1)), points_xyz=points,
+    )
+
+
+def test_pure_translation_is_refused_with_a_clear_error():
+    with pytest.raises(AutocalError, match="calibration"):
+        upgrade_observations(_pure_translation_observations(0), UpgradeOptions(**FAST))
+
+
+def test_similarity_alignment_and_its_application_recover_a_known_similarity():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(30, 3))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    s, t = 2.5, np.array([1.0, -2.0, 3.0])
+    s_hat, R_hat, t_hat = similarity_alignment(points, points @ (s * R).T + t)
+    assert s_hat == pytest.approx(s) and np.allclose(R_hat, R) and np.allclose(t_hat, t)
+    # Cameras move with the scene: projections are unchanged.
+    pose = np.hstack([np.eye(3), [[0.0], [0.0], [10.0]]])[None]
+    moved_pose, moved_points = apply_similarity(s, R, t, pose, points)
+    before = points @ pose[0, :, :3].T + pose[0, :, 3]
+    after = moved_points @ moved_pose[0, :, :3].T + moved_pose[0, :, 3]
+    assert np.allclose(after[:, :2] / after[:, 2:], before[:, :2] / before[:, 2:])
+
+
+def test_orient_in_front_undoes_the_point_reflection():
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-1, 1, (20, 3))
+    poses = np.array([np.hstack([np.eye(3), [[0.0], [0.0], [5.0 + i]]]) for i in range(3)])
+    image, point = np.repeat(np.arange(3), 20), np.tile(np.arange(20), 3)
+    mirrored = poses.copy()
+    mirrored[:, :, 3] *= -1
+    fixed_poses, fixed_points, behind = orient_in_front(mirrored, -points, image, point)
+    assert behind == 0 and np.allclose(fixed_points, points) and np.allclose(fixed_poses, poses)
+    points_behind = points.copy()
+    points_behind[0, 2] = -20.0  # behind every camera
+    assert orient_in_front(poses, points_behind, image, point)[2] == 3
+
+
+def _tree_digest(folder) -> dict:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def test_upgrade_model_reads_and_writes_folders_and_never_touches_the_input(tmp_path, noise_free):
+    model, scene = wrong_intrinsics_model(10, 0.0, seed=3, principal_point_true=(540.0, 370.0))
+    source = tmp_path / "sparse"
+    source.mkdir()
+    model.write_text(str(source))
+    before = _tree_digest(source)
+    for bad in (source, source / "autocal", tmp_path):
+        with pytest.raises(AutocalError, match="output"):
+            upgrade_model(source, bad)
+    result = upgrade_model(source, tmp_path / "metric", UpgradeOptions(text=True))
+    assert _tree_digest(source) == before
+    written = pycolmap.Reconstruction(str(tmp_path / "metric"))
+    assert (tmp_path / "metric" / "cameras.txt").exists()
+    (camera,) = written.cameras.values()
+    assert np.allclose(camera.calibration_matrix(), result.K)
+    assert np.max(np.abs(result.K - scene.K)) / scene.K[0, 0] < 1e-5
+    assert written.num_reg_images() == 10 and written.num_points3D() == model.num_points3D()
+    assert result.output_path == tmp_path / "metric" and result.seconds >= result.affine.seconds
+
+    report_path = tmp_path / "report.json"
+    write_json_atomic(report_path, upgrade_report(result))
+    report = json.loads(report_path.read_text())
+    assert np.allclose(report["K"], result.K)
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
+
+
+def test_write_json_atomic_writes_strict_json_and_replaces(tmp_path):
+    path = tmp_path / "sub" / "r.json"
+    write_json_atomic(path, {"a": np.arange(3), "b": float("inf"), "c": (1.5, np.float64("nan"))})
+    assert json.loads(path.read_text()) == {"a": [0, 1, 2], "b": None, "c": [1.5, None]}
+    write_json_atomic(path, {"a": 1})
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert sorted(p.name for p in path.parent.iterdir()) == ["r.json"]
