@@ -1,0 +1,186 @@
+"""The affine stage (Sect. 6): exact coefficients, bounds, relaxation validity, recovery, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.metrics import delta_p
+from colmap_autocal.projective.chirality import QuasiAffineFrame, quasi_affine_frames
+from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.stratified import affine as AF
+from colmap_autocal.stratified.baselines import lm_affine_upgrade
+from colmap_autocal.synthetic import random_scene
+
+
+def scene_frame_reconstruction(scene) -> ProjectiveReconstruction:
+    """The scene's own projective frame (true plane (p, 1) known), cameras scaled as the contract says."""
+    P = scene.projective_cameras.copy()
+    P[0] = P[0] / P[0][0, 0]
+    P[1:] /= np.linalg.norm(P[1:], axis=(1, 2), keepdims=True)
+    X = scene.projective_points / np.linalg.norm(scene.projective_points, axis=1, keepdims=True)
+    obs = scene.observations
+    m = len(P)
+    return ProjectiveReconstruction(
+        cameras=P, points=X, normalization=np.repeat(scene.normalization[None], m, axis=0), rms_normalized=0.0,
+        rms_pixels=0.0, input_rms_pixels=0.0, from_input=np.eye(4), seconds=0.0, input_rms_normalized=0.0,
+        obs_image=obs.obs_image, obs_point=obs.obs_point, obs_normalized=scene.observations_normalized,
+    )
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    scene = random_scene(8, 0.5, 3)
+    rec = projective_reconstruction(scene.observations)
+    frames = quasi_affine_frames(rec)
+    problem = AF.FrameProblem(AF.modulus_coefficients(rec.cameras), frames[0], refine=True)
+    return rec, frames, problem
+
+
+def test_coefficients_are_exactly_affine():
+    rng = np.random.default_rng(0)
+    cameras = np.concatenate([np.eye(3, 4)[None], rng.normal(size=(4, 3, 4))])
+    coefficients = AF.modulus_coefficients(cameras)
+    for _ in range(5):
+        p = rng.normal(size=3)
+        q = np.append(p, 1.0)
+        for i, P in enumerate(cameras[1:]):
+            H = P[:, :3] - np.outer(P[:, 3], p)
+            poly = np.poly(H)  # lambda^3 - alpha lambda^2 + beta lambda - gamma
+            assert coefficients.alpha[i] @ q == pytest.approx(-poly[1], rel=1e-10, abs=1e-10)
+            assert coefficients.beta[i] @ q == pytest.approx(poly[2], rel=1e-10, abs=1e-10)
+            assert coefficients.gamma[i] @ q == pytest.approx(-poly[3], rel=1e-10, abs=1e-10)
+
+
+def test_frame_objective_is_13_and_jacobian(noisy):
+    rec, frames, problem = noisy
+    frame = frames[0]
+    coefficients = AF.modulus_coefficients(rec.cameras)
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        v = rng.uniform(frame.box_lower, frame.box_upper)
+        p = AF.plane_from_v(frame.H_qa, v)[:3]
+        assert AF.frame_objective(problem.forms, v) == pytest.approx(AF.modulus_objective(coefficients, p), rel=1e-9)
+        J = AF.frame_jacobian(problem.forms, v)
+        h = 1e-6
+        numeric = np.stack(
+            [(AF.frame_residuals(problem.forms, v + h * e) - AF.frame_residuals(problem.forms, v - h * e)) / (2 * h)
+             for e in np.eye(3)], axis=1)
+        assert np.allclose(J, numeric, rtol=1e-5, atol=1e-7)
+
+
+def test_bounds_over_box_and_polytope_match_lps(noisy):
+    _, frames, problem = noisy
+    rng = np.random.default_rng(2)
+    lower, upper = problem.lower, problem.upper
+    W = problem.forms.W
+    for _ in range(6):
+        a, b = rng.uniform(lower, upper), rng.uniform(lower, upper)
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        bounds = AF.linear_bounds(W, problem.facets, lo, hi)
+        A_ub, b_ub = -frames[0].inequalities[:, :3], frames[0].inequalities[:, 3]
+        for k in (0, len(W) // 2, len(W) - 1):
+            res = linprog(W[k, :3], A_ub=A_ub, b_ub=b_ub, bounds=list(zip(lo, hi)), method="highs")
+            if bounds is None:
+                assert res.status == 2  # both say infeasible
+                break
+            assert res.status == 0
+            assert bounds[0][k] <= res.fun + W[k, 3] + 1e-9
+            assert bounds[0][k] == pytest.approx(res.fun + W[k, 3], abs=1e-7)
+
+
+def _boxes(problem, rng, count):
+    lower, upper = problem.lower, problem.upper
+    for _ in range(count):
+        centre = rng.uniform(lower, upper)
+        half = rng.uniform(0.02, 0.4) * (upper - lower)
+        yield np.maximum(centre - half, lower), np.minimum(centre + half, upper)
+
+
+def test_lower_bound_never_exceeds_the_objective(noisy):
+    _, frames, problem = noisy
+    rng = np.random.default_rng(3)
+    checked = 0
+    for lo, hi in list(_boxes(problem, rng, 12)) + [(problem.lower, problem.upper)]:
+        node = problem.bound(lo, hi)
+        samples = rng.uniform(lo, hi, size=(400, 3))
+        feasible = samples[np.all(problem.facets[:, :3] @ samples.T + problem.facets[:, 3:] > 0, axis=0)]
+        if node.lower_bound == math.inf:
+            assert len(feasible) == 0
+            continue
+        values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+        assert np.all(node.lower_bound <= values + 1e-9)
+        if node.point is not None:
+            assert node.lower_bound <= node.value + 1e-9
+            assert np.all(node.point >= lo) and np.all(node.point <= hi)
+        checked += len(feasible)
+    assert checked > 500
+
+
+@pytest.mark.parametrize("exact_halves", [False, True])
+def test_clarabel_matrices_equal_the_cvxpy_reference(noisy, exact_halves):
+    _, _, problem = noisy
+    relaxation = AF.ModulusRelaxation(problem.forms, problem.facets, exact_halves=exact_halves)
+    rng = np.random.default_rng(4)
+    for lo, hi in list(_boxes(problem, rng, 3)) + [(problem.lower, problem.upper)]:
+        bounds = problem.bounds(lo, hi)
+        if bounds is None:
+            continue
+        fast = relaxation.solve(lo, hi, bounds)
+        reference, _ = AF.reference_relaxation(problem.forms, problem.facets, lo, hi, bounds, exact_halves)
+        assert fast.lower_bound == pytest.approx(reference, rel=1e-5, abs=1e-9)
+
+
+@pytest.mark.parametrize("m", [10, 20])
+def test_noise_free_scenes_recover_the_plane(m):
+    for seed in range(2):
+        scene = random_scene(m, 0.0, seed)
+        rec = scene_frame_reconstruction(scene)
+        result = AF.affine_upgrade(rec, quasi_affine_frames(rec))
+        assert result.certified and result.stop_reason == "gap"
+        assert result.upper_bound - result.lower_bound <= 1e-7
+        assert delta_p(result.plane_at_infinity, scene.plane_at_infinity) < 1e-5
+
+
+def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
+    rec, frames, _ = noisy
+    result = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60)
+    assert result.certified
+    lm = lm_affine_upgrade(rec, frames, restarts=10, seed=0)
+    # LM ignores chirality: only its chirality-feasible minima compete with the global one
+    assert lm.feasible_plane is not None
+    assert result.upper_bound <= lm.feasible_objective + 1e-7
+    assert result.lower_bound <= result.upper_bound
+    coefficients = AF.modulus_coefficients(rec.cameras)
+    assert AF.modulus_objective(coefficients, result.plane_at_infinity[:3]) == pytest.approx(result.upper_bound)
+
+
+def test_node_limit_is_uncertified_with_the_gap(noisy):
+    rec, frames, _ = noisy
+    result = AF.affine_upgrade(rec, frames, max_nodes=3)
+    assert not result.certified and result.stop_reason == "node_limit"
+    assert result.gap > 1e-7
+
+
+def _frame(H, rows, lower, upper):
+    return QuasiAffineFrame(H_qa=H, delta=1, inequalities=np.asarray(rows, float),
+                            box_lower=np.asarray(lower, float), box_upper=np.asarray(upper, float))
+
+
+def test_d_changing_sign_is_refused(noisy):
+    rec, _, _ = noisy
+    H = np.eye(4)[[3, 1, 2, 0]]  # h_4 = e1, so d(v) = v1 on a box around v1 = 0
+    frame = _frame(H, [[0.0, 0.0, 1.0, 2.0]], [-1, -1, -1], [1, 1, 1])
+    with pytest.raises(AutocalError, match="changes sign"):
+        AF.affine_upgrade(rec, [frame])
+
+
+def test_infeasible_chirality_is_refused(noisy):
+    rec, _, _ = noisy
+    frame = _frame(np.eye(4), [[1.0, 0, 0, -0.5], [-1.0, 0, 0, -0.5]], [-1, -1, -1], [1, 1, 1])
+    with pytest.raises(AutocalError, match="infeasible"):
+        AF.affine_upgrade(rec, [frame])
+    with pytest.raises(AutocalError, match="no quasi-affine frame"):
+        AF.affine_upgrade(rec, [])
