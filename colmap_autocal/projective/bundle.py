@@ -1,0 +1,294 @@
+"""Projective bundle adjustment in normalized image coordinates (Sect. 8, real data).
+
+Minimizes sum_ij ||x_ij - pi(P_i X_j)||^2 over cameras P_i (3x4) and homogeneous
+points X_j (4) by Levenberg-Marquardt with the points eliminated (Schur
+complement on 3x3 point blocks, Triggs et al. 2000), an analytic sparse Jacobian
+and Marquardt's diagonal scaling (the analogue of scipy's x_scale="jac").
+
+Why not scipy.optimize.least_squares: its sparse trust-region mode ("trf" with
+lsmr and jac_sparsity, x_scale="jac") reaches the same optimum but crawls near
+it: from a 40 px start (same charts and gauge, random scenes at 0.1% noise) it
+needed 39 evaluations for 10 views and had not stopped after 100 for 40 views,
+about 3x the time of this solver, which stops after 7-8 iterations.
+The reduced camera system here is (11 (m-1))^2, dense and small.
+
+Parametrization. A camera is a point of the unit sphere of R^12 and moves in the
+chart P(d) = q / ||q||, q = P0 + B d, where the columns of B (12x11) are an
+orthonormal basis of P0's orthogonal complement: 11 dof, no scale freedom, and the
+sign of P (hence of every projective depth) never changes. Points likewise:
+X(d) = q / ||q||, q = X0 + B d, B (4x3). The charts are re-centred after every
+accepted step.
+
+Gauge. The projective ambiguity has 15 dof. Camera 0 is held fixed (11 dof). What
+is left is H = I + c0 h^T (c0 the centre of camera 0, h in R^4): it keeps P_0 and
+slides every point along its ray through c0, X -> X + c0 (h^T X). Four "anchor"
+points, chosen well spread (QR with column pivoting on the points), lose the chart
+direction of c0: each fixes h^T X_a = 0, and four independent X_a fix h. This is a
+minimal gauge fixing, so the optimum's reprojection error is that of the free
+problem, the normal equations are regular (no rank deficiency left to the
+solver), and the result stays in the input's frame (no gauge drift), which is
+what lets the caller map planes back to the input model.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from colmap_autocal.errors import AutocalError
+
+logger = logging.getLogger(__name__)
+
+NUM_ANCHORS = 4
+CAMERA_DOF = 11
+POINT_DOF = 3
+DENSE_SCHUR_LIMIT = 20_000_000  # entries of W (160 MB) up to which the Schur product is done dense
+
+
+@dataclass(frozen=True)
+class BundleResult:
+    """Cameras and points after projective BA; RMS over coordinates, normalized units."""
+
+    cameras: np.ndarray  # (m, 3, 4) unit Frobenius norm, cameras[0] as given (scaled to unit norm)
+    points: np.ndarray  # (n, 4) unit norm
+    rms_initial: float
+    rms: float
+    iterations: int  # LM iterations (accepted or not)
+    seconds: float
+    message: str
+
+
+def orthonormal_complement(v: np.ndarray) -> np.ndarray:
+    """(N, d, d-1) orthonormal bases of the complements of the unit vectors v (N, d).
+
+    Columns 2..d of the Householder reflection that maps v to +-e_1.
+    """
+    N, d = v.shape
+    sign = np.where(v[:, 0] >= 0.0, 1.0, -1.0)
+    u = v.copy()
+    u[:, 0] += sign
+    reflection = np.eye(d)[None] - 2.0 * u[:, :, None] * u[:, None, :] / np.einsum("ni,ni->n", u, u)[:, None, None]
+    return reflection[:, :, 1:]
+
+
+def camera_centre(P: np.ndarray) -> np.ndarray:
+    """The right null vector of one camera (3, 4), unit norm (sign arbitrary)."""
+    return np.linalg.svd(P)[2][-1]
+
+
+def choose_anchors(points: np.ndarray, count: int = NUM_ANCHORS) -> np.ndarray:
+    """Indices of ``count`` well spread points: the pivots of a QR of the unit points."""
+    if len(points) < count:
+        raise AutocalError(f"projective bundle adjustment needs at least {count} points, the model has {len(points)}")
+    unit = points / np.linalg.norm(points, axis=1, keepdims=True)
+    _, _, pivots = scipy.linalg.qr(unit.T, mode="economic", pivoting=True)
+    return np.sort(pivots[:count])
+
+
+def _point_bases(points: np.ndarray, anchors: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(n, 4, 3) chart bases; for anchors the last column is the dropped c0 direction."""
+    bases = orthonormal_complement(points)
+    for a in anchors:
+        along = bases[a].T @ centre  # c0 in the tangent coordinates of X_a
+        norm = np.linalg.norm(along)
+        if norm < 1e-12:
+            raise AutocalError("an anchor point of the projective bundle adjustment coincides with camera 1's centre")
+        rest = orthonormal_complement((along / norm)[None])[0]  # (3, 2)
+        bases[a] = bases[a] @ np.hstack([rest, (along / norm)[:, None]])
+    return bases
+
+
+def reprojection_residuals(
+    cameras: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, obs_xy: np.ndarray
+) -> np.ndarray:
+    """(k, 2) pi(P_i X_j) - x_ij, eq. (2) as a residual."""
+    y = np.einsum("kij,kj->ki", cameras[obs_image], points[obs_point])
+    return y[:, :2] / y[:, 2:] - obs_xy
+
+
+def rms(residuals: np.ndarray) -> float:
+    """RMS over image coordinates (comparable to a per-coordinate noise std)."""
+    return float(np.sqrt(np.mean(residuals**2)))
+
+
+def _retract(origin: np.ndarray, bases: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The chart q/||q||, q = origin + B delta (rows)."""
+    q = origin + np.einsum("nij,nj->ni", bases, delta)
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _group(index: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """Order and segment starts that sum per-observation blocks by ``index`` (np.add.reduceat)."""
+    order = np.argsort(index, kind="stable")
+    return order, np.searchsorted(index[order], np.arange(count))
+
+
+def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray], count: int) -> np.ndarray:
+    """(count, ...) sums of the per-observation ``blocks`` per camera or point (zeros if unseen)."""
+    order, starts = grouping
+    out = np.zeros((count,) + blocks.shape[1:])
+    present = np.diff(np.append(starts, len(order))) > 0
+    out[present] = np.add.reduceat(blocks[order], starts[present], axis=0)
+    return out
+
+
+class _Linearization:
+    """Residuals and Jacobian blocks at the centre of the current charts."""
+
+    def __init__(self, cameras, points, anchors, centre0, obs_image, obs_point, obs_xy):
+        m, n = len(cameras), len(points)
+        self.cam_bases = orthonormal_complement(cameras.reshape(m, 12))
+        self.pt_bases = _point_bases(points, anchors, centre0)
+        P = cameras[obs_image]
+        X = points[obs_point]
+        y = (P @ X[:, :, None])[:, :, 0]
+        inv = 1.0 / y[:, 2]
+        self.residuals = y[:, :2] * inv[:, None] - obs_xy
+        D = np.zeros((len(y), 2, 3))  # d(y1/y3, y2/y3) / dy
+        D[:, 0, 0] = D[:, 1, 1] = inv
+        D[:, :, 2] = -y[:, :2] * (inv**2)[:, None]
+        # At the chart centre d(q/||q||) = B (P0, X0 unit and B orthogonal to them).
+        dr_dP = (D[:, :, :, None] * X[:, None, None, :]).reshape(len(y), 2, 12)
+        self.J_cam = dr_dP @ self.cam_bases[obs_image]
+        self.J_cam[obs_image == 0] = 0.0  # camera 0 is the gauge
+        self.J_pt = (D @ P) @ self.pt_bases[obs_point]
+        self.J_pt[np.isin(obs_point, anchors), :, POINT_DOF - 1] = 0.0  # the anchors' c0 direction
+
+
+def projective_bundle_adjustment(
+    cameras: np.ndarray,
+    points: np.ndarray,
+    obs_image: np.ndarray,
+    obs_point: np.ndarray,
+    obs_xy: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    ftol: float = 1e-10,
+    xtol: float = 1e-12,
+) -> BundleResult:
+    """Projective BA (reprojection error in the units of ``obs_xy``), gauge fixed as above.
+
+    ``cameras`` (m, 3, 4) and ``points`` (n, 4) are the start; camera 0 is held
+    fixed. Every projective depth keeps its sign. Stops when an accepted step
+    lowers the cost by less than ``ftol`` (relative), when the step is below
+    ``xtol`` (relative to the unit-norm unknowns), or after ``max_iterations``.
+    """
+    start = time.perf_counter()
+    cameras = np.asarray(cameras, float)
+    points = np.asarray(points, float)
+    obs_xy = np.asarray(obs_xy, float)
+    cameras = cameras / np.linalg.norm(cameras, axis=(1, 2), keepdims=True)
+    points = points / np.linalg.norm(points, axis=1, keepdims=True)
+    m, n = len(cameras), len(points)
+    anchors = choose_anchors(points)
+    anchor_mask = np.zeros(n, bool)
+    anchor_mask[anchors] = True
+    centre0 = camera_centre(cameras[0])
+    by_camera, by_point = _group(obs_image, m), _group(obs_point, n)
+    num_cam = CAMERA_DOF * (m - 1)
+    free_obs = obs_image > 0
+    w_rows = (CAMERA_DOF * (obs_image[free_obs] - 1))[:, None, None] + np.arange(CAMERA_DOF)[None, :, None]
+    w_cols = (POINT_DOF * obs_point[free_obs])[:, None, None] + np.arange(POINT_DOF)[None, None, :]
+    w_rows, w_cols = np.broadcast_arrays(w_rows, w_cols)
+    w_rows, w_cols = w_rows.ravel(), w_cols.ravel()
+
+    lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
+    if not np.all(np.isfinite(lin.residuals)):
+        raise AutocalError("the start of the projective bundle adjustment has points on a camera's principal plane")
+    cost = 0.5 * float(np.sum(lin.residuals**2))
+    rms_initial = rms(lin.residuals)
+    damping, growth = 1e-4, 2.0
+    iterations, message = 0, f"stopped after {max_iterations} iterations"
+    while iterations < max_iterations:
+        iterations += 1
+        r, Jc, Jp = lin.residuals, lin.J_cam, lin.J_pt
+        Jc_t, Jp_t = Jc.transpose(0, 2, 1), Jp.transpose(0, 2, 1)
+        U = _sum_by(Jc_t @ Jc, by_camera, m)[1:]
+        V = _sum_by(Jp_t @ Jp, by_point, n)
+        g_cam = _sum_by((Jc_t @ r[:, :, None])[:, :, 0], by_camera, m)[1:].ravel()
+        g_pt = _sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
+        V[anchor_mask, POINT_DOF - 1, POINT_DOF - 1] = 1.0  # the fixed direction: a regular, zero-gradient slot
+        W_blocks = Jc_t[free_obs] @ Jp[free_obs]
+        U_diag = np.maximum(np.einsum("mii->mi", U), 1e-12 * max(1.0, float(np.max(U, initial=0.0))))
+        V_diag = np.maximum(np.einsum("nii->ni", V), 1e-12)
+        if not np.isfinite(g_cam).all() or not np.isfinite(g_pt).all():
+            raise AutocalError("the projective bundle adjustment diverged (non-finite gradient)")
+        if max(np.max(np.abs(g_cam), initial=0.0), np.max(np.abs(g_pt))) == 0.0:
+            message = "zero gradient"
+            break
+
+        # Solve [[U, W], [W^T, V]] + damping * diag = -g with the points eliminated.
+        Vd = V + damping * np.einsum("ni,ij->nij", V_diag, np.eye(POINT_DOF))
+        V_inv = np.linalg.inv(Vd)
+        Y_blocks = W_blocks @ V_inv[obs_point[free_obs]]
+        W = scipy.sparse.csr_matrix((W_blocks.ravel(), (w_rows, w_cols)), shape=(num_cam, POINT_DOF * n))
+        Y = scipy.sparse.csr_matrix((Y_blocks.ravel(), (w_rows, w_cols)), shape=(num_cam, POINT_DOF * n))
+        # Fully visible scenes make W dense: a BLAS product beats the sparse one by far.
+        if num_cam * POINT_DOF * n <= DENSE_SCHUR_LIMIT:
+            S = -(Y.toarray() @ W.toarray().T)
+        else:
+            S = -(Y @ W.T).toarray()
+        Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
+        S += scipy.linalg.block_diag(*Ud) if m > 1 else np.zeros((0, 0))
+        rhs = -g_cam + Y @ g_pt
+        try:
+            d_cam = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if num_cam else np.zeros(0)
+        except np.linalg.LinAlgError:
+            damping *= growth
+            growth *= 2.0
+            continue
+        d_pt = (V_inv @ (-g_pt - W.T @ d_cam).reshape(n, POINT_DOF, 1))[:, :, 0]
+        d_pt[anchor_mask, POINT_DOF - 1] = 0.0
+        step = np.concatenate([d_cam, d_pt.ravel()])
+
+        new_cameras = cameras.copy()
+        if m > 1:
+            new_cameras[1:] = _retract(
+                cameras[1:].reshape(m - 1, 12), lin.cam_bases[1:], d_cam.reshape(m - 1, CAMERA_DOF)
+            ).reshape(m - 1, 3, 4)
+        new_points = _retract(points, lin.pt_bases, d_pt)
+        new_residuals = reprojection_residuals(new_cameras, new_points, obs_image, obs_point, obs_xy)
+        new_cost = 0.5 * float(np.sum(new_residuals**2)) if np.all(np.isfinite(new_residuals)) else np.inf
+        gradient = np.concatenate([g_cam, g_pt])
+        damped = damping * np.concatenate([U_diag.ravel(), V_diag.ravel()]) * step
+        predicted = 0.5 * float(step @ (damped - gradient))
+        if new_cost < cost and predicted > 0:
+            rho = (cost - new_cost) / predicted
+            damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            growth = 2.0
+            reduction = (cost - new_cost) / cost
+            cameras, points, cost = new_cameras, new_points, new_cost
+            lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
+            if reduction < ftol:
+                message = "relative cost reduction below ftol"
+                break
+            if np.linalg.norm(step) < xtol * np.sqrt(m + n):
+                message = "step below xtol"
+                break
+        else:
+            damping *= growth
+            growth *= 2.0
+            if np.linalg.norm(step) < xtol * np.sqrt(m + n):
+                message = "step below xtol"
+                break
+
+    seconds = time.perf_counter() - start
+    result = BundleResult(
+        cameras=cameras,
+        points=points,
+        rms_initial=rms_initial,
+        rms=rms(lin.residuals),
+        iterations=iterations,
+        seconds=seconds,
+        message=message,
+    )
+    logger.info(
+        "projective BA: %d cameras, %d points, RMS %.3g -> %.3g (normalized) in %d iterations, %.2f s (%s)",
+        m, n, result.rms_initial, result.rms, iterations, seconds, message,
+    )
+    return result
