@@ -11,7 +11,14 @@ noisy observations, chirality frames, then the branch and bound at epsilon = 1e-
 (absolute on (13), unit-norm cameras).  Delta p (29) is measured in the scene's own
 projective frame (where the true plane is the random (p, 1) of the protocol): the
 estimated reconstruction is aligned to it by the 4x4 homography fitted to the points.
-"Iterations" are branchings, (nodes - 1) / 2, as in the paper.
+The error of an estimated plane there is p_est - p = K_n^-T delta, with (delta, 1) the
+estimate in the metric frame: it does not depend on p, so the relative Delta p scales as
+1 / |p|.  The protocol keeps H quasi-affine, which forces |p| <= 1 / (scene extent),
+about 3e-3 here; the paper does not state its plane's scale, but a relative error as
+small as its Delta f needs a larger p.  "|dp| abs" = ||p_est - p|| (K_n = I) is the
+scale-free error: Delta p for a plane with entries of order one.
+"Iterations" are branchings, (nodes - 1) / 2, as in the paper; "solves" counts every
+conic solve, bounds tightening included (a node costs 1 solve without it).
 """
 
 from __future__ import annotations
@@ -64,13 +71,14 @@ def plane_in_scene_frame(reconstruction, scene, plane: np.ndarray) -> np.ndarray
     return pi / pi[3]
 
 
-def run_trial(m: int, sigma: float, seed: int, refine: bool, max_seconds: float):
+def run_trial(m: int, sigma: float, seed: int, refine: bool, max_seconds: float, tighten: bool = True):
     scene = random_scene(m, sigma, seed)
     reconstruction = projective_reconstruction(scene.observations)
     frames = quasi_affine_frames(reconstruction)
-    result = affine_upgrade(reconstruction, frames, refine=refine, max_seconds=max_seconds)
-    error = delta_p(plane_in_scene_frame(reconstruction, scene, result.plane_at_infinity), scene.plane_at_infinity)
-    return result, error
+    result = affine_upgrade(reconstruction, frames, refine=refine, tighten=tighten, max_seconds=max_seconds)
+    plane = plane_in_scene_frame(reconstruction, scene, result.plane_at_infinity)
+    error = delta_p(plane, scene.plane_at_infinity)
+    return result, error, float(np.linalg.norm(plane[:3] - scene.plane_at_infinity[:3]))
 
 
 def mean_std(values):
@@ -79,28 +87,30 @@ def mean_std(values):
 
 def table1(args) -> list:
     print("Table 1 (affine columns): ours beside the paper's; epsilon = %.0e absolute on (13)" % args.epsilon)
-    print(f"{'sigma%':>6} {'m':>3} | {'dp ours':>9} {'paper':>9} | {'pi(1) iter ours':>17} {'paper':>13} | "
-          f"{'pi(2) iter ours':>17} {'paper':>13} | cert  s/trial(pi2) | objective")
+    print(f"{'sigma%':>6} {'m':>3} | {'dp ours':>9} {'|dp| abs':>9} {'paper':>9} | {'pi(1) iter ours':>17} {'paper':>13} | "
+          f"{'pi(2) iter ours':>17} {'paper':>13} | cert  s/trial(pi2) solves(pi2) | objective")
     timings = []
     for sigma in args.sigmas:
         for m in args.views:
-            errors, it1, it2, certified, seconds, objective = [], [], [], 0, [], []
+            errors, absolute, it1, it2, certified, seconds, objective, solves = [], [], [], [], 0, [], [], []
             for seed in range(args.trials):
-                r1, _ = run_trial(m, sigma, seed, refine=False, max_seconds=args.max_seconds)
-                r2, e2 = run_trial(m, sigma, seed, refine=True, max_seconds=args.max_seconds)
+                r1, _, _ = run_trial(m, sigma, seed, False, args.max_seconds, not args.no_tighten)
+                r2, e2, a2 = run_trial(m, sigma, seed, True, args.max_seconds, not args.no_tighten)
                 errors.append(e2)
+                absolute.append(a2)
                 it1.append(r1.iterations)
                 it2.append(r2.iterations)
                 certified += int(r1.certified) + int(r2.certified)
                 seconds.append(r2.seconds)
+                solves.append(r2.conic_solves)
                 objective.append(r2.upper_bound)
                 timings.append((m, r2))
             paper = PAPER_TABLE1.get((sigma, m))
             p = paper if paper else (float("nan"),) * 5
             (m1, s1), (m2, s2) = mean_std(it1), mean_std(it2)
-            print(f"{sigma:6.1f} {m:3d} | {statistics.fmean(errors):9.2e} {p[0]:9.2e} | "
+            print(f"{sigma:6.1f} {m:3d} | {statistics.fmean(errors):9.2e} {statistics.fmean(absolute):9.2e} {p[0]:9.2e} | "
                   f"{m1:8.1f} +- {s1:5.1f} {p[1]:6.1f}+-{p[2]:5.1f} | {m2:8.1f} +- {s2:5.1f} {p[3]:6.2f}+-{p[4]:5.2f} | "
-                  f"{certified:2d}/{2 * args.trials:<2d} {statistics.median(seconds):8.2f} | "
+                  f"{certified:2d}/{2 * args.trials:<2d} {statistics.median(seconds):8.2f} {statistics.fmean(solves):8.1f} | "
                   f"{statistics.fmean(objective):.2e}", flush=True)
     return timings
 
@@ -108,13 +118,14 @@ def table1(args) -> list:
 def timing_report(timings) -> None:
     if not timings:
         return
-    print("\nTiming (pi_inf(2) runs): wall time per node beside Clarabel's own solve time per node")
+    print("\nTiming (pi_inf(2) runs): wall time per node beside Clarabel's own time per node and per solve")
     for m in sorted({m for m, _ in timings}):
         runs = [r for mm, r in timings if mm == m]
         per_node = [r.seconds / r.nodes for r in runs]
         solver = [r.solver_seconds / r.nodes for r in runs]
+        per_solve = [r.solver_seconds / max(r.conic_solves, 1) for r in runs]
         print(f"  m = {m:2d}: {1e3 * statistics.median(per_node):6.2f} ms/node, Clarabel "
-              f"{1e3 * statistics.median(solver):6.2f} ms/node (overhead {statistics.median(per_node) / statistics.median(solver) - 1:4.2f}x), "
+              f"{1e3 * statistics.median(solver):6.2f} ms/node, {1e3 * statistics.median(per_solve):5.2f} ms/solve (overhead {statistics.median(per_node) / statistics.median(solver) - 1:4.2f}x), "
               f"affine stage median {statistics.median([r.seconds for r in runs]):.2f} s over {len(runs)} runs")
 
 
@@ -157,6 +168,7 @@ def main() -> None:
     parser.add_argument("--fig6", action="store_true", help="run Fig. 6 instead of Table 1")
     parser.add_argument("--fig6-sigmas", type=float, nargs="+", default=[0.1, 0.2, 0.5, 1.0])
     parser.add_argument("--timing", action="store_true", help="only the m = 20 timing (sigma 0.1 %%)")
+    parser.add_argument("--no-tighten", action="store_true", help="no bounds tightening (the plain search)")
     args = parser.parse_args()
     start = time.perf_counter()
     if args.fig6:

@@ -26,7 +26,8 @@ class Observations:
 
     Images are indexed 0..m-1 in ``image_ids`` order, points 0..n-1 in
     ``point_ids`` order; observation k is point ``obs_point[k]`` seen at pixel
-    ``obs_xy[k]`` in image ``obs_image[k]``.
+    ``obs_xy[k]`` in image ``obs_image[k]``.  From a database (no model) the
+    pose, point and K fields are placeholders: see ``model_frame``.
     """
 
     image_ids: np.ndarray  # (m,) COLMAP image ids
@@ -41,6 +42,12 @@ class Observations:
     K: np.ndarray  # (m, 3, 3) the model's calibration (possibly wrong)
     points_xyz: np.ndarray  # (n, 3) the model's points
     source: Path | None = None  # the file or folder read, for error messages
+    # False for a database input (no model): cam_from_world and points_xyz are NaN, K is
+    # T^-1 (a neutral placeholder), and no input frame exists to report planes in.
+    model_frame: bool = True
+    # Database input: (cameras (m, 3, 4), points (n, 4)) of the projective SfM, normalized
+    # coordinates; projective_reconstruction starts from them instead of T K [R|t].
+    projective_start: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def num_images(self) -> int:
@@ -55,26 +62,11 @@ def _camera_signature(camera: pycolmap.Camera) -> tuple:
     return (camera.model_name, int(camera.width), int(camera.height), tuple(np.asarray(camera.params, float)))
 
 
-def observations_from_reconstruction(
-    reconstruction: pycolmap.Reconstruction,
-    *,
-    source: str | Path | None = None,
-    single_camera: bool = False,
-) -> Observations:
-    """Registered images and their tracks of length >= 2 as arrays.
+def check_one_camera(cameras: dict[int, pycolmap.Camera], source: str | Path | None, single_camera: bool) -> None:
+    """One physical camera: differing COLMAP cameras need ``single_camera`` (and one image size).
 
-    Several COLMAP cameras that differ (model, size or parameters) are refused
-    unless ``single_camera`` says they are one physical camera; identical
-    duplicates are accepted silently. Errors name ``source``.
+    Identical duplicates are accepted silently; distortion parameters are warned about.
     """
-    image_ids = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
-    if len(image_ids) < MIN_IMAGES:
-        raise AutocalError(
-            f"the model has {len(image_ids)} registered image(s); self-calibration needs at least {MIN_IMAGES}",
-            source,
-        )
-    images = [reconstruction.image(int(i)) for i in image_ids]
-    cameras = {int(im.camera_id): reconstruction.camera(int(im.camera_id)) for im in images}
     signatures = {cid: _camera_signature(cam) for cid, cam in cameras.items()}
     if len(set(signatures.values())) > 1:
         sizes = {sig[1:3] for sig in signatures.values()}
@@ -98,6 +90,29 @@ def observations_from_reconstruction(
                 cam.model_name,
                 np.round(extra, 6).tolist(),
             )
+
+
+def observations_from_reconstruction(
+    reconstruction: pycolmap.Reconstruction,
+    *,
+    source: str | Path | None = None,
+    single_camera: bool = False,
+) -> Observations:
+    """Registered images and their tracks of length >= 2 as arrays.
+
+    Several COLMAP cameras that differ (model, size or parameters) are refused
+    unless ``single_camera`` says they are one physical camera; identical
+    duplicates are accepted silently. Errors name ``source``.
+    """
+    image_ids = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
+    if len(image_ids) < MIN_IMAGES:
+        raise AutocalError(
+            f"the model has {len(image_ids)} registered image(s); self-calibration needs at least {MIN_IMAGES}",
+            source,
+        )
+    images = [reconstruction.image(int(i)) for i in image_ids]
+    cameras = {int(im.camera_id): reconstruction.camera(int(im.camera_id)) for im in images}
+    check_one_camera(cameras, source, single_camera)
 
     index_of_image = {int(i): k for k, i in enumerate(image_ids)}
     point_ids = []
@@ -134,13 +149,26 @@ def observations_from_reconstruction(
     )
 
 
+def _is_sqlite(path: Path) -> bool:
+    try:
+        with open(path, "rb") as file:
+            return file.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return False
+
+
 def read_model(path: str | Path, *, single_camera: bool = False) -> Observations:
-    """Read a COLMAP model folder (binary or text) into :class:`Observations`."""
+    """Read a COLMAP model folder (binary or text) or a ``database.db`` into :class:`Observations`.
+
+    A database has no model: its views are registered by the projective SfM of
+    :mod:`colmap_autocal.projective.from_matches` (``model_frame=False``).
+    """
     path = Path(path)
-    if path.suffix == ".db":
-        raise AutocalError(
-            "a database input is not handled yet; run COLMAP's mapper and give the model folder (e.g. sparse/0)", path
-        )
+    if path.suffix == ".db" or (path.is_file() and _is_sqlite(path)):
+        # Imported here: the SfM module builds on this one.
+        from colmap_autocal.projective.from_matches import observations_from_database
+
+        return observations_from_database(path, single_camera=single_camera)
     if not path.exists():
         raise AutocalError("no such model folder", path)
     if not path.is_dir():

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -392,3 +393,80 @@ def wrong_intrinsics_model(
         scene.noise_pixels,
     )
     return model, scene
+
+
+def write_database(
+    scene: SyntheticScene,
+    path: str | Path,
+    *,
+    seed: int = 0,
+    wrong_matches: int = 0,
+    spurious_tracks: int = 0,
+    garbage_images: tuple[int, ...] = (),
+    cameras: list[pycolmap.Camera] | None = None,
+) -> Path:
+    """The scene's noisy 2D points as a COLMAP database whose inlier matches count as verified.
+
+    What COLMAP's mapper gets after matching, with no model: keypoints (shuffled per
+    image, float32 as COLMAP stores them), matches and UNCALIBRATED two-view geometries
+    of every pair sharing points, each pair written in a random orientation.
+    Outliers: ``spurious_tracks`` random keypoints per image matched consistently
+    across all images (outlier tracks through every view); ``wrong_matches`` pairs get
+    one match between two different true points; the true keypoints of the images in
+    ``garbage_images`` (indices) are replaced by random pixels.  One camera (COLMAP's
+    default prior, SIMPLE_RADIAL with f = 1.2 x the larger side) unless ``cameras``
+    (image i gets camera min(i, len - 1)).  Image ids are 1..m, names ``img000.jpg``...
+    """
+    path = Path(path)
+    rng = np.random.default_rng(seed)
+    obs = scene.observations
+    m = scene.num_views
+    width, height = scene.image_size
+    cameras = cameras or [
+        pycolmap.Camera(model="SIMPLE_RADIAL", width=width, height=height,
+                        params=[1.2 * max(width, height), width / 2, height / 2, 0.0])
+    ]
+    database = pycolmap.Database.open(str(path))
+    try:
+        for camera_id, camera in enumerate(cameras, start=1):
+            camera.camera_id = camera_id
+            database.write_camera(camera, use_camera_id=True)
+        keypoint_of, spurious = [], []
+        for i in range(m):
+            rows = np.flatnonzero(obs.obs_image == i)
+            xy = obs.obs_xy[rows]
+            if i in garbage_images:
+                xy = rng.uniform([0, 0], [width, height], size=xy.shape)
+            xy = np.vstack([xy, rng.uniform([0, 0], [width, height], size=(spurious_tracks, 2))])
+            order = rng.permutation(len(xy))
+            position = np.empty_like(order)
+            position[order] = np.arange(len(order))
+            keypoints = np.full(scene.num_points, -1)
+            keypoints[obs.obs_point[rows]] = position[: len(rows)]
+            keypoint_of.append(keypoints)
+            spurious.append(position[len(rows):])
+            image = pycolmap.Image(name=f"img{i:03d}.jpg", camera_id=min(i + 1, len(cameras)), image_id=i + 1)
+            database.write_image(image, use_image_id=True)
+            database.write_keypoints(i + 1, xy[order].astype(np.float32))
+        pairs = [(i, j) for i in range(m) for j in range(i + 1, m)]
+        wrong = {pairs[k] for k in rng.choice(len(pairs), wrong_matches, replace=False)}
+        for i, j in pairs:
+            both = np.flatnonzero((keypoint_of[i] >= 0) & (keypoint_of[j] >= 0))
+            matches = np.stack([keypoint_of[i][both], keypoint_of[j][both]], axis=1)
+            matches = np.vstack([matches, np.stack([spurious[i], spurious[j]], axis=1)])
+            if (i, j) in wrong:
+                a, b = rng.choice(both, 2, replace=False)
+                matches = np.vstack([matches, [[keypoint_of[i][a], keypoint_of[j][b]]]])
+            if len(matches) == 0:
+                continue
+            if rng.random() < 0.5:
+                i, j, matches = j, i, matches[:, ::-1]
+            matches = np.ascontiguousarray(matches, dtype=np.uint32)
+            database.write_matches(i + 1, j + 1, matches)
+            geometry = pycolmap.TwoViewGeometry()
+            geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            geometry.inlier_matches = matches
+            database.write_two_view_geometry(i + 1, j + 1, geometry)
+    finally:
+        database.close()
+    return path

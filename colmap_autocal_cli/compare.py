@@ -4,16 +4,52 @@ from __future__ import annotations
 
 import argparse
 
-from colmap_autocal.errors import AutocalError
+from colmap_autocal.compare import COMPARE_FILE, compare_scene, format_table
+from colmap_autocal.scene import OUTPUT_FOLDER
+from colmap_autocal_cli.progress import GapProgress
+from colmap_autocal_cli.run import ConsoleProgress, native_stderr_silenced
+from colmap_autocal_cli.upgrade import EPILOG, options_from_args
 
 DESCRIPTION = "compare with COLMAP's own self-calibration on a scene folder"
 
+COMPARE_EPILOG = """\
+On the same matches (SCENE/database.db, or the features and matches of a previous
+`colmap-autocal run`, or new SIFT + matching), runs COLMAP's incremental mapper
+(focal refined from its default prior 1.2 x the larger image side, principal point
+fixed at the centre), COLMAP's view-graph calibration + global mapping, and
+colmap-autocal (stratified upgrade of the incremental model, certified K, then
+bundle adjustment). Prints the table and writes it to SCENE/autocal/compare.json;
+work files go to SCENE/autocal/compare/.
+
+""" + EPILOG
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("compare", help=DESCRIPTION, description=DESCRIPTION)
-    parser.add_argument("scene", help="scene folder with images/")
-    parser.set_defaults(func=run_command)
+    parser = subparsers.add_parser(
+        "compare", help=DESCRIPTION, description=DESCRIPTION, epilog=COMPARE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("scene", help="scene folder with images/ (optionally database.db)")
+    parser.add_argument("--truth", metavar="TRUTH.json",
+                        help="ground truth: JSON with K (3x3) or params [fx, fy, cx, cy] (e.g. a sample scene's truth.json)")
+    parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
+                        help="COLMAP matcher when features are matched anew (default exhaustive)")
+    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
+    parser.add_argument("--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
+                        help="principal point ranges, pixels")
+    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
+    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the mappers (default 0)")
+    parser.set_defaults(func=run_command, text=False, bundle_adjust=True, refine_distortion=False, single_camera=False)
 
 
 def run_command(args: argparse.Namespace) -> int:
-    raise AutocalError("not yet available in this version (issue 6)")
+    options = options_from_args(args)
+    with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
+        with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as gap:
+            comparison = compare_scene(args.scene, truth_path=args.truth, options=options, matcher=args.matcher,
+                                       seed=args.seed, progress=ConsoleProgress(gap))
+    print(format_table([comparison]))
+    print(f"table: {args.scene}/{OUTPUT_FOLDER}/{COMPARE_FILE}")
+    return 0

@@ -3,8 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_robot_log, read_timestamps, report
+from colmap_autocal.handeye.bnb import SIGMA_MIN
+from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
+from colmap_autocal.observations import read_model
 
 DESCRIPTION = "globally optimal hand-eye calibration from a metric model and a robot log"
 
@@ -12,10 +22,67 @@ DESCRIPTION = "globally optimal hand-eye calibration from a metric model and a r
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("handeye", help=DESCRIPTION, description=DESCRIPTION)
     parser.add_argument("model", help="metric, calibrated COLMAP model folder")
-    parser.add_argument("robot_log", help="robot log (CSV image_name,tx,ty,tz,qw,qx,qy,qz)")
+    parser.add_argument(
+        "robot_log",
+        help="robot log: CSV image_name,tx,ty,tz,qw,qx,qy,qz (base_from_gripper), TUM trajectory (.tum/.txt), "
+        "or JSON/YAML 4x4 matrices by image name",
+    )
     parser.add_argument("--report", help="write the JSON report to this file")
+    parser.add_argument("--baselines", action="store_true", help="add the OpenCV methods' results to the report")
+    parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all CPUs)")
+    parser.add_argument("--sigma-min", type=float, default=SIGMA_MIN, help="half-side of the smallest rotation cube (rad)")
+    parser.add_argument("--max-seconds", type=float, default=None, help="stop the search (uncertified) after this time")
+    parser.add_argument(
+        "--max-correspondences", type=int, default=MAX_CORRESPONDENCES, help="per motion, a random subset beyond"
+    )
+    parser.add_argument("--timestamps", help="CSV image_name,timestamp for matching a TUM trajectory")
+    parser.add_argument("--skip-missing", action="store_true", help="ignore log images that are not in the model")
     parser.set_defaults(func=run_command)
 
 
+def write_json_atomically(path: Path, payload: dict) -> None:
+    """Write to a temporary sibling and rename, so a reader never sees half a report."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(handle, "w") as stream:
+            json.dump(payload, stream, indent=2)
+            stream.write("\n")
+        os.replace(temporary, path)
+    except OSError as error:
+        raise AutocalError(f"cannot write the report ({error.strerror})", path) from error
+
+
+def _matrix(m: np.ndarray) -> str:
+    return "\n".join("    " + " ".join(f"{x:12.6f}" for x in row) for row in m)
+
+
 def run_command(args: argparse.Namespace) -> int:
-    raise AutocalError("not yet available in this version (issue 5)")
+    if args.workers is not None and args.workers < 1:
+        raise AutocalError(f"--workers must be at least 1, got {args.workers}")
+    observations = read_model(args.model)
+    timestamps = read_timestamps(args.timestamps) if args.timestamps else None
+    log = read_robot_log(args.robot_log, image_names=observations.image_names, image_timestamps=timestamps)
+    data = handeye_data_from_model(
+        observations, log, skip_unknown=args.skip_missing, max_correspondences=args.max_correspondences
+    )
+    result = calibrate_hand_eye(
+        data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds
+    )
+    if args.report:
+        write_json_atomically(Path(args.report), report(result, data, model=args.model, robot_log=args.robot_log))
+    status = "certified" if result.certified else f"NOT certified (stopped by {result.stopped_by})"
+    print(f"hand-eye calibration: {data.num_motions} motions, {data.num_correspondences} correspondences")
+    print("cam_from_gripper (translation in robot units):")
+    print(_matrix(result.cam_from_gripper))
+    print(
+        f"L-inf epipolar residual {result.residual_linf_rad:.6g} rad ({np.degrees(result.residual_linf_rad):.4g} deg), "
+        f"lower bound {result.lower_bound_rad:.6g} rad; {status}"
+    )
+    print(f"{result.nodes} cubes, {result.lps} LPs, {result.seconds:.1f} s on {result.workers} worker(s)")
+    for b in result.baselines:
+        print(f"  OpenCV {b.method:<10} residual {b.residual_linf_rad:.6g} rad{'' if b.chirality_ok else ' (violates chirality)'}")
+    if args.report:
+        print(f"report: {args.report}")
+    return 0

@@ -3,17 +3,190 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Iterator
+from typing import TextIO
 
+import numpy as np
+
+from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.scene import SceneOptions, SceneProgress, SceneResult, run_scene
+from colmap_autocal_cli.progress import BAR_WIDTH, REFRESH_SECONDS, GapProgress
+from colmap_autocal_cli.upgrade import EPILOG, options_from_args
 
 DESCRIPTION = "calibrate a scene folder end to end (images, optional model and robot log)"
 
+RUN_EPILOG = """\
+Scene folder: SCENE/images/ (required), optionally SCENE/sparse/0/ (a COLMAP model, used
+as it is) or SCENE/database.db (COLMAP matches), optionally SCENE/robot_poses.csv
+(hand-eye calibration). Without a model or database COLMAP runs first (SIFT, matching,
+incremental mapping; one shared camera, no trusted focal length). Everything is
+written to SCENE/autocal/ (metric model in sparse/, report.json, report.html,
+points.ply, cameras.ply); nothing else under SCENE/ is touched.
+
+""" + EPILOG
+
+
+@contextlib.contextmanager
+def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
+    """Send what C++ libraries write to file descriptor 2 (COLMAP's log lines) to /dev/null.
+
+    pycolmap's glog ignores ``pycolmap.logging.minloglevel`` for most of its lines, so
+    the descriptor itself is redirected; Python's stderr (progress bars, log records,
+    error messages) keeps the original terminal through a duplicate of it.
+    """
+    if not enabled:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    original = sys.stderr
+    python_stderr = os.fdopen(os.dup(saved), "w", buffering=1)
+    handlers = [h for h in logging.getLogger().handlers if isinstance(h, logging.StreamHandler) and h.stream is original]
+    try:
+        os.dup2(devnull, 2)
+        sys.stderr = python_stderr
+        for handler in handlers:
+            handler.setStream(python_stderr)
+        yield
+    finally:
+        python_stderr.flush()
+        os.dup2(saved, 2)
+        sys.stderr = original
+        for handler in handlers:
+            handler.setStream(original)
+        python_stderr.close()
+        os.close(saved)
+        os.close(devnull)
+
+
+class ConsoleProgress(SceneProgress):
+    """Counted steps as a bar on one line; branch and bounds through GapProgress (stderr, terminals only)."""
+
+    def __init__(self, gap: GapProgress, stream: TextIO | None = None, enabled: bool | None = None) -> None:
+        self.gap = gap
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.stage: str | None = None
+        self.started = time.monotonic()
+        self.last_draw = -math.inf
+
+    def step(self, stage: str, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if stage != self.stage:
+            self._end_line()
+            self.gap.break_line()
+            self.stage, self.started = stage, time.monotonic()
+        now = time.monotonic()
+        finished = done >= total
+        if finished or now - self.last_draw >= REFRESH_SECONDS:
+            filled = int(round(BAR_WIDTH * done / total)) if total else BAR_WIDTH
+            self.stream.write(f"\r{stage:>34} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {done}/{total}"
+                              f"  {now - self.started:6.1f} s")
+            self.stream.flush()
+            self.last_draw = now
+        if finished:
+            self._end_line()
+
+    def _end_line(self) -> None:
+        if self.stage is not None:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.stage = None
+
+    def search(self, stage: str, state: Progress | None) -> None:
+        self._end_line()
+        self.gap(stage, state)
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("run", help=DESCRIPTION, description=DESCRIPTION)
-    parser.add_argument("scene", help="scene folder with images/ (optionally sparse/0, robot_poses.csv)")
-    parser.set_defaults(func=run_command)
+    parser = subparsers.add_parser(
+        "run", help=DESCRIPTION, description=DESCRIPTION, epilog=RUN_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("scene", help="scene folder with images/ (optionally sparse/0 or database.db, robot_poses.csv)")
+    parser.add_argument("--no-bundle-adjust", action="store_true",
+                        help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
+    parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
+                        help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
+    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
+    parser.add_argument("--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
+                        help="principal point ranges, pixels")
+    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    parser.add_argument("--refine-distortion", action="store_true",
+                        help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
+    parser.add_argument("--single-camera", action="store_true",
+                        help="treat the model's several COLMAP cameras as one physical camera")
+    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
+    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+    parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
+    parser.add_argument("--handeye-workers", type=int, metavar="N", help="processes of the hand-eye search (default: all CPUs)")
+    parser.add_argument("--handeye-max-seconds", type=float, default=300.0, metavar="S",
+                        help="stop the hand-eye search (reported uncertified) after this time (default 300)")
+    parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
+    parser.set_defaults(func=run_command, text=False)
+
+
+def scene_options(args: argparse.Namespace) -> SceneOptions:
+    if args.refine_distortion and args.no_bundle_adjust:
+        raise AutocalError("--refine-distortion needs bundle adjustment (drop --no-bundle-adjust)")
+    if args.handeye_workers is not None and args.handeye_workers < 1:
+        raise AutocalError(f"--handeye-workers must be at least 1, got {args.handeye_workers}")
+    args.bundle_adjust = not args.no_bundle_adjust
+    return SceneOptions(
+        upgrade=options_from_args(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
+        handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds,
+    )
+
+
+def _k_line(label: str, K) -> str:
+    K = np.asarray(K, float)
+    return f"  {label:<34} fx {K[0, 0]:9.3f}  fy {K[1, 1]:9.3f}  cx {K[0, 2]:8.3f}  cy {K[1, 2]:8.3f}"
+
+
+def summary(result: SceneResult) -> str:
+    report, upgrade = result.report, result.upgrade
+    lines = [f"scene {result.scene_dir}: {report['source_description']}",
+             f"  {upgrade.num_images} images, {upgrade.num_points} points, {upgrade.num_observations} observations"]
+    if report.get("input_K") is not None:
+        lines.append(_k_line("K of the input model (COLMAP):", report["input_K"]))
+    lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
+    if upgrade.bundle_adjustment is not None:
+        lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    for stage in ("affine", "metric"):
+        s = getattr(upgrade, stage)
+        status = "certified" if s.certified else f"NOT certified ({s.stop_reason})"
+        lines.append(f"  {stage:<7} {status}: gap {s.upper_bound - s.lower_bound:.2e}, {s.nodes} nodes, {s.seconds:.2f} s")
+    errors = report["reprojection_error_pixels"]
+    if errors["before"] and errors["after"]:
+        lines.append(f"  reprojection error (px, mean over observations): before {errors['before']['mean']:.3f}, "
+                     f"after {errors['after']['mean']:.3f}")
+    if result.handeye is not None:
+        he = result.handeye
+        status = "certified" if he.certified else f"NOT certified (stopped by {he.stopped_by})"
+        t = he.cam_from_gripper[:3, 3]
+        lines.append(f"  hand-eye: L-inf residual {np.degrees(he.residual_linf_rad):.4g} deg, {status}; "
+                     f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) robot units")
+    for message in upgrade.warnings:
+        lines.append(f"  warning: {message}")
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in result.stage_seconds.items() if k != "total")
+    lines.append(f"  time: {result.seconds:.1f} s ({stages})")
+    lines.append(f"  results in {result.output_dir}: sparse/, report.json, report.html, points.ply, cameras.ply")
+    return "\n".join(lines)
 
 
 def run_command(args: argparse.Namespace) -> int:
-    raise AutocalError("not yet available in this version (issue 6)")
+    options = scene_options(args)
+    with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
+        with GapProgress({"affine": options.upgrade.affine_epsilon, "metric": options.upgrade.metric_epsilon}) as gap:
+            result = run_scene(args.scene, options, progress=ConsoleProgress(gap))
+    print(summary(result))
+    return 0

@@ -184,3 +184,70 @@ def test_infeasible_chirality_is_refused(noisy):
         AF.affine_upgrade(rec, [frame])
     with pytest.raises(AutocalError, match="no quasi-affine frame"):
         AF.affine_upgrade(rec, [])
+
+
+def test_bounds_tightening_keeps_every_point_below_the_cap(noisy):
+    _, _, problem = noisy
+    relaxation = AF.ModulusRelaxation(problem.forms, problem.facets, cap=True)
+    rng = np.random.default_rng(5)
+    kept, shrunk, emptied = 0, 0, 0
+    for lo, hi in list(_boxes(problem, rng, 10)) + [(problem.lower, problem.upper)]:
+        bounds = problem.bounds(lo, hi)
+        if bounds is None:
+            continue
+        samples = rng.uniform(lo, hi, size=(400, 3))
+        feasible = samples[np.all(problem.facets[:, :3] @ samples.T + problem.facets[:, 3:] > 0, axis=0)]
+        if len(feasible) < 10:
+            continue
+        values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+        for quantile in (0.02, 0.3):
+            cap = float(np.quantile(values, quantile))
+            result = relaxation.tighten(lo, hi, bounds, cap)
+            below = feasible[values <= cap]
+            assert len(below) > 0
+            assert result is not None  # a sampled point reaches the cap
+            new_lo, new_hi, _ = result
+            assert np.all(new_lo >= lo) and np.all(new_hi <= hi)
+            assert np.all(below >= new_lo - 1e-12) and np.all(below <= new_hi + 1e-12)
+            kept += len(below)
+            shrunk += int(np.prod((new_hi - new_lo) / (hi - lo)) < 0.9)
+        low_cap = 0.5 * float(values.min())  # may or may not be reached elsewhere in the box
+        if relaxation.tighten(lo, hi, bounds, low_cap) is None:
+            emptied += 1
+    assert kept > 100 and shrunk >= 3
+
+
+def test_node_bound_with_tightening_holds_for_the_whole_box(noisy):
+    _, _, problem = noisy
+    rng = np.random.default_rng(6)
+    saved = problem.best_value
+    tightened = 0
+    try:
+        for lo, hi in _boxes(problem, rng, 8):
+            samples = rng.uniform(lo, hi, size=(300, 3))
+            feasible = samples[np.all(problem.facets[:, :3] @ samples.T + problem.facets[:, 3:] > 0, axis=0)]
+            if len(feasible) < 10:
+                continue
+            values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+            problem.best_value = float(np.quantile(values, 0.1))  # an incumbent the box can beat
+            node = problem.bound(lo, hi)
+            assert np.all(node.lower_bound <= values + 1e-9)
+            if node.box_lower is not None:
+                tightened += 1
+                # the box keeps every point below the incumbent the search then holds
+                assert problem.best_value <= node.value
+                below = feasible[values <= problem.best_value]
+                assert np.all(below >= node.box_lower - 1e-12) and np.all(below <= node.box_upper + 1e-12)
+    finally:
+        problem.best_value = saved
+    assert tightened >= 3
+
+
+def test_tightening_finds_the_same_optimum_with_fewer_nodes(noisy):
+    rec, frames, _ = noisy
+    plain = AF.affine_upgrade(rec, frames, tighten=False, max_seconds=60)
+    tight = AF.affine_upgrade(rec, frames, tighten=True, max_seconds=60)
+    assert plain.certified and tight.certified
+    assert tight.upper_bound == pytest.approx(plain.upper_bound, abs=1e-7)
+    assert tight.lower_bound <= plain.upper_bound + 1e-9 and plain.lower_bound <= tight.upper_bound + 1e-9
+    assert tight.nodes < plain.nodes

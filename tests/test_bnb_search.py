@@ -127,3 +127,30 @@ def test_within_tolerance():
     assert not within_tolerance(1.0, 1.1, 1e-7, 0.05)
     assert within_tolerance(1.0, 1.04, 0.0, 0.05)
     assert not within_tolerance(0.0, math.inf, 1.0, 1.0)
+
+
+def test_tightened_boxes_are_searched_instead_of_the_given_ones():
+    """wiggly >= |x|^2 - 1.5, so {wiggly <= U} lies in the square of half-side sqrt(U + 1.5)."""
+    true_min, true_x = grid_minimum()
+    best = [math.inf]
+    seen = []
+
+    def tightening_bound(lower, upper):
+        seen.append((lower.copy(), upper.copy()))
+        node = lipschitz_bound(lower, upper)
+        best[0] = min(best[0], node.value)
+        half = math.sqrt(best[0] + 1.5)
+        return NodeBound(node.lower_bound, node.point, node.value, node.solver_seconds,
+                         box_lower=np.maximum(lower, -half), box_upper=np.minimum(upper, half))
+
+    plain = branch_and_bound(lipschitz_bound, -2 * np.ones(2), 2 * np.ones(2), abs_gap=1e-4)
+    result = branch_and_bound(tightening_bound, -2 * np.ones(2), 2 * np.ones(2), abs_gap=1e-4)
+    assert result.certified
+    assert result.upper_bound == pytest.approx(true_min, abs=1e-3)
+    assert np.allclose(result.x, true_x, atol=0.02)
+    assert result.lower_bound <= true_min + 1e-9
+    root_half = math.sqrt(wiggly(np.zeros(2)) + 1.5)  # the root's centre is its point
+    assert root_half < 2.0
+    for lower, upper in seen[1:]:  # children of the tightened root stay inside it
+        assert np.all(lower >= -root_half - 1e-12) and np.all(upper <= root_half + 1e-12)
+    assert result.nodes < plain.nodes

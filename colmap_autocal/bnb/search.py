@@ -2,7 +2,9 @@
 
 The problem supplies one function, ``bound(lower, upper) -> NodeBound``: a valid
 lower bound of the objective over the box (condition L1) and, when it has one, a
-point of the box with its true objective value (an upper bound).  The search keeps
+point of the box with its true objective value (an upper bound), and optionally a
+smaller box that still holds every point of the box whose objective is below the
+problem's incumbent (bounds tightening): the search then splits that one.  It keeps
 open boxes in a priority queue by lower bound, splits the most promising one in
 two along its longest edge, prunes boxes whose lower bound cannot beat the
 incumbent by more than the tolerance, and stops when the gap between the incumbent
@@ -33,6 +35,11 @@ class NodeBound:
     point: np.ndarray | None = None  # a feasible point of the box, if any
     value: float = math.inf  # the true objective at ``point``
     solver_seconds: float = 0.0  # time spent inside the conic solver(s) for this node
+    # Optional tightened box inside [lower, upper]: every point of the box left out has
+    # an objective no lower than the incumbent the problem knew (so ``lower_bound``
+    # must hold for min(objective, that incumbent) over the whole box).
+    box_lower: np.ndarray | None = None
+    box_upper: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -126,8 +133,11 @@ def branch_and_bound(
             return
         if within_tolerance(node_lower, best_value, abs_gap, rel_gap):
             closed_lower = min(closed_lower, node_lower)
-        else:
-            heapq.heappush(queue, (node_lower, next(tie), box_lower, box_upper))
+            return
+        if node.box_lower is not None and node.box_upper is not None:
+            box_lower = np.maximum(box_lower, np.asarray(node.box_lower, dtype=float))
+            box_upper = np.minimum(box_upper, np.asarray(node.box_upper, dtype=float))
+        heapq.heappush(queue, (node_lower, next(tie), box_lower, box_upper))
 
     def snapshot() -> Progress:
         open_lower = queue[0][0] if queue else math.inf

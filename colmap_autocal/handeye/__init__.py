@@ -1,0 +1,23 @@
+"""Globally optimal hand-eye calibration (Heller, Havlena and Pajdla) from a COLMAP model and a robot log."""
+
+from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
+from colmap_autocal.handeye.bnb import HandEyeResult, solve_branch_and_bound
+from colmap_autocal.handeye.calibrate import calibrate_hand_eye, handeye_data_from_model, match_log_to_model, report
+from colmap_autocal.handeye.motions import HandEyeData, build_handeye_data
+from colmap_autocal.handeye.robot_log import RobotLog, read_robot_log, read_timestamps
+
+__all__ = [
+    "BaselineResult",
+    "HandEyeData",
+    "HandEyeResult",
+    "RobotLog",
+    "build_handeye_data",
+    "calibrate_hand_eye",
+    "handeye_data_from_model",
+    "match_log_to_model",
+    "opencv_baselines",
+    "read_robot_log",
+    "read_timestamps",
+    "report",
+    "solve_branch_and_bound",
+]

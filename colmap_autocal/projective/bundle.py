@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
 
@@ -178,6 +179,26 @@ def projective_bundle_adjustment(
     lowers the cost by less than ``ftol`` (relative), when the step is below
     ``xtol`` (relative to the unit-norm unknowns), or after ``max_iterations``.
     """
+    # The reduced camera systems are a few hundred unknowns: one BLAS thread solves
+    # them several times faster than a threaded BLAS fighting for two busy cores.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _levenberg_marquardt(
+            cameras, points, obs_image, obs_point, obs_xy,
+            max_iterations=max_iterations, ftol=ftol, xtol=xtol,
+        )
+
+
+def _levenberg_marquardt(
+    cameras: np.ndarray,
+    points: np.ndarray,
+    obs_image: np.ndarray,
+    obs_point: np.ndarray,
+    obs_xy: np.ndarray,
+    *,
+    max_iterations: int = 100,
+    ftol: float = 1e-10,
+    xtol: float = 1e-12,
+) -> BundleResult:
     start = time.perf_counter()
     cameras = np.asarray(cameras, float)
     points = np.asarray(points, float)

@@ -87,7 +87,7 @@ VERIFIED_CONFIGS = frozenset(
     )
 )
 MIN_RESECTION_SAMPLE = 6  # DLT resection: 11 dof, two equations per correspondence
-MIN_POINTS = 8  # the bundle adjustment's gauge takes 4; fewer than 8 leave nothing to fit
+MIN_POINTS = 8  # below this a reconstruction is refused (the bundle adjustment's gauge alone takes 4)
 RANSAC_BATCH = 64  # hypotheses scored at once
 RETRY_GROWTH = 1.2  # a view whose resection failed is retried once it sees this many times more points
 
@@ -96,8 +96,9 @@ RETRY_GROWTH = 1.2  # a view whose resection failed is retried once it sees this
 class SfmOptions:
     """Choices of the database reader and the projective structure from motion.
 
-    Defaults are COLMAP's where COLMAP has the same notion (min_num_matches,
-    filter_max_reproj_error, init_max_H_inlier_ratio... see the module docstring).
+    Defaults are COLMAP's where COLMAP has the same notion: ``min_num_matches`` and
+    ``max_error_px`` (``filter_max_reproj_error``) of its mapper, ``max_h_inlier_ratio``
+    (``max_H_inlier_ratio``) of its two-view geometry.
     """
 
     min_num_matches: int = 15  # inlier matches for a pair to count (COLMAP's mapper)

@@ -18,10 +18,21 @@ rotated cone r e >= sum (f_j - g_j)^2.  The upper bound is (19) at the relaxatio
 point; with ``refine`` (the paper's pi_inf(2)) a few projected Levenberg-Marquardt
 steps inside the box improve it, for boxes whose point is within a factor 2 of the
 best value seen (elsewhere the refinement cannot matter and costs a solve's time).
-It is assembled once as Clarabel matrices
-with a fixed sparsity pattern and only its values are updated per box
-(:class:`ModulusRelaxation`); :func:`reference_relaxation` is the same program
-written plainly in cvxpy, for the tests.
+The relaxation is assembled once as Clarabel matrices with a fixed sparsity pattern
+and only its values are updated per box (:class:`ModulusRelaxation`);
+:func:`reference_relaxation` is the same program written plainly in cvxpy, for the
+tests.
+
+Bounds tightening (``tighten``, optimality-based range reduction; not in the paper).
+With an incumbent of value U, a node's box is shrunk to the bounding box of
+{v: relaxation (21) holds with r <= U} (six solves, the envelopes recomputed on the
+narrowed box after each), and again while a round halves the volume; every point
+left out has an objective above U.  Why: the refined incumbent is the optimum from
+the root on, so the search only has to raise lower bounds, and the relaxation's gap
+falls with the square of the box size only (2e-7 at half-width 1e-3 around the
+optimum of a 20-view scene whose optimum is 7.6e-5): bisection needs ~27 halvings
+along the optimum's path to reach 1e-7, while one tightening round shrinks all
+three edges about four times.
 """
 
 from __future__ import annotations
@@ -64,6 +75,13 @@ _MAX_BRUTE_FORCE_ROWS = 12
 _BOUND_MARGIN = 1e-11
 _REFINE_ITERATIONS = 10
 _REFINE_FACTOR = 2.0  # refine a box's point only if within this factor of the best seen
+# Absolute slack (relative to |v|) on each end found by bounds tightening, beyond the
+# solver's own duality gap.
+_TIGHTEN_MARGIN = 1e-9
+# Bounds tightening is repeated on a node while a round shrinks its box's volume to
+# at most this fraction; at most _TIGHTEN_ROUNDS rounds per node.
+_TIGHTEN_VOLUME = 0.5
+_TIGHTEN_ROUNDS = 4
 
 
 # --------------------------------------------------------------------------- modulus constraints
@@ -268,9 +286,13 @@ def polytope_vertices(rows: np.ndarray, lower: np.ndarray, upper: np.ndarray) ->
         points = np.linalg.solve(N[ok], rhs[ok][..., None])[..., 0]
         feasible = np.all(points @ planes[:, :3].T + planes[:, 3] >= -tolerance, axis=1)
         return points[feasible]
-    centre, radius = _chebyshev_centre(planes)
-    if not radius > tolerance:
-        return np.zeros((0, 3))
+    # qhull needs a strictly interior point: the box centre usually is one, and costs
+    # no LP (the Chebyshev centre is the fallback).
+    centre = 0.5 * (lower + upper)
+    if not np.min(planes[:, :3] @ centre + planes[:, 3]) > 100.0 * tolerance:
+        centre, radius = _chebyshev_centre(planes)
+        if not radius > tolerance:
+            return np.zeros((0, 3))
     hs = HalfspaceIntersection(np.hstack([-planes[:, :3], -planes[:, 3:]]), centre)
     return hs.intersections
 
@@ -380,6 +402,10 @@ class ModulusRelaxation:
     ``exact_halves`` adds (A.6)/(A.7) where x and y keep their signs.  Off by default:
     on the scenes of Table 1 they leave every node count unchanged (the lifted
     envelope is as tight where it matters) and cost 60 % more rows.
+
+    ``cap`` adds the row r <= cap (its value is given per call of :meth:`tighten`),
+    for optimality-based bounds tightening: min / max of each v_i over the relaxed
+    sublevel set of the incumbent.
     """
 
     def __init__(
@@ -388,8 +414,10 @@ class ModulusRelaxation:
         facets: np.ndarray,
         settings: dict | None = None,
         exact_halves: bool = False,
+        cap: bool = False,
     ) -> None:
         self.forms = forms
+        self.cap = cap
         self.facets = np.asarray(facets, dtype=float)
         self.exact_halves = exact_halves
         M = forms.num_views
@@ -423,17 +451,21 @@ class ModulusRelaxation:
         e_r = np.full(4, row)
         e_c = np.array([0, 1, 2, 4])
         row += 1
+        # optional row r <= cap (b holds the cap): the sublevel set of bounds tightening
+        self.cap_row = row if cap else -1
+        cap_r, cap_c, cap_v = (np.array([row]), np.array([3]), np.ones(1)) if cap else (np.zeros(0, int),) * 2 + (np.zeros(0),)
+        row += int(cap)
         self.num_linear = row
         soc_r = np.concatenate([[row, row, row + 1, row + 1], row + 2 + np.arange(M), row + 2 + np.arange(M)])
         soc_c = np.concatenate([[3, 4, 3, 4], 5 + np.arange(M), 5 + M + np.arange(M)])
         soc_v = np.concatenate([[-1.0, -1.0, -1.0, 1.0], np.full(M, -2.0), np.full(M, 2.0)])
         self.num_rows = row + M + 2
 
-        all_r = np.concatenate([r_term.ravel(), box_r, facet_r, e_r, soc_r])
-        all_c = np.concatenate([c_term.ravel(), box_c, facet_c, e_c, soc_c])
+        all_r = np.concatenate([r_term.ravel(), box_r, facet_r, e_r, cap_r, soc_r])
+        all_c = np.concatenate([c_term.ravel(), box_c, facet_c, e_c, cap_c, soc_c])
         self._order = np.lexsort((all_r, all_c))
         self._num_term_entries = r_term.size
-        self._data = np.concatenate([np.zeros(r_term.size), box_v, facet_v, np.zeros(4), soc_v])
+        self._data = np.concatenate([np.zeros(r_term.size), box_v, facet_v, np.zeros(4), cap_v, soc_v])
         counts = np.bincount(all_c, minlength=self.num_vars)
         self._indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._indices = all_r[self._order].astype(np.int64)
@@ -449,9 +481,16 @@ class ModulusRelaxation:
         # The lower bound must be accurate well below the paper's epsilon (1e-7).
         self._settings.tol_gap_abs = 1e-9
         self._settings.tol_gap_rel = 1e-8
+        if cap:
+            # Tightening needs ends of v (order one in the centred frame) to ~1e-7 only,
+            # and tighten() moves each end out by the duality gap: a looser stop halves
+            # the interior-point iterations without losing validity.
+            self._settings.tol_gap_abs = 1e-7
+            self._settings.tol_gap_rel = 1e-5
         for key, value in (settings or {}).items():
             setattr(self._settings, key, value)
         self._solver: clarabel.DefaultSolver | None = None
+        self.solves = 0
 
     def data(self, lower: np.ndarray, upper: np.ndarray, bounds: TermBounds) -> tuple[np.ndarray, np.ndarray]:
         """CSC values of A and the vector b for one box."""
@@ -486,6 +525,7 @@ class ModulusRelaxation:
         start = time.perf_counter()
         solution = self._solver.solve()
         seconds = time.perf_counter() - start
+        self.solves += 1
         status = str(solution.status)
         if solution.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
             lower_bound = min(float(solution.obj_val), float(solution.obj_val_dual))
@@ -493,6 +533,66 @@ class ModulusRelaxation:
         if solution.status == clarabel.SolverStatus.PrimalInfeasible:
             return RelaxationSolution(math.inf, None, status, seconds)
         return RelaxationSolution(math.nan, None, status, seconds)
+
+    def tighten(
+        self,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        bounds: TermBounds,
+        cap: float,
+        rebound: Callable[[np.ndarray, np.ndarray], TermBounds | None] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Optimality-based bounds tightening: a box around {v: (21) holds with r <= cap}.
+
+        Every point of the box whose objective (19) is at most ``cap`` satisfies the
+        relaxation with r <= cap, so it stays in the returned box.  min and max of each
+        v_i are solved in turn, each over the box already narrowed by the previous
+        ones (the envelopes of the original box stay valid on a sub-box; ``rebound``,
+        if given, recomputes the bounds of the terms on the narrowed box, which
+        tightens the envelopes as well; None from it means the box left the
+        polytope).  Each end is
+        moved by the solver's duality gap less than its optimum, so that an inexact
+        solve cannot cut a point off.  Returns (lower, upper, solver seconds), or None
+        when no point of the box reaches ``cap``.  Needs ``cap=True`` at construction.
+        """
+        if not self.cap:
+            raise ValueError("tighten() needs a relaxation built with cap=True")
+        data, b = self.data(lower, upper, bounds)
+        b[self.cap_row] = cap
+        lower, upper = lower.copy(), upper.copy()
+        seconds = 0.0
+        for i, sign in itertools.product(range(3), (1.0, -1.0)):
+            q = np.zeros(self.num_vars)
+            q[i] = sign
+            if self._solver is None:
+                A = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.num_rows, self.num_vars))
+                self._solver = clarabel.DefaultSolver(self._P, q, A, b, self._cones, self._settings)
+            else:
+                self._solver.update(q=q, A=data, b=b)
+            start = time.perf_counter()
+            solution = self._solver.solve()
+            seconds += time.perf_counter() - start
+            self.solves += 1
+            if solution.status == clarabel.SolverStatus.PrimalInfeasible:
+                return None
+            if solution.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
+                continue
+            primal, dual = float(solution.obj_val), float(solution.obj_val_dual)
+            end = min(primal, dual) - abs(primal - dual) - _TIGHTEN_MARGIN * (1.0 + abs(primal))
+            if sign > 0:
+                lower[i] = min(max(lower[i], end), upper[i])
+            else:
+                upper[i] = max(min(upper[i], -end), lower[i])
+            if rebound is not None:
+                bounds = rebound(lower, upper)
+                if bounds is None:
+                    return None
+                data, b = self.data(lower, upper, bounds)
+                b[self.cap_row] = cap
+            else:
+                b[self.num_term_rows + i] = upper[i]
+                b[self.num_term_rows + 3 + i] = -lower[i]
+        return lower, upper, seconds
 
 
 def reference_relaxation(
@@ -569,6 +669,7 @@ class AffineResult:
     epsilon: float
     rel_gap: float
     refine: bool
+    conic_solves: int = 0  # relaxations solved, bounds tightening included
     history: tuple[Progress, ...] = field(default=())
     frame_searches: tuple[FrameSearch, ...] = field(default=())
 
@@ -590,6 +691,7 @@ class AffineResult:
             "nodes": self.nodes,
             "seconds": self.seconds,
             "solver_seconds": self.solver_seconds,
+            "conic_solves": self.conic_solves,
             "certified": self.certified,
             "stop_reason": self.stop_reason,
             "epsilon": self.epsilon,
@@ -599,7 +701,14 @@ class AffineResult:
 class FrameProblem:
     """The modulus problem in one quasi-affine frame: the ``bound`` of the search."""
 
-    def __init__(self, coefficients: ModulusCoefficients, frame: QuasiAffineFrame, refine: bool) -> None:
+    def __init__(
+        self,
+        coefficients: ModulusCoefficients,
+        frame: QuasiAffineFrame,
+        refine: bool,
+        tighten: bool = True,
+        tolerance: float = 0.0,
+    ) -> None:
         self.frame = frame
         self.forms = frame_forms(coefficients, frame.H_qa)
         self.lower = np.asarray(frame.box_lower, dtype=float)
@@ -607,6 +716,11 @@ class FrameProblem:
         self.facets = facet_rows(frame.inequalities, self.lower, self.upper)
         self.refine = refine
         self.relaxation = ModulusRelaxation(self.forms, self.facets)
+        # ``tighten``: optimality-based bounds tightening at every node that the
+        # incumbent does not close; nodes within ``tolerance`` of it are left alone.
+        self.tighten = tighten
+        self.tolerance = tolerance
+        self.cap_relaxation = ModulusRelaxation(self.forms, self.facets, cap=True)
         root = linear_bounds(self.forms.W, self.facets, self.lower, self.upper)
         if root is None:
             raise AutocalError("the chirality box misses its own polytope (inconsistent quasi-affine frame)")
@@ -618,7 +732,9 @@ class FrameProblem:
                 "the plane at infinity could pass through the first camera's centre, so the frame is not "
                 "quasi-affine for the first camera (check the camera centre signs)"
             )
-        self.d_sign = 1.0 if d_high > 0 else -1.0
+        # The closure reaches d = 0 (camera 1's centre on the plane), so the bound on the far side is
+        # zero up to rounding: its sign means nothing, the side holding the range does.
+        self.d_sign = 1.0 if d_high > -d_low else -1.0
         self.best_value = math.inf  # best objective seen by bound(), to decide when to refine
 
     def bounds(self, lower: np.ndarray, upper: np.ndarray) -> TermBounds | None:
@@ -674,14 +790,11 @@ class FrameProblem:
                 break
         return v
 
-    def bound(self, lower: np.ndarray, upper: np.ndarray) -> NodeBound:
-        bounds = self.bounds(lower, upper)
-        if bounds is None:
-            return NodeBound(lower_bound=math.inf)
-        solution = self.relaxation.solve(lower, upper, bounds)
-        if solution.v is None:
-            return NodeBound(lower_bound=solution.lower_bound, solver_seconds=solution.solver_seconds)
-        v = np.clip(solution.v, lower, upper)
+    def candidate(self, v: np.ndarray | None, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """A feasible point of the box from the relaxation's v (refined if asked) and its value."""
+        if v is None:
+            return None, math.inf
+        v = np.clip(v, lower, upper)
         point, value = None, math.inf
         if self.feasible(v):
             point, value = v, frame_objective(self.forms, v)
@@ -695,8 +808,60 @@ class FrameProblem:
                 if refined_value < value:
                     point, value = refined, refined_value
         self.best_value = min(self.best_value, value)
+        return point, value
+
+    def bound(self, lower: np.ndarray, upper: np.ndarray) -> NodeBound:
+        """Lower bound (21) of the box, a point of it, and (with ``tighten``) a smaller box.
+
+        Bounds tightening keeps every point whose objective is at most the best value
+        seen (the incumbent), so the lower bound returned holds for min(objective,
+        incumbent) over the whole box, which is what the search needs.
+        """
+        bounds = self.bounds(lower, upper)
+        if bounds is None:
+            return NodeBound(lower_bound=math.inf)
+        solution = self.relaxation.solve(lower, upper, bounds)
+        seconds = solution.solver_seconds
+        if solution.v is None:
+            return NodeBound(lower_bound=solution.lower_bound, solver_seconds=seconds)
+        best_point, best_value = self.candidate(solution.v, lower, upper)
+        lower_bound = solution.lower_bound
+        box_lower, box_upper = lower, upper
+        cap = math.inf
+        for _ in range(_TIGHTEN_ROUNDS if self.tighten else 0):
+            if not (math.isfinite(self.best_value) and lower_bound < self.best_value - self.tolerance):
+                break
+            cap = self.best_value
+            tightened = self.cap_relaxation.tighten(box_lower, box_upper, bounds, cap, self.bounds)
+            if tightened is None:
+                lower_bound = max(lower_bound, cap)
+                break
+            new_lower, new_upper, tighten_seconds = tightened
+            seconds += tighten_seconds
+            old_width, new_width = box_upper - box_lower, new_upper - new_lower
+            ratio = float(np.prod(new_width / np.where(old_width > 0, old_width, 1.0)))
+            box_lower, box_upper = new_lower, new_upper
+            if ratio > _TIGHTEN_VOLUME:
+                break  # little gained: the bound of the larger box stands
+            bounds = self.bounds(box_lower, box_upper)
+            if bounds is None:
+                lower_bound = max(lower_bound, cap)
+                break
+            solution = self.relaxation.solve(box_lower, box_upper, bounds)
+            seconds += solution.solver_seconds
+            if math.isnan(solution.lower_bound):
+                break
+            lower_bound = max(lower_bound, solution.lower_bound)
+            point, value = self.candidate(solution.v, box_lower, box_upper)
+            if value < best_value:
+                best_point, best_value = point, value
         return NodeBound(
-            lower_bound=solution.lower_bound, point=point, value=value, solver_seconds=solution.solver_seconds
+            lower_bound=min(lower_bound, cap),
+            point=best_point,
+            value=best_value,
+            solver_seconds=seconds,
+            box_lower=None if cap == math.inf else box_lower,
+            box_upper=None if cap == math.inf else box_upper,
         )
 
 
@@ -713,6 +878,7 @@ def affine_upgrade(
     epsilon: float = 1e-7,
     rel_gap: float = 0.0,
     refine: bool = True,
+    tighten: bool = True,
     max_nodes: int = 20_000,
     max_seconds: float = math.inf,
     progress: Callable[[Progress], None] | None = None,
@@ -720,7 +886,8 @@ def affine_upgrade(
     """The globally optimal plane at infinity of (13) over the chirality regions ``frames``.
 
     ``refine`` selects the paper's pi_inf(2) (local optimisation of each box's point)
-    over pi_inf(1).  When two frames are feasible both are searched and the better
+    over pi_inf(1); ``tighten`` adds optimality-based bounds tightening at each node
+    (six more conic solves per round, far fewer nodes).  When two frames are feasible both are searched and the better
     optimum kept; the certificate then covers both (lowest lower bound of the two).
     A node or time limit gives ``certified=False`` and the gap reached.
     """
@@ -732,7 +899,7 @@ def affine_upgrade(
     problems: list[FrameProblem] = []
     nodes_left, deadline = max_nodes, start + max_seconds
     for index, frame in enumerate(frames):
-        problem = FrameProblem(coefficients, frame, refine)
+        problem = FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon)
         problems.append(problem)
         result = branch_and_bound(
             problem.bound,
@@ -784,6 +951,7 @@ def affine_upgrade(
         epsilon=epsilon,
         rel_gap=rel_gap,
         refine=refine,
+        conic_solves=sum(p.relaxation.solves + p.cap_relaxation.solves for p in problems),
         history=best.result.history,
         frame_searches=tuple(searches),
     )

@@ -220,11 +220,15 @@ def _final_progress(progress: StageProgress | None, stage: str, result) -> None:
 
 def _chirality_frames(reconstruction: ProjectiveReconstruction, options: UpgradeOptions):
     """Quasi-affine frames; delta from the input model's own (quasi-affine) frame when it is one."""
-    try:
-        delta = input_frame_delta(reconstruction)
-    except AutocalError as error:
-        logger.warning("%s; searching both signs of the camera centres", error)
+    if not reconstruction.has_input_frame:
+        logger.info("no input model frame (database input): searching both signs of the camera centres")
         delta = None
+    else:
+        try:
+            delta = input_frame_delta(reconstruction)
+        except AutocalError as error:
+            logger.warning("%s; searching both signs of the camera centres", error)
+            delta = None
     return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
 
 
@@ -333,8 +337,13 @@ def upgrade_observations(
             f"{behind} of {len(observations.obs_image)} observations lie behind their camera in the metric model "
             "(wrong plane at infinity or intrinsics, or outlier tracks)"
         )
-    if options.align_to_input:
+    if options.align_to_input and observations.model_frame:
         poses, points = apply_similarity(*similarity_alignment(points, observations.points_xyz), poses, points)
+    if not observations.model_frame:
+        logger.info(
+            "database input: the metric model keeps eq. (4)'s gauge (first camera at the origin, arbitrary scale) and "
+            "plane_at_infinity is given in the projective frame (there is no input model frame)"
+        )
 
     K_certified = metric.K
     skew = float(K_certified[0, 1])

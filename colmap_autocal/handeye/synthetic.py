@@ -1,0 +1,185 @@
+"""Seeded synthetic hand-eye scenes of Sect. 7.1 (ball and planar experiments), with ground truth.
+
+World frame = robot base frame.  The true X = cam_from_gripper is random; gripper
+poses are base_from_gripper_k = world_from_cam_k X.  The "model" handed to the
+calibration is the world moved by a random similarity (scale ``model_scale``), as
+an SfM model would be.  Noise is Gaussian in the angular domain: each bearing gets
+a tangent perturbation of std ``noise_rad`` per axis, then pixels are its pinhole
+projection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from colmap_autocal.handeye.geometry import transform_from
+
+BALL_RADIUS = 1000.0  # mm, Sect. 7.1
+FOV_LEVELS = 8  # each ball has half the volume of the previous one
+CAMERA_DISTANCE = BALL_RADIUS / np.sin(np.radians(119.0) / 2)  # the widest FOV is 119 degrees
+MOTION_OFFSET = 500.0  # mm between consecutive camera centres
+FOCAL = 500.0  # pixels
+DISTANCE_JITTER = 0.05  # relative, of the camera distances in the ball experiment
+LOOK_AT_JITTER = 0.1  # std of the fixation point, relative to the ball radius
+ROLL_JITTER = 0.3  # rad, about the optical axis (the paper's cameras face the centre, roll unstated)
+GRID_SIDE = 11
+PLANAR_DISTANCE = 1000.0
+PLANAR_FOVS_DEG = (64.0, 47.0, 35.0)
+
+
+@dataclass(frozen=True)
+class SyntheticHandEye:
+    base_from_gripper: np.ndarray  # (N, 4, 4)
+    cam_from_world: np.ndarray  # (N, 3, 4) the model's poses (similarity-moved world, unknown scale)
+    K: np.ndarray  # (N, 3, 3)
+    image_size: tuple[int, int]
+    obs_pose: np.ndarray
+    obs_point: np.ndarray
+    obs_xy: np.ndarray
+    points_model: np.ndarray  # (n, 3) points in the model frame
+    cam_from_gripper: np.ndarray  # (4, 4) ground truth X
+    true_cam_from_world: np.ndarray  # (N, 3, 4) metric poses in the base frame
+    names: tuple[str, ...]
+
+
+def random_transform(rng: np.random.Generator, translation_norm: float) -> np.ndarray:
+    """A random rotation with a translation of the given norm in a random direction."""
+    direction = rng.normal(size=3)
+    return transform_from(Rotation.random(random_state=rng).as_matrix(), translation_norm * direction / np.linalg.norm(direction))
+
+
+def look_at(center: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+    """cam_from_world (3, 4) of a camera at ``center`` whose optical axis points at ``target``."""
+    z = target - center
+    z = z / np.linalg.norm(z)
+    helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = np.array([np.cos(roll) * x + np.sin(roll) * y, -np.sin(roll) * x + np.cos(roll) * y, z])
+    return np.column_stack([r, -r @ center])
+
+
+def _noisy_bearings(bearing: np.ndarray, noise_rad: float, rng: np.random.Generator) -> np.ndarray:
+    if noise_rad == 0:
+        return bearing
+    step = rng.normal(scale=noise_rad, size=bearing.shape)
+    step -= np.sum(step * bearing, axis=1, keepdims=True) * bearing
+    out = bearing + step
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def _assemble(
+    cam_from_world: np.ndarray,
+    points: np.ndarray,
+    noise_rad: float,
+    rng: np.random.Generator,
+    x_true: np.ndarray,
+    model_scale: float,
+) -> SyntheticHandEye:
+    n_poses = len(cam_from_world)
+    obs_pose, obs_point, obs_xy = [], [], []
+    for k in range(n_poses):
+        cam = points @ cam_from_world[k, :, :3].T + cam_from_world[k, :, 3]
+        bearing = _noisy_bearings(cam / np.linalg.norm(cam, axis=1, keepdims=True), noise_rad, rng)
+        if np.any(bearing[:, 2] <= np.cos(np.radians(80))):
+            raise ValueError("a point is behind a camera or more than 80 degrees off its axis")
+        obs_pose.append(np.full(len(points), k))
+        obs_point.append(np.arange(len(points)))
+        obs_xy.append(FOCAL * bearing[:, :2] / bearing[:, 2:])
+    # The image is just large enough for every projection; the principal point at its centre.
+    size = int(np.ceil(2 * np.max(np.abs(np.concatenate(obs_xy))))) + 4
+    K = np.array([[FOCAL, 0, size / 2], [0, FOCAL, size / 2], [0, 0, 1.0]])
+    obs_xy = [xy + K[:2, 2] for xy in obs_xy]
+    base_from_gripper = np.array([np.linalg.inv(np.vstack([c, [0, 0, 0, 1]])) @ x_true for c in cam_from_world])
+    similarity = random_transform(rng, 1.0)  # model_from_world = model_scale * Q p + q
+    q_rot, q_t = similarity[:3, :3], similarity[:3, 3]
+    model_poses = np.array(
+        [np.column_stack([c[:, :3] @ q_rot.T, model_scale * c[:, 3] - c[:, :3] @ q_rot.T @ q_t]) for c in cam_from_world]
+    )
+    return SyntheticHandEye(
+        base_from_gripper=base_from_gripper,
+        cam_from_world=model_poses,
+        K=np.repeat(K[None], n_poses, axis=0),
+        image_size=(size, size),
+        obs_pose=np.concatenate(obs_pose),
+        obs_point=np.concatenate(obs_point),
+        obs_xy=np.concatenate(obs_xy),
+        points_model=model_scale * points @ q_rot.T + q_t,
+        cam_from_gripper=x_true,
+        true_cam_from_world=cam_from_world,
+        names=tuple(f"{k:06d}.png" for k in range(n_poses)),
+    )
+
+
+def ball_scene(
+    fov_level: int = 0,
+    noise_rad: float = 0.0,
+    *,
+    n_points: int = 100,
+    n_poses: int = 10,
+    seed: int = 0,
+    x_translation: float = 300.0,
+    model_scale: float = 0.0137,
+) -> SyntheticHandEye:
+    """The ball experiment: points in a ball of radius 1000 mm / 2^(level/3), cameras ~1160 mm
+    from its centre facing it, consecutive centres ~500 mm apart (a random walk on the sphere),
+    rolls within +-ROLL_JITTER; FOV 119 degrees at level 0 down to 19 at level 7."""
+    rng = np.random.default_rng(seed)
+    radius = BALL_RADIUS * 2.0 ** (-fov_level / 3.0)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    step = 2 * np.arcsin(MOTION_OFFSET / 2 / CAMERA_DISTANCE)
+    poses = []
+    for _ in range(n_poses):
+        # Exactly equal distances to a common fixation point would make the translation along the
+        # optical axes and the model scale interchangeable: "approximately" facing the centre, as the paper.
+        distance = CAMERA_DISTANCE * rng.uniform(1 - DISTANCE_JITTER, 1 + DISTANCE_JITTER)
+        target = rng.normal(scale=LOOK_AT_JITTER * radius, size=3)
+        poses.append(look_at(distance * direction, target, rng.uniform(-ROLL_JITTER, ROLL_JITTER)))
+        axis = np.cross(direction, rng.normal(size=3))
+        direction = Rotation.from_rotvec(step * axis / np.linalg.norm(axis)).apply(direction)
+    points = rng.normal(size=(n_points, 3))
+    points *= (radius * rng.uniform(size=(n_points, 1)) ** (1 / 3)) / np.linalg.norm(points, axis=1, keepdims=True)
+    x_true = random_transform(rng, x_translation)
+    return _assemble(np.array(poses), points, noise_rad, rng, x_true, model_scale)
+
+
+def planar_scene(
+    fov_deg: float = 64.0,
+    noise_rad: float = 0.0,
+    *,
+    n_poses: int = 10,
+    seed: int = 0,
+    x_translation: float = 300.0,
+    max_tilt_deg: float = 35.0,
+) -> tuple[SyntheticHandEye, np.ndarray]:
+    """The planar experiment: an 11 x 11 grid seen from ~1000 mm, its side set by the FOV.
+
+    Returns the scene (model = true metric world, scale 1) and the deformed grid a
+    classical method would believe in: 1.005 times longer along y and bent by
+    sin x cos y along z, by at most 5% of the side (Sect. 7.1).
+    """
+    rng = np.random.default_rng(seed)
+    side = 2 * PLANAR_DISTANCE * np.tan(np.radians(fov_deg) / 2)
+    g = np.linspace(-side / 2, side / 2, GRID_SIDE)
+    gx, gy = np.meshgrid(g, g)
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    poses = []
+    for _ in range(n_poses):
+        tilt = np.radians(rng.uniform(5, max_tilt_deg))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        center = PLANAR_DISTANCE * rng.uniform(0.9, 1.1) * np.array(
+            [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)]
+        )
+        poses.append(look_at(center, rng.normal(scale=0.05 * side, size=3) * [1, 1, 0], rng.uniform(0, 2 * np.pi)))
+    x_true = random_transform(rng, x_translation)
+    scene = _assemble(np.array(poses), grid, noise_rad, rng, x_true, 1.0)
+    u = gx.ravel() / (side / 2) * np.pi
+    w = gy.ravel() / (side / 2) * np.pi
+    deformed = grid * [1.0, 1.005, 1.0]
+    deformed[:, 2] += 0.05 * side * np.sin(u) * np.cos(w)
+    return scene, deformed

@@ -1,0 +1,319 @@
+"""A scene folder end to end: images (and optionally a model, a database, a robot log) in,
+a calibrated metric model and reports out.  One entry point, :func:`run_scene`.
+
+The scene-folder contract (DESIGN.md)::
+
+    SCENE/images/            required; readable images (searched recursively, as COLMAP does)
+    SCENE/sparse/0/          optional COLMAP model (intrinsics unknown or wrong): upgraded as it is
+    SCENE/database.db        optional COLMAP database (used when there is no model): its matches
+                             go through the projective SfM of projective/from_matches.py
+    SCENE/robot_poses.csv    optional robot log (base_from_gripper per image): hand-eye calibration
+    SCENE/autocal/           everything this module writes, and nothing anywhere else:
+        colmap/              COLMAP's work files (features, matches, mapper models) when it ran
+        sparse/              the metric COLMAP model (binary)
+        report.json          upgrade report (DESIGN contract keys at the top) + scene and hand-eye
+        report.html          self-contained report (html_report.py)
+        points.ply           metric points, coloured
+        cameras.ply          camera frustums
+
+Without a model or database, COLMAP runs through pycolmap (sfm.py: SIFT, exhaustive or
+sequential matching, incremental mapping, one shared camera, no trusted focal length).
+The stratified upgrade then runs with pycolmap bundle adjustment on by default.  A
+database is never opened in place: pycolmap rewrites a database it merely opens, so
+every reader works on a copy.  The robot log is matched against the model before the
+long upgrade, so a log naming images the model lacks fails at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from colmap_autocal import sfm
+from colmap_autocal.bnb.search import Progress
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.export import export_ply, model_arrays
+from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, match_log_to_model, read_robot_log
+from colmap_autocal.handeye import report as handeye_report
+from colmap_autocal.handeye.bnb import HandEyeResult
+from colmap_autocal.handeye.geometry import epipolar_residuals
+from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.html_report import ReportData, write_report
+from colmap_autocal.observations import Observations, observations_from_reconstruction, read_model, write_reconstruction
+from colmap_autocal.report import jsonable, upgrade_report, write_json_atomic
+from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
+
+logger = logging.getLogger(__name__)
+
+OUTPUT_FOLDER = "autocal"
+IMAGES_FOLDER = "images"
+MODEL_FOLDER = Path("sparse") / "0"
+DATABASE_FILE = "database.db"
+ROBOT_LOG_FILE = "robot_poses.csv"
+
+
+class SceneProgress:
+    """Progress of a scene run; the default draws nothing.  Subclass to display it.
+
+    ``step(stage, done, total)`` for counted steps (features, matching, mapping, hand-eye),
+    called with done = 0 at the start and done = total at the end; ``search(stage,
+    state)`` for the branch and bounds of the upgrade (the upgrade's StageProgress:
+    state None once the stage is over).
+    """
+
+    def step(self, stage: str, done: int, total: int) -> None:
+        """A counted step moved."""
+
+    def search(self, stage: str, state: Progress | None) -> None:
+        """A branch and bound moved (state None: it is over)."""
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """What a scene run may change; bundle adjustment on by default (unlike a bare upgrade)."""
+
+    upgrade: UpgradeOptions = field(default_factory=lambda: UpgradeOptions(bundle_adjust=True))
+    matcher: str = "exhaustive"  # COLMAP matcher when it runs: exhaustive or sequential
+    seed: int = 0  # COLMAP mapper's random seed
+    skip_missing_poses: bool = False  # robot log images not in the model: ignored instead of an error
+    handeye_workers: int | None = None  # processes of the hand-eye search (None: all CPUs)
+    # The full rotation search takes minutes on 2 cores; past this it stops, reported uncertified.
+    handeye_max_seconds: float | None = 300.0
+
+
+@dataclass(frozen=True, eq=False)
+class SceneResult:
+    """The outputs of a scene run and what the reports were made from."""
+
+    scene_dir: Path
+    output_dir: Path  # SCENE/autocal
+    source: str  # "sparse/0", "database.db" or "images" (COLMAP ran)
+    input_path: Path  # the model or database the upgrade read
+    upgrade: UpgradeResult
+    handeye: HandEyeResult | None
+    handeye_data: HandEyeData | None
+    errors_before: np.ndarray  # (k,) pixels, per observation, before the upgrade
+    errors_after: np.ndarray  # (k,) pixels, of the written metric model
+    report: dict
+    files: dict[str, Path]
+    seconds: float
+    stage_seconds: dict[str, float]
+
+
+def scene_paths(scene_dir: str | Path) -> dict[str, Path]:
+    """Where the contract puts each input and output of ``scene_dir``."""
+    scene = Path(scene_dir)
+    out = scene / OUTPUT_FOLDER
+    return {
+        "images": scene / IMAGES_FOLDER, "model": scene / MODEL_FOLDER, "database": scene / DATABASE_FILE,
+        "robot_log": scene / ROBOT_LOG_FILE, "output": out, "colmap": out / "colmap", "sparse": out / "sparse",
+        "report_json": out / "report.json", "report_html": out / "report.html",
+        "points_ply": out / "points.ply", "cameras_ply": out / "cameras.ply",
+    }
+
+
+def check_scene(scene_dir: str | Path) -> tuple[list[str], dict[str, tuple[int, int]]]:
+    """Image names and sizes of a valid scene folder; AutocalError naming what is wrong."""
+    scene = Path(scene_dir)
+    if not scene.exists():
+        raise AutocalError("no such scene folder", scene)
+    if not scene.is_dir():
+        raise AutocalError("not a folder; a scene folder holds images/ (and optionally sparse/0, robot_poses.csv)", scene)
+    paths = scene_paths(scene)
+    if not paths["images"].is_dir():
+        raise AutocalError("the scene folder has no images/ folder (the scene contract: SCENE/images/)", scene)
+    if paths["output"].exists() and not paths["output"].is_dir():
+        raise AutocalError("exists and is not a folder; results go into SCENE/autocal/", paths["output"])
+    names = sfm.list_images(paths["images"])
+    sizes = sfm.check_images(paths["images"], names, single_camera=False)
+    return names, sizes
+
+
+def _model_errors(path: Path) -> np.ndarray:
+    return sfm.reprojection_errors(pycolmap.Reconstruction(str(path)))
+
+
+def _projective_errors(result: UpgradeResult) -> np.ndarray:
+    """Per-observation pixel errors of the projective reconstruction (no input model to measure)."""
+    projective = result.projective
+    pixels_per_unit = 1.0 / projective.normalization[:, 0, 0]
+    return np.linalg.norm(projective.residuals(), axis=1) * pixels_per_unit[projective.obs_image]
+
+
+def _colmap_model(paths: dict[str, Path], options: SceneOptions, progress: SceneProgress) -> tuple[Path, dict]:
+    """Run COLMAP on the images into SCENE/autocal/colmap/; the model's path and its figures."""
+    start = time.perf_counter()
+    database = sfm.build_database(paths["images"], paths["colmap"], matcher=options.matcher, progress=progress.step)
+    features_seconds = time.perf_counter() - start
+    mapped = sfm.colmap_incremental(
+        database, paths["colmap"] / "incremental", image_dir=paths["images"], seed=options.seed, progress=progress.step
+    )
+    summary = {
+        "database": database, "model": mapped.model_path, "registered_images": mapped.num_registered,
+        "images": mapped.num_images, "points": mapped.num_points3D,
+        "mean_reprojection_error": mapped.mean_reprojection_error, "features_matching_seconds": features_seconds,
+        "mapping_seconds": mapped.seconds, "matcher": options.matcher,
+    }
+    return mapped.model_path, summary
+
+
+@contextlib.contextmanager
+def database_copy(database: Path) -> Iterator[Path]:
+    """A private copy of a user's database (with its WAL file, where committed pages may wait).
+
+    Even a read-only SQLite connection to a database in WAL mode (pycolmap's) creates
+    ``-shm`` and ``-wal`` files beside it; copying the bytes first writes nothing there.
+    """
+    with tempfile.TemporaryDirectory(prefix="colmap-autocal-scene-db-") as folder:
+        copy = Path(folder) / DATABASE_FILE
+        try:
+            shutil.copyfile(database, copy)
+            wal = database.with_name(database.name + "-wal")
+            if wal.is_file():
+                shutil.copyfile(wal, copy.with_name(copy.name + "-wal"))
+        except OSError as error:
+            raise AutocalError(f"cannot read the database ({error.strerror})", database) from error
+        yield copy
+
+
+def read_database_observations(database: Path, *, single_camera: bool) -> Observations:
+    """:func:`read_model` of a database through a private copy; errors name the user's file."""
+    with database_copy(database) as copy:
+        try:
+            return replace(read_model(copy, single_camera=single_camera), source=database)
+        except AutocalError as error:
+            raise AutocalError(error.problem, database) from None
+
+
+def _read_input(paths: dict[str, Path], options: SceneOptions, progress: SceneProgress
+                ) -> tuple[str, Path, Observations, dict | None]:
+    single = options.upgrade.single_camera
+    if paths["model"].is_dir():
+        return "sparse/0", paths["model"], read_model(paths["model"], single_camera=single), None
+    if paths["database"].is_file():
+        progress.step("projective SfM from the database", 0, 1)
+        observations = read_database_observations(paths["database"], single_camera=single)
+        progress.step("projective SfM from the database", 1, 1)
+        return "database.db", paths["database"], observations, None
+    model_path, colmap = _colmap_model(paths, options, progress)
+    return "images", model_path, read_model(model_path, single_camera=single), colmap
+
+
+def handeye_residuals(data: HandEyeData, cam_from_gripper: np.ndarray) -> np.ndarray:
+    """(M,) epipolar residual (rad) of every correspondence at X = cam_from_gripper (Sect. 2)."""
+    r_x, t_x = cam_from_gripper[:3, :3], cam_from_gripper[:3, 3]
+    return epipolar_residuals(r_x, -r_x.T @ t_x, data.rotation_b, data.t_b, data.u, data.v, data.motion)
+
+
+def _describe(source: str, colmap: dict | None) -> str:
+    if source == "sparse/0":
+        return "COLMAP model SCENE/sparse/0"
+    if source == "database.db":
+        return "COLMAP database SCENE/database.db (projective SfM from its matches)"
+    return (f"images only: COLMAP ({colmap['matcher']} matching, incremental mapping) registered "
+            f"{colmap['registered_images']}/{colmap['images']} images")
+
+
+def run_scene(scene_dir: str | Path, options: SceneOptions = SceneOptions(), progress: SceneProgress | None = None) -> SceneResult:
+    """Calibrate a scene folder (module docstring); writes only under ``SCENE/autocal/``."""
+    start = time.perf_counter()
+    progress = progress or SceneProgress()
+    scene = Path(scene_dir)
+    paths = scene_paths(scene)
+    stage_seconds: dict[str, float] = {}
+    names, _ = check_scene(scene)
+    logger.info("scene %s: %d images", scene, len(names))
+
+    clock = time.perf_counter()
+    source, input_path, observations, colmap = _read_input(paths, options, progress)
+    stage_seconds["input"] = time.perf_counter() - clock
+    missing = sorted(set(observations.image_names) - set(names))
+    if missing:
+        logger.warning("%d model image(s) are not in SCENE/images/, e.g. %s", len(missing), missing[0])
+
+    log = None
+    if paths["robot_log"].is_file():
+        log = read_robot_log(paths["robot_log"])
+        match_log_to_model(log, observations.image_names, skip_unknown=options.skip_missing_poses)
+
+    progress.step("stratified upgrade", 0, 1)
+    upgrade = upgrade_observations(observations, options.upgrade, progress.search)
+    progress.step("stratified upgrade", 1, 1)
+    stage_seconds["upgrade"] = upgrade.seconds
+    upgrade = replace(upgrade, input_path=input_path, output_path=paths["sparse"])
+    write_reconstruction(upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text)
+
+    errors_before = _projective_errors(upgrade) if source == "database.db" else _model_errors(input_path)
+    errors_after = sfm.reprojection_errors(upgrade.reconstruction)
+
+    handeye = data = None
+    if log is not None:
+        clock = time.perf_counter()
+        progress.step("hand-eye branch and bound", 0, 1)
+        metric = observations_from_reconstruction(upgrade.reconstruction, source=paths["sparse"])
+        data = handeye_data_from_model(metric, log, skip_unknown=options.skip_missing_poses)
+        handeye = calibrate_hand_eye(
+            data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds
+        )
+        progress.step("hand-eye branch and bound", 1, 1)
+        stage_seconds["handeye"] = time.perf_counter() - clock
+
+    report = upgrade_report(upgrade)
+    report["upgrade_seconds"] = report["seconds"]
+    report.update({
+        "scene": str(scene.resolve()),
+        "scene_name": scene.resolve().name,
+        "source": source,
+        "source_description": _describe(source, colmap),
+        "input_K": jsonable(observations.K[0]) if observations.model_frame else None,
+        "colmap": jsonable(colmap),
+        "reprojection_error_pixels": {
+            label: {"mean": float(np.mean(e)), "median": float(np.median(e)), "rms_distance": float(np.sqrt(np.mean(e**2))),
+                    "max": float(np.max(e)), "count": int(e.size)} if e.size else None
+            for label, e in (("before", errors_before), ("after", errors_after))
+        },
+        "handeye": None if handeye is None else handeye_report(
+            handeye, data, model=paths["sparse"], robot_log=paths["robot_log"]
+        ),
+    })
+
+    clock = time.perf_counter()
+    export_ply(upgrade.reconstruction, paths["points_ply"], paths["cameras_ply"])
+    stage_seconds["export"] = time.perf_counter() - clock
+    files = {key: paths[key] for key in ("sparse", "report_json", "report_html", "points_ply", "cameras_ply")}
+    report["files"] = {key: str(path) for key, path in files.items()}
+    stage_seconds["total"] = time.perf_counter() - start
+    report["scene_stage_seconds"] = dict(stage_seconds)
+    report["seconds"] = stage_seconds["total"]
+
+    points, _, poses, _, _ = model_arrays(upgrade.reconstruction)
+    residuals = None if handeye is None else handeye_residuals(data, handeye.cam_from_gripper)
+    motion_names = () if data is None or not data.pose_names else tuple(
+        f"{data.pose_names[p]}→{data.pose_names[q]}" for p, q in data.pairs
+    )
+    write_report(paths["report_html"], ReportData(
+        report=jsonable(report),
+        errors_before=errors_before,
+        errors_before_label="projective reconstruction" if source == "database.db" else "input model (COLMAP's K)",
+        errors_after=errors_after,
+        points=points,
+        cam_from_world=poses,
+        handeye_residuals_rad=residuals,
+        handeye_motion=None if data is None else data.motion,
+        handeye_motion_names=motion_names,
+    ))
+    write_json_atomic(paths["report_json"], report)
+    return SceneResult(
+        scene_dir=scene, output_dir=paths["output"], source=source, input_path=input_path, upgrade=upgrade,
+        handeye=handeye, handeye_data=data, errors_before=errors_before, errors_after=errors_after, report=report,
+        files=files, seconds=time.perf_counter() - start, stage_seconds=stage_seconds,
+    )

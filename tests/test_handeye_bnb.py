@@ -1,0 +1,149 @@
+"""The hand-eye branch and bound on synthetic ball scenes with known X (Sect. 7.1 protocol, reduced)."""
+
+import numpy as np
+import pytest
+
+from colmap_autocal.handeye.baselines import opencv_baselines, solution_residual
+from colmap_autocal.handeye.bnb import FeasibilityProblem, solve_branch_and_bound
+from colmap_autocal.handeye.calibrate import calibrate_hand_eye
+from colmap_autocal.handeye.geometry import rotation_from_vector, vector_from_rotation
+from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.synthetic import MOTION_OFFSET, ball_scene
+
+
+def _data(scene, **options):
+    return build_handeye_data(
+        scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy,
+        consecutive=True, **options,
+    )
+
+
+def _errors(x, truth):
+    cos = (np.trace(x[:3, :3].T @ truth[:3, :3]) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1, 1))), float(np.linalg.norm(x[:3, 3] - truth[:3, 3]))
+
+
+@pytest.mark.parametrize("noise", [1e-3, 5e-4])
+def test_relaxation_never_rejects_a_cube_holding_the_true_rotation(noise):
+    """Problem 5 is a relaxation: at eps = the true X's residual, every cube containing R_X is feasible."""
+    scene = ball_scene(1, noise, n_points=60, seed=11)
+    data = _data(scene)
+    problem = FeasibilityProblem(data)
+    truth = scene.cam_from_gripper
+    eps, _ = solution_residual(data, truth)
+    alpha = vector_from_rotation(truth[:3, :3])
+    t_prime = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    rng = np.random.default_rng(0)
+    decided = 0
+    for sigma in (0.1, 0.03, 0.01, 3e-3, 1e-3):
+        offsets = rng.uniform(-sigma, sigma, size=(12, 3))
+        outcomes = problem.test_batch(alpha + offsets, sigma, eps * (1 + 1e-9), np.tile(t_prime, (12, 1)))
+        assert all(o.feasible for o in outcomes), sigma
+        decided += sum(o.constraints > 0 for o in outcomes)
+        # A cube far from R_X is rejected once the cubes are small.
+        if sigma <= 0.01:
+            far = problem.test_batch(alpha[None] + 20 * sigma, sigma, eps)
+            assert not far[0].feasible
+    assert decided > 30  # the LPs were built, not skipped
+
+
+def test_relaxation_keeps_every_cube_holding_any_chiral_point_at_its_residual():
+    """For (R, t') anywhere in a cube (R off-centre), the cube is feasible at eps = residual(R, t')."""
+    scene = ball_scene(2, 5e-4, n_points=50, seed=12)
+    data = _data(scene)
+    problem = FeasibilityProblem(data)
+    truth = scene.cam_from_gripper
+    alpha = vector_from_rotation(truth[:3, :3])
+    t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    rng = np.random.default_rng(1)
+    tested = 0
+    for sigma in (0.05, 0.01, 2e-3):
+        for _ in range(8):
+            point = alpha + rng.normal(scale=2 * sigma, size=3)
+            t_prime = t_true + rng.normal(scale=0.02, size=3)
+            eps, chiral = problem.residuals(rotation_from_vector(point), t_prime)
+            if not chiral or eps >= np.pi / 2:
+                continue
+            center = point + rng.uniform(-sigma, sigma, 3)
+            assert problem.test(center, sigma, eps * (1 + 1e-9), t_prime).feasible
+            assert problem.test(center, sigma, eps * (1 + 1e-9)).feasible  # through the LP, no hint
+            tested += 1
+    assert tested >= 16
+
+
+def _best_baseline(data):
+    return min(opencv_baselines(data), key=lambda b: b.residual_linf_rad).cam_from_gripper
+
+
+@pytest.mark.parametrize("noise, seed", [(1e-3, 21), (1e-4, 22), (0.0, 23)])
+def test_search_in_a_prior_cube_matches_the_ground_truth(noise, seed):
+    """Paper's ball scene (100 points, 10 poses, 9 motions); the search covers a cube of half-side 0.1 rad
+    holding R_X off-centre, so that the test stays fast.
+
+    At every noise level the solution's residual is at most the true X's (it is the optimum of
+    Problem 1, the truth is one feasible point).  The accuracy targets (0.1 degree, 1% of the
+    500 mm motions) are checked at noise 1e-4: at 1e-3 the L-inf optimum itself lies 0.1-0.5
+    degree from the truth in this scene (bench/bench_handeye.py prints the figures).
+    """
+    scene = ball_scene(0, noise, seed=seed)
+    data = _data(scene)
+    truth = scene.cam_from_gripper
+    true_residual, _ = solution_residual(data, truth)
+    rng = np.random.default_rng(seed)
+    center = vector_from_rotation(truth[:3, :3]) + rng.uniform(-0.05, 0.05, 3)
+    result = solve_branch_and_bound(
+        data, initial=_best_baseline(data), sigma_min=0.0125, workers=1, root_center=center, root_half_side=0.1,
+        lower_bound=False,
+    )
+    assert result.certified and result.stopped_by == "sigma_min"
+    rotation_error, translation_error = _errors(result.cam_from_gripper, truth)
+    residual, chiral = solution_residual(data, result.cam_from_gripper)
+    assert chiral
+    assert residual == pytest.approx(result.residual_linf_rad, abs=1e-12)
+    assert residual <= true_residual + 1e-9
+    if noise == 0:
+        assert residual < 1e-9
+        assert rotation_error < 1e-5 and translation_error < 1e-6 * MOTION_OFFSET
+    elif noise <= 1e-4:
+        assert rotation_error < 0.1
+        assert translation_error < 0.01 * MOTION_OFFSET
+
+
+def test_search_without_a_starting_point_finds_candidates_itself():
+    scene = ball_scene(0, 3e-4, n_points=30, n_poses=5, seed=24)
+    data = _data(scene)
+    truth = scene.cam_from_gripper
+    true_residual, _ = solution_residual(data, truth)
+    center = vector_from_rotation(truth[:3, :3]) + 0.03
+    result = solve_branch_and_bound(
+        data, initial=None, sigma_min=0.02, workers=1, root_center=center, root_half_side=0.1, lower_bound=False
+    )
+    assert result.initial_residual_rad == pytest.approx(np.pi / 2)
+    assert result.residual_linf_rad <= true_residual + 1e-9
+
+
+def test_full_search_from_all_rotations_is_certified_and_lower_bound_is_valid():
+    """Algorithm 3 over [-pi, pi]^3 with a very coarse sigma_min (speed): levels pi .. pi/8, the cubes
+    meeting the ball B_pi only; the certified lower bound is below the optimum."""
+    scene = ball_scene(0, 5e-4, n_points=30, n_poses=5, seed=31)
+    data = _data(scene)
+    truth = scene.cam_from_gripper
+    true_residual, _ = solution_residual(data, truth)
+    result = calibrate_hand_eye(data, sigma_min=0.3, workers=1, baselines=True)
+    assert result.certified
+    assert len(result.baselines) == 5
+    assert result.residual_linf_rad <= true_residual + 1e-9
+    assert result.residual_linf_rad <= min(b.residual_linf_rad for b in result.baselines) + 1e-12
+    assert 0.0 <= result.lower_bound_rad <= result.residual_linf_rad
+    assert [level.sigma for level in result.levels] == pytest.approx([np.pi / 2**k for k in range(5)])
+    assert [level.cubes for level in result.levels][:4] == [1, 8, 64, 408]
+    assert result.nodes == sum(level.cubes for level in result.levels)
+    assert _errors(result.cam_from_gripper, truth)[0] < 0.5
+
+
+def test_limits_give_an_uncertified_result():
+    scene = ball_scene(0, 5e-4, n_points=20, n_poses=4, seed=41)
+    data = _data(scene)
+    result = calibrate_hand_eye(data, workers=1, max_nodes=200)
+    assert not result.certified and result.stopped_by == "node_limit"
+    assert result.lower_bound_rad == 0.0
