@@ -24,6 +24,7 @@ import pycolmap
 from colmap_autocal.compare import Comparison, compare_scene, compare_synthetic, comparison_dict, format_table, intrinsics_errors
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.sfm import SYNTHETIC_CASES
+from colmap_autocal_cli.run import native_stderr_silenced
 
 HERE = Path(__file__).resolve().parent
 SAMPLES = HERE.parent / "sample_scenes"
@@ -54,8 +55,20 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="*", default=[], help="sample scenes too (corner, robot_arm): slow")
     parser.add_argument("--work", type=Path, default=Path("/tmp/bench_compare"))
     parser.add_argument("--json", type=Path, help="write all comparisons to this file")
+    parser.add_argument("-v", "--verbose", action="store_true", help="let COLMAP's own log lines through")
     args = parser.parse_args()
     pycolmap.logging.minloglevel = 2
+    with native_stderr_silenced(not args.verbose):
+        comparisons = run_all(args)
+    print("\n" + format_table(comparisons))
+    print()
+    for comparison in comparisons:
+        print(verdict(comparison))
+    if args.json:
+        args.json.write_text(json.dumps([comparison_dict(c) for c in comparisons], indent=2))
+
+
+def run_all(args: argparse.Namespace) -> list[Comparison]:
     comparisons: list[Comparison] = []
     for case in args.cases:
         for seed in args.seeds:
@@ -73,12 +86,7 @@ def main() -> None:
         shutil.copytree(SAMPLES / scene / "images", copy / "images")
         comparisons.append(compare_scene(copy, truth_path=SAMPLES / scene / "truth.json"))
         print(format_table(comparisons[-1:]), flush=True)
-    print("\n" + format_table(comparisons))
-    print()
-    for comparison in comparisons:
-        print(verdict(comparison))
-    if args.json:
-        args.json.write_text(json.dumps([comparison_dict(c) for c in comparisons], indent=2))
+    return comparisons
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
 from colmap_autocal import sfm
 from colmap_autocal.errors import AutocalError
@@ -187,8 +188,6 @@ def _image_size(upgrade, incremental) -> tuple[int, int]:
 
 def _database_image_names(database_path: Path) -> set[str] | None:
     """Image names of a database we wrote ourselves (opening rewrites it: never a user's file)."""
-    import pycolmap
-
     try:
         db = pycolmap.Database.open(str(database_path))
         try:
@@ -293,6 +292,6 @@ def format_table(comparisons: list[Comparison]) -> str:
             lines.append(line)
         if comparison.features_seconds:
             lines.append(f"{comparison.scene:<{w}} (features + matching, shared: {comparison.features_seconds:.1f} s)")
-    lines.append("* certified global optimum (colmap-autocal rows); reproj px: mean reprojection distance; "
-                 "sec: mapping, or mapping + upgrade")
+    lines.append("*: both stages certified (the certified row is the global optimum; the last row is refined from it "
+                 "by bundle adjustment); reproj px: mean reprojection distance; sec: mapping, or mapping + upgrade")
     return "\n".join(lines)

@@ -87,10 +87,10 @@ class Axes:
     """Maps data to pixels inside a plot frame; log or linear in y."""
 
     def __init__(self, x_range: tuple[float, float], y_range: tuple[float, float], *, log_y: bool = False,
-                 width: int = WIDTH, height: int = HEIGHT, equal: bool = False) -> None:
+                 width: int = WIDTH, height: int = HEIGHT, equal: bool = False, bottom_margin: int | None = None) -> None:
         self.width, self.height, self.log_y = width, height, log_y
         self.left, self.right = MARGIN["left"], width - MARGIN["right"]
-        self.top, self.bottom = MARGIN["top"], height - MARGIN["bottom"]
+        self.top, self.bottom = MARGIN["top"], height - (MARGIN["bottom"] if bottom_margin is None else bottom_margin)
         x0, x1 = x_range
         y0, y1 = y_range
         if equal:  # same scale on both axes (views of the scene)
@@ -253,19 +253,21 @@ def histogram_plot(name: str, title: str, values: np.ndarray, x_max: float, colo
 
 
 def view_basis(cam_from_world: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(e1, e2, up): 'up' against the cameras' mean image-down axis, e1 the points' main horizontal direction."""
-    down = cam_from_world[:, 1, :3].mean(axis=0)  # COLMAP image y points down: row 1 of R is 'down' in world
-    up = -down / (np.linalg.norm(down) or 1.0)
-    if not np.all(np.isfinite(up)) or np.linalg.norm(up) < 0.5:
-        up = np.array([0.0, 0.0, 1.0])
-    cloud = points if len(points) >= 3 else camera_centres(cam_from_world)
-    flat = cloud - cloud.mean(axis=0)
-    flat = flat - np.outer(flat @ up, up)
-    _, _, vt = np.linalg.svd(flat, full_matrices=False)
-    e1 = vt[0] - (vt[0] @ up) * up
-    e1 /= np.linalg.norm(e1) or 1.0
-    e2 = np.cross(up, e1)
-    return e1, e2, up
+    """(e1, e2, e3): the points' principal axes, most spread first, right-handed, e3 towards the cameras.
+
+    A model's gauge has no 'up'; the least-spread axis of the points is the normal of
+    a table, floor or facade, and the cameras look at it from their side: looking down
+    e3 is a top view whatever way the cameras were held (down at a table or level).
+    """
+    centres = camera_centres(cam_from_world)
+    cloud = points if len(points) >= 3 else centres
+    mean = cloud.mean(axis=0)
+    _, _, vt = np.linalg.svd(cloud - mean, full_matrices=False)
+    e1 = vt[0]
+    e3 = vt[2] if len(vt) > 2 else np.cross(vt[0], vt[1])
+    if np.mean((centres - mean) @ e3) < 0:
+        e3 = -e3
+    return e1, np.cross(e3, e1), e3
 
 
 def view_plot(name: str, title: str, points: np.ndarray, cam_from_world: np.ndarray,
@@ -299,10 +301,13 @@ def view_plot(name: str, title: str, points: np.ndarray, cam_from_world: np.ndar
 
 def bar_plot(name: str, title: str, values: Sequence[float], labels: Sequence[str], line: float | None,
              xlabel: str, ylabel: str, line_label: str = "") -> str:
-    """One bar per entry; ``line`` a horizontal reference (e.g. the L-inf optimum)."""
+    """One bar per entry, labels slanted below; ``line`` a horizontal reference (e.g. the L-inf residual)."""
     values = np.asarray(values, float)
-    y_max = max(float(values.max()) if values.size else 1.0, line or 0.0) * 1.2 or 1.0
-    axes = Axes((0, max(len(values), 1)), (0, y_max), height=HEIGHT + 40)
+    y_max = max(float(values.max()) if values.size else 1.0, line or 0.0) * 1.3 or 1.0
+    longest = max((len(label) for label in labels), default=1)
+    label_room = int(12 + 6.2 * longest * math.sin(math.radians(40)))  # slanted text's height at 11 px
+    height = HEIGHT + label_room - MARGIN["bottom"] + 36
+    axes = Axes((0, max(len(values), 1)), (0, y_max), height=height, bottom_margin=label_room + 36)
     body = axes.frame(title, xlabel, ylabel, [], nice_ticks(0, y_max))
     width = (axes.right - axes.left) / max(len(values), 1)
     for k, (value, label) in enumerate(zip(values, labels)):
@@ -310,13 +315,13 @@ def bar_plot(name: str, title: str, values: Sequence[float], labels: Sequence[st
         body.append(f'<rect x="{x:.1f}" y="{y:.1f}" width="{0.7 * width:.1f}" height="{axes.bottom - y:.1f}" '
                     f'fill="{COLOURS["bars"]}"/>')
         tx = axes.x(k + 0.5)
-        body.append(f'<text x="{tx:.1f}" y="{axes.bottom + 12}" font-size="10" text-anchor="end" '
-                    f'transform="rotate(-35 {tx:.1f} {axes.bottom + 12})">{html.escape(label)}</text>')
+        body.append(f'<text x="{tx:.1f}" y="{axes.bottom + 14}" font-size="11" text-anchor="end" '
+                    f'transform="rotate(-40 {tx:.1f} {axes.bottom + 14})">{html.escape(label)}</text>')
     if line is not None:
         body.append(f'<line x1="{axes.left}" y1="{axes.y(line):.1f}" x2="{axes.right}" y2="{axes.y(line):.1f}" '
                     f'stroke="{COLOURS["tolerance"]}" stroke-width="2" stroke-dasharray="6 3"/>')
         body += legend(axes, [(line_label, COLOURS["tolerance"], "6 3")])
-    return svg(name, title, body, height=HEIGHT + 40)
+    return svg(name, title, body, height=height)
 
 
 # ---------------------------------------------------------------- page
@@ -411,7 +416,7 @@ def handeye_section(data: ReportData) -> str:
                      for name, b in baselines.items()]
     baseline_table = "" if not baseline_rows else (
         "<h3>Classical methods (OpenCV calibrateHandEye)</h3>"
-        + _table(["method", "L-inf residual (rad)", "chirality ok", "|t - t<sub>optimum</sub>| (robot units)"],
+        + _table(["method", "L-inf residual (rad)", "chirality ok", "|t &minus; t<sub>solution</sub>| (robot units)"],
                  baseline_rows, "numbers"))
     plots = []
     if data.handeye_residuals_rad is not None and len(data.handeye_residuals_rad):
@@ -424,7 +429,8 @@ def handeye_section(data: ReportData) -> str:
                       for k in range(int(motion.max()) + 1)]
         labels = list(data.handeye_motion_names) or [str(k) for k in range(len(per_motion))]
         plots.append(bar_plot("handeye-motions", "Hand-eye: largest residual of each motion", per_motion, labels,
-                              np.degrees(he.get("residual_linf_rad") or 0.0), "", "residual (degrees)", "L-inf optimum"))
+                              np.degrees(he.get("residual_linf_rad") or 0.0), "motion (image pair)", "residual (degrees)",
+                              "L-inf residual of the solution"))
     return (
         "<section><h2>Hand-eye calibration</h2>"
         "<p>cam_from_gripper (translation in robot units):</p>"
@@ -470,12 +476,12 @@ def render_report(data: ReportData) -> str:
                          COLOURS["after"])
     )
     points, poses = np.asarray(data.points, float).reshape(-1, 3), np.asarray(data.cam_from_world, float)
-    e1, e2, up = view_basis(poses, points)
+    e1, e2, e3 = view_basis(poses, points)
     views = (
-        view_plot("view-top", "Top view of cameras and points", points, poses, e1, e2,
-                  "main horizontal direction (model units)", "second horizontal direction")
-        + view_plot("view-side", "Side view of cameras and points", points, poses, e1, up,
-                    "main horizontal direction (model units)", "up (against the cameras' image y)")
+        view_plot("view-top", "Top view: along the points' least-spread axis", points, poses, e1, e2,
+                  "points' main axis (model units)", "points' second axis")
+        + view_plot("view-side", "Side view: cameras and points", points, poses, e1, e3,
+                    "points' main axis (model units)", "least-spread axis, towards the cameras")
     )
     warnings = "".join(f"<li class='warn'>{html.escape(w)}</li>" for w in report.get("warnings", []))
     versions = ", ".join(f"{k} {v}" for k, v in (report.get("versions") or {}).items())

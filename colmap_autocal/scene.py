@@ -298,7 +298,7 @@ def run_scene(scene_dir: str | Path, options: SceneOptions = SceneOptions(), pro
     points, _, poses, _, _ = model_arrays(upgrade.reconstruction)
     residuals = None if handeye is None else handeye_residuals(data, handeye.cam_from_gripper)
     motion_names = () if data is None or not data.pose_names else tuple(
-        f"{data.pose_names[p]}→{data.pose_names[q]}" for p, q in data.pairs
+        f"{Path(data.pose_names[p]).stem}→{Path(data.pose_names[q]).stem}" for p, q in data.pairs
     )
     write_report(paths["report_html"], ReportData(
         report=jsonable(report),

@@ -75,7 +75,7 @@ class ConsoleProgress(SceneProgress):
         self.stream = sys.stderr if stream is None else stream
         self.enabled = self.stream.isatty() if enabled is None else enabled
         self.stage: str | None = None
-        self.started = time.monotonic()
+        self.started: dict[str, float] = {}  # by stage: a step interrupted by a search keeps its clock
         self.last_draw = -math.inf
 
     def step(self, stage: str, done: int, total: int) -> None:
@@ -84,13 +84,14 @@ class ConsoleProgress(SceneProgress):
         if stage != self.stage:
             self._end_line()
             self.gap.break_line()
-            self.stage, self.started = stage, time.monotonic()
+            self.stage = stage
         now = time.monotonic()
+        started = self.started.setdefault(stage, now)
         finished = done >= total
         if finished or now - self.last_draw >= REFRESH_SECONDS:
             filled = int(round(BAR_WIDTH * done / total)) if total else BAR_WIDTH
             self.stream.write(f"\r{stage:>34} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {done}/{total}"
-                              f"  {now - self.started:6.1f} s")
+                              f"  {now - started:6.1f} s")
             self.stream.flush()
             self.last_draw = now
         if finished:

@@ -136,9 +136,12 @@ def test_ticks():
     assert len(log_ticks(1e-20, 1.0)) <= 8
 
 
-def test_view_basis_finds_up_from_the_cameras(data):
+def test_view_basis_looks_down_at_the_flat_scene_from_the_cameras_side(data):
     e1, e2, up = view_basis(data.cam_from_world, data.points)
-    # Every camera looks down at the scene from z = 2 with its image y pointing down: up is near +z.
-    assert up @ np.array([0, 0, 1.0]) > 0.8
+    # The points fill a 2 x 2 x 0.5 slab; the cameras are above it at z = 2: the top view looks down z.
+    assert up @ np.array([0, 0, 1.0]) > 0.95
+    below = np.array([look_at(np.array([3 * np.cos(a), 3 * np.sin(a), -2.0]), np.zeros(3))
+                      for a in np.linspace(0, np.pi, 8)])
+    assert view_basis(below, data.points * [1, 1, -1])[2] @ np.array([0, 0, -1.0]) > 0.95  # up follows the cameras
     assert abs(e1 @ up) < 1e-9 and abs(e2 @ up) < 1e-9 and abs(e1 @ e2) < 1e-9
     assert math.isclose(np.linalg.norm(np.cross(e1, e2) - up), 0.0, abs_tol=1e-9)

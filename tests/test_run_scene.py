@@ -15,7 +15,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-import pytest
 
 from colmap_autocal.sfm import Intrinsics, synthesize_colmap_dataset
 from colmap_autocal_cli.main import main

@@ -52,6 +52,7 @@ MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
 CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAINTS
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_ITERATIONS = 8  # Levenberg-Marquardt steps of Problem 6
+REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
 
 
@@ -288,7 +289,7 @@ class FeasibilityProblem:
                 lp_t.append(t_prime)
         if lp_feasible:
             stats = [outcomes[k] for k in lp_feasible]
-            for k, outcome in zip(lp_feasible, self._candidates(r_bar, g, h, np.array(lp_feasible), np.array(lp_t), stats)):
+            for k, outcome in zip(lp_feasible, self._candidates(r_bar, g, h, np.array(lp_feasible), np.array(lp_t), stats, eps)):
                 outcomes[k] = outcome
         return outcomes
 
@@ -305,18 +306,33 @@ class FeasibilityProblem:
         return np.linalg.solve(normal + 1e-12 * np.eye(3), rhs[..., None])[..., 0]
 
     def _candidates(
-        self, r_bar: np.ndarray, g: np.ndarray, h: np.ndarray, idx: np.ndarray, t_lp: np.ndarray, stats: list
+        self,
+        r_bar: np.ndarray,
+        g: np.ndarray,
+        h: np.ndarray,
+        idx: np.ndarray,
+        t_lp: np.ndarray,
+        stats: list,
+        eps: float = math.inf,
     ) -> list[NodeOutcome]:
         """Feasible cubes ``idx`` with a starting t' each: Problem 6 from it; the better chiral one is the
-        candidate.  ``stats`` holds (constraints, lp_solved, lp_seconds, highs_seconds) per cube."""
+        candidate.  ``stats`` holds (constraints, lp_solved, lp_seconds, highs_seconds) per cube.
+
+        Problem 6 only serves the upper bound (Sect. 6), never the pruning: it is run where
+        the starting point's residual is below REFINE_FACTOR * eps_min, as far-off
+        centres of large cubes cannot beat eps_min and dominated the run time.
+        """
         parts = [self._center_geometry(r_bar[idx], i) for i in range(len(self.rotation_b))]
         c_hat = np.concatenate([p[0] for p in parts], axis=1)
         b = np.concatenate([p[1] for p in parts], axis=1)
-        t_ref = self.refine(g[idx], h[idx], c_hat, t_lp)
         res_lp, chi_lp = self._center_residual(g[idx], h[idx], c_hat, b, t_lp)
-        res_ref, chi_ref = self._center_residual(g[idx], h[idx], c_hat, b, t_ref)
         res_lp = np.where(chi_lp, res_lp, math.inf)
-        res_ref = np.where(chi_ref, res_ref, math.inf)
+        t_ref, res_ref = t_lp.copy(), np.full(len(idx), math.inf)
+        near = np.flatnonzero(np.minimum(res_lp, np.pi / 2) < REFINE_FACTOR * eps)
+        if len(near):
+            t_ref[near] = self.refine(g[idx[near]], h[idx[near]], c_hat[near], t_lp[near])
+            res_near, chi_near = self._center_residual(g[idx[near]], h[idx[near]], c_hat[near], b[near], t_ref[near])
+            res_ref[near] = np.where(chi_near, res_near, math.inf)
         out = []
         for n, stat in enumerate(stats):
             if res_ref[n] <= res_lp[n] and math.isfinite(res_ref[n]):

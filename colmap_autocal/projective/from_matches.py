@@ -266,7 +266,9 @@ def read_database(path: str | Path, *, single_camera: bool = False, options: Sfm
         try:
             images = sorted(database.read_all_images(), key=lambda im: int(im.image_id))
             cameras = {int(c.camera_id): c for c in database.read_all_cameras()}
-            keypoints = {int(im.image_id): np.asarray(database.read_keypoints(int(im.image_id)), float) for im in images}
+            keypoints = {
+                int(im.image_id): np.asarray(database.read_keypoints(int(im.image_id)), float) for im in images
+            }
             pair_ids, geometries = database.read_two_view_geometries()
         except Exception as error:
             raise AutocalError(f"cannot read the database ({error})", path) from error
@@ -356,7 +358,9 @@ def canonical_cameras(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.eye(3, 4), np.hstack([skew(e2) @ F, e2[:, None]])
 
 
-def triangulate(cameras: np.ndarray, obs_camera: np.ndarray, obs_point: np.ndarray, xy: np.ndarray, n: int) -> np.ndarray:
+def triangulate(
+    cameras: np.ndarray, obs_camera: np.ndarray, obs_point: np.ndarray, xy: np.ndarray, n: int
+) -> np.ndarray:
     """(n, 4) unit points by the linear DLT (H&Z 12.2), all points at once.
 
     Observation k gives the rows x P^3 - P^1, y P^3 - P^2 of point obs_point[k]

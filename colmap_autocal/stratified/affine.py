@@ -725,8 +725,11 @@ class FrameProblem:
         if root is None:
             raise AutocalError("the chirality box misses its own polytope (inconsistent quasi-affine frame)")
         d_low, d_high = root[0][-1], root[1][-1]
-        scale = max(abs(d_low), abs(d_high))
-        if d_low < -1e-9 * scale and d_high > 1e-9 * scale:
+        # Rounding of d at the polytope's vertices is relative to the size of d's terms on the
+        # box, not to d's range (which can be tiny when the region is thin in d).
+        d_row = self.forms.d
+        scale = float(np.abs(d_row[:3]) @ np.maximum(np.abs(self.lower), np.abs(self.upper)) + abs(d_row[3]))
+        if d_low < -1e-8 * scale and d_high > 1e-8 * scale:
             raise AutocalError(
                 f"d(v) = pi_inf,4 changes sign inside the chirality region (from {d_low:.3g} to {d_high:.3g}): "
                 "the plane at infinity could pass through the first camera's centre, so the frame is not "
