@@ -64,6 +64,16 @@ def _euclidean(points: np.ndarray) -> np.ndarray:
     return points[:, :3] / points[:, 3:] if points.shape[1] == 4 else points
 
 
+def affine_points(points: np.ndarray, plane_at_infinity: np.ndarray) -> np.ndarray:
+    """(n, 3) points in an affine frame of ``plane_at_infinity``: X[:3] / (pi . X).
+
+    This is X_affine = H_a X with H_a = [[I, 0], [pi^T]] (pi_4 != 0 assumed), the frame
+    where the plane is (0, 0, 0, 1); parallelism there is the affine upgrade's (Table 2).
+    """
+    X = np.asarray(points, float)
+    return X[:, :3] / (X @ np.asarray(plane_at_infinity, float))[:, None]
+
+
 def line_direction(points: np.ndarray) -> np.ndarray:
     """Unit direction of the least-squares line through ``points`` (k, 3)."""
     centred = points - points.mean(axis=0)
