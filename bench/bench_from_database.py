@@ -9,7 +9,7 @@ database path should reach the same reprojection RMS and the same K.
 Prints, per m: views registered, points kept, median SfM time, projective RMS / noise,
 median (and worst) focal error (relative) and median principal point error (pixels)
 from the database and from the model, the ratio of the medians; how many runs
-certified both stages.  Timings
+certified both stages, from the database and from the model.  Timings
 are noisy on a shared machine (set OPENBLAS_NUM_THREADS=1 there: the BA's dense
 Cholesky is ~15x slower with oversubscribed BLAS threads).
 
@@ -55,6 +55,7 @@ def run_one(m: int, seed: int, noise: float, folder: Path) -> dict:
         "db": k_errors(from_database.K_certified, scene.K),
         "model": k_errors(from_model.K_certified, scene.K),
         "certified": from_database.certified,
+        "certified_model": from_model.certified,
         "upgrade_seconds": from_database.seconds,
     }
 
@@ -68,7 +69,7 @@ def main() -> None:
     logging.basicConfig(level=logging.ERROR)
     print(f"noise {args.noise}% ; medians over {args.seeds} seeds")
     print(" m  reg/m  points  sfm[s]  rms/noise  df_db     df_model  ratio  max df_db  max df_model  duv_db[px] "
-          "duv_model[px]  certified  upgrade[s]")
+          "duv_model[px]  certified db/model  upgrade[s]")
     with tempfile.TemporaryDirectory() as folder:
         for m in args.views:
             runs = [run_one(m, seed, args.noise, Path(folder)) for seed in range(args.seeds)]
@@ -78,7 +79,8 @@ def main() -> None:
                 f"{m:2d}  {med('registered'):4.1f}/{m:<2d} {med('points'):6.0f}  {med('sfm_seconds'):6.2f}  "
                 f"{med('rms_ratio'):9.3f}  {df_db:.2e}  {df_model:.2e}  {df_db / max(df_model, 1e-300):5.2f}  "
                 f"{max(r['db'][0] for r in runs):9.2e}  {max(r['model'][0] for r in runs):12.2e}  "
-                f"{med('db', 1):10.3f} {med('model', 1):13.3f}  {sum(r['certified'] for r in runs):4d}/{len(runs):<4d}"
+                f"{med('db', 1):10.3f} {med('model', 1):13.3f}  {sum(r['certified'] for r in runs):7d}/"
+                f"{sum(r['certified_model'] for r in runs)}/{len(runs):<4d}"
                 f"  {med('upgrade_seconds'):9.2f}"
             )
 

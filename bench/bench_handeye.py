@@ -66,7 +66,10 @@ def ball(args) -> None:
             med, mx, truth_res, err, rot, base_err, nodes, secs = [], [], [], [], [], [], [], []
             for trial in range(args.trials):
                 scene = ball_scene(level, noise, seed=1000 * level + trial)
-                data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
+                # The classical methods need camera poses: EPnP on the known points and noisy pixels
+                # (as with a calibration target); the search itself uses only the bearings and B.
+                poses = _epnp_poses(scene, _points_world(scene), scene.obs_point)
+                data = build_handeye_data(scene.base_from_gripper, poses, scene.K, scene.obs_pose,
                                           scene.obs_point, scene.obs_xy, consecutive=True)
                 baselines = opencv_baselines(data)
                 start = min(baselines, key=lambda b: b.residual_linf_rad).cam_from_gripper
@@ -108,6 +111,16 @@ def _points_world(scene) -> np.ndarray:
     return scale * (scene.points_model - mu_m) @ r.T + mu_t
 
 
+def _epnp_poses(scene, points: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
+    """cam_from_world (N, 3, 4) by EPnP from ``points`` (what the user believes) and the noisy pixels."""
+    poses = []
+    for k in range(len(scene.names)):
+        rows = scene.obs_pose == k
+        _, rvec, tvec = cv2.solvePnP(points[obs_point[rows]], scene.obs_xy[rows], scene.K[k], None, flags=cv2.SOLVEPNP_EPNP)
+        poses.append(np.column_stack([cv2.Rodrigues(rvec)[0], tvec.ravel()]))
+    return np.array(poses)
+
+
 def planar(args) -> None:
     print(f"planar experiment: 11x11 grid at ~1000 mm, OpenCV methods on EPnP poses of the deformed grid, "
           f"{args.trials} X per cell (paper: 20)")
@@ -119,13 +132,7 @@ def planar(args) -> None:
             for trial in range(args.trials):
                 scene, deformed = planar_scene(fov, noise, seed=int(fov) * 100 + trial)
                 # EPnP poses from the believed (deformed) grid and the noisy pixels.
-                poses = []
-                for k in range(len(scene.names)):
-                    rows = scene.obs_pose == k
-                    ok, rvec, tvec = cv2.solvePnP(deformed[scene.obs_point[rows]], scene.obs_xy[rows], scene.K[k], None,
-                                                  flags=cv2.SOLVEPNP_EPNP)
-                    poses.append(np.column_stack([cv2.Rodrigues(rvec)[0], tvec.ravel()]))
-                poses = np.array(poses)
+                poses = _epnp_poses(scene, deformed, scene.obs_point)
                 data = build_handeye_data(scene.base_from_gripper, poses, scene.K, scene.obs_pose, scene.obs_point,
                                           scene.obs_xy, consecutive=True)
                 baselines = opencv_baselines(data)

@@ -90,7 +90,7 @@ class HandEyeResult:
     certified: bool  # the search reached sigma_min without hitting a limit
     stopped_by: str  # "sigma_min", "no_cube_left", "node_limit", "time_limit"
     sigma_min: float
-    initial_residual_rad: float  # eps_min the search started from
+    initial_residual_rad: float  # eps_min the search started from (the start after its local descent)
     lps: int
     lp_seconds: float  # total wall time in the LPs (building + solving)
     highs_seconds: float  # of which inside HiGHS
@@ -548,7 +548,7 @@ def solve_branch_and_bound(
     logger.info("hand-eye search: %d motions, %d correspondences, eps_min %.6g, %d worker(s)",
                 data.num_motions, data.num_correspondences, eps, workers)
 
-    state = dict(eps=eps, rotation=best_rotation, t=best_t, nodes=0, lps=0, lp_s=0.0, highs_s=0.0, pre=0)
+    state = dict(eps=eps, rotation=best_rotation, t=best_t, nodes=0, lps=0, lp_s=0.0, highs_s=0.0)
     stopped_by = "sigma_min"
 
     def over_limit() -> str | None:
@@ -612,7 +612,9 @@ def solve_branch_and_bound(
         rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
         bound = 0.0
         if certified and lower_bound:
-            bound = state["eps"] if stopped_by == "no_cube_left" else _lower_bound(tester, survivors, sigma, state["eps"])
+            # The certificate may take at most as long as the search did.
+            budget = time.perf_counter() - start_time
+            bound = state["eps"] if stopped_by == "no_cube_left" else _lower_bound(tester, survivors, sigma, state["eps"], budget)
     finally:
         tester.close()
     t_x = -rotation @ t_prime * problem.unit
@@ -634,24 +636,33 @@ def solve_branch_and_bound(
     )
 
 
-def _lower_bound(tester: _Tester, cubes: np.ndarray, sigma: float, eps_best: float) -> float:
+def _lower_bound(tester: _Tester, cubes: np.ndarray, sigma: float, eps_best: float, budget_seconds: float) -> float:
     """Largest eps (bisection) at which every surviving cube is infeasible: no solution has a smaller residual.
 
-    Every cube pruned during the search was infeasible at an eps_min >= eps_best.
+    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  The
+    bisection stops after LOWER_BOUND_STEPS steps or ``budget_seconds``; a step cut short
+    does not raise the bound, so the value returned is always proven.
     """
+    deadline = time.perf_counter() + budget_seconds
     lo, hi = 0.0, eps_best
+    hints = np.full((len(cubes), 3), np.nan)
     for _ in range(LOWER_BOUND_STEPS):
         mid = (lo + hi) / 2
         found = [False]
+        tested = [0]
 
         def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+            tested[0] += len(outcomes)
             found[0] = found[0] or any(o.feasible for o in outcomes)
 
-        tester.run(cubes, np.full((len(cubes), 3), np.nan), sigma, lambda: mid, on_done, lambda: found[0])
+        tester.run(cubes, hints, sigma, lambda: mid, on_done, lambda: found[0] or time.perf_counter() > deadline)
         if found[0]:
             hi = mid
-        else:
+        elif tested[0] == len(cubes):
             lo = mid
+        else:
+            logger.info("lower-bound bisection stopped by its time budget at %.6g", lo)
+            break
     return lo
 
 
