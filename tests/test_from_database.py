@@ -291,3 +291,16 @@ def test_affine_stage_in_a_frame_with_negative_d():
     result = affine_upgrade(flipped, frames)
     assert result.certified
     np.testing.assert_allclose(result.plane_at_infinity, plane / plane[3], atol=1e-6)
+
+
+def test_a_wal_mode_database_folder_is_left_untouched(tmp_path):
+    scene = synthetic.random_scene(6, 0.0, seed=4)
+    path = tmp_path / "database.db"
+    write_database(scene, path, seed=4)
+    connection = sqlite3.connect(path)
+    assert connection.execute("PRAGMA journal_mode=WAL").fetchone()[0] == "wal"
+    connection.close()
+    before = {p.name: _digest(p) for p in tmp_path.iterdir()}
+    observations = read_model(path)
+    assert observations.num_images == 6
+    assert {p.name: _digest(p) for p in tmp_path.iterdir()} == before

@@ -51,6 +51,7 @@ calibration whose normalized form is the identity, only a neutral placeholder) a
 from __future__ import annotations
 
 import logging
+import shutil
 import sqlite3
 import tempfile
 import time
@@ -176,13 +177,10 @@ class ProjectiveSfm:
 # Reading the database
 
 
-def _check_database_file(path: Path) -> None:
-    if not path.exists():
-        raise AutocalError("no such database file", path)
-    if not path.is_file():
-        raise AutocalError("not a file; expected a COLMAP database (database.db)", path)
+def _check_database_file(copy: Path, path: Path) -> None:
+    """Errors name the user's ``path``; only the private ``copy`` is opened."""
     try:
-        connection = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        connection = sqlite3.connect(f"{copy.resolve().as_uri()}?mode=ro", uri=True)
         try:
             tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type='table'")}
         finally:
@@ -195,17 +193,24 @@ def _check_database_file(path: Path) -> None:
 
 
 def _private_copy(path: Path, folder: Path) -> Path:
-    """A copy of the database that pycolmap may touch (the SQLite backup API sees committed WAL pages too)."""
+    """A byte copy of the database (and of its write-ahead log, if any) in ``folder``.
+
+    Even a read-only SQLite connection to a WAL-mode database creates ``-shm`` and
+    ``-wal`` files beside it, and pycolmap rewrites a database it opens: the user's
+    file is therefore never opened, only copied.
+    """
+    if not path.exists():
+        raise AutocalError("no such database file", path)
+    if not path.is_file():
+        raise AutocalError("not a file; expected a COLMAP database (database.db)", path)
     copy = folder / "database.db"
-    source = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
-    target = sqlite3.connect(str(copy))
     try:
-        source.backup(target)
-    except sqlite3.DatabaseError as error:
+        shutil.copyfile(path, copy)
+        wal = path.with_name(path.name + "-wal")
+        if wal.is_file():
+            shutil.copyfile(wal, folder / "database.db-wal")
+    except OSError as error:
         raise AutocalError(f"cannot read the database ({error})", path) from error
-    finally:
-        target.close()
-        source.close()
     return copy
 
 
@@ -256,9 +261,9 @@ def read_database(path: str | Path, *, single_camera: bool = False, options: Sfm
     cameras need ``single_camera``).  The file is only read.
     """
     path = Path(path)
-    _check_database_file(path)
     with tempfile.TemporaryDirectory(prefix="colmap-autocal-db-") as folder:
         copy = _private_copy(path, Path(folder))
+        _check_database_file(copy, path)
         try:
             database = pycolmap.Database.open(str(copy))
         except Exception as error:  # pycolmap raises RuntimeError with C++ context
