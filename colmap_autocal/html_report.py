@@ -392,7 +392,7 @@ def intrinsics_section(report: dict) -> str:
         f"<p>Whole upgrade: {verdict} &mdash; the certified K is the global optimum of the paper's objectives "
         "within the search region below, to the stated gaps.</p>"
         f"{k_table}<h3>Certificates</h3>{certificate}"
-        f"<p>Search region (pixels): {bounds_text or '&ndash;'}.<br>Plane at infinity ({'input model frame' if report.get('source') != 'database.db' else 'projective frame'}): ({plane_text}).</p>"
+        f"<p>Search region (pixels): {bounds_text or '&ndash;'}.<br>Plane at infinity ({'projective frame' if report.get('plane_at_infinity_frame') == 'projective' else 'input model frame'}): ({plane_text}).</p>"
         "</section>"
     )
 

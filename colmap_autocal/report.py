@@ -113,6 +113,8 @@ def upgrade_report(result) -> dict:
     report = {
         "K": jsonable(result.K),
         "plane_at_infinity": jsonable(result.plane_at_infinity),
+        # A database has no model frame: the plane is then given in the projective frame.
+        "plane_at_infinity_frame": "input" if result.projective.has_input_frame else "projective",
         "affine": affine,
         "metric": metric,
         "seconds": float(result.seconds),

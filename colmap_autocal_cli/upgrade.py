@@ -136,7 +136,8 @@ def summary(result: UpgradeResult) -> str:
             f"  K of the metric stage, before bundle adjustment: fx {Kc[0, 0]:.3f}  fy {Kc[1, 1]:.3f}  cx {Kc[0, 2]:.3f}  "
             f"cy {Kc[1, 2]:.3f}"
         )
-    lines.append("  plane at infinity (input frame): " + np.array2string(result.plane_at_infinity, precision=6))
+    frame = "input" if result.projective.has_input_frame else "projective: a database has no model frame"
+    lines.append(f"  plane at infinity ({frame}): " + np.array2string(result.plane_at_infinity, precision=6))
     lines.append(_stage_line("affine", result.affine, result.options.affine_epsilon))
     lines.append(_stage_line("metric", result.metric, result.options.metric_epsilon))
     rms = f"  reprojection RMS (px): input {result.rms_input:.3f}, projective {result.rms_projective:.3f}, metric {result.rms_metric:.3f}"

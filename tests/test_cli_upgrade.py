@@ -59,6 +59,7 @@ def test_cli_end_to_end_writes_model_and_contract_report(scene_folder):
     assert np.max(np.abs(K - scene.K)) / scene.K[0, 0] < 1e-5
     plane = report["plane_at_infinity"]
     assert len(plane) == 4 and all(isinstance(x, float) for x in plane)
+    assert report["plane_at_infinity_frame"] == "input"
     for stage in ("affine", "metric"):
         for key, kind in CONTRACT_STAGE_KEYS.items():
             assert isinstance(report[stage][key], kind), (stage, key)

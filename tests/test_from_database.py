@@ -21,6 +21,7 @@ from colmap_autocal.projective.from_matches import (
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
 from colmap_autocal.stratified.upgrade import upgrade_observations
 from colmap_autocal.synthetic import write_database
+from colmap_autocal.report import upgrade_report
 
 
 def true_points(scene, observations):
@@ -115,6 +116,7 @@ def test_pipeline_recovers_K_from_a_database(tmp_path, noise_percent, tolerance)
     np.testing.assert_allclose(result.plane_at_infinity, plane, atol=30 * tolerance)
     expected = result.plane_at_infinity_projective / np.linalg.norm(result.plane_at_infinity_projective)
     np.testing.assert_allclose(result.plane_at_infinity, expected * np.sign(expected[3]), atol=1e-12)
+    assert upgrade_report(result)["plane_at_infinity_frame"] == "projective"
 
 
 def test_track_components_drop_contradictions():
