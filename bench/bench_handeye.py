@@ -12,6 +12,12 @@ inside it); --full-domain runs Algorithm 3 over all rotations (minutes per task
 on 2 cores).  timing runs the full search on 9 motions with ~2,800
 correspondences (the paper: 85 s on 8 threads in C++) and prints the time per LP
 beside HiGHS's own time.
+
+Known problem (open): in ``planar`` the EPnP poses of the deformed grid are ~3.5
+degrees off and the OpenCV results ~1 m off, which points to a bug in this bench's
+setup rather than in the methods; the prior cube centred on the best OpenCV
+rotation then misses the truth.  Use --full-domain there, and do not quote its
+figures until that is resolved.
 """
 
 from __future__ import annotations
