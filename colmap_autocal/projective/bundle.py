@@ -161,6 +161,9 @@ class _Linearization:
         self.J_pt[np.isin(obs_point, anchors), :, POINT_DOF - 1] = 0.0  # the anchors' c0 direction
 
 
+# The reduced camera systems are a few hundred unknowns: one BLAS thread solves them
+# several times faster than a threaded BLAS fighting for two busy cores.
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def projective_bundle_adjustment(
     cameras: np.ndarray,
     points: np.ndarray,
@@ -179,26 +182,6 @@ def projective_bundle_adjustment(
     lowers the cost by less than ``ftol`` (relative), when the step is below
     ``xtol`` (relative to the unit-norm unknowns), or after ``max_iterations``.
     """
-    # The reduced camera systems are a few hundred unknowns: one BLAS thread solves
-    # them several times faster than a threaded BLAS fighting for two busy cores.
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _levenberg_marquardt(
-            cameras, points, obs_image, obs_point, obs_xy,
-            max_iterations=max_iterations, ftol=ftol, xtol=xtol,
-        )
-
-
-def _levenberg_marquardt(
-    cameras: np.ndarray,
-    points: np.ndarray,
-    obs_image: np.ndarray,
-    obs_point: np.ndarray,
-    obs_xy: np.ndarray,
-    *,
-    max_iterations: int = 100,
-    ftol: float = 1e-10,
-    xtol: float = 1e-12,
-) -> BundleResult:
     start = time.perf_counter()
     cameras = np.asarray(cameras, float)
     points = np.asarray(points, float)
