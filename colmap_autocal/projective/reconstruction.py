@@ -10,7 +10,7 @@ import numpy as np
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.observations import Observations
-from colmap_autocal.projective.bundle import projective_bundle_adjustment, reprojection_residuals, rms
+from colmap_autocal.projective.bundle import BundleResult, projective_bundle_adjustment, reprojection_residuals, rms
 from colmap_autocal.projective.normalization import image_normalization
 
 logger = logging.getLogger(__name__)
@@ -164,7 +164,6 @@ def projective_reconstruction(
     if initial is not None:
         return _from_initial(observations, initial, max_iterations, start)
     T, xy = normalize_observations(observations)
-    scale_px = 0.5 * np.max(observations.image_sizes, axis=1).astype(float)[observations.obs_image]
 
     P_input = np.einsum("mij,mjk,mkl->mil", T, observations.K, observations.cam_from_world)
     X_input = np.hstack([observations.points_xyz, np.ones((n, 1))])
@@ -184,32 +183,10 @@ def projective_reconstruction(
 
     # The input's plane at infinity in the BA frame: N is affine, so it stays (0, 0, 0, 1).
     H0 = first_camera_frame(ba.cameras[0], np.linalg.solve(N.T, [0.0, 0.0, 0.0, 1.0]))
-    cameras = ba.cameras @ H0
-    points = ba.points @ np.linalg.inv(H0).T
-    if not np.allclose(cameras[0], np.eye(3, 4), atol=1e-9):
-        raise AutocalError("the first camera cannot be brought to [I|0] (degenerate camera)", observations.source)
-    cameras[1:] /= np.linalg.norm(cameras[1:], axis=(1, 2), keepdims=True)
-    cameras[0] = np.eye(3, 4)
-    points /= np.linalg.norm(points, axis=1, keepdims=True)
     from_input = np.linalg.inv(H0) @ N
     from_input /= np.linalg.norm(from_input)
-
-    residuals = reprojection_residuals(cameras, points, observations.obs_image, observations.obs_point, xy)
-    result = ProjectiveReconstruction(
-        cameras=cameras,
-        points=points,
-        normalization=T,
-        rms_normalized=rms(residuals),
-        rms_pixels=rms(residuals * scale_px[:, None]),
-        input_rms_pixels=rms(input_residuals * scale_px[:, None]),
-        from_input=from_input,
-        seconds=time.perf_counter() - start,
-        input_rms_normalized=rms(input_residuals),
-        obs_image=observations.obs_image,
-        obs_point=observations.obs_point,
-        obs_normalized=xy,
-        ba_iterations=ba.iterations,
-        ba_seconds=ba.seconds,
+    result = _in_first_camera_frame(
+        observations, ba, H0, T, xy, input_residuals, from_input=from_input, has_input_frame=True, start=start
     )
     logger.info(
         "projective reconstruction: %d images, %d points; reprojection RMS %.3f px (input model) -> %.3f px",
@@ -227,7 +204,6 @@ def _from_initial(
     if cameras.shape != (m, 3, 4) or points.shape != (n, 4):
         raise ValueError(f"initial must be cameras ({m},3,4) and points ({n},4), got {cameras.shape}, {points.shape}")
     T, xy = normalize_observations(observations)
-    scale_px = 0.5 * np.max(observations.image_sizes, axis=1).astype(float)[observations.obs_image]
     input_residuals = reprojection_residuals(cameras, points, observations.obs_image, observations.obs_point, xy)
     if not np.all(np.isfinite(input_residuals)):
         raise AutocalError("the initial reconstruction has a point on a camera's principal plane", observations.source)
@@ -242,31 +218,8 @@ def _from_initial(
     )
     # No input plane at infinity: any plane off camera 1's centre fixes the gauge row.
     H0 = first_camera_frame(ba.cameras[0], np.array([0.0, 0.0, 0.0, 1.0]))
-    cameras = ba.cameras @ H0
-    points = ba.points @ np.linalg.inv(H0).T
-    if not np.allclose(cameras[0], np.eye(3, 4), atol=1e-9):
-        raise AutocalError("the first camera cannot be brought to [I|0] (degenerate camera)", observations.source)
-    cameras[1:] /= np.linalg.norm(cameras[1:], axis=(1, 2), keepdims=True)
-    cameras[0] = np.eye(3, 4)
-    points /= np.linalg.norm(points, axis=1, keepdims=True)
-
-    residuals = reprojection_residuals(cameras, points, observations.obs_image, observations.obs_point, xy)
-    result = ProjectiveReconstruction(
-        cameras=cameras,
-        points=points,
-        normalization=T,
-        rms_normalized=rms(residuals),
-        rms_pixels=rms(residuals * scale_px[:, None]),
-        input_rms_pixels=rms(input_residuals * scale_px[:, None]),
-        from_input=np.eye(4),
-        seconds=time.perf_counter() - start,
-        input_rms_normalized=rms(input_residuals),
-        obs_image=observations.obs_image,
-        obs_point=observations.obs_point,
-        obs_normalized=xy,
-        ba_iterations=ba.iterations,
-        ba_seconds=ba.seconds,
-        has_input_frame=False,
+    result = _in_first_camera_frame(
+        observations, ba, H0, T, xy, input_residuals, from_input=np.eye(4), has_input_frame=False, start=start
     )
     logger.info(
         "projective reconstruction from a given start (no input model frame): %d images, %d points; "
@@ -274,3 +227,44 @@ def _from_initial(
         m, n, result.input_rms_pixels, result.rms_pixels,
     )
     return result
+
+
+def _in_first_camera_frame(
+    observations: Observations,
+    ba: BundleResult,
+    H0: np.ndarray,
+    T: np.ndarray,
+    xy: np.ndarray,
+    input_residuals: np.ndarray,
+    *,
+    from_input: np.ndarray,
+    has_input_frame: bool,
+    start: float,
+) -> ProjectiveReconstruction:
+    """The bundle-adjusted reconstruction in the frame P_1 = [I|0], cameras and points at unit norm."""
+    cameras = ba.cameras @ H0
+    points = ba.points @ np.linalg.inv(H0).T
+    if not np.allclose(cameras[0], np.eye(3, 4), atol=1e-9):
+        raise AutocalError("the first camera cannot be brought to [I|0] (degenerate camera)", observations.source)
+    cameras[1:] /= np.linalg.norm(cameras[1:], axis=(1, 2), keepdims=True)
+    cameras[0] = np.eye(3, 4)
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    scale_px = 0.5 * np.max(observations.image_sizes, axis=1).astype(float)[observations.obs_image]
+    residuals = reprojection_residuals(cameras, points, observations.obs_image, observations.obs_point, xy)
+    return ProjectiveReconstruction(
+        cameras=cameras,
+        points=points,
+        normalization=T,
+        rms_normalized=rms(residuals),
+        rms_pixels=rms(residuals * scale_px[:, None]),
+        input_rms_pixels=rms(input_residuals * scale_px[:, None]),
+        from_input=from_input,
+        seconds=time.perf_counter() - start,
+        input_rms_normalized=rms(input_residuals),
+        obs_image=observations.obs_image,
+        obs_point=observations.obs_point,
+        obs_normalized=xy,
+        ba_iterations=ba.iterations,
+        ba_seconds=ba.seconds,
+        has_input_frame=has_input_frame,
+    )
