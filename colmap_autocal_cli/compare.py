@@ -8,7 +8,7 @@ from colmap_autocal.compare import COMPARE_FILE, compare_scene, format_table
 from colmap_autocal.scene import OUTPUT_FOLDER
 from colmap_autocal_cli.progress import GapProgress
 from colmap_autocal_cli.run import ConsoleProgress, native_stderr_silenced
-from colmap_autocal_cli.upgrade import EPILOG, options_from_args
+from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 
 DESCRIPTION = "compare with COLMAP's own self-calibration on a scene folder"
 
@@ -30,16 +30,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("scene", help="scene folder with images/ (optionally database.db)")
+    add_search_arguments(parser)
     parser.add_argument("--truth", metavar="TRUTH.json",
                         help="ground truth: JSON with K (3x3) or params [fx, fy, cx, cy] (e.g. a sample scene's truth.json)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                         help="COLMAP matcher when features are matched anew (default exhaustive)")
-    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
-    parser.add_argument("--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
-                        help="principal point ranges, pixels")
-    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
-    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
-    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the mappers (default 0)")
     parser.set_defaults(func=run_command, text=False, bundle_adjust=True, refine_distortion=False, single_camera=False)
 

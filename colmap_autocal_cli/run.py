@@ -18,7 +18,7 @@ from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.scene import SceneOptions, SceneProgress, SceneResult, run_scene
 from colmap_autocal_cli.progress import BAR_WIDTH, REFRESH_SECONDS, GapProgress
-from colmap_autocal_cli.upgrade import EPILOG, options_from_args
+from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 
 DESCRIPTION = "calibrate a scene folder end to end (images, optional model and robot log)"
 
@@ -114,20 +114,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("scene", help="scene folder with images/ (optionally sparse/0 or database.db, robot_poses.csv)")
+    add_search_arguments(parser)
     parser.add_argument("--no-bundle-adjust", action="store_true",
                         help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
                         help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
-    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
-    parser.add_argument("--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
-                        help="principal point ranges, pixels")
-    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
     parser.add_argument("--refine-distortion", action="store_true",
                         help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
     parser.add_argument("--single-camera", action="store_true",
                         help="treat the model's several COLMAP cameras as one physical camera")
-    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
-    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
     parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
     parser.add_argument("--handeye-workers", type=int, metavar="N", help="processes of the hand-eye search (default: all CPUs)")
     parser.add_argument("--handeye-max-seconds", type=float, default=300.0, metavar="S",

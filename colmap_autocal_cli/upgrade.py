@@ -40,12 +40,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("input", help="COLMAP model folder (bin or txt) or database.db")
     parser.add_argument("output", help="folder that receives the metric COLMAP model (not the input, nor inside it)")
     parser.add_argument("--report", metavar="FILE.json", help="write the JSON report to this file")
-    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
-    parser.add_argument(
-        "--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
-        help="principal point ranges, pixels",
-    )
-    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    add_search_arguments(parser)
     parser.add_argument("--bundle-adjust", action="store_true", help="refine the metric model with pycolmap BA (K too)")
     parser.add_argument(
         "--refine-distortion", action="store_true",
@@ -54,10 +49,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
     )
-    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
-    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
     parser.add_argument("--text", action="store_true", help="write the model as text files instead of binary")
     parser.set_defaults(func=run_command)
+
+
+def add_search_arguments(parser: argparse.ArgumentParser) -> None:
+    """The search region and limits that :func:`options_from_args` reads (shared by upgrade, run, compare)."""
+    parser.add_argument("--focal-range", nargs=2, metavar=("MIN", "MAX"), help="focal length range (see below)")
+    parser.add_argument(
+        "--principal-point-range", nargs=4, type=float, metavar=("X0", "X1", "Y0", "Y1"),
+        help="principal point ranges, pixels",
+    )
+    parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
+    parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
 
 
 def parse_focal_range(values: list[str]) -> dict:
