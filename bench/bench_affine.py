@@ -4,6 +4,7 @@
     python bench/bench_affine.py --trials 3 --views 5 10 20  # a reduced run
     python bench/bench_affine.py --fig6 --trials 5
     python bench/bench_affine.py --timing --trials 10
+    python bench/bench_affine.py --scaling-study --trials 10 --views 5 10 20 --sigmas 0.1
 
 Each trial: a seeded random scene (100 points in a cube of side 20, cameras at ~40,
 image noise sigma % of the half image size), projective bundle adjustment of the
@@ -19,6 +20,26 @@ small as its Delta f needs a larger p.  "|dp| abs" = ||p_est - p|| (K_n = I) is 
 scale-free error: Delta p for a plane with entries of order one.
 "Iterations" are branchings, (nodes - 1) / 2, as in the paper; "solves" counts every
 conic solve, bounds tightening included (a node costs 1 solve without it).
+
+--scaling-study: the weights of the views in (13) (``view_scaling`` of affine_upgrade,
+see the module docstring of colmap_autocal.stratified.affine).  Per scaling, the
+certified plane, then the certified global DIAC from it (the metric stage of the
+pipeline); Delta f, Delta uv, Delta s of that K, beside the same metric stage run from
+the TRUE plane at infinity (the affine stage's floor).  Measured on this machine
+(loaded; sigma 0.1 %, 10 seeds, image-relative noise), mean Delta f [Delta uv]:
+
+      m   unit                 determinant (default)   true plane
+      5   1.63e-2 [1.52e-2]    1.70e-2 [1.55e-2]       5.38e-3 [4.77e-3]
+     10   4.47e-3 [6.70e-3]    3.68e-3 [5.14e-3]       2.06e-3 [2.76e-3]
+     20   3.10e-3 [2.68e-3]    2.99e-3 [2.45e-3]       1.85e-3 [2.60e-3]
+
+affine nodes unchanged (m = 5: 19.8 vs 19.4, m = 10: 5.2 vs 5.6, m = 20: 3.0 vs 3.0), all
+certified.  The scaling is not what the affine stage loses over the true plane (3.2x
+at m = 5, 1.8x at m = 10, 1.6x at m = 20 in Delta f): per-view weights of (13) move
+Delta f by 20 % at most (a noise-variance weighting by 1 / (3 - alpha_i) at the
+estimate, from the first-order noise of alpha - beta ~ (1 - cos theta_i), did no
+better in a local study); the rest is the modulus objective's own statistical
+inefficiency against the reprojection error.
 """
 
 from __future__ import annotations
@@ -29,10 +50,13 @@ import time
 
 import numpy as np
 
-from colmap_autocal.metrics import delta_p, parallelism_deviation_deg
-from colmap_autocal.projective.chirality import quasi_affine_frames
+from colmap_autocal.metrics import delta_f, delta_p, delta_s, delta_uv, parallelism_deviation_deg
+from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.reconstruction import projective_reconstruction
-from colmap_autocal.stratified.affine import affine_upgrade
+from colmap_autocal.stratified.affine import VIEW_SCALINGS, affine_upgrade
+from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.metric import metric_upgrade
+from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.baselines import lm_affine_upgrade
 from colmap_autocal.synthetic import grid_scene, random_scene
 
@@ -158,6 +182,39 @@ def fig6(args) -> None:
               f"{paper:22.3g} | {outside:3d}/{args.trials}", flush=True)
 
 
+def scaling_study(args) -> None:
+    print("\nView scaling of (13): certified plane -> certified DIAC, mean Delta f [median] Delta uv Delta s; "
+          "affine nodes, seconds; 'true pi' = the DIAC from the true plane")
+    print(f"{'sigma%':>6} {'m':>3} | {'scaling':>11} | {'df':>8} {'[med]':>8} {'duv':>8} {'ds':>8} | {'nodes':>5} "
+          f"{'s':>5} {'cert':>5} | {'df true pi':>10} {'duv':>8}")
+    for sigma in args.sigmas:
+        for m in args.views:
+            rows = {scaling: [] for scaling in VIEW_SCALINGS}
+            oracle = []
+            for seed in range(args.trials):
+                scene = random_scene(m, sigma, seed)
+                reconstruction = projective_reconstruction(scene.observations)
+                frames = quasi_affine_frames(reconstruction, delta=input_frame_delta(reconstruction))
+
+                def errors(plane):
+                    p = plane[:3] / plane[3]
+                    H = infinite_homographies(reconstruction.cameras, p)
+                    K = metric_upgrade(H, scene.image_size, IntrinsicsBounds(), max_seconds=args.max_seconds).K_normalized
+                    return delta_f(K, scene.K_normalized), delta_uv(K, scene.K_normalized), delta_s(K, scene.K_normalized)
+
+                for scaling in VIEW_SCALINGS:
+                    result = affine_upgrade(reconstruction, frames, view_scaling=scaling, max_seconds=args.max_seconds)
+                    rows[scaling].append((*errors(result.plane_at_infinity), result.nodes, result.seconds,
+                                          result.certified))
+                oracle.append(errors(np.linalg.solve(reconstruction.from_input.T, np.array([0.0, 0.0, 0.0, 1.0]))))
+            truth = np.mean(oracle, axis=0)
+            for scaling, values in rows.items():
+                v = np.array(values, dtype=float)
+                print(f"{sigma:6.1f} {m:3d} | {scaling:>11} | {v[:, 0].mean():8.2e} {np.median(v[:, 0]):8.2e} "
+                      f"{v[:, 1].mean():8.2e} {v[:, 2].mean():8.2e} | {v[:, 3].mean():5.1f} {np.median(v[:, 4]):5.2f} "
+                      f"{int(v[:, 5].sum()):>2}/{len(v):<2} | {truth[0]:10.2e} {truth[1]:8.2e}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trials", type=int, default=50)
@@ -169,9 +226,13 @@ def main() -> None:
     parser.add_argument("--fig6-sigmas", type=float, nargs="+", default=[0.1, 0.2, 0.5, 1.0])
     parser.add_argument("--timing", action="store_true", help="only the m = 20 timing (sigma 0.1 %%)")
     parser.add_argument("--no-tighten", action="store_true", help="no bounds tightening (the plain search)")
+    parser.add_argument("--scaling-study", action="store_true",
+                        help="compare the view scalings of (13) through the certified DIAC (Delta f, Delta uv, Delta s)")
     args = parser.parse_args()
     start = time.perf_counter()
-    if args.fig6:
+    if args.scaling_study:
+        scaling_study(args)
+    elif args.fig6:
         fig6(args)
     elif args.timing:
         args.sigmas, args.views = [0.1], [20]

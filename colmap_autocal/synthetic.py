@@ -6,7 +6,15 @@ Conventions (shared by every generator):
 * Normalized image coordinates are x_norm = T x_pix with T from
   :func:`image_normalization`; noise is Gaussian with std ``noise_percent / 100`` in
   those units (the paper's "percentage of image coordinates"), i.e.
-  ``noise_percent / 100 * max(w, h) / 2`` pixels.
+  ``noise_percent / 100 * max(w, h) / 2`` pixels.  The Table 1 and Table 2 generators
+  also take ``noise_reference`` (:func:`noise_scale`), what the percentage is of:
+  "image" (the default above), "projections" (the projections' own half extent, max
+  |x_norm| over every exact projection, i.e. the smallest centred image that holds
+  the scene: about 0.44 of the half image for Table 1's scene, 0.57 for Table 2's)
+  or "rms" (the RMS of the exact image coordinates about the centre, about 0.15 for
+  Table 1's scene).  The paper says only "percentage noise in image coordinates" with
+  a true K = I, so each reading is plausible; bench/bench_tables.py prints the
+  maximum-likelihood floor and ours under each (``--noise-reference``).
 * The projective scene of Table 1 is the metric one moved by H of eq. (4),
   H = [[K_n, 0], [-p^T K_n, 1]] with K_n = T K: cameras P_i = T K [R_i|t_i] H^-1
   (so P_0 = [I|0]), points X_j = H (x_j, 1), plane at infinity (p, 1).
@@ -31,6 +39,7 @@ NOMINAL_DISTANCE = 40.0  # Table 1: cameras at a nominal distance of 40 units
 CUBE_SIDE = 20.0  # Table 1: points uniform in a cube of side 20 centred at the origin
 DISTANCE_JITTER = 0.05  # relative jitter of each camera's distance
 LOOK_AT_JITTER = 1.0  # std (scene units) of the point each camera looks at
+NOISE_REFERENCES = ("image", "projections", "rms")
 IMAGE_MARGIN = 0.02  # fraction of the image size kept free at the borders (room for noise)
 MIN_DEPTH = 1.0  # scene units
 PLANE_CLEARANCE = 0.5  # |p^T K_n X| <= 1 - PLANE_CLEARANCE for every point and camera centre
@@ -77,7 +86,7 @@ class SyntheticScene:
     cam_from_world: np.ndarray  # (m, 3, 4) true poses, cam_from_world[0] = [I|0]
     points: np.ndarray  # (n, 3) true points
     noise_pixels: float  # std of the injected noise, pixels
-    noise_normalized: float  # the same in normalized units (= noise_percent / 100)
+    noise_normalized: float  # the same in normalized units (noise_percent / 100 * noise_scale)
     projective_transform: np.ndarray  # (4, 4) H of eq. (4)
     projective_cameras: np.ndarray  # (m, 3, 4) T K [R|t] H^-1, [I|0] first
     projective_points: np.ndarray  # (n, 4) H (x, 1)
@@ -214,6 +223,23 @@ def _random_plane(rng: np.random.Generator, K_normalized: np.ndarray, scene: np.
     return rng.choice([-1.0, 1.0], size=3) * rng.uniform(0.25, 1.0, size=3) * scale
 
 
+def noise_scale(exact_normalized: np.ndarray, noise_reference: str) -> float:
+    """The length (normalized units) that ``noise_percent`` is a percentage of.
+
+    "image": half the larger image side (1 in normalized units); "projections": the
+    half side of the smallest image centred like the real one that holds every exact
+    projection, max |x_norm|; "rms": the root mean square of the exact coordinates
+    x_norm, y_norm (about the image centre, the principal point of the true K).
+    """
+    if noise_reference == "image":
+        return 1.0
+    if noise_reference == "projections":
+        return float(np.max(np.abs(exact_normalized)))
+    if noise_reference == "rms":
+        return float(np.sqrt(np.mean(np.square(exact_normalized))))
+    raise ValueError(f"noise_reference must be one of {NOISE_REFERENCES}, got {noise_reference!r}")
+
+
 def _build_scene(
     rng: np.random.Generator,
     K: np.ndarray,
@@ -222,6 +248,7 @@ def _build_scene(
     points: np.ndarray,
     noise_percent: float,
     grid: GridLines | None = None,
+    noise_reference: str = "image",
 ) -> SyntheticScene:
     cam_from_world, points = to_first_camera(cam_from_world, points)
     m, n = len(cam_from_world), len(points)
@@ -229,11 +256,11 @@ def _build_scene(
     T = image_normalization(width, height)
     K_normalized = T @ K
     K_normalized = K_normalized / K_normalized[2, 2]
-    noise_normalized = noise_percent / 100.0
 
     obs_image = np.repeat(np.arange(m), n)
     obs_point = np.tile(np.arange(n), m)
     exact = np.concatenate([project(K_normalized, pose, points)[0] for pose in cam_from_world])
+    noise_normalized = noise_percent / 100.0 * noise_scale(exact, noise_reference)
     observations_normalized = exact + rng.normal(0.0, noise_normalized, exact.shape) if noise_normalized > 0 else exact
     T_inv = np.linalg.inv(T)
     obs_xy = observations_normalized @ T_inv[:2, :2].T + T_inv[:2, 2]
@@ -288,6 +315,7 @@ def random_scene(
     num_points: int = 100,
     image_size: tuple[int, int] = (1000, 1000),
     K: np.ndarray | None = None,
+    noise_reference: str = "image",
 ) -> SyntheticScene:
     """Table 1 protocol: points uniform in a cube of side 20, cameras at distance ~40.
 
@@ -296,12 +324,13 @@ def random_scene(
     the image. The true K is the identity in normalized coordinates (pixel f =
     max(w, h) / 2, principal point at the centre) unless ``K`` (pixels) is given;
     a narrow field of view moves the cameras farther out (:func:`nominal_distance`).
+    ``noise_reference`` says what the noise is a percentage of (:func:`noise_scale`).
     """
     rng = np.random.default_rng(seed)
     K = pixel_intrinsics_of_normalized_identity(image_size) if K is None else np.asarray(K, float)
     points = rng.uniform(-0.5 * CUBE_SIDE, 0.5 * CUBE_SIDE, size=(num_points, 3))
     poses = _random_cameras(rng, num_views, points, K, image_size, _sphere_direction)
-    return _build_scene(rng, K, image_size, poses, points, noise_percent)
+    return _build_scene(rng, K, image_size, poses, points, noise_percent, noise_reference=noise_reference)
 
 
 def grid_points() -> tuple[np.ndarray, GridLines]:
@@ -340,18 +369,20 @@ def grid_scene(
     noise_percent: float,
     seed: int,
     image_size: tuple[int, int] = (1000, 1000),
+    noise_reference: str = "image",
 ) -> SyntheticScene:
     """Table 2 protocol: three orthogonal 5x5 grids seen by random cameras.
 
     The cameras look at the grids' centroid from the octant that faces all three
     grids (every face seen at least ~20 degrees from grazing), at distance ~40,
     with the true K of :func:`random_scene`. ``scene.grid`` gives the lines.
+    ``noise_reference`` as in :func:`random_scene`.
     """
     rng = np.random.default_rng(seed)
     K = pixel_intrinsics_of_normalized_identity(image_size)
     points, grid = grid_points()
     poses = _random_cameras(rng, num_views, points, K, image_size, _octant_direction)
-    return _build_scene(rng, K, image_size, poses, points, noise_percent, grid)
+    return _build_scene(rng, K, image_size, poses, points, noise_percent, grid, noise_reference=noise_reference)
 
 
 def wrong_intrinsics_model(

@@ -146,7 +146,8 @@ def test_noise_free_scenes_recover_the_plane(m):
 
 def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
     rec, frames, _ = noisy
-    result = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60)
+    # the LM baseline minimizes (13) with unit-norm cameras: compare on that objective
+    result = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60, view_scaling="unit")
     assert result.certified
     lm = lm_affine_upgrade(rec, frames, restarts=10, seed=0)
     # LM ignores chirality: only its chirality-feasible minima compete with the global one
@@ -155,6 +156,65 @@ def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
     assert result.lower_bound <= result.upper_bound
     coefficients = AF.modulus_coefficients(rec.cameras)
     assert AF.modulus_objective(coefficients, result.plane_at_infinity[:3]) == pytest.approx(result.upper_bound)
+    # the default objective (determinant scaling): its certified value is its own (13), below LM's plane too
+    default = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60)
+    assert default.certified and default.view_scaling == "determinant"
+    scaled = AF.scale_views(coefficients, AF.reference_plane(frames[0])[:3])
+    assert AF.modulus_objective(scaled, default.plane_at_infinity[:3]) == pytest.approx(default.upper_bound)
+    assert default.upper_bound <= AF.modulus_objective(scaled, lm.feasible_plane[:3] / lm.feasible_plane[3]) + 1e-7
+
+
+def test_scale_views_is_the_objective_of_scaled_cameras(noisy):
+    rec, frames, _ = noisy
+    p_hat = AF.reference_plane(frames[0])[:3]
+    assert frames[0].contains(frames[0].plane_in_frame(np.append(p_hat, 1.0)))
+    scaled = AF.scale_views(AF.modulus_coefficients(rec.cameras), p_hat)
+    H = rec.cameras[1:, :, :3] - rec.cameras[1:, :, 3:] * p_hat
+    s = np.abs(np.linalg.det(H)) ** (-1.0 / 3.0)
+    cameras = rec.cameras.copy()
+    cameras[1:] *= s[:, None, None]
+    explicit = AF.modulus_coefficients(cameras)
+    for name in ("alpha", "beta", "gamma"):
+        assert np.allclose(getattr(scaled, name), getattr(explicit, name), rtol=1e-10, atol=1e-12)
+    assert np.allclose(np.abs(scaled.gamma @ np.append(p_hat, 1.0)), 1.0)
+    with pytest.raises(AutocalError, match="camera centre"):
+        AF.scale_views(AF.modulus_coefficients(rec.cameras), _plane_through_centre(rec.cameras[1]))
+
+
+def _plane_through_centre(P):
+    """p with the plane (p, 1) through the centre of P (so det(A - a p^T) = 0)."""
+    C = np.linalg.svd(P)[2][-1]
+    C = C / C[3]
+    p = np.zeros(3)
+    k = int(np.argmax(np.abs(C[:3])))
+    p[k] = -1.0 / C[k]
+    return p
+
+
+def test_determinant_scaling_is_gauge_free(noisy):
+    """A change of projective frame keeping P_1 = [I|0] leaves the default objective unchanged.
+
+    G = [[I, 0], [w^T, c]] sends P_i to P_i G (renormalized to unit norm, as a new projective
+    bundle adjustment would) and (p, 1) to ((p + w) / c, 1): the infinite homographies are the
+    same, so the determinant-scaled residuals are too; the unit-norm ones are not.
+    """
+    rec, frames, _ = noisy
+    rng = np.random.default_rng(7)
+    G = np.eye(4)
+    w, c = rng.normal(size=3), 2.7
+    G[3, :3], G[3, 3] = w, c
+    moved = rec.cameras @ G
+    moved[1:] /= np.linalg.norm(moved[1:], axis=(1, 2), keepdims=True)
+    p_hat = AF.reference_plane(frames[0])[:3]
+    original = AF.scale_views(AF.modulus_coefficients(rec.cameras), p_hat)
+    transformed = AF.scale_views(AF.modulus_coefficients(moved), (p_hat + w) / c)
+    for _ in range(3):
+        p = p_hat + 0.05 * rng.normal(size=3)
+        r = AF.modulus_residuals(original, p)
+        assert np.allclose(AF.modulus_residuals(transformed, (p + w) / c), r, rtol=1e-7, atol=1e-12)
+        unit = AF.modulus_residuals(AF.modulus_coefficients(moved), (p + w) / c)
+        ratios = unit / AF.modulus_residuals(AF.modulus_coefficients(rec.cameras), p)
+        assert np.ptp(ratios) > 0.1 * np.max(np.abs(ratios))  # unit norm reweights the views
 
 
 def test_node_limit_is_uncertified_with_the_gap(noisy):

@@ -1,14 +1,38 @@
 """Globally optimal affine upgrade: the plane at infinity from the modulus constraints (Sect. 6).
 
-Objective.  With unit-norm cameras P_i = [A_i|a_i] (P_1 = [I|0]) the modulus
-residual of view i is gamma_i^(1/3) alpha_i - beta_i (13), where alpha, beta,
-gamma are the coefficients of det(lambda I - (A_i - a_i p^T)) (6), affine in p.
-The search runs in the centred quasi-affine frame of a chirality region, where
-pi_inf = H_qa^T (v, 1), alpha_i = a_i(v)/d(v) etc. with a, b, c, d linear in v,
-and (13) becomes (19).  The reference view contributes nothing and is left out.
+Objective.  For cameras P_i = [A_i|a_i] (P_1 = [I|0]) the modulus residual of view
+i is gamma_i^(1/3) alpha_i - beta_i (13), where alpha, beta, gamma are the
+coefficients of det(lambda I - (A_i - a_i p^T)) (6), affine in p.  The search runs
+in the centred quasi-affine frame of a chirality region, where pi_inf = H_qa^T (v, 1),
+alpha_i = a_i(v)/d(v) etc. with a, b, c, d linear in v, and (13) becomes (19).  The
+reference view contributes nothing and is left out.
 
-Tolerance.  ``epsilon`` is absolute on (13) (the paper's 1e-7 with unit-norm
-cameras); ``rel_gap`` adds a relative stop, gap <= rel_gap * upper bound.
+Weights of the views.  The residual is homogeneous of degree 2 in the scale of P_i,
+so the scale of each camera is its weight (to the 4th power) in (13): (13) is only
+defined once a scale per camera is fixed.  The default (``view_scaling=
+"determinant"``, :func:`scale_views`) scales every camera so that
+|det(A_i - a_i p_hat^T)| = 1 at one plane p_hat fixed before the search (the
+Chebyshev centre of the chirality region, :func:`reference_plane`).  At the true
+plane H_inf^i ~ K R_i K^-1, whose determinant is 1: this scaling depends only on the
+physical plane p_hat and the images, not on the projective frame (a change of frame
+that keeps P_1 = [I|0] leaves it, hence the objective, unchanged; tested) nor on the
+cameras' translations.  Unit Frobenius norm (``"unit"``) does depend on them: |a_i|
+grows with the camera's distance to the origin of the projective frame, so a far
+camera gets a small A_i and a small weight, by an amount the gauge decides (on Table
+1's scenes the two scalings' weights differ by up to ~5x between views; far more in
+a badly scaled frame).
+Measured (bench/bench_affine.py --scaling-study, sigma 0.1 %, 10 seeds, Delta f of the
+certified DIAC from the certified plane): m = 5 1.63e-2 -> 1.70e-2, m = 10 4.47e-3
+-> 3.68e-3, m = 20 3.10e-3 -> 2.99e-3 (Delta uv 1.52e-2 -> 1.55e-2, 6.70e-3 ->
+5.14e-3, 2.68e-3 -> 2.45e-3): a modest gain at m >= 10, none at m = 5, node counts
+unchanged.  The objective being fixed before the search, the certificate holds for it.
+
+Tolerance.  ``epsilon`` is absolute on (13) (the paper's 1e-7).  With the
+determinant scaling the residuals are those of det-one infinite homographies,
+alpha = beta = 1 + 2 cos(theta_i) at the true plane, O(1) whatever the gauge, so
+1e-7 has one meaning for every scene (about 15x the value of the unit-norm objective
+on Table 1's scenes: a tighter stop); ``rel_gap`` adds a relative stop, gap <=
+rel_gap * upper bound.
 
 Relaxation (21), per box: bounds on a_j, b_j, c_j, d over the box intersected with
 the chirality polytope (vertex enumeration of that small 3-D polytope, exact, in
@@ -30,7 +54,7 @@ narrowed box after each), and again while a round halves the volume; every point
 left out has an objective above U.  Why: the refined incumbent is the optimum from
 the root on, so the search only has to raise lower bounds, and the relaxation's gap
 falls with the square of the box size only (2e-7 at half-width 1e-3 around the
-optimum of a 20-view scene whose optimum is 7.6e-5): bisection needs ~27 halvings
+optimum of a 20-view scene whose optimum is 7.6e-5, unit-norm cameras): bisection needs ~27 halvings
 along the optimum's path to reach 1e-7, while one tightening round shrinks all
 three edges about four times.
 """
@@ -82,6 +106,8 @@ _TIGHTEN_MARGIN = 1e-9
 # at most this fraction; at most _TIGHTEN_ROUNDS rounds per node.
 _TIGHTEN_VOLUME = 0.5
 _TIGHTEN_ROUNDS = 4
+# det(A_i - a_i p_hat^T) below this fraction of the size of its terms is zero up to rounding.
+_SCALING_ROUNDING = 1e-12
 
 
 # --------------------------------------------------------------------------- modulus constraints
@@ -132,6 +158,34 @@ def modulus_coefficients(cameras: np.ndarray) -> ModulusCoefficients:
     coefficients = np.concatenate([linear, constant[None]], axis=0).transpose(1, 2, 0)  # (3, M, 4)
     return ModulusCoefficients(
         alpha=coefficients[0], beta=coefficients[1], gamma=coefficients[2], views=np.arange(1, len(cameras))
+    )
+
+
+VIEW_SCALINGS = ("unit", "determinant")
+
+
+def scale_views(coefficients: ModulusCoefficients, p_hat: np.ndarray) -> ModulusCoefficients:
+    """The coefficients of the cameras s_i P_i with |det(s_i (A_i - a_i p_hat^T))| = 1.
+
+    Scaling P_i by s scales alpha_i, beta_i, gamma_i by s, s^2, s^3 (6), so the
+    residual (13) of view i by s^2.  At the true plane H_inf^i ~ K R_i K^-1 has
+    determinant one up to that scale: fixing it at a plane p_hat known before the
+    search weights the views independently of the projective gauge and of the
+    cameras' translations (which set |a_i|, hence a unit-norm camera's |A_i|).
+    p_hat must keep every camera centre off its plane (any point of a chirality
+    region does), else some gamma_i(p_hat) = 0.
+    """
+    q = np.append(np.asarray(p_hat, dtype=float), 1.0)
+    g = np.abs(coefficients.gamma @ q)
+    rounding = _SCALING_ROUNDING * (np.abs(coefficients.gamma) @ np.abs(q))
+    if not np.all(np.isfinite(g)) or not np.all(g > rounding):
+        raise AutocalError("the reference plane of the view scaling passes through a camera centre")
+    s = g ** (-1.0 / 3.0)
+    return ModulusCoefficients(
+        alpha=coefficients.alpha * s[:, None],
+        beta=coefficients.beta * (s**2)[:, None],
+        gamma=coefficients.gamma * (s**3)[:, None],
+        views=coefficients.views,
     )
 
 
@@ -652,7 +706,8 @@ class AffineResult:
     ``plane_at_infinity`` is (p, 1) in the projective frame; ``plane_at_infinity_input``
     the same plane in the input model's frame (pi_input = from_input^T pi, unit
     norm, sign with a positive last coordinate when it has one).  Values are of
-    (13) (sum of squared modulus residuals, unit-norm cameras).
+    (13) (sum of squared modulus residuals) with the cameras scaled as
+    ``view_scaling`` says.
     """
 
     plane_at_infinity: np.ndarray  # (4,)
@@ -672,6 +727,7 @@ class AffineResult:
     conic_solves: int = 0  # relaxations solved, bounds tightening included
     history: tuple[Progress, ...] = field(default=())
     frame_searches: tuple[FrameSearch, ...] = field(default=())
+    view_scaling: str = "determinant"  # the weighting of the views in (13), see affine_upgrade
 
     @property
     def gap(self) -> float:
@@ -695,7 +751,31 @@ class AffineResult:
             "certified": self.certified,
             "stop_reason": self.stop_reason,
             "epsilon": self.epsilon,
+            "view_scaling": self.view_scaling,
         }
+
+
+def d_sign(d_row: np.ndarray, facets: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
+    """The sign of d(v) = d_row @ (v, 1) on the chirality region; AutocalError if it changes.
+
+    d does not depend on the cameras' scales: the check holds for every view scaling.
+    """
+    root = linear_bounds(d_row[None], facets, lower, upper)
+    if root is None:
+        raise AutocalError("the chirality box misses its own polytope (inconsistent quasi-affine frame)")
+    d_low, d_high = root[0][-1], root[1][-1]
+    # Rounding of d at the polytope's vertices is relative to the size of d's terms on the
+    # box, not to d's range (which can be tiny when the region is thin in d).
+    scale = float(np.abs(d_row[:3]) @ np.maximum(np.abs(lower), np.abs(upper)) + abs(d_row[3]))
+    if d_low < -1e-8 * scale and d_high > 1e-8 * scale:
+        raise AutocalError(
+            f"d(v) = pi_inf,4 changes sign inside the chirality region (from {d_low:.3g} to {d_high:.3g}): "
+            "the plane at infinity could pass through the first camera's centre, so the frame is not "
+            "quasi-affine for the first camera (check the camera centre signs)"
+        )
+    # The closure reaches d = 0 (camera 1's centre on the plane), so the bound on the far side is
+    # zero up to rounding: its sign means nothing, the side holding the range does.
+    return 1.0 if d_high > -d_low else -1.0
 
 
 class FrameProblem:
@@ -721,23 +801,7 @@ class FrameProblem:
         self.tighten = tighten
         self.tolerance = tolerance
         self.cap_relaxation = ModulusRelaxation(self.forms, self.facets, cap=True)
-        root = linear_bounds(self.forms.W, self.facets, self.lower, self.upper)
-        if root is None:
-            raise AutocalError("the chirality box misses its own polytope (inconsistent quasi-affine frame)")
-        d_low, d_high = root[0][-1], root[1][-1]
-        # Rounding of d at the polytope's vertices is relative to the size of d's terms on the
-        # box, not to d's range (which can be tiny when the region is thin in d).
-        d_row = self.forms.d
-        scale = float(np.abs(d_row[:3]) @ np.maximum(np.abs(self.lower), np.abs(self.upper)) + abs(d_row[3]))
-        if d_low < -1e-8 * scale and d_high > 1e-8 * scale:
-            raise AutocalError(
-                f"d(v) = pi_inf,4 changes sign inside the chirality region (from {d_low:.3g} to {d_high:.3g}): "
-                "the plane at infinity could pass through the first camera's centre, so the frame is not "
-                "quasi-affine for the first camera (check the camera centre signs)"
-            )
-        # The closure reaches d = 0 (camera 1's centre on the plane), so the bound on the far side is
-        # zero up to rounding: its sign means nothing, the side holding the range does.
-        self.d_sign = 1.0 if d_high > -d_low else -1.0
+        self.d_sign = d_sign(self.forms.d, self.facets, self.lower, self.upper)
         self.best_value = math.inf  # best objective seen by bound(), to decide when to refine
 
     def bounds(self, lower: np.ndarray, upper: np.ndarray) -> TermBounds | None:
@@ -868,6 +932,20 @@ class FrameProblem:
         )
 
 
+def reference_plane(frame: QuasiAffineFrame) -> np.ndarray:
+    """(p, 1) of the Chebyshev centre of the frame's chirality polytope (in its box).
+
+    A plane deep inside the region, known before the search (for :func:`scale_views`).
+    The frame is checked first as :class:`FrameProblem` does (non-empty polytope, d of
+    one sign), so a bad frame gets the same message.
+    """
+    lower, upper = np.asarray(frame.box_lower, float), np.asarray(frame.box_upper, float)
+    facets = facet_rows(frame.inequalities, lower, upper)
+    d_sign(np.asarray(frame.H_qa, float)[:, 3], facets, lower, upper)
+    centre, _ = _chebyshev_centre(np.vstack([_box_planes(lower, upper), facets]))
+    return plane_from_v(frame.H_qa, centre)
+
+
 def _input_plane(reconstruction: ProjectiveReconstruction, plane: np.ndarray) -> np.ndarray:
     pi = reconstruction.from_input.T @ plane
     pi = pi / np.linalg.norm(pi)
@@ -885,6 +963,7 @@ def affine_upgrade(
     max_nodes: int = 20_000,
     max_seconds: float = math.inf,
     progress: Callable[[Progress], None] | None = None,
+    view_scaling: str = "determinant",
 ) -> AffineResult:
     """The globally optimal plane at infinity of (13) over the chirality regions ``frames``.
 
@@ -893,11 +972,18 @@ def affine_upgrade(
     (six more conic solves per round, far fewer nodes).  When two frames are feasible both are searched and the better
     optimum kept; the certificate then covers both (lowest lower bound of the two).
     A node or time limit gives ``certified=False`` and the gap reached.
+    ``view_scaling`` weights the views of (13): "unit" keeps the reconstruction's
+    unit-norm cameras, "determinant" applies :func:`scale_views` at the
+    :func:`reference_plane` of the first frame (one objective for every frame).
     """
     start = time.perf_counter()
     if not frames:
         raise AutocalError("no quasi-affine frame: the chiral inequalities are infeasible")
+    if view_scaling not in VIEW_SCALINGS:
+        raise AutocalError(f"view_scaling must be one of {VIEW_SCALINGS}, got {view_scaling!r}")
     coefficients = modulus_coefficients(reconstruction.cameras)
+    if view_scaling == "determinant":
+        coefficients = scale_views(coefficients, reference_plane(frames[0])[:3])
     searches: list[FrameSearch] = []
     problems: list[FrameProblem] = []
     nodes_left, deadline = max_nodes, start + max_seconds
@@ -957,4 +1043,5 @@ def affine_upgrade(
         conic_solves=sum(p.relaxation.solves + p.cap_relaxation.solves for p in problems),
         history=best.result.history,
         frame_searches=tuple(searches),
+        view_scaling=view_scaling,
     )
