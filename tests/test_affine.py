@@ -146,10 +146,10 @@ def test_noise_free_scenes_recover_the_plane(m):
 
 def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
     rec, frames, _ = noisy
-    # the LM baseline minimizes (13) with unit-norm cameras: compare on that objective
+    # both objectives: unit-norm cameras first, then the default determinant scaling
     result = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60, view_scaling="unit")
     assert result.certified
-    lm = lm_affine_upgrade(rec, frames, restarts=10, seed=0)
+    lm = lm_affine_upgrade(rec, frames, restarts=10, seed=0, view_scaling="unit")
     # LM ignores chirality: only its chirality-feasible minima compete with the global one
     assert lm.feasible_plane is not None
     assert result.upper_bound <= lm.feasible_objective + 1e-7
@@ -162,6 +162,12 @@ def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
     scaled = AF.scale_views(coefficients, AF.reference_plane(frames[0])[:3])
     assert AF.modulus_objective(scaled, default.plane_at_infinity[:3]) == pytest.approx(default.upper_bound)
     assert default.upper_bound <= AF.modulus_objective(scaled, lm.feasible_plane[:3] / lm.feasible_plane[3]) + 1e-7
+    lm_default = lm_affine_upgrade(rec, frames, restarts=10, seed=0)
+    assert lm_default.feasible_plane is not None
+    assert lm_default.feasible_objective == pytest.approx(
+        AF.modulus_objective(scaled, lm_default.feasible_plane[:3]), rel=1e-9
+    )
+    assert default.upper_bound <= lm_default.feasible_objective + 1e-7
 
 
 def test_scale_views_is_the_objective_of_scaled_cameras(noisy):

@@ -12,10 +12,13 @@ from scipy.optimize import least_squares
 from colmap_autocal.projective.chirality import QuasiAffineFrame
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction
 from colmap_autocal.stratified.affine import (
+    VIEW_SCALINGS,
     modulus_coefficients,
     modulus_objective,
     modulus_polynomial_residuals,
     plane_from_v,
+    reference_plane,
+    scale_views,
 )
 
 logger = logging.getLogger(__name__)
@@ -50,6 +53,7 @@ def lm_affine_upgrade(
     restarts: int = 50,
     formulation: str = "13",
     seed: int = 0,
+    view_scaling: str = "determinant",
 ) -> LocalAffineResult:
     """Levenberg-Marquardt (scipy ``method="lm"``) on (13) or (12) from random starts.
 
@@ -60,11 +64,17 @@ def lm_affine_upgrade(
     LM knows nothing of chirality, so its best minimum may lie outside every chirality
     region (then not a valid plane at infinity); the best restart that ends inside
     one is reported beside it.
+    ``view_scaling`` weights the views as :func:`~colmap_autocal.stratified.affine.affine_upgrade`
+    does (same default), so that both minimise the same objective.
     """
     if formulation not in ("12", "13"):
         raise ValueError(f"formulation must be '12' or '13', not {formulation!r}")
+    if view_scaling not in VIEW_SCALINGS:
+        raise ValueError(f"view_scaling must be one of {VIEW_SCALINGS}, not {view_scaling!r}")
     start_time = time.perf_counter()
     coefficients = modulus_coefficients(reconstruction.cameras)
+    if view_scaling == "determinant":
+        coefficients = scale_views(coefficients, reference_plane(frames[0])[:3])
     rng = np.random.default_rng(seed)
     if formulation == "13":
         def residuals(p):
