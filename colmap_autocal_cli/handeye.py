@@ -35,6 +35,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--max-correspondences", type=int, default=MAX_CORRESPONDENCES, help="per motion, a random subset beyond"
     )
+    parser.add_argument(
+        "--refine-intrinsics", action="store_true",
+        help="the bundle refinement also frees fx, fy, cx, cy (when the model's K is doubtful)",
+    )
     parser.add_argument("--timestamps", help="CSV image_name,timestamp for matching a TUM trajectory")
     parser.add_argument("--skip-missing", action="store_true", help="ignore log images that are not in the model")
     parser.set_defaults(func=run_command)
@@ -68,7 +72,8 @@ def run_command(args: argparse.Namespace) -> int:
         observations, log, skip_unknown=args.skip_missing, max_correspondences=args.max_correspondences
     )
     result = calibrate_hand_eye(
-        data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds
+        data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds,
+        refine_intrinsics=args.refine_intrinsics,
     )
     if args.report:
         write_json_atomically(Path(args.report), report(result, data, model=args.model, robot_log=args.robot_log))
@@ -81,6 +86,18 @@ def run_command(args: argparse.Namespace) -> int:
         f"lower bound {result.lower_bound_rad:.6g} rad; {status}"
     )
     print(f"{result.nodes} cubes, {result.lps} LPs, {result.seconds:.1f} s on {result.workers} worker(s)")
+    if result.refined is not None:
+        r = result.refined
+        print(f"refined cam_from_gripper ({r.residual} least squares from the {r.started_from} solution; "
+              "recommended, not certified):")
+        print(_matrix(r.cam_from_gripper))
+        if r.intrinsics is not None:
+            for k in r.intrinsics:
+                print(f"  refined intrinsics: fx {k[0]:.3f} fy {k[1]:.3f} cx {k[2]:.3f} cy {k[3]:.3f}")
+        print(
+            f"  RMS residual {r.residual_rms_rad:.3g} rad (noise estimate {r.noise_rad:.3g}), L-inf {r.residual_linf_rad:.6g} rad; "
+            f"1-sigma rotation {r.rotation_std_deg:.3g} deg, translation {r.translation_std:.3g} robot units"
+        )
     for b in result.baselines:
         print(f"  OpenCV {b.method:<10} residual {b.residual_linf_rad:.6g} rad{'' if b.chirality_ok else ' (violates chirality)'}")
     if args.report:

@@ -171,6 +171,12 @@ def summary(result: SceneResult) -> str:
         t = he.cam_from_gripper[:3, 3]
         lines.append(f"  hand-eye: L-inf residual {np.degrees(he.residual_linf_rad):.4g} deg, {status}; "
                      f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) robot units")
+        refined = getattr(he, "refined", None)
+        if refined is not None:
+            t = refined.cam_from_gripper[:3, 3]
+            lines.append(f"  hand-eye refined ({refined.residual} least squares, recommended, not certified): "
+                         f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}), 1-sigma "
+                         f"{refined.rotation_std_deg:.2g} deg / {refined.translation_std:.2g} robot units")
     for message in upgrade.warnings:
         lines.append(f"  warning: {message}")
     stages = ", ".join(f"{k} {v:.1f}" for k, v in result.stage_seconds.items() if k != "total")

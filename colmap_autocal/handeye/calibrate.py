@@ -1,10 +1,20 @@
-"""Hand-eye calibration of a metric COLMAP model and a robot log: the stage's one entry point."""
+"""Hand-eye calibration of a metric COLMAP model and a robot log: the stage's one entry point.
+
+The result carries two estimates of X: the certified L-inf optimum of the branch
+and bound (``cam_from_gripper``, ``residual_linf_rad``, ``certified``: the
+certificate belongs to it) and, in ``refined``, the least-squares refinement of
+:mod:`colmap_autocal.handeye.refine` started from it (a bundle adjustment of the
+model's tracks with the cameras tied to the robot when the tracks are known, else
+a two-view Sampson least squares over the motions), which is the more accurate
+estimate under Gaussian noise and the one to use for the robot (no certificate).
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +22,8 @@ import numpy as np
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
 from colmap_autocal.handeye.bnb import SIGMA_MIN, HandEyeResult, solve_branch_and_bound
-from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, build_handeye_data
+from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
+from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog
 from colmap_autocal.observations import Observations
 
@@ -49,24 +60,94 @@ def match_log_to_model(
     return rows, images
 
 
+@dataclass(frozen=True)
+class ModelHandEyeData(HandEyeData):
+    """The motions and correspondences of a model, with all its tracks for the bundle refinement."""
+
+    tracks: Tracks | None = None
+
+
+def tracks_from_observations(K: np.ndarray, obs_pose: np.ndarray, obs_point: np.ndarray, obs_xy: np.ndarray) -> Tracks:
+    """Bearings of every observation (pixels through the calibrated camera K[pose])."""
+    obs_pose = np.asarray(obs_pose)
+    bearing = np.empty((len(obs_pose), 3))
+    for p in np.unique(obs_pose):
+        rows = obs_pose == p
+        bearing[rows] = bearings(np.asarray(K[p], float), np.asarray(obs_xy, float)[rows])
+    return Tracks(obs_pose, np.asarray(obs_point), bearing, np.asarray(obs_xy, float), np.asarray(K, float))
+
+
 def handeye_data_from_model(
     observations: Observations, log: RobotLog, *, skip_unknown: bool = False, **options
-) -> HandEyeData:
-    """Pair the log's gripper poses with the model's images and build the motions (motions.py)."""
+) -> ModelHandEyeData:
+    """Pair the log's gripper poses with the model's images and build the motions (motions.py) and tracks."""
     rows, images = match_log_to_model(log, observations.image_names, skip_unknown=skip_unknown)
     pose_of_image = np.full(observations.num_images, -1, dtype=np.int64)
     pose_of_image[images] = np.arange(len(images))
     keep = pose_of_image[observations.obs_image] >= 0
-    return build_handeye_data(
-        log.base_from_gripper[rows],
-        observations.cam_from_world[images],
+    track_args = (
         observations.K[images],
         pose_of_image[observations.obs_image[keep]],
         observations.obs_point[keep],
         observations.obs_xy[keep],
+    )
+    data = build_handeye_data(
+        log.base_from_gripper[rows],
+        observations.cam_from_world[images],
+        *track_args,
         pose_names=tuple(observations.image_names[k] for k in images),
         **options,
     )
+    fields = {f.name: getattr(data, f.name) for f in dataclasses.fields(data)}
+    return ModelHandEyeData(**fields, tracks=tracks_from_observations(*track_args))
+
+
+@dataclass(frozen=True)
+class CalibrationResult(HandEyeResult):
+    """The search's result (certified L-inf X) and its least-squares refinement."""
+
+    refined: RefinedResult | None = None  # None when refinement was not asked for
+
+
+def refine_from_starts(
+    data: HandEyeData,
+    starts: list[tuple[str, np.ndarray]],
+    tracks: Tracks | None = None,
+    *,
+    refine_intrinsics: bool = False,
+) -> tuple[RefinedResult, str] | None:
+    """The refinement of lowest cost over several starting solutions, and the name of its start.
+
+    Two-view (Sampson) least squares from each start; the first start is the
+    search's solution, the others (the classical solutions) only matter when the
+    search stopped early far from the optimum.  A refinement that breaks chirality
+    is discarded.  With ``tracks``, the bundle adjustment (maximum likelihood over
+    all observations) then starts from the best one and replaces it when it keeps
+    chirality; ``refine_intrinsics`` frees the cameras' fx, fy, cx, cy in it.
+    """
+    best: tuple[float, RefinedResult, str] | None = None
+    for name, start in starts:
+        refined = refine_hand_eye(data, start)
+        if not refined.chirality_ok or not math.isfinite(refined.residual_rms_rad):
+            logger.info("refinement from %s discarded (chirality %s)", name, refined.chirality_ok)
+            continue
+        # Strictly lower cost by a relative margin: equal optima keep the search's start.
+        if best is None or refined.residual_rms_rad < best[0] * (1 - 1e-9):
+            best = (refined.residual_rms_rad, refined, name)
+    if best is None:
+        return None
+    refined, name = best[1], best[2]
+    if tracks is not None:
+        try:
+            bundle = bundle_refine_hand_eye(data, tracks, refined.cam_from_gripper, refine_intrinsics=refine_intrinsics)
+        except AutocalError as error:
+            logger.warning("no bundle refinement (%s); the two-view refinement is reported", error)
+        else:
+            if bundle.chirality_ok:
+                refined = bundle
+            else:
+                logger.warning("the bundle refinement breaks chirality; the two-view refinement is reported")
+    return dataclasses.replace(refined, started_from=name), name
 
 
 def calibrate_hand_eye(
@@ -77,11 +158,18 @@ def calibrate_hand_eye(
     workers: int | None = None,
     max_seconds: float | None = None,
     max_nodes: int | None = None,
-) -> HandEyeResult:
-    """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method.
+    refine: bool = True,
+    tracks: Tracks | None = None,
+    refine_intrinsics: bool = False,
+) -> CalibrationResult:
+    """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method,
+    and (``refine``) its least-squares refinement in ``refined``.
 
     The OpenCV methods always run (they give the initial eps_min); ``baselines``
-    keeps their results in the returned :class:`HandEyeResult`.
+    keeps their results in the returned result.  ``tracks`` (default: those of a
+    :class:`ModelHandEyeData`) enable the bundle refinement; ``refine_intrinsics``
+    frees fx, fy, cx, cy in it (worth it when the model's K is doubtful, e.g. from
+    self-calibration; it costs accuracy when K is right, most with narrow fields of view).
     """
     classical: tuple[BaselineResult, ...] = ()
     try:
@@ -93,11 +181,46 @@ def calibrate_hand_eye(
     result = solve_branch_and_bound(
         data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=max_seconds, max_nodes=max_nodes
     )
-    return dataclasses.replace(result, baselines=classical if baselines else ())
+    refined = None
+    if refine:
+        starts = [("search", result.cam_from_gripper)] + [(f"opencv {b.method}", b.cam_from_gripper) for b in usable]
+        tracks = tracks if tracks is not None else getattr(data, "tracks", None)
+        found = refine_from_starts(data, starts, tracks, refine_intrinsics=refine_intrinsics)
+        if found is None:
+            logger.warning("no least-squares refinement kept chirality; only the L-inf solution is reported")
+        else:
+            refined, origin = found
+            logger.info("refined from the %s solution", origin)
+    fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
+    fields["baselines"] = classical if baselines else ()
+    return CalibrationResult(**fields, refined=refined)
+
+
+def refined_report(refined: RefinedResult) -> dict:
+    """The ``refined`` entry of the report: the least-squares X beside the certified one."""
+    return {
+        "cam_from_gripper": np.round(refined.cam_from_gripper, 12).tolist(),
+        "residual": refined.residual,
+        "residual_linf_rad": refined.residual_linf_rad,
+        "residual_rms_rad": refined.residual_rms_rad,
+        "noise_rad": refined.noise_rad,
+        "rotation_std_deg": refined.rotation_std_deg,
+        "translation_std": refined.translation_std,
+        "started_from": refined.started_from,
+        "converged": refined.converged,
+        "intrinsics_fx_fy_cx_cy": None if refined.intrinsics is None else np.round(refined.intrinsics, 6).tolist(),
+        "certified": False,
+        "note": "least-squares refinement of the certified L-inf solution: the recommended estimate under "
+        "Gaussian noise; no global-optimality certificate (that belongs to the top-level cam_from_gripper)",
+    }
 
 
 def report(result: HandEyeResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
-    """The JSON report of the DESIGN contract (cam_from_gripper, residual_linf_rad, nodes, seconds, certified) and more."""
+    """The JSON report of the DESIGN contract (cam_from_gripper, residual_linf_rad, nodes, seconds, certified) and more.
+
+    The contract keys describe the certified L-inf solution; ``refined`` (when the
+    result has one) the least-squares refinement.
+    """
     out = {
         "cam_from_gripper": np.round(result.cam_from_gripper, 12).tolist(),
         "residual_linf_rad": result.residual_linf_rad,
@@ -116,6 +239,9 @@ def report(result: HandEyeResult, data: HandEyeData, *, model: str | Path | None
         "motions": [list(map(str, (data.pose_names[p], data.pose_names[q]))) if data.pose_names else [int(p), int(q)] for p, q in data.pairs],
         "correspondences": data.num_correspondences,
     }
+    refined = getattr(result, "refined", None)
+    if refined is not None:
+        out["refined"] = refined_report(refined)
     if model is not None:
         out["model"] = str(model)
     if robot_log is not None:

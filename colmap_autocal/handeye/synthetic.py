@@ -28,6 +28,7 @@ ROLL_JITTER = 0.3  # rad, about the optical axis (the paper's cameras face the c
 GRID_SIDE = 11
 PLANAR_DISTANCE = 1000.0
 PLANAR_FOVS_DEG = (64.0, 47.0, 35.0)
+GRID_DEFORMATION = 0.05  # largest z bend of the believed grid, relative to its side (Sect. 7.1)
 
 
 @dataclass(frozen=True)
@@ -156,12 +157,14 @@ def planar_scene(
     seed: int = 0,
     x_translation: float = 300.0,
     max_tilt_deg: float = 35.0,
+    deformation: float = GRID_DEFORMATION,
 ) -> tuple[SyntheticHandEye, np.ndarray]:
     """The planar experiment: an 11 x 11 grid seen from ~1000 mm, its side set by the FOV.
 
-    Returns the scene (model = true metric world, scale 1) and the deformed grid a
-    classical method would believe in: 1.005 times longer along y and bent by
-    sin x cos y along z, by at most 5% of the side (Sect. 7.1).
+    Returns the scene (the observations are of the true, flat grid) and the deformed
+    grid a classical method would believe in: 1.005 times longer along y and bent by
+    ``deformation`` times the side times sin x cos y along z, x and y spanning
+    [-pi, pi] over the grid (Sect. 7.1: "no more than 5% of the grid's side").
     """
     rng = np.random.default_rng(seed)
     side = 2 * PLANAR_DISTANCE * np.tan(np.radians(fov_deg) / 2)
@@ -181,5 +184,5 @@ def planar_scene(
     u = gx.ravel() / (side / 2) * np.pi
     w = gy.ravel() / (side / 2) * np.pi
     deformed = grid * [1.0, 1.005, 1.0]
-    deformed[:, 2] += 0.05 * side * np.sin(u) * np.cos(w)
+    deformed[:, 2] += deformation * side * np.sin(u) * np.cos(w)
     return scene, deformed
