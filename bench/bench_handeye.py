@@ -2,7 +2,7 @@
 
     python bench/bench_handeye.py ball    [--fov-levels 0 3 7] [--noise-levels 0 5e-4 1e-3] [--trials 1]
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
-    python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4]
+    python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
 error of the paper (mean distance between the scene points mapped into the gripper
@@ -13,17 +13,32 @@ on 2 cores).  timing runs the full search on 9 motions with ~2,800
 correspondences (the paper: 85 s on 8 threads in C++) and prints the time per LP
 beside HiGHS's own time.
 
-Known problem (open): in ``planar`` the EPnP poses of the deformed grid are ~3.5
-degrees off and the OpenCV results ~1 m off, which points to a bug in this bench's
-setup rather than in the methods; the prior cube centred on the best OpenCV
-rotation then misses the truth.  Use --full-domain there, and do not quote its
-figures until that is resolved.
+ball/planar also print the rotation (deg) and translation (mm) errors of three
+estimates side by side: the certified L-inf optimum ("cert"), its least-squares
+refinements (refine.py: "2view", Sampson least squares over the motions, and
+"bundle", the bundle adjustment of all tracks with the cameras tied to the robot,
+which calibrate_hand_eye reports as ``refined`` when it has the tracks), and the
+OpenCV method of lowest L-inf residual ("cv", on EPnP poses), the one a user
+without ground truth would pick; "calib" is the paper's calibration error (mm).  The
+search's sigma_min only sets how close the certified residual is to the optimum
+before the final local L-inf descent; --sigma-min 0.0125 is about 50 times faster
+than 5e-4 and gave the same solution on the scenes checked.
+
+EPnP: OpenCV's EPnP alone is unusable on the planar grid (rotations 15-25 degrees
+off: its control points degenerate on a plane, the paper's EPnP has a planar case
+and a Gauss-Newton step); it is followed by OpenCV's Levenberg-Marquardt
+(solvePnPRefineLM), as the EPnP paper's own refinement.  With the 5% bend of the
+believed grid the poses are then ~1 degree off (systematic, from the bend);
+--deformation 0.005 shows a milder target.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import resource
+import sys
 import time
 
 import cv2
@@ -31,9 +46,10 @@ import numpy as np
 
 from colmap_autocal.handeye.baselines import METHODS, _opencv, opencv_baselines, solution_residual
 from colmap_autocal.handeye.bnb import solve_branch_and_bound
+from colmap_autocal.handeye.calibrate import refine_from_starts, tracks_from_observations
 from colmap_autocal.handeye.geometry import vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.synthetic import FOV_LEVELS, PLANAR_FOVS_DEG, ball_scene, planar_scene
+from colmap_autocal.handeye.synthetic import FOV_LEVELS, GRID_DEFORMATION, PLANAR_FOVS_DEG, ball_scene, planar_scene
 
 PAPER_FOVS_DEG = (119, 85, 66, 52, 40, 31, 24, 19)
 PAPER_NOISE = tuple(np.round(np.arange(11) * 1e-4, 6))
@@ -62,37 +78,64 @@ def solve(data, args, start):
     )
 
 
+def _errors(scene, x: np.ndarray, points: np.ndarray) -> tuple[float, float, float]:
+    """(rotation error deg, translation error mm, calibration error mm of the paper) of an estimate."""
+    return (rotation_error_deg(x, scene.cam_from_gripper), float(np.linalg.norm(x[:3, 3] - scene.cam_from_gripper[:3, 3])),
+            calibration_error(scene, x, points))
+
+
+def _estimates(scene, data, args):
+    """Certified L-inf X, its two-view and bundle refinements, and the lowest-residual OpenCV X."""
+    baselines = opencv_baselines(data)
+    usable = [b for b in baselines if b.chirality_ok] or list(baselines)
+    best = min(usable, key=lambda b: b.residual_linf_rad)
+    result = solve(data, args, best.cam_from_gripper)
+    starts = [("search", result.cam_from_gripper)] + [(b.method, b.cam_from_gripper) for b in usable]
+    two_view = refine_from_starts(data, starts)
+    bundle = refine_from_starts(data, starts, tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy))
+    estimates = [result.cam_from_gripper] + [result.cam_from_gripper if f is None else f[0].cam_from_gripper for f in (two_view, bundle)]
+    return result, estimates + [best.cam_from_gripper]
+
+
+NAMES = ("cert", "2view", "bundle", "cv")
+ESTIMATE_HEADER = " ".join(f"{n + ' ' + unit:>{w}}" for unit, w in (("deg", 10), ("mm", 9), ("calib", 12)) for n in NAMES)
+
+
+def _estimate_columns(errors: np.ndarray) -> str:
+    """Mean over trials of errors (trials, estimates, 3 measures), the layout of ESTIMATE_HEADER."""
+    mean = errors.mean(axis=0)
+    return " ".join(f"{mean[k, m]:>{w}.3f}" for m, w in ((0, 10), (1, 9), (2, 12)) for k in range(len(NAMES)))
+
+
 def ball(args) -> None:
     print(f"ball experiment: {args.trials} X per cell (paper: 50), sigma_min {args.sigma_min}, "
-          f"{'full domain' if args.full_domain else f'prior cube half-side {args.root_half_side}'}")
-    print(f"{'FOV':>5} {'noise':>7} {'med res':>9} {'max res':>9} {'true res':>9} {'calib mm':>9} {'rot deg':>8} "
-          f"{'OpenCV best mm':>14} {'nodes':>7} {'s':>6}")
+          f"{'full domain' if args.full_domain else f'prior cube half-side {args.root_half_side}'}; "
+          "errors are means over the trials; target: 0.1 deg and 1% of the 500 mm motions (5 mm)")
+    print(f"{'FOV':>5} {'noise':>7} {'med res':>9} {'max res':>9} {'true res':>9} " + ESTIMATE_HEADER
+          + f" {'bundle max deg':>14} {'bundle max mm':>13} {'nodes':>7} {'s':>6}")
     for level in args.fov_levels:
         for noise in args.noise_levels:
-            med, mx, truth_res, err, rot, base_err, nodes, secs = [], [], [], [], [], [], [], []
+            med, mx, truth_res, errors, nodes, secs = [], [], [], [], [], []
             for trial in range(args.trials):
                 scene = ball_scene(level, noise, seed=1000 * level + trial)
                 # The classical methods need camera poses: EPnP on the known points and noisy pixels
                 # (as with a calibration target); the search itself uses only the bearings and B.
-                poses = _epnp_poses(scene, _points_world(scene), scene.obs_point)
+                points = _points_world(scene)
+                poses = _epnp_poses(scene, points, scene.obs_point)
                 data = build_handeye_data(scene.base_from_gripper, poses, scene.K, scene.obs_pose,
                                           scene.obs_point, scene.obs_xy, consecutive=True)
-                baselines = opencv_baselines(data)
-                start = min(baselines, key=lambda b: b.residual_linf_rad).cam_from_gripper
-                result = solve(data, args, start)
+                result, estimates = _estimates(scene, data, args)
                 residuals = _residuals(data, result.cam_from_gripper)
                 med.append(np.median(residuals))
                 mx.append(residuals.max())
                 truth_res.append(solution_residual(data, scene.cam_from_gripper)[0])
-                points = _points_world(scene)
-                err.append(calibration_error(scene, result.cam_from_gripper, points))
-                rot.append(rotation_error_deg(result.cam_from_gripper, scene.cam_from_gripper))
-                base_err.append(min(calibration_error(scene, b.cam_from_gripper, points) for b in baselines))
+                errors.append([_errors(scene, x, points) for x in estimates])
                 nodes.append(result.nodes)
                 secs.append(result.seconds)
+            errors = np.array(errors)
             print(f"{PAPER_FOVS_DEG[level]:>5} {noise:>7.1e} {np.median(med):>9.2e} {np.max(mx):>9.2e} "
-                  f"{np.median(truth_res):>9.2e} {np.mean(err):>9.3f} {np.mean(rot):>8.3f} {np.mean(base_err):>14.3f} "
-                  f"{int(np.mean(nodes)):>7} {np.mean(secs):>6.1f}", flush=True)
+                  f"{np.median(truth_res):>9.2e} {_estimate_columns(errors)} {errors[:, 2, 0].max():>14.3f} "
+                  f"{errors[:, 2, 1].max():>13.3f} {int(np.mean(nodes)):>7} {np.mean(secs):>6.1f}", flush=True)
 
 
 def _residuals(data, x):
@@ -118,64 +161,115 @@ def _points_world(scene) -> np.ndarray:
 
 
 def _epnp_poses(scene, points: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
-    """cam_from_world (N, 3, 4) by EPnP from ``points`` (what the user believes) and the noisy pixels."""
+    """cam_from_world (N, 3, 4) by EPnP + Levenberg-Marquardt from ``points`` (what the user believes)
+    and the noisy pixels (module docstring: EPnP alone fails on a plane)."""
     poses = []
     for k in range(len(scene.names)):
         rows = scene.obs_pose == k
-        _, rvec, tvec = cv2.solvePnP(points[obs_point[rows]], scene.obs_xy[rows], scene.K[k], None, flags=cv2.SOLVEPNP_EPNP)
+        object_points, image_points = points[obs_point[rows]], scene.obs_xy[rows]
+        _, rvec, tvec = cv2.solvePnP(object_points, image_points, scene.K[k], None, flags=cv2.SOLVEPNP_EPNP)
+        rvec, tvec = cv2.solvePnPRefineLM(object_points, image_points, scene.K[k], None, rvec, tvec)
         poses.append(np.column_stack([cv2.Rodrigues(rvec)[0], tvec.ravel()]))
     return np.array(poses)
 
 
 def planar(args) -> None:
-    print(f"planar experiment: 11x11 grid at ~1000 mm, OpenCV methods on EPnP poses of the deformed grid, "
-          f"{args.trials} X per cell (paper: 20)")
+    print(f"planar experiment: 11x11 grid at ~1000 mm, believed grid bent by {args.deformation:.1%} of its side; "
+          f"OpenCV methods on EPnP+LM poses of the believed grid (their translation taken as metric); "
+          f"{args.trials} X per cell (paper: 20); means over the trials")
     names = list(METHODS)
-    print(f"{'FOV':>5} {'noise':>7} {'BnB mm':>8} " + " ".join(f"{n:>10}" for n in names))
+    print(f"{'FOV':>5} {'noise':>7} {'pose deg':>8} " + ESTIMATE_HEADER + " | calib mm: " + " ".join(f"{n:>10}" for n in names))
     for fov in PLANAR_FOVS_DEG:
         for noise in args.noise_levels:
-            ours, theirs = [], {n: [] for n in names}
+            errors, pose_errors, theirs = [], [], {n: [] for n in names}
             for trial in range(args.trials):
-                scene, deformed = planar_scene(fov, noise, seed=int(fov) * 100 + trial)
-                # EPnP poses from the believed (deformed) grid and the noisy pixels.
+                scene, deformed = planar_scene(fov, noise, seed=int(fov) * 100 + trial, deformation=args.deformation)
                 poses = _epnp_poses(scene, deformed, scene.obs_point)
+                pose_errors.append(np.mean([rotation_error_deg(p, t) for p, t in zip(poses, scene.true_cam_from_world)]))
                 data = build_handeye_data(scene.base_from_gripper, poses, scene.K, scene.obs_pose, scene.obs_point,
                                           scene.obs_xy, consecutive=True)
-                baselines = opencv_baselines(data)
-                start = min(baselines, key=lambda b: b.residual_linf_rad).cam_from_gripper
-                result = solve(data, args, start)
                 grid = _points_world(scene)
-                ours.append(calibration_error(scene, result.cam_from_gripper, grid))
+                _, estimates = _estimates(scene, data, args)
+                errors.append([_errors(scene, x, grid) for x in estimates])
                 for n in names:
-                    # The classical methods as users run them: EPnP poses taken as metric.
+                    # The classical methods as users run them: EPnP poses taken as metric (no scale fitted).
                     theirs[n].append(calibration_error(scene, _opencv(METHODS[n], scene.base_from_gripper, poses), grid))
-            print(f"{fov:>5.0f} {noise:>7.1e} {np.mean(ours):>8.3f} " + " ".join(f"{np.mean(theirs[n]):>10.3f}" for n in names),
-                  flush=True)
+            print(f"{fov:>5.0f} {noise:>7.1e} {np.mean(pose_errors):>8.3f} {_estimate_columns(np.array(errors))} | "
+                  + " ".join(f"{np.mean(theirs[n]):>10.3f}" for n in names), flush=True)
 
 
 def timing(args) -> None:
+    """The timing task; with --before-module, the same task through a saved copy of bnb.py first, side by side."""
     scene = ball_scene(0, args.noise, n_points=315, n_poses=10, seed=7)
     data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose, scene.obs_point,
                               scene.obs_xy, consecutive=True, max_correspondences=None)
     baselines = opencv_baselines(data)
     start = min(baselines, key=lambda b: b.residual_linf_rad).cam_from_gripper
     print(f"timing task: {data.num_motions} motions, {data.num_correspondences} correspondences, noise {args.noise}, "
-          f"sigma_min {args.sigma_min}, {args.workers} worker(s) on {os.cpu_count()} CPUs (machine shared: noisy)")
-    wall = time.perf_counter()
-    result = solve_branch_and_bound(data, initial=start, sigma_min=args.sigma_min, workers=args.workers,
-                                    max_seconds=args.max_seconds)
-    wall = time.perf_counter() - wall
-    print(f"seconds {result.seconds:.1f} (paper: 85 s, 8 threads, C++; target < 60 s on 2 cores), ratio {result.seconds / 85:.2f}")
-    print(f"certified {result.certified} ({result.stopped_by}), residual {result.residual_linf_rad:.6g} rad, "
-          f"lower bound {result.lower_bound_rad:.6g}, true X {solution_residual(data, scene.cam_from_gripper)[0]:.6g}")
-    print(f"nodes {result.nodes}, LPs {result.lps}; per LP {1e3 * result.lp_seconds / max(result.lps, 1):.3f} ms "
-          f"(HiGHS's own {1e3 * result.highs_seconds / max(result.lps, 1):.3f} ms), LP share of the CPU time "
-          f"{result.lp_seconds / max(wall * result.workers, 1e-9):.0%}")
-    print(f"rotation error {rotation_error_deg(result.cam_from_gripper, scene.cam_from_gripper):.4f} deg, "
-          f"calibration error {calibration_error(scene, result.cam_from_gripper, _points_world(scene)):.3f} mm")
-    for level in result.levels:
-        print(f"  sigma {level.sigma:.2e}: {level.cubes:>7} cubes, {level.feasible:>6} feasible, {level.lps:>6} LPs, "
-              f"{level.pretest_rejected:>6} rejected before an LP, eps_min {level.eps_after:.6g}")
+          f"sigma_min {args.sigma_min}, {args.workers} worker(s) on {os.cpu_count()} CPUs; load average "
+          f"{os.getloadavg()[0]:.2f} (machine shared: wall times are noisy, CPU times less so)")
+    solvers = {"after": solve_branch_and_bound}
+    if args.before_module:
+        solvers = {"before": _load_bnb_copy(args.before_module).solve_branch_and_bound, **solvers}
+    runs = {}
+    for name, solver in solvers.items():
+        cpu, wall = _cpu_seconds(), time.perf_counter()
+        result = solver(data, initial=start, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds)
+        runs[name] = (result, time.perf_counter() - wall, _cpu_seconds() - cpu)
+    true_t = scene.cam_from_gripper[:3, 3]
+    rows = [
+        ("seconds (wall)", lambda r, w, c: f"{r.seconds:.1f}"),
+        ("CPU seconds, all processes", lambda r, w, c: f"{c:.1f}"),
+        ("  of which lower-bound bisection (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
+        ("certified", lambda r, w, c: f"{r.certified} ({r.stopped_by})"),
+        ("nodes (cubes tested)", lambda r, w, c: f"{r.nodes}"),
+        ("LPs (search)", lambda r, w, c: f"{r.lps}"),
+        ("LPs (lower bound)", lambda r, w, c: f"{getattr(r, 'lower_bound_lps', 'not counted')}"),
+        ("ms per LP (build + solve) *", lambda r, w, c: f"{1e3 * r.lp_seconds / max(r.lps, 1):.3f}"),
+        ("HiGHS ms per LP *", lambda r, w, c: f"{1e3 * r.highs_seconds / max(r.lps, 1):.3f}"),
+        ("CPU s / HiGHS s in the search *", lambda r, w, c: f"{c / max(r.highs_seconds, 1e-9):.1f}"),
+        ("residual (rad)", lambda r, w, c: f"{r.residual_linf_rad:.9g}"),
+        ("lower bound (rad)", lambda r, w, c: f"{r.lower_bound_rad:.6g}"),
+        ("rotation error (deg)", lambda r, w, c: f"{rotation_error_deg(r.cam_from_gripper, scene.cam_from_gripper):.5f}"),
+        ("translation error (robot units)", lambda r, w, c: f"{np.linalg.norm(r.cam_from_gripper[:3, 3] - true_t):.4f}"),
+    ]
+    print(f"{'':40}" + "".join(f"{name:>22}" for name in runs))
+    for label, cell in rows:
+        print(f"{label:40}" + "".join(f"{cell(*run):>22}" for run in runs.values()))
+    print("* LP times: CPU time of the solving thread since this change (HiGHS's getRunTime, wall clock, in copies "
+          "of bnb.py before it: inflated on a loaded machine); the ratio divides all CPU by the search's HiGHS time")
+    print(f"paper: 85 s on 8 threads in C++; target < 60 s on 2 cores; true X's residual "
+          f"{solution_residual(data, scene.cam_from_gripper)[0]:.6g} rad")
+    if "before" in runs:
+        a, b = runs["before"][0], runs["after"][0]
+        print(f"before vs after: residual difference {abs(a.residual_linf_rad - b.residual_linf_rad):.2e} rad, "
+              f"solutions {rotation_error_deg(a.cam_from_gripper, b.cam_from_gripper):.2e} deg and "
+              f"{np.linalg.norm(a.cam_from_gripper[:3, 3] - b.cam_from_gripper[:3, 3]):.2e} units apart; "
+              f"speed-up {runs['before'][1] / runs['after'][1]:.2f} (wall), {runs['before'][2] / runs['after'][2]:.2f} (CPU)")
+    levels = {name: {f"{level.sigma:.2e}": level for level in run[0].levels} for name, run in runs.items()}
+    sigmas = sorted({s for by_sigma in levels.values() for s in by_sigma}, key=float, reverse=True)
+    print("per level: cubes / feasible / LPs / rejected before an LP" + (" (before | after)" if len(runs) > 1 else ""))
+    for sigma in sigmas:
+        cells = []
+        for by_sigma in levels.values():
+            level = by_sigma.get(sigma)
+            cells.append("-" if level is None else f"{level.cubes:>6} {level.feasible:>6} {level.lps:>6} {level.pretest_rejected:>6}")
+        print(f"  sigma {sigma}: " + " | ".join(f"{cell:>27}" for cell in cells))
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and of its finished worker processes."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _load_bnb_copy(path: str):
+    """A saved copy of colmap_autocal/handeye/bnb.py as a module of its own (registered so workers can unpickle it)."""
+    spec = importlib.util.spec_from_file_location("bnb_before", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bnb_before"] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def main() -> None:
@@ -190,6 +284,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--noise", type=float, default=1e-3, help="timing task noise (rad)")
     parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument("--before-module", default=None,
+                        help="timing: also run a saved copy of bnb.py (a file path) on the same task, side by side")
+    parser.add_argument("--deformation", type=float, default=GRID_DEFORMATION,
+                        help="planar: bend of the believed grid, relative to its side (paper: 5%%)")
     args = parser.parse_args()
     {"ball": ball, "planar": planar, "timing": timing}[args.task](args)
 

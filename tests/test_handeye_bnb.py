@@ -135,8 +135,9 @@ def test_full_search_from_all_rotations_is_certified_and_lower_bound_is_valid():
     assert result.residual_linf_rad <= true_residual + 1e-9
     assert result.residual_linf_rad <= min(b.residual_linf_rad for b in result.baselines) + 1e-12
     assert 0.0 <= result.lower_bound_rad <= result.residual_linf_rad
-    assert [level.sigma for level in result.levels] == pytest.approx([np.pi / 2**k for k in range(5)])
-    assert [level.cubes for level in result.levels][:4] == [1, 8, 64, 408]
+    # Algorithm 3 tests the levels above sigma_min only: pi/16 < 0.3 is where it stops.
+    assert [level.sigma for level in result.levels] == pytest.approx([np.pi / 2**k for k in range(4)])
+    assert [level.cubes for level in result.levels] == [1, 8, 64, 408]
     assert result.nodes == sum(level.cubes for level in result.levels)
     assert _errors(result.cam_from_gripper, truth)[0] < 0.5
 
@@ -147,3 +148,45 @@ def test_limits_give_an_uncertified_result():
     result = calibrate_hand_eye(data, workers=1, max_nodes=200)
     assert not result.certified and result.stopped_by == "node_limit"
     assert result.lower_bound_rad == 0.0
+
+
+def test_batch_verdicts_do_not_depend_on_hints_or_batching():
+    """Skipping LPs (a hint or a neighbour's t' satisfying all rows) never changes a verdict; the vectorized
+    geometry (cross maps, per-motion residuals) matches epipolar_residuals at the centres."""
+    scene = ball_scene(1, 5e-4, n_points=60, seed=13)
+    data = _data(scene)
+    problem = FeasibilityProblem(data)
+    truth = scene.cam_from_gripper
+    eps, _ = solution_residual(data, truth)
+    alpha = vector_from_rotation(truth[:3, :3])
+    t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    rng = np.random.default_rng(2)
+    lps_saved = 0
+    for sigma in (0.02, 4e-3, 1e-3):
+        centers = alpha + rng.uniform(-6 * sigma, 6 * sigma, size=(24, 3))
+        alone = [problem.test(c, sigma, eps) for c in centers]
+        batch = problem.test_batch(centers, sigma, eps, np.tile(t_true, (len(centers), 1)))
+        assert [o.feasible for o in alone] == [o.feasible for o in batch]
+        assert [o.pretest_rejected for o in alone] == [o.pretest_rejected for o in batch]
+        lps_saved += sum(o.lp_solved for o in alone) - sum(o.lp_solved for o in batch)
+        for center, outcome in zip(centers, batch):
+            if outcome.t_prime is not None and np.isfinite(outcome.residual):
+                residual, chiral = problem.residuals(rotation_from_vector(center), outcome.t_prime)
+                assert chiral and residual == pytest.approx(outcome.residual, abs=1e-12)
+    assert lps_saved > 0
+
+
+def test_lower_bound_is_below_the_optimum_of_a_small_full_search():
+    """The certificate's bisection (cubes refuted at an eps are not retested below it) stays below the optimum,
+    itself at most the true X's residual; a search with the true X as the start cannot end above it."""
+    scene = ball_scene(0, 5e-3, n_points=30, n_poses=5, seed=32)
+    data = _data(scene)
+    truth = scene.cam_from_gripper
+    true_residual, _ = solution_residual(data, truth)
+    center = vector_from_rotation(truth[:3, :3]) + 0.01
+    result = solve_branch_and_bound(
+        data, initial=truth, sigma_min=0.002, workers=1, root_center=center, root_half_side=0.03
+    )
+    assert result.certified
+    assert 0.0 < result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
+    assert result.lower_bound_lps > 0

@@ -12,6 +12,7 @@ from colmap_autocal.handeye.geometry import (
     motion_axis_perturbation,
     rotation_from_vector,
     subdivide,
+    widened_bands,
 )
 
 SIGMAS = (0.4, 0.1, 0.01, 1e-3)
@@ -118,3 +119,20 @@ def test_subdivision_covers_the_cube_and_ball_test_keeps_cubes_meeting_the_ball(
     assert np.allclose(np.abs(children), np.pi / 2)
     centers = np.array([[0.0, 0.0, 0.0], [3.0, 3.0, 3.0], [np.pi + 0.1, 0.0, 0.0]])
     assert cube_meets_ball(centers, 0.2).tolist() == [True, False, True]
+
+
+@pytest.mark.parametrize("sigma", SIGMAS)
+def test_band_functions_of_sin_phi_agree_with_gamma_bound(sigma):
+    """widened_bands (the search's trigonometry-free form) agrees with gamma_bound of phi."""
+    rng = np.random.default_rng(5)
+    phi = np.concatenate([rng.uniform(0, np.pi, 4000), [0.0, np.pi / 2, np.pi]])
+    for beta in (0.05, 0.5, 2.0, 3.1):
+        psi = float(motion_axis_perturbation(beta, sigma))
+        gamma = gamma_bound(phi, np.full(phi.shape, beta), sigma)
+        for eps in (1e-3, 0.05, 0.5):
+            usable, cos_d, sin_d = widened_bands(np.sin(phi), psi, sigma, eps)
+            delta = eps + gamma
+            clear = np.abs(delta - np.pi / 2) > 1e-9  # away from the boundary, where rounding may decide
+            assert np.array_equal(usable[clear], (delta < np.pi / 2)[clear])
+            assert np.allclose(cos_d[usable], np.cos(delta[usable]), atol=1e-12)
+            assert np.allclose(sin_d[usable], np.sin(delta[usable]), atol=1e-12)

@@ -7,8 +7,9 @@ Sect. 5.2 are built for the rotation at the centre with the widened bands
 eps_min + gamma_ij (gamma from :func:`geometry.gamma_bound`, our derivation), the
 constraints selected and pre-tested in 2D as in Algorithm 1.  A feasible LP's t'
 is refined by Problem 6 and gives a candidate solution (Algorithm 2).  The search
-stops when the cubes reach sigma_min; a bisection on eps over the surviving cubes
-then gives a certified lower bound of the optimum.
+stops when the cubes reach sigma_min: as in Algorithm 3, the children of the last
+level tested (half-side <= sigma_min) are not tested themselves.  A bisection on eps
+over the surviving cubes then gives a certified lower bound of the optimum.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -16,7 +17,12 @@ the two of Sect. 5.2; a pair whose pyramid cannot be told apart from its mirror
 image over the whole cube gives no constraint.
 
 Feasibility tests run in worker processes, which get the data once (initializer)
-and then only batches of cube centres.
+and then only batches of cube centres.  Speed (bench/bench_handeye.py timing): the
+geometry of a batch of cubes is vectorized over all correspondences of a motion
+(v x R_A u as one matrix product, bands without trigonometry, components as
+separate arrays); an LP is skipped when a known t' (the parent's, or any LP solution
+of the batch) satisfies all its rows, which only ever proves feasibility; the LP goes
+to HiGHS as arrays, without a HighsLp object.
 """
 
 from __future__ import annotations
@@ -30,13 +36,14 @@ from dataclasses import dataclass, field
 
 import highspy
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from colmap_autocal.handeye.geometry import (
     chirality_margin,
     cube_meets_ball,
     cube_rotation_radius,
     epipolar_residuals,
-    gamma_bound,
+    widened_bands,
     motion_axis_perturbation,
     rotation_from_vector,
     subdivide,
@@ -53,7 +60,31 @@ CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAI
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_ITERATIONS = 8  # Levenberg-Marquardt steps of Problem 6
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
+REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
 LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
+MAX_BATCH = 256  # cubes per vectorized feasibility call (larger batches amortize numpy's per-call cost)
+
+# The fixed parts of Problem 5's LP (columns t'_1, t'_2, t'_3, s): maximize s, s <= 1.
+_LP_COST = np.array([0.0, 0.0, 0.0, -1.0])
+_LP_COL_LOWER = np.full(4, -highspy.kHighsInf)
+_LP_COL_UPPER = np.array([highspy.kHighsInf, highspy.kHighsInf, highspy.kHighsInf, 1.0])
+_LP_INTEGRALITY = np.zeros(4, dtype=np.int32)  # all continuous
+_COLWISE = int(highspy.MatrixFormat.kColwise)
+_MINIMIZE = int(highspy.ObjSense.kMinimize)
+
+
+def quiet_highs() -> highspy.Highs:
+    """A HiGHS instance that logs nothing, not even its banner.
+
+    ``highspy.Highs()`` enables its callbacks in the constructor, which prints the
+    banner before output_flag can be set (HiGHS issues #1932, #2749); the core class
+    underneath has the same solver methods and does not.
+    """
+    core = getattr(getattr(highspy, "_core", None), "_Highs", None)
+    # the core class is private: should a release drop it, a banner is the only cost
+    highs = core() if core is not None else highspy.Highs()
+    highs.setOptionValue("output_flag", False)
+    return highs
 
 
 @dataclass(frozen=True)
@@ -63,8 +94,8 @@ class NodeOutcome:
     t_prime: np.ndarray | None  # candidate t' (normalized units)
     constraints: int  # rows of the LP (0: no constraint, feasible by default)
     lp_solved: bool  # False when the cube's hint already satisfied the constraints
-    lp_seconds: float  # wall time of building and solving the LP
-    highs_seconds: float  # HiGHS's own run time
+    lp_seconds: float  # CPU time of building and solving the LP
+    highs_seconds: float  # CPU time inside HiGHS's run()
     pretest_rejected: bool  # infeasibility decided before any LP (2D pre-test or chirality)
 
 
@@ -92,11 +123,13 @@ class HandEyeResult:
     sigma_min: float
     initial_residual_rad: float  # eps_min the search started from (the start after its local descent)
     lps: int
-    lp_seconds: float  # total wall time in the LPs (building + solving)
-    highs_seconds: float  # of which inside HiGHS
+    lp_seconds: float  # total CPU time in the LPs (building + solving), all workers
+    highs_seconds: float  # of which inside HiGHS's run()
     workers: int
     levels: tuple[LevelStats, ...] = ()
     baselines: tuple = field(default=())  # BaselineResult, when asked
+    lower_bound_seconds: float = 0.0  # wall time of the certificate's bisection (included in seconds)
+    lower_bound_lps: int = 0  # LPs of the bisection (not in lps)
 
     @property
     def gap_rad(self) -> float:
@@ -116,6 +149,11 @@ class FeasibilityProblem:
         self.v = np.asarray(data.v, float)[order]
         self.motion = np.asarray(data.motion)[order]
         self.bounds = np.searchsorted(self.motion, np.arange(len(self.rotation_b) + 1))
+        # Per motion, components first (3, m): the layout of the vectorized geometry.
+        self._u_t = [np.ascontiguousarray(self.u[a:b].T) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
+        self._v_t = [np.ascontiguousarray(self.v[a:b].T) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
+        # c = v x R_A u is linear in the 9 entries of R_A: one (9, 3m) map per motion makes it a matrix product.
+        self._cross_maps = [_cross_map(u, v) for u, v in zip(self._u_t, self._v_t)]
         self.max_constraints = max_constraints
         self._highs: highspy.Highs | None = None
 
@@ -140,7 +178,6 @@ class FeasibilityProblem:
         G_i = R_bar (R_B_i - I), h_i = R_bar t_B_i.  Shapes: g (K, n, 3, 3),
         h (K, n, 3), c_hat (K, M, 3), t_prime (K, 3).
         """
-        starts = self.bounds[:-1]
 
         def evaluate(tp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
             t = (np.einsum("knij,kj->kni", g, tp) + h)[:, self.motion]
@@ -153,13 +190,13 @@ class FeasibilityProblem:
         damping = np.full(len(t_prime), 1e-3)
         r, t_hat, scale, cost = evaluate(t_prime)
         active = np.ones(len(t_prime), bool)
+        jac = np.empty_like(c_hat)
         for _ in range(REFINE_ITERATIONS):
             grad_t = (c_hat - np.sum(c_hat * t_hat, axis=2, keepdims=True) * t_hat) / np.maximum(scale, 1e-300)[..., None]
-            # J^T J and J^T r summed per motion first: J_m = grad_t_m^T G_i(m).
-            outer = np.add.reduceat(grad_t[..., :, None] * grad_t[..., None, :], starts, axis=1)  # (K, n, 3, 3)
-            gr = np.add.reduceat(grad_t * r[..., None], starts, axis=1)  # (K, n, 3)
-            jtj = np.einsum("knai,knab,knbj->kij", g, outer, g)
-            jtr = np.einsum("knai,kna->ki", g, gr)
+            for i, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:])):
+                jac[:, a:b] = grad_t[:, a:b] @ g[:, i]  # rows grad_t^T G_i of motion i
+            jtj = jac.transpose(0, 2, 1) @ jac
+            jtr = (jac.transpose(0, 2, 1) @ r[..., None])[..., 0]
             diag = np.einsum("kii->ki", jtj) + 1e-12
             system = jtj + damping[:, None, None] * np.einsum("ki,ij->kij", diag, np.eye(3))
             step = -np.linalg.solve(system, jtr[..., None])[..., 0]
@@ -182,29 +219,22 @@ class FeasibilityProblem:
     def _solve_lp(self, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
         """max s subject to rows t' - s >= rhs, s <= 1; returns (s, t', HiGHS seconds)."""
         if self._highs is None:
-            self._highs = highspy.Highs()
-            self._highs.setOptionValue("output_flag", False)
+            self._highs = quiet_highs()
             self._highs.setOptionValue("presolve", "off")
-            self._highs.setOptionValue("simplex_strategy", 4)  # primal simplex: fastest on these 4-column LPs
+            self._highs.setOptionValue("simplex_strategy", 1)  # dual simplex: the fastest on these 4-column LPs
         highs = self._highs
-        inf = highspy.kHighsInf
         m = len(rows)
-        lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = 4, m
-        lp.col_cost_ = np.array([0.0, 0.0, 0.0, -1.0])
-        lp.col_lower_ = np.full(4, -inf)
-        lp.col_upper_ = np.array([inf, inf, inf, 1.0])
-        lp.row_lower_ = rhs
-        lp.row_upper_ = np.full(m, inf)
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = np.arange(0, 4 * m + 1, m, dtype=np.int32)
-        lp.a_matrix_.index_ = np.tile(np.arange(m, dtype=np.int32), 4)
-        lp.a_matrix_.value_ = np.column_stack([rows, -np.ones(m)]).T.ravel()
-        highs.clearModel()
-        highs.passModel(lp)
-        before = highs.getRunTime()
-        highs.run()
-        own = highs.getRunTime() - before
+        # Arrays straight into passModel: filling a HighsLp attribute by attribute cost more than the solve.
+        status = highs.passModel(
+            4, m, 4 * m, _COLWISE, _MINIMIZE, 0.0, _LP_COST, _LP_COL_LOWER, _LP_COL_UPPER,
+            np.ascontiguousarray(rhs), np.full(m, highspy.kHighsInf), np.arange(0, 4 * m, m, dtype=np.int32),
+            np.tile(np.arange(m, dtype=np.int32), 4), np.concatenate([rows.T.ravel(), np.full(m, -1.0)]), _LP_INTEGRALITY,
+        )
+        # CPU time of this thread: on a shared machine HiGHS's own (wall) run time counts other processes too.
+        before = time.thread_time()
+        if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
+            return math.inf, np.zeros(3), time.thread_time() - before
+        own = time.thread_time() - before
         if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
             # Never prune on a solver failure: report the cube feasible without a candidate.
             return math.inf, np.zeros(3), own
@@ -221,8 +251,10 @@ class FeasibilityProblem:
     ) -> list[NodeOutcome]:
         """Algorithm 2 for K cubes of half-side sigma at eps_min = eps, vectorized over the cubes.
 
-        ``hints`` (K, 3), NaN for none: a t' per cube (the parent's solution); when it
-        satisfies the cube's constraints the LP is feasible and is not solved.
+        ``hints`` (K, 3), NaN for none: a t' per cube (the parent's solution).  Any t'
+        that satisfies a cube's constraints proves its LP feasible, and the LP is then
+        not solved: the cube's hint is tried first, then the solution of every LP solved
+        in the batch (siblings and neighbours share most of their feasible sets).
         """
         k_cubes = len(centers)
         no_incumbent = eps >= np.pi / 2
@@ -231,74 +263,85 @@ class FeasibilityProblem:
         r_bar = rotation_from_vector(centers).reshape(k_cubes, 3, 3)
         g = r_bar[:, None] @ (self.rotation_b - np.eye(3))[None]  # (K, n, 3, 3)
         h = np.einsum("kij,nj->kni", r_bar, self.t_b)  # (K, n, 3)
-        psi = motion_axis_perturbation(self.beta, sigma)
+        r_a = r_bar[:, None] @ self.rotation_b[None] @ r_bar.transpose(0, 2, 1)[:, None]  # (K, n, 3, 3)
         if no_incumbent:
             # Nothing can be pruned yet; every cube proposes a candidate from its centre.
-            t_ls = self._least_squares_t(r_bar, g, h)
-            return self._candidates(r_bar, g, h, np.arange(k_cubes), t_ls, [(0, False, 0.0, 0.0)] * k_cubes)
+            t_ls = self._least_squares_t(r_a, g, h)
+            return self._candidates(r_a, g, h, np.arange(k_cubes), t_ls, [(0, False, 0.0, 0.0)] * k_cubes)
 
+        psi = motion_axis_perturbation(self.beta, sigma)
         rejected = np.zeros(k_cubes, bool)
-        rows: list[list[np.ndarray]] = [[] for _ in range(k_cubes)]
-        rhs: list[list[np.ndarray]] = [[] for _ in range(k_cubes)]
+        pieces = []
         # Motions with small rotations have the tightest bands: they reject cubes first, and
         # cubes already proven infeasible skip the remaining motions.
         for i in np.argsort(self.beta, kind="stable"):
             alive = np.flatnonzero(~rejected)
             if len(alive) == 0:
                 break
-            sl = slice(self.bounds[i], self.bounds[i + 1])
-            c_hat, b, phi = self._center_geometry(r_bar[alive], i)
-            delta = eps + gamma_bound(phi, np.full(phi.shape, self.beta[i]), sigma)
-            usable = (psi[i] < phi) & (psi[i] < np.pi - phi) & (delta < np.pi / 2)
-            margin = chirality_margin(sigma, psi[i], np.linalg.norm(b, axis=2))
-            verdict, normals, keep = self._select(c_hat, delta, b, margin, usable)
-            rejected[alive[verdict]] = True
-            if normals is None:
-                continue
-            row = normals @ g[alive, i]
-            value = -(normals @ h[alive, i][..., None])[..., 0]
-            for n in np.flatnonzero(keep.any(axis=1) & ~verdict):
-                rows[alive[n]].append(row[n][keep[n]])
-                rhs[alive[n]].append(value[n][keep[n]])
+            infeasible, normals, use = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
+            rejected[alive[infeasible]] = True
+            if normals is not None:
+                pieces.append((alive, normals @ g[alive, i], -(normals @ h[alive, i][..., None])[..., 0], use))
+        # All rows of a cube side by side, unused ones masked: (K, F, 3), (K, F), (K, F).
+        width = sum(piece[1].shape[1] for piece in pieces)
+        rows, rhs, use = np.zeros((k_cubes, width, 3)), np.zeros((k_cubes, width)), np.zeros((k_cubes, width), bool)
+        col = 0
+        for alive, a, b, mask in pieces:
+            f = a.shape[1]
+            rows[alive, col : col + f], rhs[alive, col : col + f], use[alive, col : col + f] = a, b, mask
+            col += f
+        use &= ~rejected[:, None]
+        counts = np.count_nonzero(use, axis=1)
 
         outcomes: list[NodeOutcome | None] = [None] * k_cubes
-        lp_feasible, lp_t = [], []
-        for k in range(k_cubes):
-            if rejected[k]:
-                outcomes[k] = NodeOutcome(False, math.inf, None, 0, False, 0.0, 0.0, True)
-                continue
-            if not rows[k]:
-                outcomes[k] = NodeOutcome(True, math.inf, None, 0, False, 0.0, 0.0, False)
-                continue
-            a, r_hs = np.concatenate(rows[k]), np.concatenate(rhs[k])
-            if hints is not None and np.all(np.isfinite(hints[k])) and np.min(a @ hints[k] - r_hs) >= 0:
-                outcomes[k] = (len(a), False, 0.0, 0.0)
-                lp_feasible.append(k)
-                lp_t.append(hints[k])
-                continue
-            start = time.perf_counter()
-            s, t_prime, own = self._solve_lp(a, r_hs)
-            seconds = time.perf_counter() - start
+        for k in np.flatnonzero(rejected):
+            outcomes[k] = NodeOutcome(False, math.inf, None, 0, False, 0.0, 0.0, True)
+        for k in np.flatnonzero(~rejected & (counts == 0)):
+            outcomes[k] = NodeOutcome(True, math.inf, None, 0, False, 0.0, 0.0, False)
+        pending = np.flatnonzero(counts > 0)
+        found = np.full((k_cubes, 3), np.nan)
+        stats: dict[int, tuple] = {}
+
+        def accept(idx: np.ndarray, t_prime: np.ndarray) -> np.ndarray:
+            """Marks the cubes ``idx`` that t_prime ((3,) or (len(idx), 3)) satisfies; returns the others."""
+            t_prime = np.broadcast_to(t_prime, (len(idx), 3))
+            finite = np.all(np.isfinite(t_prime), axis=1)
+            slack = np.einsum("kfj,kj->kf", rows[idx], np.where(finite[:, None], t_prime, 0.0)) - rhs[idx]
+            ok = finite & np.all((slack >= 0) | ~use[idx], axis=1)
+            for n in np.flatnonzero(ok):
+                found[idx[n]] = t_prime[n]
+                stats[int(idx[n])] = (int(counts[idx[n]]), False, 0.0, 0.0)
+            return idx[~ok]
+
+        if hints is not None and len(pending):
+            pending = accept(pending, np.asarray(hints, float)[pending])
+        while len(pending):
+            k, pending = pending[0], pending[1:]
+            start = time.thread_time()
+            s, t_prime, own = self._solve_lp(rows[k][use[k]], rhs[k][use[k]])
+            seconds = time.thread_time() - start
             if s < -LP_TOLERANCE:
-                outcomes[k] = NodeOutcome(False, math.inf, None, len(a), True, seconds, own, False)
+                outcomes[k] = NodeOutcome(False, math.inf, None, int(counts[k]), True, seconds, own, False)
             elif not math.isfinite(s):
-                outcomes[k] = NodeOutcome(True, math.inf, None, len(a), True, seconds, own, False)
+                outcomes[k] = NodeOutcome(True, math.inf, None, int(counts[k]), True, seconds, own, False)
             else:
-                outcomes[k] = (len(a), True, seconds, own)  # completed below
-                lp_feasible.append(k)
-                lp_t.append(t_prime)
-        if lp_feasible:
-            stats = [outcomes[k] for k in lp_feasible]
-            for k, outcome in zip(lp_feasible, self._candidates(r_bar, g, h, np.array(lp_feasible), np.array(lp_t), stats, eps)):
+                found[k] = t_prime
+                stats[int(k)] = (int(counts[k]), True, seconds, own)
+                if len(pending):
+                    pending = accept(pending, t_prime)
+        if stats:
+            idx = np.array(sorted(stats))
+            for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
                 outcomes[k] = outcome
         return outcomes
 
-    def _least_squares_t(self, r_bar: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
+    def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""
-        normal = np.zeros((len(r_bar), 3, 3))
-        rhs = np.zeros((len(r_bar), 3))
+        normal = np.zeros((len(r_a), 3, 3))
+        rhs = np.zeros((len(r_a), 3))
         for i in range(len(self.rotation_b)):
-            c_hat = self._center_geometry(r_bar, i)[0]
+            c, _ = self._motion_geometry(r_a[:, i], i)
+            c_hat = (c / np.maximum(np.linalg.norm(c, axis=1, keepdims=True), 1e-300)).transpose(0, 2, 1)
             a = c_hat @ g[:, i]  # rows c^T G_i
             value = -(c_hat @ h[:, i][..., None])[..., 0]
             normal += a.transpose(0, 2, 1) @ a
@@ -307,7 +350,7 @@ class FeasibilityProblem:
 
     def _candidates(
         self,
-        r_bar: np.ndarray,
+        r_a: np.ndarray,
         g: np.ndarray,
         h: np.ndarray,
         idx: np.ndarray,
@@ -320,18 +363,20 @@ class FeasibilityProblem:
 
         Problem 6 only serves the upper bound (Sect. 6), never the pruning: it is run where
         the starting point's residual is below REFINE_FACTOR * eps_min, as far-off
-        centres of large cubes cannot beat eps_min and dominated the run time.
+        centres of large cubes cannot beat eps_min and dominated the run time, and from
+        the REFINE_PER_BATCH best starting points of the batch only: neighbouring centres
+        of small cubes refine to nearly the same point, and the search's best point is
+        polished by the L-inf descent at the end anyway.
         """
-        parts = [self._center_geometry(r_bar[idx], i) for i in range(len(self.rotation_b))]
-        c_hat = np.concatenate([p[0] for p in parts], axis=1)
-        b = np.concatenate([p[1] for p in parts], axis=1)
-        res_lp, chi_lp = self._center_residual(g[idx], h[idx], c_hat, b, t_lp)
+        res_lp, chi_lp = self._center_residual(r_a[idx], g[idx], h[idx], t_lp)
         res_lp = np.where(chi_lp, res_lp, math.inf)
         t_ref, res_ref = t_lp.copy(), np.full(len(idx), math.inf)
         near = np.flatnonzero(np.minimum(res_lp, np.pi / 2) < REFINE_FACTOR * eps)
+        near = near[np.argsort(res_lp[near], kind="stable")[:REFINE_PER_BATCH]]
         if len(near):
-            t_ref[near] = self.refine(g[idx[near]], h[idx[near]], c_hat[near], t_lp[near])
-            res_near, chi_near = self._center_residual(g[idx[near]], h[idx[near]], c_hat[near], b[near], t_ref[near])
+            sub = idx[near]
+            t_ref[near] = self.refine(g[sub], h[sub], self._unit_normals(r_a[sub]), t_lp[near])
+            res_near, chi_near = self._center_residual(r_a[sub], g[sub], h[sub], t_ref[near])
             res_ref[near] = np.where(chi_near, res_near, math.inf)
         out = []
         for n, stat in enumerate(stats):
@@ -343,32 +388,47 @@ class FeasibilityProblem:
                 out.append(NodeOutcome(True, math.inf, t_lp[n], *stat, False))
         return out
 
-    def _center_geometry(self, r_bar: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For motion i at K centre rotations: unit epipolar normals c_hat, v - w and phi = angle(v, w).
+    def _motion_geometry(self, r_a: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """For motion i at K centre rotations R_A (K, 3, 3): epipolar normals c = v x w and w = R_A u, both (K, 3, m).
 
-        w = R_bar R_B R_bar^T u, computed without forming R_A per correspondence.
+        Components first, so that w is one matrix product over all correspondences and
+        the cross and dot products are elementwise on contiguous rows.
         """
-        sl = slice(self.bounds[i], self.bounds[i + 1])
-        w = ((self.u[sl][None] @ r_bar) @ self.rotation_b[i].T) @ r_bar.transpose(0, 2, 1)
-        v = self.v[sl][None]
-        c = np.cross(v, w)
-        sin_phi = np.linalg.norm(c, axis=2)
-        phi = np.arctan2(sin_phi, np.sum(v * w, axis=2))
-        return c / np.maximum(sin_phi, 1e-300)[..., None], v - w, phi
+        m = self._u_t[i].shape[1]
+        w = (r_a.reshape(-1, 3) @ self._u_t[i]).reshape(len(r_a), 3, m)
+        return (r_a.reshape(-1, 9) @ self._cross_maps[i]).reshape(len(r_a), 3, m), w
+
+    def _unit_normals(self, r_a: np.ndarray) -> np.ndarray:
+        """Unit epipolar normals c_hat of every correspondence at K centre rotations, (K, M, 3)."""
+        c_hat = []
+        for i in range(len(self.rotation_b)):
+            c, _ = self._motion_geometry(r_a[:, i], i)
+            c_hat.append(c / np.maximum(np.sqrt(np.einsum("kcm,kcm->km", c, c)), 1e-300)[:, None])
+        return np.concatenate(c_hat, axis=2).transpose(0, 2, 1)
 
     def _center_residual(
-        self, g: np.ndarray, h: np.ndarray, c_hat: np.ndarray, b: np.ndarray, t_prime: np.ndarray
+        self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray, t_prime: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """L-inf residual and weak chirality at the centre rotations, for K cubes."""
-        t = (np.einsum("knij,kj->kni", g, t_prime) + h)[:, self.motion]
-        norm = np.maximum(np.linalg.norm(t, axis=2), 1e-300)
-        residual = np.max(np.arcsin(np.clip(np.abs(np.sum(c_hat * t, axis=2)) / norm, 0, 1)), axis=1)
-        return residual, np.all(np.sum(t * b, axis=2) >= 0, axis=1)
+        """L-inf residual and weak chirality at the centre rotations, for K cubes (as epipolar_residuals)."""
+        t_a = np.einsum("knij,kj->kni", g, t_prime) + h
+        worst = np.zeros(len(t_a))
+        chiral = np.ones(len(t_a), bool)
+        for i in range(len(self.rotation_b)):
+            c, w = self._motion_geometry(r_a[:, i], i)
+            t = t_a[:, i]
+            denom = np.sqrt(np.einsum("kcm,kcm->km", c, c)) * np.linalg.norm(t, axis=1)[:, None]
+            dot = np.abs(np.einsum("kcm,kc->km", c, t))
+            # A vanishing c or t_A counts as the worst residual, pi/2, as in epipolar_residuals.
+            ratio = np.divide(dot, denom, out=np.ones(denom.shape), where=denom > 1e-300)
+            worst = np.maximum(worst, np.max(ratio, axis=1, initial=0.0))
+            chiral &= np.all(t @ self._v_t[i] - np.einsum("kcm,kc->km", w, t) >= 0, axis=1)
+        # asin is increasing: take it of the largest ratio only.
+        return np.arcsin(np.minimum(worst, 1.0)), chiral
 
     def _select(
-        self, c_hat: np.ndarray, delta: np.ndarray, b: np.ndarray, margin: np.ndarray, usable: np.ndarray
+        self, r_a: np.ndarray, i: int, sigma: float, eps: float, psi: float
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Algorithm 1 for one motion and K cubes (arrays (K, m, ...)).
+        """Algorithm 1 for motion i and K cubes with centre rotations R_A (K, 3, 3).
 
         Returns (infeasible (K,), face normals (K, F, 3) or None, which faces to use (K, F)).
         The base j has the widest aperture; pairs (j, k) meeting Inequalities 2 and 3 are
@@ -378,80 +438,121 @@ class FeasibilityProblem:
         robustly on the negative side of v_k - w_k proves infeasibility, and so does an empty
         intersection of the pyramids' projections onto the base plane (the 2D pre-test).
         """
-        k_cubes, m = usable.shape
+        k_cubes, m = len(r_a), self._u_t[i].shape[1]
         none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool))
         if m < 2:
             return none
-        ar = np.arange(k_cubes)
-        dl = np.where(usable, delta, np.inf)
-        j = np.argmin(dl, axis=1)
-        has_base = np.sum(usable, axis=1) >= 2
-        cj, dj, bj, mj = c_hat[ar, j], dl[ar, j], b[ar, j], margin[ar, j]
-        cos = (c_hat @ cj[:, :, None])[..., 0]
-        theta = np.arccos(np.clip(cos, -1.0, 1.0))
-        # Inequalities 2 and 3: both pairs of nappes intersect.
-        meet = usable & has_base[:, None] & (theta > dj[:, None] + dl) & (theta < np.pi - dj[:, None] - dl)
-        meet[ar, j] = False
-        if not np.any(meet):
+        c = (r_a.reshape(-1, 9) @ self._cross_maps[i]).reshape(k_cubes, 3, m)
+        sin_phi = np.sqrt(np.einsum("kcm,kcm->km", c, c))  # |v x w| = sin angle(v, w)
+        # Lemma 9's condition and a band narrower than the sphere; cos and sin of the half-width delta.
+        usable, cos_d, sin_d = widened_bands(sin_phi, psi, sigma, eps)
+        has_base = np.count_nonzero(usable, axis=1) >= 2
+        if not np.any(has_base):
             return none
-        order = np.argsort(np.where(meet, np.abs(cos), np.inf), axis=1, kind="stable")
-        # Only the first candidates can be among the max_constraints pairs taken (fewer
+        ar = np.arange(k_cubes)
+        j = np.argmax(np.where(usable, sin_phi, -1.0), axis=1)  # the widest aperture: delta falls as sin phi grows
+        inv = 1.0 / np.maximum(sin_phi, 1e-300)
+        cj_arr = c[ar, :, j] * inv[ar, j][:, None]
+        cos = np.einsum("kcm,kc->km", c, cj_arr) * inv
+        # Inequalities 2 and 3, angle(c_j, c_k) in (d_j + d_k, pi - d_j - d_k): |c_j . c_k| < cos(d_j + d_k).
+        meet = usable & has_base[:, None]
+        meet &= np.abs(cos) < cos_d[ar, j][:, None] * cos_d - sin_d[ar, j][:, None] * sin_d
+        meet[ar, j] = False
+        width = min(int(np.max(np.count_nonzero(meet, axis=1))), CANDIDATE_FACTOR * self.max_constraints)
+        if width == 0:
+            return none
+        # Only the first candidates by |c_j . c_k| can be among the max_constraints pairs taken (fewer
         # candidates is still a valid relaxation); CANDIDATE_FACTOR bounds the work per cube.
-        width = min(int(np.max(np.sum(meet, axis=1))), CANDIDATE_FACTOR * self.max_constraints)
-        order = order[:, :width]
-        take = lambda a: np.take_along_axis(a, order, axis=1)  # noqa: E731
-        meet, cos, dk, mk = take(meet), take(cos), take(np.where(usable, delta, 0.0)), take(margin)
-        ck = np.take_along_axis(c_hat, order[..., None], axis=1)
-        bk = np.take_along_axis(b, order[..., None], axis=1)
+        key = np.where(meet, np.abs(cos), np.inf)
+        part = np.argpartition(key, width - 1, axis=1)[:, :width] if width < m else np.broadcast_to(np.arange(m), (k_cubes, m))
+        order = np.take_along_axis(part, np.argsort(np.take_along_axis(key, part, axis=1), axis=1, kind="stable"), axis=1)
+        flat = order + (ar * m)[:, None]
+        take = lambda a: a.reshape(-1)[flat]  # noqa: E731  (K, m) -> (K, W); faster than take_along_axis
+        meet = take(meet)
+        # Components as separate (K, W) arrays from here: elementwise products beat matmul on 3-vectors.
+        # Values of pairs that do not meet are replaced by harmless ones; their faces are masked below.
+        cos, sk = np.where(meet, take(cos), 0.0), np.where(meet, take(sin_d), 0.0)
+        sj = np.where(has_base, sin_d[ar, j], 0.0)[:, None]
+        inv_k = take(inv)
+        c_flat = c.reshape(-1)
+        ck = tuple(c_flat[flat + (ar * 2 * m + a * m)[:, None]] * inv_k for a in range(3))
+        u_t, v_t = self._u_t[i], self._v_t[i]
+        w_k = np.einsum("kab,bkw->akw", r_a, u_t[:, order])
+        bk = tuple(v_t[a][order] - w_k[a] for a in range(3))
+        bj_arr = v_t[:, j].T - np.einsum("kab,bk->ka", r_a, u_t[:, j])
+        bj = tuple(bj_arr[:, a, None] for a in range(3))
+        cj = tuple(cj_arr[:, a, None] for a in range(3))
+        mj = chirality_margin(sigma, psi, np.linalg.norm(bj_arr, axis=1))[:, None]
+        mk = chirality_margin(sigma, psi, np.sqrt(_dot(bk, bk)))
 
-        d = np.cross(cj[:, None], ck)
-        d /= np.maximum(np.linalg.norm(d, axis=2, keepdims=True), 1e-300)
-        d *= np.where((d @ bj[:, :, None])[..., 0] >= 0, 1.0, -1.0)[..., None]
+        d = _cross(cj, ck)
+        scale = np.where(_dot(d, bj) >= 0, 1.0, -1.0) / np.maximum(np.sqrt(_dot(d, d)), 1e-300)
+        d = tuple(x * scale for x in d)
         one_minus = np.maximum(1.0 - cos * cos, 1e-300)
-        sj, sk = np.sin(dj)[:, None], np.sin(dk)
         edges = []
-        # Edges l (unit) with c_j . l = s1 sin(d_j), c_k . l = s2 sin(d_k), on the side of d.
+        # Edges l (unit) with c_j . l = s1 sin(d_j), c_k . l = s2 sin(d_k), on the side of d:
+        # l1 (+,+), l2 (+,-), l3 (-,-), l4 (-,+).
         for s1, s2 in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
             p, q = s1 * sj, s2 * sk
             a = (p - cos * q) / one_minus
             bb = (q - cos * p) / one_minus
             lam = np.sqrt(np.maximum(0.0, 1.0 - (a * p + bb * q)))
-            edges.append(a[..., None] * cj[:, None] + bb[..., None] * ck + lam[..., None] * d)
-        edges = np.stack(edges, axis=2)  # (K, W, 4, 3): l1 (+,+), l2 (+,-), l3 (-,-), l4 (-,+)
+            edges.append(tuple(a * cj[x] + bb * ck[x] + lam * d[x] for x in range(3)))
 
-        on_j = (edges @ bj[:, None, :, None])[..., 0]
-        on_k = (edges @ bk[..., None])[..., 0]
-        ok_j = meet & (np.min(on_j, axis=2) > mj[:, None])
-        infeasible = np.any(ok_j & (np.max(on_k, axis=2) < -mk), axis=1)
+        ok_j = meet & (np.minimum.reduce([_dot(edge, bj) for edge in edges]) > mj)
+        infeasible = np.any(ok_j & (np.maximum.reduce([_dot(edge, bk) for edge in edges]) < -mk), axis=1)
         keep = ok_j & (np.cumsum(ok_j, axis=1) <= self.max_constraints)
 
         # 2D pre-test in the base plane.
-        e1 = bj / np.maximum(np.linalg.norm(bj, axis=1, keepdims=True), 1e-300)
-        e2 = np.cross(cj, e1)
-        angles = np.arctan2((edges @ e2[:, None, :, None])[..., 0], (edges @ e1[:, None, :, None])[..., 0])
-        low = np.max(np.where(keep, np.min(angles, axis=2), -np.inf), axis=1)
-        high = np.min(np.where(keep, np.max(angles, axis=2), np.inf), axis=1)
+        e1 = tuple(x / np.maximum(np.linalg.norm(bj_arr, axis=1), 1e-300)[:, None] for x in bj)
+        e2 = _cross(cj, e1)
+        angles = [np.arctan2(_dot(edge, e2), _dot(edge, e1)) for edge in edges]
+        low = np.max(np.where(keep, np.minimum.reduce(angles), -np.inf), axis=1)
+        high = np.min(np.where(keep, np.maximum.reduce(angles), np.inf), axis=1)
         infeasible |= keep.any(axis=1) & (low > high)
 
         # Faces on the bands of k, (l4, l1) and (l2, l3), for every pair; those of the base once.
-        inside = edges.sum(axis=2)
+        inside = tuple(sum(edge[x] for edge in edges) for x in range(3))
         first = np.argmax(keep, axis=1)
-        base_edges = edges[ar, first]
-        normals = np.concatenate(
-            [
-                np.cross(edges[:, :, 3], edges[:, :, 0]),
-                np.cross(edges[:, :, 1], edges[:, :, 2]),
-                np.cross(base_edges[:, None, 0], base_edges[:, None, 1]),
-                np.cross(base_edges[:, None, 2], base_edges[:, None, 3]),
-            ],
-            axis=1,
-        )
-        inside_all = np.concatenate([inside, inside, inside[ar, first][:, None], inside[ar, first][:, None]], axis=1)
-        normals *= np.where(np.sum(normals * inside_all, axis=2) >= 0, 1.0, -1.0)[..., None]
-        norm = np.linalg.norm(normals, axis=2, keepdims=True)
+        base = [tuple(edge[x][ar, first][:, None] for x in range(3)) for edge in edges]
+        inside_base = tuple(x[ar, first][:, None] for x in inside)
         has = keep.any(axis=1)[:, None]
-        use = np.concatenate([keep, keep, has, has], axis=1) & (norm[..., 0] > 1e-12)
-        return infeasible, normals / np.maximum(norm, 1e-300), use
+        faces = (
+            (_cross(edges[3], edges[0]), inside, keep),
+            (_cross(edges[1], edges[2]), inside, keep),
+            (_cross(base[0], base[1]), inside_base, has),
+            (_cross(base[2], base[3]), inside_base, has),
+        )
+        normals = np.empty((k_cubes, 2 * width + 2, 3))
+        use, col = [], 0
+        for n, towards, mask in faces:
+            f = n[0].shape[1]
+            norm = np.sqrt(_dot(n, n))
+            scale = np.where(_dot(n, towards) >= 0, 1.0, -1.0) / np.maximum(norm, 1e-300)
+            for x in range(3):
+                normals[:, col : col + f, x] = n[x] * scale
+            use.append(mask & (norm > 1e-12))
+            col += f
+        return infeasible, normals, np.concatenate(use, axis=1)
+
+
+def _cross_map(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M (9, 3m) with (R.ravel() @ M).reshape(3, m) = v x (R u) for correspondences u, v given as (3, m)."""
+    skew = np.zeros((u.shape[1], 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -v[2], v[1], -v[0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = v[2], -v[1], v[0]
+    return np.einsum("map,qm->pqam", skew, u).reshape(9, 3 * u.shape[1])
+
+
+def _dot(a: tuple, b: tuple) -> np.ndarray:
+    """a . b for vectors given as three component arrays."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: tuple, b: tuple) -> tuple:
+    """a x b for vectors given as three component arrays."""
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
 
 # -- worker processes ---------------------------------------------------------------------------
 
@@ -461,6 +562,8 @@ _WORKER_PROBLEM: FeasibilityProblem | None = None
 def _init_worker(problem: FeasibilityProblem) -> None:
     global _WORKER_PROBLEM
     _WORKER_PROBLEM = problem
+    # The matrix products are small: BLAS threads would only compete with the other workers.
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def _run_batch(
@@ -487,7 +590,7 @@ class _Tester:
     def run(self, centers: np.ndarray, hints: np.ndarray, sigma: float, eps_of, on_done, should_stop) -> None:
         """Test ``centers``; eps_of() gives the current eps_min at submission, on_done(slice, outcomes)."""
         n = len(centers)
-        chunk = int(np.clip(math.ceil(n / (4 * self.workers)), 4, 64)) if self.pool else 64
+        chunk = int(np.clip(math.ceil(n / (4 * self.workers)), 4, MAX_BATCH)) if self.pool else MAX_BATCH
         slices = [slice(a, min(n, a + chunk)) for a in range(0, n, chunk)]
         if self.pool is None:
             for sl in slices:
@@ -510,6 +613,7 @@ class _Tester:
                 queue.clear()
 
 
+@threadpool_limits.wrap(limits=1, user_api="blas")  # small matrix products: threads only contend (workers too)
 def solve_branch_and_bound(
     data: HandEyeData,
     *,
@@ -568,6 +672,7 @@ def solve_branch_and_bound(
         while True:
             feasible = np.zeros(len(centers), bool)
             solutions = np.full((len(centers), 3), np.nan)
+            centre_residuals = np.full(len(centers), math.inf)
             level_lps = level_pre = 0
 
             def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
@@ -576,6 +681,7 @@ def solve_branch_and_bound(
                     feasible[k] = outcome.feasible
                     if outcome.t_prime is not None:
                         solutions[k] = outcome.t_prime
+                        centre_residuals[k] = outcome.residual
                     state["nodes"] += 1
                     if outcome.lp_solved:
                         level_lps += 1
@@ -596,11 +702,14 @@ def solve_branch_and_bound(
             survivors = centers[feasible]
             # Children are first tried with their parent's t', else with the incumbent's.
             known = solutions[feasible]
+            known_residuals = centre_residuals[feasible]
             known[np.isnan(known[:, 0])] = state["t"]
             if len(survivors) == 0:
                 stopped_by = "no_cube_left"
                 break
-            if sigma <= sigma_min:
+            if sigma / 2 <= sigma_min:
+                # Algorithm 3 stops when the cubes reach sigma_min: the children of the
+                # survivors are not tested (at sigma_min they would be the largest level by far).
                 break
             centers = subdivide(survivors, sigma)
             hints = np.repeat(known, 8, axis=0)
@@ -610,11 +719,15 @@ def solve_branch_and_bound(
 
         certified = stopped_by in ("sigma_min", "no_cube_left")
         rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
-        bound = 0.0
-        if certified and lower_bound:
+        bound, bound_seconds, bound_lps = 0.0, 0.0, 0
+        if certified and lower_bound and stopped_by == "no_cube_left":
+            bound = state["eps"]
+        elif certified and lower_bound:
             # The certificate may take at most as long as the search did.
             budget = time.perf_counter() - start_time
-            bound = state["eps"] if stopped_by == "no_cube_left" else _lower_bound(tester, survivors, sigma, state["eps"], budget)
+            bound_start = time.perf_counter()
+            bound, bound_lps = _lower_bound(tester, survivors, known, known_residuals, sigma, state["eps"], budget)
+            bound_seconds = time.perf_counter() - bound_start
     finally:
         tester.close()
     t_x = -rotation @ t_prime * problem.unit
@@ -633,37 +746,77 @@ def solve_branch_and_bound(
         highs_seconds=state["highs_s"],
         workers=workers,
         levels=tuple(levels),
+        lower_bound_seconds=bound_seconds,
+        lower_bound_lps=bound_lps,
     )
 
 
-def _lower_bound(tester: _Tester, cubes: np.ndarray, sigma: float, eps_best: float, budget_seconds: float) -> float:
+def _lower_bound(
+    tester: _Tester,
+    cubes: np.ndarray,
+    hints: np.ndarray,
+    scores: np.ndarray,
+    sigma: float,
+    eps_best: float,
+    budget_seconds: float,
+) -> tuple[float, int]:
     """Largest eps (bisection) at which every surviving cube is infeasible: no solution has a smaller residual.
 
-    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  The
-    bisection stops after LOWER_BOUND_STEPS steps or ``budget_seconds``; a step cut short
-    does not raise the bound, so the value returned is always proven.
+    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  A cube
+    proven infeasible at eps holds no point with a residual <= eps, so it is not tested
+    again at a smaller eps.  One feasible cube ends a step, so the likely ones go first:
+    those found feasible before, at the smallest eps first, then the others by
+    distance to the cube feasible at the smallest eps (before any, by ``scores``, the
+    residual of the search's candidate at the centre), in groups of growing size.  The bisection stops after LOWER_BOUND_STEPS steps or
+    ``budget_seconds``; a step cut short does not raise the bound, so the value returned
+    is always proven.  Returns (bound, LPs solved).
     """
     deadline = time.perf_counter() + budget_seconds
     lo, hi = 0.0, eps_best
-    hints = np.full((len(cubes), 3), np.nan)
+    refuted = np.zeros(len(cubes))  # largest eps at which each cube was proven infeasible
+    feasible_at = np.full(len(cubes), np.inf)  # smallest eps at which each cube was found feasible
+    lps = [0]
     for _ in range(LOWER_BOUND_STEPS):
         mid = (lo + hi) / 2
+        todo = np.flatnonzero(refuted < mid)
+        if np.isfinite(feasible_at).any():
+            # Feasible cubes at small eps cluster around the optimum: nearest to the last one first.
+            scores = np.linalg.norm(cubes - cubes[np.argmin(feasible_at)], axis=1)
+        todo = todo[np.lexsort((scores[todo], feasible_at[todo]))]
         found = [False]
         tested = [0]
 
-        def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-            tested[0] += len(outcomes)
-            found[0] = found[0] or any(o.feasible for o in outcomes)
+        def run(group: np.ndarray) -> None:
+            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+                tested[0] += len(outcomes)
+                lps[0] += sum(outcome.lp_solved for outcome in outcomes)
+                for k, outcome in zip(group[sl], outcomes):
+                    if outcome.feasible:
+                        found[0] = True
+                        feasible_at[k] = min(feasible_at[k], mid)
+                    else:
+                        refuted[k] = max(refuted[k], mid)
 
-        tester.run(cubes, hints, sigma, lambda: mid, on_done, lambda: found[0] or time.perf_counter() > deadline)
+            stop = lambda: found[0] or time.perf_counter() > deadline  # noqa: E731
+            tester.run(cubes[group], hints[group], sigma, lambda: mid, on_done, stop)
+
+        # Groups of growing size: the pool's batches grow with the group, and a feasible cube
+        # among the first stops the step before the others are sent.
+        first = int(np.count_nonzero(np.isfinite(feasible_at[todo])))
+        for group in np.split(todo, sorted({first, first + 32, first + 256})):
+            if found[0] or time.perf_counter() > deadline:
+                break
+            run(group)
+        logger.debug("lower bound: eps %.6g %s, %d of %d cubes tested, %d LPs so far",
+                     mid, "feasible" if found[0] else "refuted", tested[0], len(cubes), lps[0])
         if found[0]:
             hi = mid
-        elif tested[0] == len(cubes):
+        elif tested[0] == len(todo):
             lo = mid
         else:
             logger.info("lower-bound bisection stopped by its time budget at %.6g", lo)
             break
-    return lo
+    return lo, lps[0]
 
 
 def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -687,8 +840,7 @@ def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarr
         return np.arcsin(np.clip(np.sum(c * t, 1) / (np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1)), -1, 1))
 
     radius = 1e-2
-    highs = highspy.Highs()
-    highs.setOptionValue("output_flag", False)
+    highs = quiet_highs()
     inf = highspy.kHighsInf
     for _ in range(40):
         e0 = signed(x)
@@ -697,7 +849,12 @@ def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarr
             step = np.zeros(6)
             step[k] = 1e-7
             jac[:, k] = (signed(x + step) - signed(x - step)) / 2e-7
-        # min z  s.t.  -z <= e0 + J dx <= z,  |dx| <= radius
+        # min z  s.t.  -z <= e0 + J dx <= z,  |dx| <= radius.  Within the trust region row k
+        # moves by at most |J_k|_1 radius: rows that stay below the largest guaranteed value
+        # can never bind, and dropping them leaves the LP's optimum unchanged.
+        reach = np.abs(jac).sum(axis=1) * radius
+        binding = np.abs(e0) + reach >= np.max(np.abs(e0) - reach)
+        e0, jac = e0[binding], jac[binding]
         m = len(e0)
         a = np.vstack([np.column_stack([jac, -np.ones(m)]), np.column_stack([-jac, -np.ones(m)])])
         lp = highspy.HighsLp()

@@ -145,6 +145,29 @@ def gamma_bound(phi: np.ndarray, beta_norm: np.ndarray, sigma: float) -> np.ndar
     return np.minimum(np.pi / 2, cube_rotation_radius(sigma) + plane_normal_perturbation(phi, psi))
 
 
+def widened_bands(sin_phi: np.ndarray, psi: float, sigma: float, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where delta = eps + gamma_ij < pi/2, and cos delta, sin delta there: :func:`gamma_bound` for the hot loop.
+
+    delta is the half-width of the band of Problem 4 around the epipolar plane
+    (alpha_ij = pi - 2 delta).  With phi in [0, pi], Lemma 9's condition
+    psi < min(phi, pi - phi) holds iff psi < pi/2 and sin psi < sin phi; there
+    delta = A + asin(x) with A = eps + sqrt(3) sigma and x = sin psi / sin phi, so
+    delta < pi/2 iff x < cos A, cos delta = cos A sqrt(1 - x^2) - sin A x and
+    sin delta = sin A sqrt(1 - x^2) + cos A x: no phi, no arcsin, no division by a
+    vanishing sin phi.  Outside ``usable`` both are 0.
+    """
+    sin_phi = np.asarray(sin_phi, float)
+    a = eps + cube_rotation_radius(sigma)
+    if psi >= np.pi / 2 or a >= np.pi / 2:
+        zero = np.zeros(sin_phi.shape)
+        return np.zeros(sin_phi.shape, bool), zero, zero
+    cos_a, sin_a = np.cos(a), np.sin(a)
+    usable = sin_phi * cos_a > np.sin(psi)  # x < cos A; also sin phi > sin psi >= 0
+    x = np.divide(np.sin(psi), sin_phi, out=np.zeros(sin_phi.shape), where=usable)
+    root = np.sqrt(1.0 - x * x)
+    return usable, np.where(usable, cos_a * root - sin_a * x, 0.0), np.where(usable, sin_a * root + cos_a * x, 0.0)
+
+
 def chirality_margin(sigma: float, psi: np.ndarray, b_norm: np.ndarray) -> np.ndarray:
     """How far t_A_bar . (v - w_bar) / |t_A_bar| may differ from its value at any rotation of the cube.
 
