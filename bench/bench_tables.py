@@ -3,6 +3,7 @@
     /tmp/venv/bin/python bench/bench_tables.py                      # all three, 50 trials (slow: ~1-2 s a run)
     /tmp/venv/bin/python bench/bench_tables.py --table1 --trials 5 --views 5 20 --sigmas 0.1 1.0
     /tmp/venv/bin/python bench/bench_tables.py --table1 --oracle --trials 5 --views 10 --sigmas 0.1
+    /tmp/venv/bin/python bench/bench_tables.py --table1 --oracle --trials 10 --views 10 --sigmas 0.1 --noise-reference all
     /tmp/venv/bin/python bench/bench_tables.py --table2 --trials 5 --views 5 10 --sigmas 0 0.5
     /tmp/venv/bin/python bench/bench_tables.py --fig7 --trials 5 --sigmas 0.1 0.5 1.0
 
@@ -11,6 +12,44 @@ so a trial has the same geometry at every noise level), its noisy observations a
 read_model would give them, and ``upgrade_observations`` with the paper's epsilons
 (1e-7 affine, 1e-5 metric) and no bundle adjustment: the raw output the paper reports.
 The true K is the identity in normalized coordinates (Table 1 protocol).
+
+Noise convention (--noise-reference, colmap_autocal.synthetic.noise_scale).  The paper
+says "percentage noise in image coordinates"; sigma % is taken of: "image" (half the
+larger image side, the default elsewhere), "projections" (the projections' half
+extent, ~0.44 of it here) or "rms" (the RMS of the exact image coordinates, ~0.15).
+Each Table 1 row also prints the maximum-likelihood K's errors (pycolmap BA from the
+true scene), the floor of what the data allow.  Measured, sigma 0.1 %, m = 10, 10
+trials (seeds 0..9), mean Delta f / Delta uv / Delta s (paper 3.07e-4 / 2.73e-4 / 2.91e-4):
+
+    convention    ours                         ML floor           ours/ML (f)  ML/paper (f, uv)
+    image         3.68e-3 / 5.14e-3 / 1.42e-3  1.75e-3 / 1.94e-3  2.1          5.7, 7.1
+    projections   1.68e-3 / 2.38e-3 / 6.29e-4  7.58e-4 / 8.39e-4  2.2          2.5, 3.1
+    rms           5.36e-4 / 7.86e-4 / 2.10e-4  2.58e-4 / 2.86e-4  2.1          0.84, 1.05
+
+Only "rms" puts the data's floor at the paper's row (an estimator cannot beat ML by
+2.5-7x on average, so the paper's noise cannot have been as large as the other two
+readings give); tests/test_table1_accuracy.py checks the issue's "within 3x of Table
+1" under it (ratios 1.7 / 2.9 / 0.7: Delta uv is close to the limit).  Under "rms",
+other m (10 trials): m = 5 2.47e-3 / 2.34e-3 / 6.33e-4 (5.4x / 5.5x / 1.6x the paper;
+ML 6.16e-4 / 4.05e-4), m = 20 4.41e-4 / 3.65e-4 / 9.67e-5 (1.5x / 1.4x / 0.4x; ML
+3.36e-4 / 1.82e-4), m = 40 2.41e-4 / 2.78e-4 / 8.67e-5 (1.0x / 1.3x / 0.5x; ML 7.68e-5 /
+9.90e-5).  The ML floor has no Delta s (skew fixed at zero).  "df true pi" (--oracle):
+the metric stage from the true plane, m = 5 / 10 / 20 / 40 under "rms": 7.95e-4 /
+3.04e-4 / 2.72e-4 / 1.88e-4, so the affine stage costs 3.1x / 1.8x / 1.6x / 1.3x in
+Delta f (see bench/bench_affine.py --scaling-study).
+
+Table 2 does not pick the same reading.  Measured, sigma 0.1 %, m = 10, 10 trials, mean
+affine parallelism / metric perpendicularity in degrees (paper 0.27 / 0.23) and the
+floor 'true pi' (parallelism with the true plane):
+
+    image         0.648 / 1.09    floor 0.337  (paper 0.80x the floor)
+    projections   0.365 / 0.628   floor 0.192  (paper 1.4x the floor)
+    rms           0.143 / 0.251   floor 0.075  (paper 3.6x the floor)
+
+so "image" is excluded here too, but "projections" fits Table 2 best while only "rms"
+fits Table 1's ML floor: the paper's scenes must differ from ours in more than the
+noise definition (camera placement, grid size), which it does not state.
+    /tmp/venv/bin/python bench/bench_tables.py --table2 --trials 10 --views 10 --sigmas 0.1 --noise-reference all
 
 Table 1 (random scene: 100 points in a cube of side 20, cameras at ~40): Delta f (30),
 Delta uv (31), Delta s (32) of the certified K in normalized units; pi_inf iterations
@@ -29,9 +68,15 @@ from eq. (4)'s frame: no angle changes).
 Fig. 7 (grid scene, m = 5): deviation from orthogonality of metric points obtained with
   (a) LM, 50 random restarts, on (13) for the plane at infinity + linear DIAC (22)-(23),
   (b) the certified (global) plane at infinity + linear DIAC,
-  (c) global plane + global DIAC (the pipeline's model).
+  (c) global plane + global DIAC (the pipeline's model),
+  (d) the TRUE plane + linear DIAC, (e) the true plane + global DIAC (the DIAC stage
+      alone: the plane's error, shared by (b) and (c), would otherwise dominate).
+(b) and (c) start from the same certified plane and the same infinite homographies;
+"(24) l/g" is the objective (24) at the linear omega over its value at the global one.
 The paper gives Fig. 7 only as curves (no numbers in the text); its Table 2, m = 5,
-perpendicular column is the same protocol as (c) and is printed beside it.
+perpendicular column is the same protocol as (c) and is printed beside it.  The same
+comparison on Table 1's random scene (Delta f, Delta uv, with the true and with the
+certified plane) follows it.
 
 Means (as the paper) and medians are printed: the paper notes that with 5 views the
 configuration may be ill-conditioned and the algorithm "break down in some cases",
@@ -60,11 +105,12 @@ from colmap_autocal.metrics import (
 )
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.stratified.baselines import lm_affine_upgrade
+from colmap_autocal.stratified.intrinsics import diac_box, diac_vector
 from colmap_autocal.stratified.linear_diac import linear_diac
-from colmap_autocal.stratified.metric import metric_upgrade
+from colmap_autocal.stratified.metric import MetricResult, diac_objective, metric_upgrade, normalize_homographies
 from colmap_autocal.stratified.metric_model import infinite_homographies, metric_points, metric_upgrade_transform
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, bundle_adjust_model, upgrade_observations
-from colmap_autocal.synthetic import SyntheticScene, grid_scene, random_scene
+from colmap_autocal.synthetic import NOISE_REFERENCES, SyntheticScene, grid_scene, random_scene
 
 # Table 1: (sigma %, m) -> (Delta f, Delta uv, Delta s, pi_inf(2) mean, omega* mean, omega* std)
 PAPER_TABLE1 = {
@@ -133,42 +179,54 @@ def omega_iterations(result: UpgradeResult) -> int:
 # --------------------------------------------------------------------------- Table 1
 
 
-def table1(sigmas: list[float], views: list[int], trials: int, options: UpgradeOptions, oracle: bool) -> None:
-    print(f"\nTable 1 (random scene, whole pipeline, {trials} trials; errors on normalized K, mean [median])")
+def ml_intrinsics(scene: SyntheticScene) -> np.ndarray:
+    """Normalized K of maximum likelihood: pycolmap BA from the true scene, f and principal point free, zero skew."""
+    ml = bundle_adjust_model(pycolmap.Reconstruction(scene.reconstruction), refine_distortion=False)
+    return normalized_intrinsics(ml.K_after, scene.image_size)
+
+
+def table1(
+    sigmas: list[float], views: list[int], trials: int, options: UpgradeOptions, oracle: bool,
+    noise_reference: str = "image",
+) -> None:
+    print(f"\nTable 1 (random scene, whole pipeline, {trials} trials, noise relative to the {noise_reference}; "
+          "errors on normalized K, mean [median])")
+    print("  'ML' = mean errors of the maximum-likelihood K (pycolmap BA started from the true scene, f and principal "
+          "point free, skew fixed at zero, so it has no Delta s): the data's floor; 'df/ML' = ratio of the mean Delta f, "
+          "ours over ML")
     print("  ours / paper ratios of the means; pi it = affine branchings (paper's pi_inf(2)), "
           "w it = metric branchings (paper's omega*), rounds = root tightening rounds")
     if oracle:
         print("  'df true pi' = mean Delta f of the certified global DIAC from the TRUE plane at infinity "
-              "(the metric stage alone on the same projective reconstruction); 'df ML' = mean Delta f of the "
-              "maximum-likelihood K (pycolmap BA started from the true scene, f and principal point free, zero skew): "
-              "what the data allow")
+              "(the metric stage alone on the same projective reconstruction)")
     print(f"{'sig%':>4} {'m':>3} | {'df':>8} {'[med]':>8} {'paper':>8} {'x':>6} | {'duv':>8} {'[med]':>8} {'paper':>8} "
           f"{'x':>6} | {'ds':>8} {'[med]':>8} {'paper':>8} {'x':>6} | {'pi it':>5} {'paper':>5} | {'w it':>10} "
-          f"{'paper':>11} {'rounds':>6} | {'cert':>5} {'fail':>4} {'s/run':>5}" + (f" | {'df true pi':>10} {'df ML':>8}" if oracle else ""))
+          f"{'paper':>11} {'rounds':>6} | {'cert':>5} {'fail':>4} {'s/run':>5} | {'ML df':>8} {'ML duv':>8} "
+          f"{'df/ML':>6}" + (f" | {'df true pi':>10}" if oracle else ""))
     for sigma in sigmas:
         for m in views:
             rows, failures, seconds = [], 0, []
             for trial in range(trials):
-                scene = random_scene(m, sigma, seed=trial)
+                scene = random_scene(m, sigma, seed=trial, noise_reference=noise_reference)
                 result = run_pipeline(scene, options)
                 if isinstance(result, str):
                     failures += 1
                     logging.getLogger(__name__).warning("table 1, sigma %g, m %d, trial %d: %s", sigma, m, trial, result)
                     continue
                 K = normalized_intrinsics(result.K_certified, scene.image_size)
-                df_true_plane = df_ml = float("nan")
+                df_true_plane = float("nan")
+                K_ml = ml_intrinsics(scene)
                 if oracle:
                     p_true = true_plane(result)
                     H_true = infinite_homographies(result.projective.cameras, p_true[:3] / p_true[3])
                     K_true_plane = metric_upgrade(H_true, scene.image_size, options.bounds, epsilon=options.metric_epsilon,
                                                   max_seconds=options.metric_max_seconds).K_normalized
                     df_true_plane = delta_f(K_true_plane, scene.K_normalized)
-                    ml = bundle_adjust_model(pycolmap.Reconstruction(scene.reconstruction), refine_distortion=False)
-                    df_ml = delta_f(normalized_intrinsics(ml.K_after, scene.image_size), scene.K_normalized)
                 rows.append(
                     {
                         "df_true_plane": df_true_plane,
-                        "df_ml": df_ml,
+                        "ml_df": delta_f(K_ml, scene.K_normalized),
+                        "ml_duv": delta_uv(K_ml, scene.K_normalized),
                         "df": delta_f(K, scene.K_normalized),
                         "duv": delta_uv(K, scene.K_normalized),
                         "ds": delta_s(K, scene.K_normalized),
@@ -190,9 +248,10 @@ def table1(sigmas: list[float], views: list[int], trials: int, options: UpgradeO
                 f"{sigma:>4g} {m:>3} | " + " | ".join(cells) + f" | {nan_mean(column['pi']):>5.1f} {paper[3]:>5.1f} | "
                 f"{nan_mean(w):>4.1f}+-{(np.std(w) if w else float('nan')):<4.1f} {paper[4]:>5.1f}+-{paper[5]:<4.1f} "
                 f"{nan_mean(column['rounds']):>6.1f} | {sum(r['certified'] for r in rows):>2}/{len(rows):<2} "
-                f"{failures:>4} {nan_median(seconds):>5.2f}"
-                + (f" | {nan_mean([r['df_true_plane'] for r in rows]):>10.2e} {nan_mean([r['df_ml'] for r in rows]):>8.2e}"
-                   if oracle else ""),
+                f"{failures:>4} {nan_median(seconds):>5.2f} | "
+                + " ".join(f"{nan_mean([r[key] for r in rows]):>8.2e}" for key in ("ml_df", "ml_duv"))
+                + f" {ratio(nan_mean(column['df']), nan_mean([r['ml_df'] for r in rows])):>6.1f}"
+                + (f" | {nan_mean([r['df_true_plane'] for r in rows]):>10.2e}" if oracle else ""),
                 flush=True,
             )
 
@@ -200,8 +259,11 @@ def table1(sigmas: list[float], views: list[int], trials: int, options: UpgradeO
 # --------------------------------------------------------------------------- Table 2
 
 
-def table2(sigmas: list[float], views: list[int], trials: int, options: UpgradeOptions) -> None:
-    print(f"\nTable 2 (three orthogonal 5x5 grids, whole pipeline, {trials} trials; degrees, mean [median])")
+def table2(
+    sigmas: list[float], views: list[int], trials: int, options: UpgradeOptions, noise_reference: str = "image"
+) -> None:
+    print(f"\nTable 2 (three orthogonal 5x5 grids, whole pipeline, {trials} trials, noise relative to the "
+          f"{noise_reference}; degrees, mean [median])")
     print("  'true pi' = affine parallelism of the same projective points with the TRUE plane at infinity "
           "(the data's floor; mean)")
     print(f"{'noise%':>6} {'m':>3} | {'aff par':>8} {'[med]':>8} {'paper':>8} {'x':>6} | {'met par':>8} {'[med]':>8} "
@@ -211,7 +273,7 @@ def table2(sigmas: list[float], views: list[int], trials: int, options: UpgradeO
         for m in views:
             rows, failures = [], 0
             for trial in range(trials):
-                scene = grid_scene(m, sigma, seed=trial)
+                scene = grid_scene(m, sigma, seed=trial, noise_reference=noise_reference)
                 result = run_pipeline(scene, options)
                 if isinstance(result, str):
                     failures += 1
@@ -245,15 +307,39 @@ def table2(sigmas: list[float], views: list[int], trials: int, options: UpgradeO
 # --------------------------------------------------------------------------- Fig. 7
 
 
-def linear_metric_orthogonality(result: UpgradeResult, plane: np.ndarray, scene: SyntheticScene) -> tuple[float, bool]:
-    """Orthogonality deviation of the metric points from ``plane`` (p, 1) and the linear DIAC; PSD projected?"""
+def diac_estimates(
+    result: UpgradeResult, plane: np.ndarray, options: UpgradeOptions, metric: MetricResult | None = None
+) -> dict[str, tuple]:
+    """Linear and global DIAC from the infinite homographies of ``plane`` (p, 1), on the pipeline's projective cameras.
+
+    ``metric``: the global DIAC already computed from these homographies (the pipeline's
+    ``result.metric`` for its own plane), else it is computed here.  Returns
+    {"linear": (K_normalized, (24) at its omega, PSD projected?, omega outside the intrinsics box?),
+    "global": (K_normalized, (24), certified)}; both use the SAME homographies, so (24) global <= (24) linear
+    (up to the certificate's epsilon) whenever the linear omega lies in the box the global search is confined to.
+    """
     p = plane[:3] / plane[3]
-    projective = result.projective
-    linear = linear_diac(infinite_homographies(projective.cameras, p), scene.image_size)
+    H_inf = infinite_homographies(result.projective.cameras, p)
+    H = normalize_homographies(H_inf)
+    linear = linear_diac(H_inf, result.image_size)
     if np.prod(np.diag(linear.K_normalized)) == 0.0:
         raise AutocalError("linear DIAC: singular K after the PSD projection")
-    X = metric_points(projective.points, metric_upgrade_transform(linear.K_normalized, p))
-    return orthogonality_deviation_deg(X, scene.grid), linear.psd_projected
+    if metric is None:
+        metric = metric_upgrade(H_inf, result.image_size, options.bounds, epsilon=options.metric_epsilon,
+                                max_seconds=options.metric_max_seconds)
+    lower, upper = diac_box(options.bounds, result.image_size)
+    w = diac_vector(linear.omega)
+    outside = bool(np.any(w < lower) or np.any(w > upper))
+    return {
+        "linear": (linear.K_normalized, diac_objective(linear.omega, H), linear.psd_projected, outside),
+        "global": (metric.K_normalized, diac_objective(metric.omega, H), metric.certified),
+    }
+
+
+def metric_orthogonality(result: UpgradeResult, plane: np.ndarray, K_normalized: np.ndarray, grid) -> float:
+    """Orthogonality deviation of the projective points upgraded by eq. (4) with ``plane`` and ``K_normalized``."""
+    p = plane[:3] / plane[3]
+    return orthogonality_deviation_deg(metric_points(result.projective.points, metric_upgrade_transform(K_normalized, p)), grid)
 
 
 def lm_plane(result: UpgradeResult) -> np.ndarray:
@@ -264,43 +350,107 @@ def lm_plane(result: UpgradeResult) -> np.ndarray:
     return lm_affine_upgrade(projective, frames, restarts=LM_RESTARTS).plane_at_infinity
 
 
+def _cell(values: list[float], digits: int = 3) -> str:
+    return f"{nan_mean(values):>8.{digits}f} {nan_median(values):>8.{digits}f}"
+
+
 def fig7(sigmas: list[float], trials: int, options: UpgradeOptions) -> None:
     m = FIG7_VIEWS
+    log = logging.getLogger(__name__)
     print(f"\nFig. 7 (grids, m = {m}, {trials} trials): deviation from orthogonality, degrees, mean [median]")
     print("  (a) LM-50 plane + linear DIAC, (b) global plane + linear DIAC, (c) global plane + global DIAC (pipeline);"
           " 'paper (c)' = Table 2, m = 5, perpendicular")
+    print("  (d) TRUE plane + linear DIAC, (e) TRUE plane + global DIAC: the DIAC stage alone, without the plane's error")
+    print("  (b) and (c) use the same certified plane and the same homographies; '(24) l/g' = median of (24) at the "
+          "linear omega over (24) at the global one (>= 1 unless the PSD projection or the box intervenes); "
+          "'box b,d' = trials whose linear omega lies outside the intrinsics box the global search is confined to")
     print(f"{'noise%':>6} | {'(a)':>8} {'[med]':>8} | {'(b)':>8} {'[med]':>8} | {'(c)':>8} {'[med]':>8} "
-          f"{'paper (c)':>9} {'x':>5} | {'a/c':>5} {'b/c':>5} | {'PSD proj a,b':>12} {'fail a,b,c':>10}")
+          f"{'paper (c)':>9} {'x':>5} | {'a/c':>5} {'b/c':>5} | {'(d)':>8} {'[med]':>8} | {'(e)':>8} {'[med]':>8} "
+          f"{'d/e':>5} | {'(24) l/g':>9} {'box b,d':>7} | {'PSD proj a,b,d':>14} {'fail a,b,c,d,e':>14}")
     for sigma in sigmas:
-        values = {"a": [], "b": [], "c": []}
-        projected = {"a": 0, "b": 0}
-        failed = {"a": 0, "b": 0, "c": 0}
+        values = {key: [] for key in "abcde"}
+        objective_ratio, projected, outside = [], {"a": 0, "b": 0, "d": 0}, {"b": 0, "d": 0}
+        failed = dict.fromkeys("abcde", 0)
         for trial in range(trials):
             scene = grid_scene(m, sigma, seed=trial)
             result = run_pipeline(scene, options)
             if isinstance(result, str):
-                failed["c"] += 1
-                logging.getLogger(__name__).warning("fig 7, noise %g, trial %d: %s", sigma, trial, result)
+                for key in failed:
+                    failed[key] += 1
+                log.warning("fig 7, noise %g, trial %d: %s", sigma, trial, result)
                 continue
             values["c"].append(orthogonality_deviation_deg(model_points(result, scene.num_points), scene.grid))
-            for key, plane_of in (("a", lm_plane), ("b", lambda r: r.affine.plane_at_infinity)):
+            for key, plane_of, metric in (("b", lambda r: r.affine.plane_at_infinity, result.metric),
+                                          ("a", lm_plane, None), ("d", true_plane, None)):
                 try:
-                    deviation, psd = linear_metric_orthogonality(result, plane_of(result), scene)
+                    plane = plane_of(result)
+                    estimates = diac_estimates(result, plane, options, metric)
                 except (AutocalError, np.linalg.LinAlgError) as error:
                     failed[key] += 1
-                    logging.getLogger(__name__).warning("fig 7 (%s), noise %g, trial %d: %s", key, sigma, trial, error)
+                    failed["e"] += key == "d"
+                    log.warning("fig 7 (%s), noise %g, trial %d: %s", key, sigma, trial, error)
                     continue
-                values[key].append(deviation)
-                projected[key] += psd
+                values[key].append(metric_orthogonality(result, plane, estimates["linear"][0], scene.grid))
+                projected[key] += estimates["linear"][2]
+                if key == "b":
+                    outside["b"] += estimates["linear"][3]
+                    objective_ratio.append(estimates["linear"][1] / estimates["global"][1])
+                if key == "d":
+                    outside["d"] += estimates["linear"][3]
+                    values["e"].append(metric_orthogonality(result, plane, estimates["global"][0], scene.grid))
         mean = {key: nan_mean(v) for key, v in values.items()}
         paper = PAPER_TABLE2.get((sigma, m), (float("nan"),) * 3)[2]
         print(
-            f"{sigma:>6g} | " + " | ".join(f"{mean[k]:>8.3f} {nan_median(values[k]):>8.3f}" for k in ("a", "b"))
-            + f" | {mean['c']:>8.3f} {nan_median(values['c']):>8.3f} {paper:>9.2f} {ratio(mean['c'], paper):>5.1f} | "
-            f"{ratio(mean['a'], mean['c']):>5.1f} {ratio(mean['b'], mean['c']):>5.1f} | "
-            f"{projected['a']:>5},{projected['b']:<6} {failed['a']:>4},{failed['b']},{failed['c']}",
+            f"{sigma:>6g} | {_cell(values['a'])} | {_cell(values['b'])} | {_cell(values['c'])} {paper:>9.2f} "
+            f"{ratio(mean['c'], paper):>5.1f} | {ratio(mean['a'], mean['c']):>5.2f} {ratio(mean['b'], mean['c']):>5.2f} | "
+            f"{_cell(values['d'])} | {_cell(values['e'])} {ratio(mean['d'], mean['e']):>5.2f} | "
+            f"{nan_median(objective_ratio):>9.5f} {outside['b']:>3},{outside['d']:<3} | "
+            f"{projected['a']:>4},{projected['b']},{projected['d']:<6} "
+            f"{','.join(str(failed[k]) for k in 'abcde'):>14}",
             flush=True,
         )
+
+
+def fig7_random(sigmas: list[float], trials: int, options: UpgradeOptions) -> None:
+    """Linear vs global DIAC on Table 1's random scene, m = 5: Delta f (30), Delta uv (31), normalized units."""
+    m = FIG7_VIEWS
+    log = logging.getLogger(__name__)
+    print(f"\nFig. 7 on Table 1's random scene (m = {m}, {trials} trials): Delta f, Delta uv of the linear and the "
+          "global DIAC from the same homographies, mean [median]")
+    print("  'true pi' = the TRUE plane at infinity (the DIAC stage alone), 'cert pi' = the pipeline's certified plane; "
+          "'l/g' = ratio of the means, linear over global (> 1: the global DIAC is better); 'box t,c' = trials whose "
+          "linear omega lies outside the intrinsics box (true, certified plane)")
+    header = " | ".join(f"{plane + ' ' + est + ' ' + q:>17}" for plane in ("true pi", "cert pi") for q in ("df", "duv")
+                        for est in ("lin", "glob"))
+    print(f"{'noise%':>6} | {header} | {'l/g df true':>11} {'cert':>5} | {'l/g duv true':>12} {'cert':>5} | "
+          f"{'PSD proj':>8} {'box t,c':>7} {'fail':>4}")
+    for sigma in sigmas:
+        rows, projected, failures, outside = {}, 0, 0, {"true": 0, "cert": 0}
+        for trial in range(trials):
+            scene = random_scene(m, sigma, seed=trial)
+            result = run_pipeline(scene, options)
+            try:
+                if isinstance(result, str):
+                    raise AutocalError(result)
+                for name, plane, metric in (("true", true_plane(result), None),
+                                            ("cert", result.affine.plane_at_infinity, result.metric)):
+                    estimates = diac_estimates(result, plane, options, metric)
+                    projected += estimates["linear"][2]
+                    outside[name] += estimates["linear"][3]
+                    for est in ("linear", "global"):
+                        K = estimates[est][0]
+                        rows.setdefault((name, est, "df"), []).append(delta_f(K, scene.K_normalized))
+                        rows.setdefault((name, est, "duv"), []).append(delta_uv(K, scene.K_normalized))
+            except (AutocalError, np.linalg.LinAlgError) as error:
+                failures += 1
+                log.warning("fig 7 random, noise %g, trial %d: %s", sigma, trial, error)
+        cells = [f"{nan_mean(rows.get((name, est, q), [])):>8.2e} {nan_median(rows.get((name, est, q), [])):>8.2e}"
+                 for name in ("true", "cert") for q in ("df", "duv") for est in ("linear", "global")]
+        lg = {(name, q): ratio(nan_mean(rows.get((name, "linear", q), [])), nan_mean(rows.get((name, "global", q), [])))
+              for name in ("true", "cert") for q in ("df", "duv")}
+        print(f"{sigma:>6g} | " + " | ".join(cells) + f" | {lg['true', 'df']:>11.2f} {lg['cert', 'df']:>5.2f} | "
+              f"{lg['true', 'duv']:>12.2f} {lg['cert', 'duv']:>5.2f} | {projected:>8} {outside['true']:>3},{outside['cert']:<3} "
+              f"{failures:>4}", flush=True)
 
 
 def main() -> None:
@@ -314,6 +464,10 @@ def main() -> None:
                         help="noise, %% of image coordinates (default: 0 0.1 0.2 0.5 1; Fig. 7 without 0)")
     parser.add_argument("--oracle", action="store_true",
                         help="Table 1: also the metric stage alone from the true plane at infinity")
+    parser.add_argument("--noise-reference", choices=[*NOISE_REFERENCES, "all"], default="image",
+                        help="Tables 1 and 2: what the noise is a percentage of (colmap_autocal.synthetic.noise_scale): "
+                        "half the image side, the projections' half extent, the RMS of the image coordinates, or all "
+                        "three one after the other")
     parser.add_argument("--max-seconds", type=float, default=60.0, help="time limit of each branch and bound stage")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -322,12 +476,15 @@ def main() -> None:
     sigmas = args.sigmas if args.sigmas is not None else [0.0, 0.1, 0.2, 0.5, 1.0]
     options = UpgradeOptions(bundle_adjust=False, affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds)
     start = time.perf_counter()
-    if args.table1:
-        table1(sigmas, args.views, args.trials, options, args.oracle)
-    if args.table2:
-        table2(sigmas, args.views, args.trials, options)
+    references = list(NOISE_REFERENCES) if args.noise_reference == "all" else [args.noise_reference]
+    for reference in references:
+        if args.table1:
+            table1(sigmas, args.views, args.trials, options, args.oracle, reference)
+        if args.table2:
+            table2(sigmas, args.views, args.trials, options, reference)
     if args.fig7:
         fig7([s for s in sigmas if s > 0], args.trials, options)
+        fig7_random([s for s in sigmas if s > 0], args.trials, options)
     print(f"\n(total {time.perf_counter() - start:.1f} s wall clock on a shared, loaded 2-core machine)")
 
 

@@ -10,12 +10,12 @@ import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.metrics import model_reprojection_rms
 from colmap_autocal.observations import Observations, observations_from_reconstruction
 from colmap_autocal.report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.upgrade import (
     UpgradeOptions,
     apply_similarity,
-    bundle_adjust_model,
     orient_in_front,
     similarity_alignment,
     upgrade_model,
@@ -102,14 +102,46 @@ def test_noise_free_metric_model_is_the_true_scene_up_to_a_similarity(noise_free
     assert min(d[2] for d in depths) > 0
 
 
-def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment():
+# In a COLMAP model each image typically observes 1000-3000 triangulated points (public
+# sparse models: tens of thousands of points of mean track length 5-6 over ~100 images),
+# so 20 images give 20 000-60 000 observations; 1000 points seen in all 20 views give
+# 20 000, the low end.  The maximum-likelihood K of this scene is off the truth by 2.7e-4
+# on average at 0.1 % noise (bench/bench_metric.py --only ml-floor, 20 seeds); with the
+# 100 points of Table 1 it is 9e-4 and exceeds 0.1 % for 7 of 20 seeds, so no method can
+# promise 0.1 % there.  The seeds are the first three; at this size 1 seed in 20 (seed 8)
+# has an ML error of 0.103 %.
+WRONG_MODEL_VIEWS, WRONG_MODEL_POINTS = 20, 1000
+WRONG_MODEL_SEEDS = (0, 1, 2)
+
+
+def maximum_likelihood(scene) -> tuple[np.ndarray, float]:
+    """(K, reprojection RMS) of the ML model: BA from the TRUE scene, f and principal point free.
+
+    Solver tolerances far below pycolmap's defaults, so this is the minimum itself,
+    not where a default stopping rule happens to stop.
+    """
+    reconstruction = pycolmap.Reconstruction(scene.reconstruction)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = True
+    options.refine_extra_params = False
+    options.print_summary = False
+    solver = options.ceres.solver_options
+    solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
+    solver.max_num_iterations = 1000
+    pycolmap.bundle_adjustment(reconstruction, options)
+    (camera,) = reconstruction.cameras.values()
+    return camera.calibration_matrix(), model_reprojection_rms(reconstruction)
+
+
+@pytest.mark.parametrize("seed", WRONG_MODEL_SEEDS)
+def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximum_likelihood(seed):
     """True f = 1000 px, model written with f = 600 px and the principal point 80 px off.
 
-    Noise 0.1 % of the image coordinates (0.512 px), 20 views, seed 0.  Before bundle
-    adjustment: f within 0.5 %, principal point within 5 px.  After it: f within 0.1 %,
-    and K is the maximum-likelihood K (bundle adjustment started from the truth).
+    Noise 0.1 % of the image coordinates (0.512 px).  Before bundle adjustment: f within
+    0.5 %, principal point within 5 px.  After it: the maximum-likelihood solution (same
+    reprojection RMS, K within 0.01 px, 1/27 of the ML error's mean) and so f within 0.1 %.
     """
-    model, scene = wrong_intrinsics_model(20, 0.1, seed=0)
+    model, scene = wrong_intrinsics_model(WRONG_MODEL_VIEWS, 0.1, seed=seed, num_points=WRONG_MODEL_POINTS)
     observations = observations_from_reconstruction(model)
     result = upgrade_observations(observations, UpgradeOptions(bundle_adjust=True, **FAST))
     K_true = scene.K
@@ -118,12 +150,13 @@ def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment():
     assert np.hypot(K[0, 2] - K_true[0, 2], K[1, 2] - K_true[1, 2]) < 5.0
     assert result.affine.certified  # the affine stage closes within its budget
 
-    K_ba = result.K
-    assert abs(K_ba[0, 0] / K_true[0, 0] - 1) < 1e-3 and abs(K_ba[1, 1] / K_true[1, 1] - 1) < 1e-3
-    ml = pycolmap.Reconstruction(scene.reconstruction)
-    K_ml = bundle_adjust_model(ml, refine_distortion=False).K_after
-    assert np.max(np.abs(K_ba - K_ml)) < 0.05  # pixels: the same optimum
+    K_ml, rms_ml = maximum_likelihood(scene)
     bundle = result.bundle_adjustment
+    K_ba = result.K
+    assert bundle.rms_after == pytest.approx(rms_ml, rel=1e-9)
+    assert np.max(np.abs(K_ba - K_ml)) < 0.01  # pixels
+    assert abs(K_ba[0, 0] / K_true[0, 0] - 1) < 1e-3 and abs(K_ba[1, 1] / K_true[1, 1] - 1) < 1e-3
+    assert np.hypot(K_ba[0, 2] - K_true[0, 2], K_ba[1, 2] - K_true[1, 2]) < 5.0
     assert bundle.rms_after < bundle.rms_before
     assert bundle.rms_after < 1.05 * scene.noise_pixels
     # The report tells the truth about the metric certificate whatever it is.

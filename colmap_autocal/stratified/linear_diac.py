@@ -1,10 +1,18 @@
 """The traditional linear DIAC (Sect. 7.1): the baseline of Fig. 7.
 
-Each infinite homography is scaled to unit determinant (22), the homogeneous linear
-system omega - H_i omega H_i^T = 0 in the six entries of the symmetric omega is solved
-in the least squares sense (23) (smallest right singular vector), omega is scaled to
-omega_33 = 1 and, if it is not positive semidefinite, projected onto the PSD cone
-afterwards by dropping its negative eigenvalues, as the paper describes.
+Each infinite homography is scaled to unit determinant (22); the linear system
+omega - H_i omega H_i^T = 0 (23) is solved in the least squares sense (Frobenius norm)
+with omega_33 = 1, which is the paper's own reading of the traditional method in Sect.
+7.3.1: (24) with lambda_i fixed a priori to det(H_i)^(-2/3) and minimized over omega
+only, the PSD constraint ignored.  If that omega is not positive semidefinite it is
+projected onto the PSD cone afterwards by dropping its negative eigenvalues (the
+closest PSD matrix in the Frobenius norm) and rescaled to omega_33 = 1; K is its upper
+triangular Cholesky factor.
+
+(The other common normalization of the homogeneous system, ||omega||_F = 1 by the
+smallest right singular vector, then omega_33 = 1, weights the equations differently;
+through the pipeline at m = 5 and 0.1 % noise with the true plane at infinity both gave
+a mean Delta f within 3 % of each other on the grid and random scenes.)
 """
 
 from __future__ import annotations
@@ -52,17 +60,24 @@ def _upper_cholesky_semidefinite(omega: np.ndarray) -> np.ndarray:
     return np.array([[k11, k12, k13], [0.0, k22, k23], [0.0, 0.0, 1.0]])
 
 
+def least_squares_diac(H: np.ndarray) -> np.ndarray:
+    """omega with omega_33 = 1 minimizing sum_i ||omega - H_i omega H_i^T||_F^2 (23), H_i of unit determinant (22).
+
+    Raises AutocalError when the views do not fix the five other entries (rank < 5).
+    """
+    A = linear_system(H)
+    x, _, rank, _ = np.linalg.lstsq(A[:, :5], -A[:, 5], rcond=None)
+    if rank < 5:
+        raise AutocalError(f"linear DIAC: the infinite homographies fix only {rank} of the 5 DIAC entries")
+    omega = np.empty((3, 3))
+    for value, (j, k) in zip(np.append(x, 1.0), _ENTRIES):
+        omega[j, k] = omega[k, j] = value
+    return omega
+
+
 def linear_diac(H_inf: np.ndarray, image_size: tuple[float, float]) -> LinearDiacResult:
     """Linear DIAC from infinite homographies in normalized coordinates (Sect. 7.1, (22)-(23))."""
-    H = normalize_homographies(H_inf)
-    _, _, Vt = np.linalg.svd(linear_system(H))
-    x = Vt[-1]
-    if abs(x[5]) < 1e-12 * np.linalg.norm(x):
-        raise AutocalError("linear DIAC: the least squares solution has omega_33 = 0 (no camera matrix)")
-    x = x / x[5]
-    omega = np.empty((3, 3))
-    for value, (j, k) in zip(x, _ENTRIES):
-        omega[j, k] = omega[k, j] = value
+    omega = least_squares_diac(normalize_homographies(H_inf))
     eigenvalues, eigenvectors = np.linalg.eigh(omega)
     projected = bool(eigenvalues[0] < 0.0)
     if projected:
