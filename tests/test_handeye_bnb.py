@@ -190,3 +190,50 @@ def test_lower_bound_is_below_the_optimum_of_a_small_full_search():
     assert result.certified
     assert 0.0 < result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
     assert result.lower_bound_lps > 0
+
+
+def _pairs_from_base(c_hat, delta, base):
+    """Partners k of base j meeting Inequalities 2-3: angle(c_j, +-c_k) > d_j + d_k (computed here from scratch)."""
+    angle = np.arccos(np.clip(np.abs(c_hat @ c_hat[base]), 0.0, 1.0))
+    ok = angle > delta[base] + delta
+    ok[base] = False
+    return int(ok.sum())
+
+
+def test_narrow_fov_fan_end_bases_add_constraints_and_keep_the_true_rotation():
+    """With a 24 degree field of view the widest-aperture base of Sect. 5.3 can sit inside the narrow fan
+    of epipolar normals and meet no partner although pairs exist; the fan-end bases give the LP rows
+    there, and no cube holding the true R_X is rejected at its residual."""
+    from colmap_autocal.handeye.geometry import camera_motions, gamma_bound
+
+    scene = ball_scene(6, 5e-4, n_points=60, seed=21)  # FOV level 6: 24 degrees
+    data = _data(scene)
+    problem = FeasibilityProblem(data)
+    truth = scene.cam_from_gripper
+    eps, _ = solution_residual(data, truth)
+    alpha = vector_from_rotation(truth[:3, :3])
+    t_prime = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    r_a = camera_motions(truth[:3, :3], data.rotation_b)
+    starved = None
+    for sigma in (0.1, 0.07, 0.05, 0.035, 0.025, 0.018):
+        widest, ends = 0, 0
+        for i in range(data.num_motions):
+            m = data.motion == i
+            c = np.cross(data.v[m], data.u[m] @ r_a[i].T)
+            sin_phi = np.linalg.norm(c, axis=1)
+            delta = eps + gamma_bound(np.arcsin(np.clip(sin_phi, 0, 1)), data.beta_norm[i], sigma)
+            delta = np.where(delta < np.pi / 2, delta, np.inf)  # unusable: no band
+            c_hat = c / sin_phi[:, None]
+            widest += _pairs_from_base(c_hat, delta, int(np.argmax(np.where(np.isfinite(delta), sin_phi, -1))))
+            ends += max(_pairs_from_base(c_hat, delta, k) for k in np.flatnonzero(np.isfinite(delta))) if np.isfinite(delta).any() else 0
+        if widest == 0 and ends > 0:
+            starved = sigma
+            break
+    assert starved is not None, "the scene should have a cube size where only off-centre bases meet partners"
+    outcome = problem.test(alpha, starved, eps * (1 + 1e-9), t_prime)
+    assert outcome.feasible and outcome.constraints > 0
+    rng = np.random.default_rng(3)
+    for sigma in (starved, starved / 2, starved / 8, 2e-3):
+        offsets = rng.uniform(-sigma, sigma, size=(16, 3))
+        outcomes = problem.test_batch(alpha + offsets, sigma, eps * (1 + 1e-9), np.full((16, 3), np.nan))
+        assert all(o.feasible for o in outcomes), sigma

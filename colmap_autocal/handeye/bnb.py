@@ -5,7 +5,8 @@ breadth first.  A cube D of half-side sigma is kept when the LP of Problem 5 is
 feasible for the current best residual eps_min; the cone intersections of
 Sect. 5.2 are built for the rotation at the centre with the widened bands
 eps_min + gamma_ij (gamma from :func:`geometry.gamma_bound`, our derivation), the
-constraints selected and pre-tested in 2D as in Algorithm 1.  A feasible LP's t'
+constraints selected and pre-tested in 2D as in Algorithm 1 (with one addition for narrow
+fields of view: other bases than the widest-aperture one, see ``_select``).  A feasible LP's t'
 is refined by Problem 6 and gives a candidate solution (Algorithm 2).  The search
 stops when the cubes reach sigma_min: as in Algorithm 3, the children of the last
 level tested (half-side <= sigma_min) are not tested themselves.  A bisection on eps
@@ -431,7 +432,8 @@ class FeasibilityProblem:
         """Algorithm 1 for motion i and K cubes with centre rotations R_A (K, 3, 3).
 
         Returns (infeasible (K,), face normals (K, F, 3) or None, which faces to use (K, F)).
-        The base j has the widest aperture; pairs (j, k) meeting Inequalities 2 and 3 are
+        The base j has the widest aperture, or is an end of the fan of normals when that one has
+        fewer than ``max_constraints`` partners (narrow fields of view); pairs (j, k) meeting Inequalities 2 and 3 are
         taken by increasing |c_j . c_k|; a pair counts when its pyramid lies robustly on the
         positive side of v_j - w_j over the whole cube (then the mirror pyramid is excluded
         by the chirality of j), up to ``max_constraints`` pairs.  A pair whose pyramid is
@@ -450,14 +452,39 @@ class FeasibilityProblem:
         if not np.any(has_base):
             return none
         ar = np.arange(k_cubes)
-        j = np.argmax(np.where(usable, sin_phi, -1.0), axis=1)  # the widest aperture: delta falls as sin phi grows
         inv = 1.0 / np.maximum(sin_phi, 1e-300)
-        cj_arr = c[ar, :, j] * inv[ar, j][:, None]
-        cos = np.einsum("kcm,kc->km", c, cj_arr) * inv
-        # Inequalities 2 and 3, angle(c_j, c_k) in (d_j + d_k, pi - d_j - d_k): |c_j . c_k| < cos(d_j + d_k).
-        meet = usable & has_base[:, None]
-        meet &= np.abs(cos) < cos_d[ar, j][:, None] * cos_d - sin_d[ar, j][:, None] * sin_d
-        meet[ar, j] = False
+
+        def pairs_with(j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            """Unit c_j (K, 3), cos angle(c_j, c_k) (K, m), and Inequalities 2 and 3 for base j:
+            angle(c_j, c_k) in (d_j + d_k, pi - d_j - d_k), i.e. |c_j . c_k| < cos(d_j + d_k)."""
+            cj_arr = c[ar, :, j] * inv[ar, j][:, None]
+            cos = np.einsum("kcm,kc->km", c, cj_arr) * inv
+            meet = usable & has_base[:, None]
+            meet &= np.abs(cos) < cos_d[ar, j][:, None] * cos_d - sin_d[ar, j][:, None] * sin_d
+            meet[ar, j] = False
+            return cj_arr, cos, meet
+
+        # The base of Sect. 5.3 has the widest aperture, but with a narrow field of view the normals
+        # c span a narrow fan around t_A and that base often sits inside it, where no partner is
+        # farther than half the fan: the two ends of the fan (the correspondence farthest from the
+        # widest-aperture one, and the one farthest from that) are tried as bases too when the widest
+        # one meets Inequalities 2-3 with fewer than max_constraints partners, and the base with the
+        # most partners is kept.  Any base gives a valid relaxation.
+        j = np.argmax(np.where(usable, sin_phi, -1.0), axis=1)  # the widest aperture: delta falls as sin phi grows
+        cj_arr, cos, meet = pairs_with(j)
+        count = np.count_nonzero(meet, axis=1)
+        search = cos
+        for _ in range(2):
+            far = np.argmin(np.where(usable, np.abs(search), np.inf), axis=1)
+            cj_far, cos_far, meet_far = pairs_with(far)
+            count_far = np.count_nonzero(meet_far, axis=1)
+            better = (count_far > count) & (count < self.max_constraints)
+            j = np.where(better, far, j)
+            cj_arr = np.where(better[:, None], cj_far, cj_arr)
+            cos = np.where(better[:, None], cos_far, cos)
+            meet = np.where(better[:, None], meet_far, meet)
+            count = np.where(better, count_far, count)
+            search = cos_far  # the next end is sought from the last one tried
         width = min(int(np.max(np.count_nonzero(meet, axis=1))), CANDIDATE_FACTOR * self.max_constraints)
         if width == 0:
             return none
