@@ -317,3 +317,37 @@ def test_tightening_finds_the_same_optimum_with_fewer_nodes(noisy):
     assert tight.upper_bound == pytest.approx(plain.upper_bound, abs=1e-7)
     assert tight.lower_bound <= plain.upper_bound + 1e-9 and plain.lower_bound <= tight.upper_bound + 1e-9
     assert tight.nodes < plain.nodes
+
+
+def test_later_frames_inherit_the_incumbent(noisy):
+    """A region holding no optimum only has to be proved above the incumbent, in either order."""
+    import dataclasses
+
+    rec, frames, _ = noisy
+    frame = frames[0]
+    alone = AF.affine_upgrade(rec, [frame], view_scaling="unit", max_seconds=60)
+    assert alone.certified
+    # a sub-box of the chirality region well away from the optimum: its own minimum is far higher
+    v, lower, upper = alone.v, frame.box_lower.copy(), frame.box_upper.copy()
+    axis = int(np.argmax(np.maximum(upper - v, v - lower)))
+    if upper[axis] - v[axis] > v[axis] - lower[axis]:
+        lower[axis] = v[axis] + 0.25 * (upper[axis] - v[axis])
+    else:
+        upper[axis] = v[axis] - 0.25 * (v[axis] - lower[axis])
+    far = dataclasses.replace(frame, box_lower=lower, box_upper=upper)
+    far_alone = AF.affine_upgrade(rec, [far], view_scaling="unit", max_nodes=60)
+    assert far_alone.upper_bound > 5 * alone.upper_bound
+    for far_index in (0, 1):
+        pair = [far, frame] if far_index == 0 else [frame, far]
+        result = AF.affine_upgrade(rec, pair, view_scaling="unit", max_seconds=60)
+        assert result.certified
+        assert result.frame_index == 1 - far_index
+        assert result.upper_bound == pytest.approx(alone.upper_bound, rel=1e-6)
+        assert delta_p(result.plane_at_infinity, alone.plane_at_infinity) < 1e-4
+        # the certificate's lower bound still holds for both regions
+        assert result.lower_bound <= alone.upper_bound
+        assert result.upper_bound - result.lower_bound <= 1e-7
+        searches = {s.frame_index: s.result for s in result.frame_searches}
+        far_search = searches[far_index]
+        assert far_search.nodes < far_alone.nodes
+        assert far_search.lower_bound >= alone.upper_bound - 1e-7

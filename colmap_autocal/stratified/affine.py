@@ -857,6 +857,22 @@ class FrameProblem:
                 break
         return v
 
+    def start_point(self) -> tuple[np.ndarray | None, float]:
+        """A feasible point before the search and its value: local refinement from the Chebyshev centre.
+
+        Used to order the frames' searches (best first); it does not change ``best_value``.
+        """
+        centre, radius = _chebyshev_centre(np.vstack([_box_planes(self.lower, self.upper), self.facets]))
+        if not radius > 0.0:
+            return None, math.inf
+        point, value = centre, frame_objective(self.forms, centre)
+        refined = self.local_refine(centre, self.lower, self.upper)
+        if self.feasible(refined):
+            refined_value = frame_objective(self.forms, refined)
+            if refined_value < value:
+                point, value = refined, refined_value
+        return point, value
+
     def candidate(self, v: np.ndarray | None, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray | None, float]:
         """A feasible point of the box from the relaxation's v (refined if asked) and its value."""
         if v is None:
@@ -971,6 +987,11 @@ def affine_upgrade(
     over pi_inf(1); ``tighten`` adds optimality-based bounds tightening at each node
     (six more conic solves per round, far fewer nodes).  When two frames are feasible both are searched and the better
     optimum kept; the certificate then covers both (lowest lower bound of the two).
+    The frames are searched in the order of their :meth:`FrameProblem.start_point`
+    values, each search starting from the incumbent of the ones before it: a frame
+    without the optimum then only has to be proved above that incumbent (not its own
+    minimum to ``epsilon``).  Valid because every search's lower bound holds for
+    min(objective, incumbent) over its region.
     A node or time limit gives ``certified=False`` and the gap reached.
     ``view_scaling`` weights the views of (13): "unit" keeps the reconstruction's
     unit-norm cameras, "determinant" applies :func:`scale_views` at the
@@ -984,12 +1005,23 @@ def affine_upgrade(
     coefficients = modulus_coefficients(reconstruction.cameras)
     if view_scaling == "determinant":
         coefficients = scale_views(coefficients, reference_plane(frames[0])[:3])
+    problems = [FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon) for frame in frames]
+    # Search the frame with the best local optimum first, and hand the incumbent on:
+    # a later frame then only has to prove that it holds nothing below it.
+    # (One frame needs no order; its search finds its own first incumbent.)
+    starts = [problem.start_point() for problem in problems] if len(frames) > 1 else [(None, math.inf)]
+    order = sorted(range(len(frames)), key=lambda k: starts[k][1])
+    best_index, best_v, best_value = -1, None, math.inf
     searches: list[FrameSearch] = []
-    problems: list[FrameProblem] = []
     nodes_left, deadline = max_nodes, start + max_seconds
-    for index, frame in enumerate(frames):
-        problem = FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon)
-        problems.append(problem)
+    for index in order:
+        frame, problem = frames[index], problems[index]
+        incumbent = None
+        if best_v is not None:
+            v_here = frame.plane_in_frame(frames[best_index].H_qa.T @ np.append(best_v, 1.0))
+            if np.all(np.isfinite(v_here)):
+                incumbent = (v_here, best_value)
+                problem.best_value = min(problem.best_value, best_value)
         result = branch_and_bound(
             problem.bound,
             problem.lower,
@@ -998,27 +1030,30 @@ def affine_upgrade(
             rel_gap=rel_gap,
             max_nodes=max(nodes_left, 1),
             max_seconds=max(deadline - time.perf_counter(), 0.0),
+            incumbent=incumbent,
             progress=progress,
         )
         nodes_left -= result.nodes
         searches.append(FrameSearch(index, result))
+        if result.x is not None and result.upper_bound < best_value:
+            best_index, best_v, best_value = index, result.x, result.upper_bound
         logger.info(
             "affine: frame %d (delta %+d): %s, %d nodes, lower %.6g upper %.6g",
             index, frame.delta, result.stop_reason, result.nodes, result.lower_bound, result.upper_bound,
         )
-    found = [s for s in searches if s.result.x is not None]
-    if not found:
+    searches.sort(key=lambda s: s.frame_index)
+    if best_v is None:
         raise AutocalError(
             "the modulus search found no point satisfying the chiral inequalities "
             f"({', '.join(s.result.stop_reason for s in searches)})"
         )
-    best = min(found, key=lambda s: s.result.upper_bound)
+    best = next(s for s in searches if s.frame_index == best_index)
     lower_bound = min(s.result.lower_bound for s in searches)
-    upper_bound = best.result.upper_bound
+    upper_bound = best_value
     limits = [s.result.stop_reason for s in searches if s.result.stop_reason not in ("gap", "infeasible")]
     certified = not limits and within_tolerance(lower_bound, upper_bound, epsilon, rel_gap)
     stop_reason = limits[0] if limits else "gap"
-    plane = plane_from_v(frames[best.frame_index].H_qa, best.result.x)
+    plane = plane_from_v(frames[best_index].H_qa, best_v)
     seconds = time.perf_counter() - start
     if not certified:
         logger.warning(
@@ -1028,8 +1063,8 @@ def affine_upgrade(
     return AffineResult(
         plane_at_infinity=plane,
         plane_at_infinity_input=_input_plane(reconstruction, plane),
-        v=best.result.x,
-        frame_index=best.frame_index,
+        v=best_v,
+        frame_index=best_index,
         lower_bound=lower_bound,
         upper_bound=upper_bound,
         nodes=sum(s.result.nodes for s in searches),
