@@ -104,6 +104,7 @@ def upgrade_report(result) -> dict:
     affine = _stage(result.affine, options.affine_epsilon)
     affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
     affine["frames_searched"] = len(result.affine.frame_searches)
+    affine["view_scaling"] = result.affine.view_scaling
     metric = _stage(result.metric, options.metric_epsilon)
     metric["K_normalized"] = jsonable(result.metric.K_normalized)
     metric["omega"] = jsonable(result.metric.omega)

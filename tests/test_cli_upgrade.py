@@ -66,6 +66,7 @@ def test_cli_end_to_end_writes_model_and_contract_report(scene_folder):
         assert report[stage]["certified"] is True
         assert report[stage]["upper_bound"] - report[stage]["lower_bound"] <= report[stage]["epsilon"]
     assert isinstance(report["seconds"], float) and report["seconds"] >= report["affine"]["seconds"]
+    assert report["affine"]["view_scaling"] == "determinant"  # the weighting of (13) the certificate is for
 
     written = pycolmap.Reconstruction(str(output))
     (camera,) = written.cameras.values()
