@@ -35,17 +35,15 @@ import statistics
 import time
 
 import numpy as np
-import pycolmap
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.metrics import model_reprojection_rms
 from colmap_autocal.observations import observations_from_reconstruction
 from colmap_autocal.stratified.intrinsics import normalize_intrinsics
 from colmap_autocal.stratified.linear_diac import linear_diac
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
-from colmap_autocal.synthetic import random_scene, wrong_intrinsics_model
+from colmap_autocal.synthetic import maximum_likelihood_intrinsics, random_scene, wrong_intrinsics_model
 
 IMAGE = (1024, 768)
 K_TRUE = np.array([[1000.0, 2.0, 540.0], [0.0, 1020.0, 370.0], [0.0, 0.0, 1.0]])
@@ -151,21 +149,6 @@ def linear_vs_global(noises: list[float], trials: int, model: str) -> None:
               f"{li[0] / g[0]:>17.2f} {rejected:>8}")
 
 
-def maximum_likelihood(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, float]:
-    """(K, reprojection RMS px) after BA of a copy, f and principal point free, tolerances far below the defaults."""
-    reconstruction = pycolmap.Reconstruction(reconstruction)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = True
-    options.refine_extra_params = False
-    options.print_summary = False
-    solver = options.ceres.solver_options
-    solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
-    solver.max_num_iterations = 1000
-    pycolmap.bundle_adjustment(reconstruction, options)
-    (camera,) = reconstruction.cameras.values()
-    return camera.calibration_matrix(), model_reprojection_rms(reconstruction)
-
-
 def focal_and_pp_errors(K: np.ndarray, K_true: np.ndarray) -> tuple[float, float]:
     """max(|fx/fx0 - 1|, |fy/fy0 - 1|) and the principal point distance in pixels."""
     df = max(abs(K[0, 0] / K_true[0, 0] - 1), abs(K[1, 1] / K_true[1, 1] - 1))
@@ -193,7 +176,7 @@ def ml_floor_table(trials: int, views: list[int], points: list[int], K_true: np.
             df, dpp = [], []
             for seed in range(trials):
                 scene = random_scene(m, noise, seed, num_points=n, image_size=(1024, 768), K=K_true)
-                a, b = focal_and_pp_errors(maximum_likelihood(scene.reconstruction)[0], K_true)
+                a, b = focal_and_pp_errors(maximum_likelihood_intrinsics(scene.reconstruction)[0], K_true)
                 df.append(a)
                 dpp.append(b)
             df, dpp = np.array(df), np.array(dpp)
@@ -215,7 +198,7 @@ def ml_reached(trials: int, pipeline_points: list[int], noise: float, m: int = 2
         for seed in range(trials):
             model, scene = wrong_intrinsics_model(m, noise, seed=seed, num_points=n)
             result = upgrade_observations(observations_from_reconstruction(model), options)
-            K_ml, rms_ml = maximum_likelihood(scene.reconstruction)
+            K_ml, rms_ml = maximum_likelihood_intrinsics(scene.reconstruction)
             cert.append(focal_and_pp_errors(result.K_certified, scene.K))
             ours.append(focal_and_pp_errors(result.K, scene.K))
             ml.append(focal_and_pp_errors(K_ml, scene.K))

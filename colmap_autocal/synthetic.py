@@ -426,6 +426,25 @@ def wrong_intrinsics_model(
     return model, scene
 
 
+def maximum_likelihood_intrinsics(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, float]:
+    """(K, reprojection RMS px) of the maximum-likelihood model: BA of a copy, f and principal point free.
+
+    Started from a scene's TRUE reconstruction this is the floor the data allow.  Solver
+    tolerances far below pycolmap's defaults, so this is the minimum itself, not where
+    a default stopping rule happens to stop.
+    """
+    reconstruction = pycolmap.Reconstruction(reconstruction)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = True
+    options.refine_extra_params = False
+    options.print_summary = False
+    solver = options.ceres.solver_options
+    solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
+    solver.max_num_iterations = 1000
+    pycolmap.bundle_adjustment(reconstruction, options)
+    (camera,) = reconstruction.cameras.values()
+    return camera.calibration_matrix(), model_reprojection_rms(reconstruction)
+
 def write_database(
     scene: SyntheticScene,
     path: str | Path,

@@ -18,6 +18,18 @@ def _data(scene, **options):
     )
 
 
+def _at_the_truth(fov_level, noise, n_points, seed):
+    """A ball scene's data and feasibility problem, with the true X as (R_X, alpha, t') and its residual."""
+    scene = ball_scene(fov_level, noise, n_points=n_points, seed=seed)
+    data = _data(scene)
+    problem = FeasibilityProblem(data)
+    truth = scene.cam_from_gripper
+    eps, _ = solution_residual(data, truth)
+    alpha = vector_from_rotation(truth[:3, :3])
+    t_prime = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    return data, problem, truth, eps, alpha, t_prime
+
+
 def _errors(x, truth):
     cos = (np.trace(x[:3, :3].T @ truth[:3, :3]) - 1) / 2
     return np.degrees(np.arccos(np.clip(cos, -1, 1))), float(np.linalg.norm(x[:3, 3] - truth[:3, 3]))
@@ -26,13 +38,7 @@ def _errors(x, truth):
 @pytest.mark.parametrize("noise", [1e-3, 5e-4])
 def test_relaxation_never_rejects_a_cube_holding_the_true_rotation(noise):
     """Problem 5 is a relaxation: at eps = the true X's residual, every cube containing R_X is feasible."""
-    scene = ball_scene(1, noise, n_points=60, seed=11)
-    data = _data(scene)
-    problem = FeasibilityProblem(data)
-    truth = scene.cam_from_gripper
-    eps, _ = solution_residual(data, truth)
-    alpha = vector_from_rotation(truth[:3, :3])
-    t_prime = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    _, problem, _, eps, alpha, t_prime = _at_the_truth(1, noise, 60, seed=11)
     rng = np.random.default_rng(0)
     decided = 0
     for sigma in (0.1, 0.03, 0.01, 3e-3, 1e-3):
@@ -49,12 +55,7 @@ def test_relaxation_never_rejects_a_cube_holding_the_true_rotation(noise):
 
 def test_relaxation_keeps_every_cube_holding_any_chiral_point_at_its_residual():
     """For (R, t') anywhere in a cube (R off-centre), the cube is feasible at eps = residual(R, t')."""
-    scene = ball_scene(2, 5e-4, n_points=50, seed=12)
-    data = _data(scene)
-    problem = FeasibilityProblem(data)
-    truth = scene.cam_from_gripper
-    alpha = vector_from_rotation(truth[:3, :3])
-    t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    _, problem, _, _, alpha, t_true = _at_the_truth(2, 5e-4, 50, seed=12)
     rng = np.random.default_rng(1)
     tested = 0
     for sigma in (0.05, 0.01, 2e-3):
@@ -153,13 +154,7 @@ def test_limits_give_an_uncertified_result():
 def test_batch_verdicts_do_not_depend_on_hints_or_batching():
     """Skipping LPs (a hint or a neighbour's t' satisfying all rows) never changes a verdict; the vectorized
     geometry (cross maps, per-motion residuals) matches epipolar_residuals at the centres."""
-    scene = ball_scene(1, 5e-4, n_points=60, seed=13)
-    data = _data(scene)
-    problem = FeasibilityProblem(data)
-    truth = scene.cam_from_gripper
-    eps, _ = solution_residual(data, truth)
-    alpha = vector_from_rotation(truth[:3, :3])
-    t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    _, problem, _, eps, alpha, t_true = _at_the_truth(1, 5e-4, 60, seed=13)
     rng = np.random.default_rng(2)
     lps_saved = 0
     for sigma in (0.02, 4e-3, 1e-3):
@@ -206,13 +201,7 @@ def test_narrow_fov_fan_end_bases_add_constraints_and_keep_the_true_rotation():
     there, and no cube holding the true R_X is rejected at its residual."""
     from colmap_autocal.handeye.geometry import camera_motions, gamma_bound
 
-    scene = ball_scene(6, 5e-4, n_points=60, seed=21)  # FOV level 6: 24 degrees
-    data = _data(scene)
-    problem = FeasibilityProblem(data)
-    truth = scene.cam_from_gripper
-    eps, _ = solution_residual(data, truth)
-    alpha = vector_from_rotation(truth[:3, :3])
-    t_prime = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
+    data, problem, truth, eps, alpha, t_prime = _at_the_truth(6, 5e-4, 60, seed=21)  # FOV level 6: 24 degrees
     r_a = camera_motions(truth[:3, :3], data.rotation_b)
     starved = None
     for sigma in (0.1, 0.07, 0.05, 0.035, 0.025, 0.018):

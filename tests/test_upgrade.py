@@ -10,7 +10,6 @@ import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.metrics import model_reprojection_rms
 from colmap_autocal.observations import Observations, observations_from_reconstruction
 from colmap_autocal.report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.upgrade import (
@@ -21,7 +20,7 @@ from colmap_autocal.stratified.upgrade import (
     upgrade_model,
     upgrade_observations,
 )
-from colmap_autocal.synthetic import wrong_intrinsics_model
+from colmap_autocal.synthetic import maximum_likelihood_intrinsics, wrong_intrinsics_model
 
 # The metric stage at the default (wide) intrinsics bounds needs far more than a test's
 # budget to close the gap on noisy data; its incumbent is found in the first nodes, so
@@ -114,25 +113,6 @@ WRONG_MODEL_VIEWS, WRONG_MODEL_POINTS = 20, 1000
 WRONG_MODEL_SEEDS = (0, 1, 2)
 
 
-def maximum_likelihood(scene) -> tuple[np.ndarray, float]:
-    """(K, reprojection RMS) of the ML model: BA from the TRUE scene, f and principal point free.
-
-    Solver tolerances far below pycolmap's defaults, so this is the minimum itself,
-    not where a default stopping rule happens to stop.
-    """
-    reconstruction = pycolmap.Reconstruction(scene.reconstruction)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = True
-    options.refine_extra_params = False
-    options.print_summary = False
-    solver = options.ceres.solver_options
-    solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
-    solver.max_num_iterations = 1000
-    pycolmap.bundle_adjustment(reconstruction, options)
-    (camera,) = reconstruction.cameras.values()
-    return camera.calibration_matrix(), model_reprojection_rms(reconstruction)
-
-
 @pytest.mark.parametrize("seed", WRONG_MODEL_SEEDS)
 def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximum_likelihood(seed):
     """True f = 1000 px, model written with f = 600 px and the principal point 80 px off.
@@ -150,7 +130,7 @@ def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximu
     assert np.hypot(K[0, 2] - K_true[0, 2], K[1, 2] - K_true[1, 2]) < 5.0
     assert result.affine.certified  # the affine stage closes within its budget
 
-    K_ml, rms_ml = maximum_likelihood(scene)
+    K_ml, rms_ml = maximum_likelihood_intrinsics(scene.reconstruction)
     bundle = result.bundle_adjustment
     K_ba = result.K
     assert bundle.rms_after == pytest.approx(rms_ml, rel=1e-9)

@@ -51,6 +51,19 @@ def camera_translations(rotation_x: np.ndarray, t_prime: np.ndarray, rotation_b:
     return t_rob @ rotation_x.T
 
 
+def rotated_bearings_and_translations(
+    rotation_x: np.ndarray,
+    t_prime: np.ndarray,
+    rotation_b: np.ndarray,
+    t_b: np.ndarray,
+    u: np.ndarray,
+    motion: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """R_A u and t_A of each correspondence's motion (Sect. 2), the terms of every residual."""
+    r_a = camera_motions(rotation_x, rotation_b)
+    t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)
+    return np.einsum("kij,kj->ki", r_a[motion], u), t_a[motion]
+
 def epipolar_residuals(
     rotation_x: np.ndarray,
     t_prime: np.ndarray,
@@ -65,11 +78,8 @@ def epipolar_residuals(
     Computed as asin(|c.t| / (|c| |t|)), the angle between t_A and the epipolar plane.
     A vanishing c (v parallel to R_A u) or t_A gives pi/2, the worst value.
     """
-    r_a = camera_motions(rotation_x, rotation_b)
-    t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)
-    w = np.einsum("kij,kj->ki", r_a[motion], u)
+    w, t = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
     c = np.cross(v, w)
-    t = t_a[motion]
     denom = np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1)
     ratio = np.divide(np.abs(np.sum(c * t, axis=1)), denom, out=np.ones(len(u)), where=denom > 1e-300)
     return np.arcsin(np.clip(ratio, 0.0, 1.0))
@@ -85,10 +95,7 @@ def weak_chirality(
     motion: np.ndarray,
 ) -> np.ndarray:
     """t_A . (v - R_A u) / |t_A| per correspondence; >= 0 when the points are in front (module doc)."""
-    r_a = camera_motions(rotation_x, rotation_b)
-    t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)
-    w = np.einsum("kij,kj->ki", r_a[motion], u)
-    t = t_a[motion]
+    w, t = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
     norm = np.linalg.norm(t, axis=1)
     return np.sum(t * (v - w), axis=1) / np.maximum(norm, 1e-300)
 

@@ -34,9 +34,8 @@ from scipy.optimize import least_squares
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.geometry import (
-    camera_motions,
-    camera_translations,
     epipolar_residuals,
+    rotated_bearings_and_translations,
     rotation_from_vector,
     transform_from,
     weak_chirality,
@@ -83,11 +82,8 @@ def sampson_residuals(
     P_x = I - x x^T the projection onto the tangent plane of the unit vector x: the
     angle by which v and w must turn (together, least squares) to meet the constraint.
     """
-    r_a = camera_motions(rotation_x, rotation_b)
-    t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)
+    w, t_a = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
     t = t_a / np.maximum(np.linalg.norm(t_a, axis=1, keepdims=True), 1e-300)
-    t = t[motion]
-    w = np.einsum("kij,kj->ki", r_a[motion], u)
     f = np.sum(t * np.cross(v, w), axis=1)
     grad_v = np.cross(w, t)
     grad_v -= np.sum(grad_v * v, axis=1, keepdims=True) * v
@@ -107,9 +103,8 @@ def signed_angular_residuals(
     motion: np.ndarray,
 ) -> np.ndarray:
     """Signed e_ij of Sect. 2: asin(c . t_A / (|c| |t_A|)), c = v x R_A u (the terms of Problem 6)."""
-    r_a = camera_motions(rotation_x, rotation_b)
-    t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)[motion]
-    c = np.cross(v, np.einsum("kij,kj->ki", r_a[motion], u))
+    w, t_a = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
+    c = np.cross(v, w)
     denom = np.maximum(np.linalg.norm(c, axis=1) * np.linalg.norm(t_a, axis=1), 1e-300)
     return np.arcsin(np.clip(np.sum(c * t_a, axis=1) / denom, -1.0, 1.0))
 

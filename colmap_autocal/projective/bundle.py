@@ -142,7 +142,7 @@ class _Linearization:
     """Residuals and Jacobian blocks at the centre of the current charts."""
 
     def __init__(self, cameras, points, anchors, centre0, obs_image, obs_point, obs_xy):
-        m, n = len(cameras), len(points)
+        m = len(cameras)
         self.cam_bases = orthonormal_complement(cameras.reshape(m, 12))
         self.pt_bases = _point_bases(points, anchors, centre0)
         P = cameras[obs_image]

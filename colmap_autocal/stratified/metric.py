@@ -62,7 +62,6 @@ from colmap_autocal.stratified.intrinsics import (
     diac_box,
     diac_matrix,
     diac_min_eigenvalue,
-    diac_vector,
     intrinsics_from_diac,
     pixel_intrinsics,
 )
