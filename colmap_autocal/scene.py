@@ -42,9 +42,14 @@ from colmap_autocal import sfm
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.export import export_ply, model_arrays
-from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, match_log_to_model, read_robot_log
+from colmap_autocal.handeye import (
+    CalibrationResult,
+    calibrate_hand_eye,
+    handeye_data_from_model,
+    match_log_to_model,
+    read_robot_log,
+)
 from colmap_autocal.handeye import report as handeye_report
-from colmap_autocal.handeye.bnb import HandEyeResult
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.html_report import ReportData, write_report
@@ -99,7 +104,7 @@ class SceneResult:
     source: str  # "sparse/0", "database.db" or "images" (COLMAP ran)
     input_path: Path  # the model or database the upgrade read
     upgrade: UpgradeResult
-    handeye: HandEyeResult | None
+    handeye: CalibrationResult | None
     handeye_data: HandEyeData | None
     errors_before: np.ndarray  # (k,) pixels, per observation, before the upgrade
     errors_after: np.ndarray  # (k,) pixels, of the written metric model

@@ -171,7 +171,7 @@ def summary(result: SceneResult) -> str:
         t = he.cam_from_gripper[:3, 3]
         lines.append(f"  hand-eye: L-inf residual {np.degrees(he.residual_linf_rad):.4g} deg, {status}; "
                      f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) robot units")
-        refined = getattr(he, "refined", None)
+        refined = he.refined
         if refined is not None:
             t = refined.cam_from_gripper[:3, 3]
             lines.append(f"  hand-eye refined ({refined.residual} least squares, recommended, not certified): "

@@ -215,7 +215,7 @@ def refined_report(refined: RefinedResult) -> dict:
     }
 
 
-def report(result: HandEyeResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
+def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
     """The JSON report of the DESIGN contract (cam_from_gripper, residual_linf_rad, nodes, seconds, certified) and more.
 
     The contract keys describe the certified L-inf solution; ``refined`` (when the
@@ -239,9 +239,8 @@ def report(result: HandEyeResult, data: HandEyeData, *, model: str | Path | None
         "motions": [list(map(str, (data.pose_names[p], data.pose_names[q]))) if data.pose_names else [int(p), int(q)] for p, q in data.pairs],
         "correspondences": data.num_correspondences,
     }
-    refined = getattr(result, "refined", None)
-    if refined is not None:
-        out["refined"] = refined_report(refined)
+    if result.refined is not None:
+        out["refined"] = refined_report(result.refined)
     if model is not None:
         out["model"] = str(model)
     if robot_log is not None:
