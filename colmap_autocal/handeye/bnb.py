@@ -28,9 +28,15 @@ to HiGHS as arrays, without a HighsLp object.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
+import multiprocessing
+import numbers
+import operator
 import os
+import signal
+import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -39,6 +45,7 @@ import highspy
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.geometry import (
     chirality_margin,
     cube_meets_ball,
@@ -586,7 +593,31 @@ def _cross(a: tuple, b: tuple) -> tuple:
 _WORKER_PROBLEM: FeasibilityProblem | None = None
 
 
-def _init_worker(problem: FeasibilityProblem) -> None:
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int | None) -> None:
+    """Have the kernel SIGKILL this worker when the process that forked it dies.
+
+    Without it a killed search (SIGKILL, e.g. a timeout) leaves its workers running,
+    orphaned: nothing in them notices that the parent is gone.
+    """
+    if not sys.platform.startswith("linux"):
+        return  # no equivalent elsewhere: workers still exit with a parent that shuts the pool down
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(ctypes.c_int(_PR_SET_PDEATHSIG), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
+                   ctypes.c_ulong(0), ctypes.c_ulong(0))
+    except (OSError, AttributeError):
+        return
+    # The signal only comes for a death after prctl: a parent that died since the fork has
+    # already left this worker re-parented, so it has to notice by itself.
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _init_worker(problem: FeasibilityProblem, parent_pid: int | None = None) -> None:
+    _die_with_parent(parent_pid)
     global _WORKER_PROBLEM
     _WORKER_PROBLEM = problem
     # The matrix products are small: BLAS threads would only compete with the other workers.
@@ -606,9 +637,16 @@ class _Tester:
     def __init__(self, problem: FeasibilityProblem, workers: int) -> None:
         self.problem = problem
         self.workers = workers
-        self.pool = (
-            ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(problem,)) if workers > 1 else None
-        )
+        self.pool = None
+        if workers > 1:
+            context = multiprocessing.get_context()
+            # The death signal is tied to the thread that forks the worker: the pool forks from the thread
+            # that submits (this one, which outlives the pool), or from the forkserver, whose parent we
+            # cannot name but which exits itself when we die.
+            parent = None if context.get_start_method() == "forkserver" else os.getpid()
+            self.pool = ProcessPoolExecutor(
+                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(problem, parent)
+            )
 
     def close(self) -> None:
         if self.pool is not None:
@@ -640,6 +678,36 @@ class _Tester:
                 queue.clear()
 
 
+def check_search_options(sigma_min: float, workers: int | None, max_seconds: float | None) -> tuple[float, int]:
+    """(sigma_min, workers) of a search, or an AutocalError naming the bad option.
+
+    sigma_min must be finite and > 0 (else the subdivision never stops), max_seconds
+    None or finite and > 0, workers None (one per CPU) or an integer >= 1; more
+    workers than CPUs only contend, so a larger request is capped with a warning.
+    """
+    if not _positive_real(sigma_min):
+        raise AutocalError(f"sigma_min must be a finite number > 0 (rad), got {sigma_min!r}")
+    if max_seconds is not None and not _positive_real(max_seconds):
+        raise AutocalError(f"max_seconds must be a finite number > 0 or None (no limit), got {max_seconds!r}")
+    cpus = os.cpu_count() or 1
+    if workers is None:
+        return float(sigma_min), cpus
+    try:
+        count = operator.index(workers)
+    except TypeError:
+        raise AutocalError(f"workers must be an integer >= 1, got {workers!r}") from None
+    if count < 1:
+        raise AutocalError(f"workers must be at least 1, got {count}")
+    if count > cpus:
+        logger.warning("workers=%d capped at the %d CPU(s) of this machine", count, cpus)
+        count = cpus
+    return float(sigma_min), count
+
+
+def _positive_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
 @threadpool_limits.wrap(limits=1, user_api="blas")  # small matrix products: threads only contend (workers too)
 def solve_branch_and_bound(
     data: HandEyeData,
@@ -661,9 +729,11 @@ def solve_branch_and_bound(
     candidate).  The search covers the cube of rotation vectors of half-side
     ``root_half_side`` around ``root_center`` (default: [-pi, pi]^3, all rotations);
     a smaller one is a prior on R_X and the certificate then holds inside it only.
+    ``max_seconds`` None is no time limit; bad options are an AutocalError
+    (:func:`check_search_options`).
     """
+    sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
-    workers = (os.cpu_count() or 1) if workers is None else max(1, int(workers))
     problem = FeasibilityProblem(data, max_constraints)
     best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
     if initial is not None:

@@ -21,13 +21,15 @@ import numpy as np
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
-from colmap_autocal.handeye.bnb import SIGMA_MIN, HandEyeResult, solve_branch_and_bound
+from colmap_autocal.handeye.bnb import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog
 from colmap_autocal.observations import Observations
 
 logger = logging.getLogger(__name__)
+
+DEFAULT_MAX_SECONDS = 300.0  # the search's time limit, as the scene run's handeye_max_seconds
 
 
 def match_log_to_model(
@@ -156,7 +158,7 @@ def calibrate_hand_eye(
     baselines: bool = False,
     sigma_min: float = SIGMA_MIN,
     workers: int | None = None,
-    max_seconds: float | None = None,
+    max_seconds: float | None = DEFAULT_MAX_SECONDS,
     max_nodes: int | None = None,
     refine: bool = True,
     tracks: Tracks | None = None,
@@ -170,7 +172,13 @@ def calibrate_hand_eye(
     :class:`ModelHandEyeData`) enable the bundle refinement; ``refine_intrinsics``
     frees fx, fy, cx, cy in it (worth it when the model's K is doubtful, e.g. from
     self-calibration; it costs accuracy when K is right, most with narrow fields of view).
+
+    The search stops after ``max_seconds`` (default DEFAULT_MAX_SECONDS; None: no
+    limit), and its result is then not certified.  ``workers`` (default: one per
+    CPU) is capped at the CPU count.  Bad options are an AutocalError, raised
+    before any work.
     """
+    sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     classical: tuple[BaselineResult, ...] = ()
     try:
         classical = opencv_baselines(data)

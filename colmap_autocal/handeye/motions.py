@@ -128,6 +128,10 @@ def build_handeye_data(
     is an error: the rotation about that line and the translation along it are not
     observable.
     """
+    if max_correspondences is not None and (
+        not isinstance(max_correspondences, (int, np.integer)) or isinstance(max_correspondences, bool) or max_correspondences < 1
+    ):
+        raise AutocalError(f"max_correspondences must be an integer >= 1 or None (all), got {max_correspondences!r}")
     base_from_gripper = np.asarray(base_from_gripper, float)
     cam_from_world = np.asarray(cam_from_world, float)
     n_poses = len(base_from_gripper)
