@@ -31,14 +31,13 @@ from colmap_autocal import sfm
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.observations import observations_from_reconstruction
 from colmap_autocal.report import jsonable, write_json_atomic
-from colmap_autocal.scene import SceneProgress, check_scene, read_database_observations, scene_paths
+from colmap_autocal.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
 from colmap_autocal.sfm import Intrinsics
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
 
 logger = logging.getLogger(__name__)
 
 METHODS = ("colmap_incremental", "colmap_global", "colmap_autocal_certified", "colmap_autocal")
-COMPARE_FILE = "compare.json"
 
 
 @dataclass(frozen=True)
@@ -215,10 +214,15 @@ def compare_scene(
     """
     progress = progress or SceneProgress()
     scene = Path(scene_dir)
-    names, _ = check_scene(scene)
     truth = read_truth(truth_path) if truth_path is not None else None
+    with claimed_scene(scene) as names:
+        return _compare_claimed_scene(scene, names, truth, options, matcher, seed, progress)
+
+
+def _compare_claimed_scene(scene: Path, names: list[str], truth, options: UpgradeOptions, matcher: str, seed: int,
+                           progress: SceneProgress) -> Comparison:
     paths = scene_paths(scene)
-    work = paths["output"] / "compare"
+    work = paths["compare"]
     features_seconds = 0.0
     if paths["database"].is_file():
         database = paths["database"]
@@ -231,7 +235,7 @@ def compare_scene(
         features_seconds = time.perf_counter() - start
     comparison = compare_database(database, work, scene=scene.resolve().name, image_dir=paths["images"], truth=truth,
                                   options=options, seed=seed, features_seconds=features_seconds, progress=progress)
-    write_json_atomic(paths["output"] / COMPARE_FILE, comparison_dict(comparison))
+    write_json_atomic(paths["compare_json"], comparison_dict(comparison))
     return comparison
 
 

@@ -4,58 +4,24 @@
 pyramid per image (apex at the camera centre, base the image rectangle at a depth of
 ``frustum_fraction`` of the scene's extent), as a triangle mesh with the apex edges
 visible in any mesh viewer (MeshLab, CloudCompare, Open3D).  Both are written
-atomically: a temporary file in the same folder, then ``os.replace``.
+atomically (:func:`colmap_autocal.io.files.atomic_file`).
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import trimesh
 
-from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import atomic_file
 
 FRUSTUM_FRACTION = 0.05  # frustum depth as a fraction of the points' robust extent
 POINT_GREY = (160, 160, 160)
 FRUSTUM_COLOUR = (220, 40, 40)
 # Faces of a pyramid with apex 0 and base corners 1..4 (the base closes it as two triangles).
 FRUSTUM_FACES = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1], [1, 3, 2], [1, 4, 3]])
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | Path) -> Iterator[Path]:
-    """A temporary path beside ``path``; renamed onto ``path`` when the block succeeds."""
-    path = Path(path)
-    folder = path.resolve().parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix or ".tmp", dir=folder)
-        os.close(handle)
-    except OSError as error:
-        raise AutocalError(f"cannot create the file ({error.strerror})", path) from error
-    try:
-        yield Path(temporary)
-        # mkstemp makes the file private; results get the user's usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)
-        os.replace(temporary, path)
-    except OSError as error:
-        raise AutocalError(f"cannot write the file ({error.strerror})", path) from error
-    finally:
-        Path(temporary).unlink(missing_ok=True)
-
-
-def write_text_atomic(path: str | Path, text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    with atomic_output(path) as temporary:
-        temporary.write_text(text, encoding="utf-8")
 
 
 def model_arrays(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -122,8 +88,8 @@ def export_ply(
         colours = np.tile(np.array(POINT_GREY, np.uint8), (len(points), 1))
     depth = frustum_fraction * scene_extent(points, camera_centres(poses))
     cloud = trimesh.PointCloud(points, colors=np.hstack([colours, np.full((len(points), 1), 255, np.uint8)]))
-    with atomic_output(points_path) as temporary:
+    with atomic_file(points_path) as temporary:
         cloud.export(str(temporary), file_type="ply")
-    with atomic_output(cameras_path) as temporary:
+    with atomic_file(cameras_path) as temporary:
         frustum_mesh(poses, K, sizes, depth).export(str(temporary), file_type="ply")
     return Path(points_path), Path(cameras_path)

@@ -23,7 +23,8 @@ from typing import Sequence
 
 import numpy as np
 
-from colmap_autocal.export import camera_centres, write_text_atomic
+from colmap_autocal.export import camera_centres
+from colmap_autocal.io.files import write_text_atomic
 
 WIDTH, HEIGHT = 540, 330
 MARGIN = dict(left=74, right=18, top=36, bottom=52)

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +10,7 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import check_outputs_apart, replace_folder, resolved
 
 logger = logging.getLogger(__name__)
 
@@ -243,13 +241,8 @@ MODEL_FILES = frozenset(
 
 
 def _check_output(output_dir: Path, source: Path | None) -> None:
-    output = output_dir.resolve()
-    if source is not None:
-        source = Path(source).resolve()
-        if output == source or output in source.parents:
-            raise AutocalError(
-                f"refusing to write over the input model {source}; choose another output folder", output_dir
-            )
+    check_outputs_apart({"output model": output_dir}, {"input model": source}, folders=frozenset({"output model"}))
+    output = resolved(output_dir)
     if output.exists():
         if not output.is_dir():
             raise AutocalError("the output exists and is not a folder", output_dir)
@@ -301,32 +294,14 @@ def write_reconstruction(
     """
     output_dir = Path(output_dir)
     _check_output(output_dir, source)
-    parent = output_dir.resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.tmp-", dir=parent))
-        # mkdtemp makes the folder private; the model should get the user's usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(staging, 0o777 & ~umask)
-    except OSError as error:
-        raise AutocalError(f"cannot create the output folder ({error.strerror})", output_dir) from error
-    try:
+
+    def fill(staging: Path) -> None:
         if text:
             reconstruction.write_text(str(staging))
         else:
             reconstruction.write_binary(str(staging))
-        target = output_dir.resolve()
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{output_dir.name}.old-", dir=parent))
-            os.replace(target, old / "model")
-            os.replace(staging, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, target)
-    except OSError as error:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise AutocalError(f"cannot write the model ({error.strerror})", output_dir) from error
+
+    replace_folder(output_dir, fill)
     logger.info(
         "wrote model with %d images and %d points to %s",
         reconstruction.num_reg_images(), reconstruction.num_points3D(), output_dir,

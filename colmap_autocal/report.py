@@ -12,17 +12,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import platform
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from colmap_autocal.bnb.search import Progress
-from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import write_text_atomic
 
 # Convergence histories longer than this are thinned (first and last kept) for the report.
 MAX_HISTORY_POINTS = 500
@@ -156,27 +154,8 @@ def upgrade_report(result) -> dict:
 
 
 def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write ``data`` as strict JSON to ``path``: a temporary file in the same folder, then os.replace."""
-    path = Path(path)
+    """Write ``data`` as strict JSON (NaN and inf as null) to ``path`` atomically."""
     text = json.dumps(jsonable(data), indent=2, allow_nan=False)
     # Matrices and history rows one per line: the file stays short and readable.
     text = _NUMBER_LIST.sub(lambda match: "[" + re.sub(r"\s*,\s*", ", ", match.group(1)) + "]", text) + "\n"
-    folder = path.resolve().parent
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except OSError as error:
-        raise AutocalError(f"cannot create the report ({error.strerror})", path) from error
-    try:
-        with os.fdopen(handle, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        # mkstemp creates the file private; a report should get the user's usual permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(temporary, 0o666 & ~umask)
-        os.replace(temporary, path)
-    except OSError as error:
-        Path(temporary).unlink(missing_ok=True)
-        raise AutocalError(f"cannot write the report ({error.strerror})", path) from error
+    write_text_atomic(path, text)

@@ -42,6 +42,7 @@ from colmap_autocal import sfm
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.export import export_ply, model_arrays
+from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.handeye import (
     CalibrationResult,
     calibrate_hand_eye,
@@ -50,6 +51,7 @@ from colmap_autocal.handeye import (
     read_robot_log,
 )
 from colmap_autocal.handeye import report as handeye_report
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.html_report import ReportData, write_report
@@ -92,7 +94,7 @@ class SceneOptions:
     skip_missing_poses: bool = False  # robot log images not in the model: ignored instead of an error
     handeye_workers: int | None = None  # processes of the hand-eye search (None: all CPUs)
     # The full rotation search takes minutes on 2 cores; past this it stops, reported uncertified.
-    handeye_max_seconds: float | None = 300.0
+    handeye_max_seconds: float | None = DEFAULT_MAX_SECONDS
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +125,7 @@ def scene_paths(scene_dir: str | Path) -> dict[str, Path]:
         "robot_log": scene / ROBOT_LOG_FILE, "output": out, "colmap": out / "colmap", "sparse": out / "sparse",
         "report_json": out / "report.json", "report_html": out / "report.html",
         "points_ply": out / "points.ply", "cameras_ply": out / "cameras.ply",
+        "compare": out / "compare", "compare_json": out / "compare.json",
     }
 
 
@@ -228,14 +231,39 @@ def _describe(source: str, colmap: dict | None) -> str:
             f"{colmap['registered_images']}/{colmap['images']} images")
 
 
+SCENE_INPUTS = ("images", "model", "database", "robot_log")
+SCENE_OUTPUT_FOLDERS = frozenset({"output", "colmap", "sparse", "compare"})
+SCENE_BUSY = "another colmap-autocal run or compare is working on this scene; try again when it has finished"
+
+
+@contextlib.contextmanager
+def claimed_scene(scene_dir: str | Path) -> Iterator[list[str]]:
+    """Check a scene folder and hold its lock; yields the image names.
+
+    Every output under ``SCENE/autocal/`` is checked against every input, through
+    symlinks (an ``autocal`` linked to ``images`` or ``sparse/0`` is refused), before any
+    work; a second run or compare on the same scene is refused while this one holds it.
+    """
+    scene = Path(scene_dir)
+    names, _ = check_scene(scene)
+    paths = scene_paths(scene)
+    outputs = {key.replace("_", " "): path for key, path in paths.items() if key not in SCENE_INPUTS}
+    inputs = {key.replace("_", " "): paths[key] for key in SCENE_INPUTS if paths[key].exists()}
+    check_outputs_apart(outputs, inputs, folders=SCENE_OUTPUT_FOLDERS)
+    with folder_lock(scene, wait=False, busy_message=SCENE_BUSY):
+        yield names
+
+
 def run_scene(scene_dir: str | Path, options: SceneOptions = SceneOptions(), progress: SceneProgress | None = None) -> SceneResult:
     """Calibrate a scene folder (module docstring); writes only under ``SCENE/autocal/``."""
+    with claimed_scene(scene_dir) as names:
+        return _run_claimed_scene(Path(scene_dir), names, options, progress or SceneProgress())
+
+
+def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, progress: SceneProgress) -> SceneResult:
     start = time.perf_counter()
-    progress = progress or SceneProgress()
-    scene = Path(scene_dir)
     paths = scene_paths(scene)
     stage_seconds: dict[str, float] = {}
-    names, _ = check_scene(scene)
     logger.info("scene %s: %d images", scene, len(names))
 
     clock = time.perf_counter()

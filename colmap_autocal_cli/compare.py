@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from colmap_autocal.compare import COMPARE_FILE, compare_scene, format_table
-from colmap_autocal.scene import OUTPUT_FOLDER
+from colmap_autocal.compare import compare_scene, format_table
+from colmap_autocal.scene import scene_paths
 from colmap_autocal_cli.progress import GapProgress
 from colmap_autocal_cli.run import ConsoleProgress, native_stderr_silenced
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
@@ -46,5 +46,5 @@ def run_command(args: argparse.Namespace) -> int:
             comparison = compare_scene(args.scene, truth_path=args.truth, options=options, matcher=args.matcher,
                                        seed=args.seed, progress=ConsoleProgress(gap))
     print(format_table([comparison]))
-    print(f"table: {args.scene}/{OUTPUT_FOLDER}/{COMPARE_FILE}")
+    print(f"table: {scene_paths(args.scene)['compare_json']}")
     return 0

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import check_writable, check_outputs_apart
+from colmap_autocal.report import write_json_atomic
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_robot_log, read_timestamps, report
 from colmap_autocal.handeye.bnb import SIGMA_MIN
 from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
@@ -31,7 +30,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--baselines", action="store_true", help="add the OpenCV methods' results to the report")
     parser.add_argument("--workers", type=int, default=None, help="worker processes (default: all CPUs)")
     parser.add_argument("--sigma-min", type=float, default=SIGMA_MIN, help="half-side of the smallest rotation cube (rad)")
-    parser.add_argument("--max-seconds", type=float, default=None, help="stop the search (uncertified) after this time")
+    parser.add_argument(
+        "--max-seconds", type=float, default=DEFAULT_MAX_SECONDS,
+        help=f"stop the search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})",
+    )
     parser.add_argument(
         "--max-correspondences", type=int, default=MAX_CORRESPONDENCES, help="per motion, a random subset beyond"
     )
@@ -44,20 +46,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run_command)
 
 
-def write_json_atomically(path: Path, payload: dict) -> None:
-    """Write to a temporary sibling and rename, so a reader never sees half a report."""
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(handle, "w") as stream:
-            json.dump(payload, stream, indent=2)
-            stream.write("\n")
-        os.replace(temporary, path)
-    except OSError as error:
-        raise AutocalError(f"cannot write the report ({error.strerror})", path) from error
-
-
 def _matrix(m: np.ndarray) -> str:
     return "\n".join("    " + " ".join(f"{x:12.6f}" for x in row) for row in m)
 
@@ -65,6 +53,10 @@ def _matrix(m: np.ndarray) -> str:
 def run_command(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise AutocalError(f"--workers must be at least 1, got {args.workers}")
+    if args.report:
+        inputs = {"model": args.model, "robot log": args.robot_log, "timestamps file": args.timestamps}
+        check_outputs_apart({"report": args.report}, inputs)
+        check_writable(args.report, "report")
     observations = read_model(args.model)
     timestamps = read_timestamps(args.timestamps) if args.timestamps else None
     log = read_robot_log(args.robot_log, image_names=observations.image_names, image_timestamps=timestamps)
@@ -76,7 +68,7 @@ def run_command(args: argparse.Namespace) -> int:
         refine_intrinsics=args.refine_intrinsics,
     )
     if args.report:
-        write_json_atomically(Path(args.report), report(result, data, model=args.model, robot_log=args.robot_log))
+        write_json_atomic(args.report, report(result, data, model=args.model, robot_log=args.robot_log))
     status = "certified" if result.certified else f"NOT certified (stopped by {result.stopped_by})"
     print(f"hand-eye calibration: {data.num_motions} motions, {data.num_correspondences} correspondences")
     print("cam_from_gripper (translation in robot units):")

@@ -16,6 +16,7 @@ import numpy as np
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.scene import SceneOptions, SceneProgress, SceneResult, run_scene
 from colmap_autocal_cli.progress import BAR_WIDTH, REFRESH_SECONDS, GapProgress
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
@@ -125,8 +126,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="treat the model's several COLMAP cameras as one physical camera")
     parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
     parser.add_argument("--handeye-workers", type=int, metavar="N", help="processes of the hand-eye search (default: all CPUs)")
-    parser.add_argument("--handeye-max-seconds", type=float, default=300.0, metavar="S",
-                        help="stop the hand-eye search (reported uncertified) after this time (default 300)")
+    parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
+                        help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
     parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
     parser.set_defaults(func=run_command, text=False)
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import check_writable, check_outputs_apart
 from colmap_autocal.report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
@@ -107,15 +107,9 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
 
 
 def check_report_path(report: str, input_path: str, output_path: str) -> None:
-    """The report goes neither over or into the input nor into the output model folder."""
-    path = Path(report).resolve()
-    source, output = Path(input_path).resolve(), Path(output_path).resolve()
-    if path == source or source in path.parents:
-        raise AutocalError("the report must not be written into the input model", report)
-    if path == output or output in path.parents:
-        raise AutocalError("the report must not be written into the output model folder (it holds only the model)", report)
-    if path.is_dir():
-        raise AutocalError("the report path is a folder; give a file name such as report.json", report)
+    """The report goes neither over nor into the input nor the output model folder, and can be written."""
+    check_outputs_apart({"report": report}, {"input": input_path, "output model folder": output_path})
+    check_writable(report, "report")
 
 
 def _stage_line(name: str, stage, epsilon: float) -> str:

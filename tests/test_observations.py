@@ -171,7 +171,7 @@ def test_write_refuses_to_overwrite_the_input(tmp_path):
     obs = read_model(source)
     before = {p.name: p.read_bytes() for p in source.iterdir()}
     for target in (source, source.parent, tmp_path / "scene", tmp_path / "scene" / "sparse" / "." / "0"):
-        with pytest.raises(AutocalError, match="refusing to write over the input"):
+        with pytest.raises(AutocalError, match="refusing to write the output model here: it (is|contains) the input model"):
             write_metric_model(obs, scene.K, obs.cam_from_world, obs.points_xyz, target)
     assert {p.name: p.read_bytes() for p in source.iterdir()} == before
     # a sibling is fine

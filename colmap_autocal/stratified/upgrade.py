@@ -32,6 +32,7 @@ import pycolmap
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.metrics import model_reprojection_rms
 from colmap_autocal.observations import Observations, build_reconstruction, read_model, write_reconstruction
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
@@ -402,14 +403,9 @@ def upgrade_observations(
 
 
 def check_output_path(input_path: str | Path, output_path: str | Path) -> None:
-    """AutocalError when ``output_path`` is the input, inside it, or contains it."""
-    source, output = Path(input_path).resolve(), Path(output_path).resolve()
-    if output == source or source in output.parents or output in source.parents:
-        raise AutocalError(
-            f"refusing to write the output here: it must not be the input model {input_path}, lie inside it, "
-            "or contain it",
-            output_path,
-        )
+    """AutocalError when ``output_path`` is the input, inside it, or contains it (through symlinks)."""
+    check_outputs_apart({"output model": output_path}, {"input": input_path}, folders=frozenset({"output model"}))
+    check_writable(output_path, "output model folder", folder=True)
 
 
 def upgrade_model(
