@@ -3,7 +3,7 @@
     /tmp/venv/bin/python bench/bench_compare.py [--cases principal_point_100px telephoto prior_5x_off]
         [--seeds 0 1] [--scenes corner robot_arm] [--work /tmp/bench_compare] [--json out.json]
 
-Synthetic cases are seeded ``pycolmap.synthesize_dataset`` scenes (sfm.SYNTHETIC_CASES:
+Synthetic cases are seeded ``pycolmap.synthesize_dataset`` scenes (colmap_autocal.testing.datasets.SYNTHETIC_CASES:
 principal point 100 px off centre, telephoto, a focal prior 5x off) with noisy
 keypoints and re-verified matches; sample scenes (optional, slow: SIFT and matching of
 their images) are copied to the work folder first, so sample_scenes/ is only read.
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_autocal.compare import Comparison, compare_scene, compare_synthetic, comparison_dict, format_table, intrinsics_errors
+from colmap_autocal.pipeline.compare import Comparison, compare_scene, comparison_dict, format_table, intrinsics_errors
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.sfm import SYNTHETIC_CASES
+from colmap_autocal.testing.datasets import SYNTHETIC_CASES, compare_synthetic
 from colmap_autocal_cli.run import native_stderr_silenced
 
 HERE = Path(__file__).resolve().parent

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from colmap_autocal.observations import read_model
+from colmap_autocal.io.model import read_model
 from colmap_autocal.stratified.upgrade import upgrade_observations
-from colmap_autocal.synthetic import random_scene, write_database
+from colmap_autocal.testing.synthetic import random_scene, write_database
 
 
 def k_errors(K: np.ndarray, K_true: np.ndarray) -> tuple[float, float]:

@@ -38,12 +38,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import observations_from_reconstruction
+from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.stratified.intrinsics import normalize_intrinsics
-from colmap_autocal.stratified.linear_diac import linear_diac
+from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
-from colmap_autocal.synthetic import maximum_likelihood_intrinsics, random_scene, wrong_intrinsics_model
+from colmap_autocal.testing.synthetic import maximum_likelihood_intrinsics, random_scene, wrong_intrinsics_model
 
 IMAGE = (1024, 768)
 K_TRUE = np.array([[1000.0, 2.0, 540.0], [0.0, 1020.0, 370.0], [0.0, 0.0, 1.0]])

@@ -47,7 +47,7 @@ import numpy as np  # noqa: E402
 from colmap_autocal.errors import AutocalError  # noqa: E402
 from colmap_autocal.projective.chirality import quasi_affine_frames  # noqa: E402
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction  # noqa: E402
-from colmap_autocal.synthetic import grid_scene, random_scene  # noqa: E402
+from colmap_autocal.testing.synthetic import grid_scene, random_scene  # noqa: E402
 
 GENERATORS = {"random": random_scene, "grid": grid_scene}
 SUBSETS = {"all": "all", "centres": None, "c+10": 10}

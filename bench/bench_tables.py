@@ -7,13 +7,13 @@
     /tmp/venv/bin/python bench/bench_tables.py --table2 --trials 5 --views 5 10 --sigmas 0 0.5
     /tmp/venv/bin/python bench/bench_tables.py --fig7 --trials 5 --sigmas 0.1 0.5 1.0
 
-Every trial is a seeded synthetic scene (colmap_autocal.synthetic; seed = trial index,
+Every trial is a seeded synthetic scene (colmap_autocal.testing.synthetic; seed = trial index,
 so a trial has the same geometry at every noise level), its noisy observations as
 read_model would give them, and ``upgrade_observations`` with the paper's epsilons
 (1e-7 affine, 1e-5 metric) and no bundle adjustment: the raw output the paper reports.
 The true K is the identity in normalized coordinates (Table 1 protocol).
 
-Noise convention (--noise-reference, colmap_autocal.synthetic.noise_scale).  The paper
+Noise convention (--noise-reference, colmap_autocal.testing.synthetic.noise_scale).  The paper
 says "percentage noise in image coordinates"; sigma % is taken of: "image" (half the
 larger image side, the default elsewhere), "projections" (the projections' half
 extent, ~0.44 of it here) or "rms" (the RMS of the exact image coordinates, ~0.15).
@@ -94,7 +94,7 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.metrics import (
+from colmap_autocal.testing.metrics import (
     affine_points,
     delta_f,
     delta_s,
@@ -104,13 +104,13 @@ from colmap_autocal.metrics import (
     parallelism_deviation_deg,
 )
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
-from colmap_autocal.stratified.baselines import lm_affine_upgrade
+from colmap_autocal.testing.baselines import lm_affine_upgrade
 from colmap_autocal.stratified.intrinsics import diac_box, diac_vector
-from colmap_autocal.stratified.linear_diac import linear_diac
+from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.stratified.metric import MetricResult, diac_objective, metric_upgrade, normalize_homographies
 from colmap_autocal.stratified.metric_model import infinite_homographies, metric_points, metric_upgrade_transform
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, bundle_adjust_model, upgrade_observations
-from colmap_autocal.synthetic import NOISE_REFERENCES, SyntheticScene, grid_scene, random_scene
+from colmap_autocal.testing.synthetic import NOISE_REFERENCES, SyntheticScene, grid_scene, random_scene
 
 # Table 1: (sigma %, m) -> (Delta f, Delta uv, Delta s, pi_inf(2) mean, omega* mean, omega* std)
 PAPER_TABLE1 = {
@@ -465,7 +465,7 @@ def main() -> None:
     parser.add_argument("--oracle", action="store_true",
                         help="Table 1: also the metric stage alone from the true plane at infinity")
     parser.add_argument("--noise-reference", choices=[*NOISE_REFERENCES, "all"], default="image",
-                        help="Tables 1 and 2: what the noise is a percentage of (colmap_autocal.synthetic.noise_scale): "
+                        help="Tables 1 and 2: what the noise is a percentage of (colmap_autocal.testing.synthetic.noise_scale): "
                         "half the image side, the projections' half extent, the RMS of the image coordinates, or all "
                         "three one after the other")
     parser.add_argument("--max-seconds", type=float, default=60.0, help="time limit of each branch and bound stage")

@@ -28,10 +28,10 @@ import time
 import numpy as np
 import pycolmap
 
-from colmap_autocal.observations import observations_from_reconstruction
+from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
-from colmap_autocal.synthetic import wrong_intrinsics_model
+from colmap_autocal.testing.synthetic import wrong_intrinsics_model
 
 TARGET_SECONDS_20_VIEWS = 3.0
 

@@ -6,7 +6,7 @@ Each scene folder follows the scene contract of DESIGN.md (``SCENE/images/``,
 optionally ``SCENE/robot_poses.csv``) plus ``truth.json``: image size, the true K
 (no distortion; COLMAP pixel convention, pixel centres at +0.5), cam_from_world of
 every image as a 3x4 matrix, the textured planes (re-creatable with
-``colmap_autocal.render.TexturedPlane.from_dict``), and for the robot scene the true
+``colmap_autocal.testing.render.TexturedPlane.from_dict``), and for the robot scene the true
 cam_from_gripper and base_from_world (4x4). Seeded: running it again rewrites
 identical truth and, with the same OpenCV build, identical images.
 
@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from colmap_autocal.render import TexturedPlane, box_planes, look_at, make_plane, render
+from colmap_autocal.testing.render import TexturedPlane, box_planes, look_at, make_plane, render
 
 HERE = Path(__file__).resolve().parent
 WIDTH, HEIGHT = 640, 480

@@ -7,12 +7,12 @@ import pytest
 from scipy.optimize import linprog
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.metrics import delta_p
+from colmap_autocal.testing.metrics import delta_p
 from colmap_autocal.projective.chirality import QuasiAffineFrame, quasi_affine_frames
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
 from colmap_autocal.stratified import affine as AF
-from colmap_autocal.stratified.baselines import lm_affine_upgrade
-from colmap_autocal.synthetic import random_scene
+from colmap_autocal.testing.baselines import lm_affine_upgrade
+from colmap_autocal.testing.synthetic import random_scene
 
 
 def scene_frame_reconstruction(scene) -> ProjectiveReconstruction:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import observations_from_reconstruction
+from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective.chirality import (
     depth_signs,
     input_frame_delta,
@@ -17,7 +17,7 @@ from colmap_autocal.projective.chirality import (
     signed_centres,
 )
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
-from colmap_autocal.synthetic import grid_scene, random_scene, wrong_intrinsics_model
+from colmap_autocal.testing.synthetic import grid_scene, random_scene, wrong_intrinsics_model
 
 
 def true_plane(reconstruction, scene) -> np.ndarray:

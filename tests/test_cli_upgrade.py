@@ -14,7 +14,7 @@ import pytest
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.synthetic import wrong_intrinsics_model
+from colmap_autocal.testing.synthetic import wrong_intrinsics_model
 from colmap_autocal_cli.main import main
 from colmap_autocal_cli.progress import GapProgress, gap_fraction
 from colmap_autocal_cli.upgrade import parse_focal_range

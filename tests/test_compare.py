@@ -12,7 +12,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal.compare import (
+from colmap_autocal.pipeline.compare import (
     Comparison,
     MethodRow,
     comparison_dict,
@@ -21,7 +21,8 @@ from colmap_autocal.compare import (
     read_truth,
 )
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.sfm import Intrinsics, synthesize_colmap_dataset
+from colmap_autocal.pipeline.colmap import Intrinsics
+from colmap_autocal.testing.datasets import synthesize_colmap_dataset
 from colmap_autocal_cli.main import main
 
 

@@ -7,9 +7,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal import synthetic
+from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import read_model
+from colmap_autocal.io.model import read_model
 from colmap_autocal.projective.from_matches import (
     SfmOptions,
     canonical_cameras,
@@ -20,8 +20,8 @@ from colmap_autocal.projective.from_matches import (
 )
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
 from colmap_autocal.stratified.upgrade import upgrade_observations
-from colmap_autocal.synthetic import write_database
-from colmap_autocal.report import upgrade_report
+from colmap_autocal.testing.synthetic import write_database
+from colmap_autocal.reporting.json_report import upgrade_report
 
 
 def true_points(scene, observations):
@@ -253,7 +253,8 @@ def test_unverified_and_small_pairs_are_ignored(tmp_path):
 def test_database_verified_by_colmap(tmp_path):
     # pycolmap's own synthetic database, matches verified by COLMAP (CALIBRATED/UNCALIBRATED configs,
     # rigs and frames, COLMAP's pair order).
-    from colmap_autocal.sfm import Intrinsics, synthesize_colmap_dataset
+    from colmap_autocal.pipeline.colmap import Intrinsics
+    from colmap_autocal.testing.datasets import synthesize_colmap_dataset
 
     noise_px = 0.5
     dataset = synthesize_colmap_dataset(

@@ -8,7 +8,7 @@ from colmap_autocal.handeye.bnb import FeasibilityProblem, solve_branch_and_boun
 from colmap_autocal.handeye.calibrate import calibrate_hand_eye
 from colmap_autocal.handeye.geometry import rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.synthetic import MOTION_OFFSET, ball_scene
+from colmap_autocal.testing.handeye_scenes import MOTION_OFFSET, ball_scene
 
 
 def _data(scene, **options):

@@ -8,7 +8,7 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import opencv_baselines, solution_residual
 from colmap_autocal.handeye.geometry import transform_from
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.synthetic import ball_scene
+from colmap_autocal.testing.handeye_scenes import ball_scene
 
 
 def _data(scene, **options):

@@ -16,14 +16,14 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.bnb import solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, calibrate_hand_eye
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.synthetic import ball_scene
+from colmap_autocal.testing.handeye_scenes import ball_scene
 
 # Runs the full search (no start: no pruning until it finds candidates) on two workers: it lasts minutes.
 _CHILD = textwrap.dedent(
     """
     from colmap_autocal.handeye.bnb import solve_branch_and_bound
     from colmap_autocal.handeye.motions import build_handeye_data
-    from colmap_autocal.handeye.synthetic import ball_scene
+    from colmap_autocal.testing.handeye_scenes import ball_scene
 
     scene = ball_scene(0, 5e-4, n_points=100, seed=61)
     data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,

@@ -16,7 +16,7 @@ from colmap_autocal.handeye.refine import (
     sampson_residuals,
     signed_angular_residuals,
 )
-from colmap_autocal.handeye.synthetic import MOTION_OFFSET, ball_scene
+from colmap_autocal.testing.handeye_scenes import MOTION_OFFSET, ball_scene
 
 
 def _data(scene, **options):
@@ -233,7 +233,7 @@ def test_cli_reports_the_bundle_refinement_of_the_models_tracks(tmp_path, capsys
 def test_planar_scene_believed_grid_is_deformed_as_in_the_paper(deformation):
     """11 x 11 grid; the believed one is 1.005 times longer along y and bent along z by at most
     ``deformation`` of the side (Sect. 7.1), the observations are of the flat grid."""
-    from colmap_autocal.handeye.synthetic import GRID_SIDE, planar_scene
+    from colmap_autocal.testing.handeye_scenes import GRID_SIDE, planar_scene
 
     scene, believed = planar_scene(47.0, 0.0, seed=5, deformation=deformation)
     flat = believed.copy()

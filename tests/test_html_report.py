@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from colmap_autocal.html_report import (
+from colmap_autocal.reporting.html_report import (
     Axes,
     ReportData,
     convergence_plot,

@@ -13,7 +13,7 @@ from colmap_autocal.stratified.intrinsics import (
     diac_vector,
     normalize_intrinsics,
 )
-from colmap_autocal.stratified.linear_diac import linear_diac
+from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.stratified.metric import (
     DiacRelaxation,
     diac_objective,
@@ -202,7 +202,7 @@ def test_linear_diac_noise_free_and_projection():
 
 
 def test_from_synthetic_scene():
-    synthetic = pytest.importorskip("colmap_autocal.synthetic")
+    synthetic = pytest.importorskip("colmap_autocal.testing.synthetic")
     K = np.array([[1100.0, 0.0, 530.0], [0.0, 1080.0, 360.0], [0.0, 0.0, 1.0]])
     scene = synthetic.random_scene(6, 0.0, seed=3, image_size=IMAGE, K=K)
     pi = scene.plane_at_infinity

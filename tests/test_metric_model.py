@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.stratified.intrinsics import normalize_intrinsics
-from colmap_autocal.stratified.linear_diac import least_squares_diac, linear_diac, linear_system
+from colmap_autocal.testing.linear_diac import least_squares_diac, linear_diac, linear_system
 from colmap_autocal.stratified.metric import normalize_homographies
 from colmap_autocal.stratified.metric_model import (
     infinite_homographies,
@@ -16,7 +16,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_poses,
     metric_upgrade_transform,
 )
-from colmap_autocal.synthetic import random_scene
+from colmap_autocal.testing.synthetic import random_scene
 
 IMAGE = (1024, 768)
 K_TRUE = np.array([[1000.0, 2.0, 540.0], [0.0, 1020.0, 370.0], [0.0, 0.0, 1.0]])

@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
 
-from colmap_autocal import metrics, synthetic
-from colmap_autocal.synthetic import GridLines
+from colmap_autocal import reprojection
+from colmap_autocal.testing import metrics
+from colmap_autocal.testing import synthetic
+from colmap_autocal.testing.synthetic import GridLines
 
 
 def test_delta_p_zero_on_truth_and_known_on_perturbation():
@@ -84,13 +86,13 @@ def test_reprojection_rms_zero_on_exact_data_and_known_on_offset():
     scene = synthetic.random_scene(4, 0.0, seed=0)
     obs = scene.observations
     cams = np.einsum("ij,mjk->mik", scene.K, scene.cam_from_world)
-    assert metrics.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, obs.obs_xy) < 1e-9
+    assert reprojection.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, obs.obs_xy) < 1e-9
     shifted = obs.obs_xy + np.array([3.0, 4.0])
     # RMS over coordinates: sqrt((3^2 + 4^2) / 2)
-    rms = metrics.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, shifted)
+    rms = reprojection.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, shifted)
     assert rms == pytest.approx(np.sqrt(12.5))
     # the projective scene reproduces the normalized observations
-    rms_norm = metrics.reprojection_rms(
+    rms_norm = reprojection.reprojection_rms(
         scene.projective_cameras, scene.projective_points, obs.obs_image, obs.obs_point, scene.observations_normalized
     )
     assert rms_norm < 1e-12
@@ -100,6 +102,6 @@ def test_model_reprojection_rms_matches_the_array_version():
     scene = synthetic.random_scene(6, 0.5, seed=9)
     obs = scene.observations
     cams = np.einsum("ij,mjk->mik", scene.K, scene.cam_from_world)
-    expected = metrics.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, obs.obs_xy)
-    assert metrics.model_reprojection_rms(scene.reconstruction) == pytest.approx(expected, rel=1e-9)
+    expected = reprojection.reprojection_rms(cams, scene.points, obs.obs_image, obs.obs_point, obs.obs_xy)
+    assert reprojection.model_reprojection_rms(scene.reconstruction) == pytest.approx(expected, rel=1e-9)
     assert expected == pytest.approx(scene.noise_pixels, rel=0.1)

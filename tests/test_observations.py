@@ -5,9 +5,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal import synthetic
+from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import read_model, write_metric_model
+from colmap_autocal.io.model import read_model, write_metric_model
 
 ARRAY_FIELDS = (
     "image_ids",
@@ -203,12 +203,12 @@ def test_write_warns_about_dropped_skew(tmp_path, caplog):
     scene = synthetic.random_scene(3, 0.0, seed=3)
     K = scene.K.copy()
     K[0, 1] = 5.0
-    with caplog.at_level(logging.WARNING, logger="colmap_autocal.observations"):
+    with caplog.at_level(logging.WARNING, logger="colmap_autocal.io.model"):
         rec = write_metric_model(scene.observations, K, scene.cam_from_world, scene.points, tmp_path / "s")
     assert any("skew" in r.message for r in caplog.records)
     np.testing.assert_allclose(rec.cameras[1].calibration_matrix(), scene.K)
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="colmap_autocal.observations"):
+    with caplog.at_level(logging.WARNING, logger="colmap_autocal.io.model"):
         write_metric_model(scene.observations, scene.K, scene.cam_from_world, scene.points, tmp_path / "t")
     assert not any("skew" in r.message for r in caplog.records)
 
@@ -216,7 +216,7 @@ def test_write_warns_about_dropped_skew(tmp_path, caplog):
 def test_distortion_is_reported_not_silently_used(tmp_path, caplog):
     radial = pycolmap.Camera(model="SIMPLE_RADIAL", width=1000, height=1000, params=[500, 500, 500, 0.02])
     rec, _ = _model(num_images=3, cameras=[radial])
-    with caplog.at_level(logging.WARNING, logger="colmap_autocal.observations"):
+    with caplog.at_level(logging.WARNING, logger="colmap_autocal.io.model"):
         obs = read_model(_write(rec, tmp_path / "radial"))
     assert any("distortion" in r.message for r in caplog.records)
     np.testing.assert_allclose(obs.K[0], [[500, 0, 500], [0, 500, 500], [0, 0, 1]])

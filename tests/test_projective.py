@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import observations_from_reconstruction
+from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective import bundle
 from colmap_autocal.projective.bundle import (
     camera_centre,
@@ -19,8 +19,8 @@ from colmap_autocal.projective.bundle import (
     rms,
 )
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
-from colmap_autocal.metrics import model_reprojection_rms
-from colmap_autocal.synthetic import grid_scene, random_scene, wrong_intrinsics_model
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.testing.synthetic import grid_scene, random_scene, wrong_intrinsics_model
 
 
 def expected_rms(noise: float, num_views: int, num_points: int, num_obs: int) -> float:

@@ -16,7 +16,8 @@ import cv2
 import numpy as np
 import pycolmap
 
-from colmap_autocal.sfm import Intrinsics, synthesize_colmap_dataset
+from colmap_autocal.pipeline.colmap import Intrinsics
+from colmap_autocal.testing.datasets import synthesize_colmap_dataset
 from colmap_autocal_cli.main import main
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_scenes"

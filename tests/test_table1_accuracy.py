@@ -5,7 +5,7 @@ whole pipeline at the paper's epsilons, no bundle adjustment, and bundle-adjuste
 the truth for the maximum-likelihood (ML) K, the floor of what the data allow.
 
 Noise convention.  The paper gives its noise as a "percentage in image coordinates" with
-K = I.  Of the readings in colmap_autocal.synthetic.noise_scale, only "rms" (std = sigma %
+K = I.  Of the readings in colmap_autocal.testing.synthetic.noise_scale, only "rms" (std = sigma %
 of the RMS of the exact image coordinates) gives an ML floor at the paper's row (ML / paper
 about 0.8 for Delta f, 1.0 for Delta uv on these scenes); with "image" (half the image
 side) the paper's row lies 5.7x / 7.1x below the ML floor and with "projections" (their
@@ -21,9 +21,9 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal.metrics import delta_f, delta_s, delta_uv, normalized_intrinsics
+from colmap_autocal.testing.metrics import delta_f, delta_s, delta_uv, normalized_intrinsics
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
-from colmap_autocal.synthetic import random_scene
+from colmap_autocal.testing.synthetic import random_scene
 
 SIGMA, VIEWS, TRIALS = 0.1, 10, 10
 PAPER_ROW = {"df": 3.07e-4, "duv": 2.73e-4, "ds": 2.91e-4}  # Table 1, sigma 0.1 %, m = 10

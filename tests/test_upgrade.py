@@ -10,8 +10,8 @@ import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import Observations, observations_from_reconstruction
-from colmap_autocal.report import upgrade_report, write_json_atomic
+from colmap_autocal.io.model import Observations, observations_from_reconstruction
+from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.upgrade import (
     UpgradeOptions,
     apply_similarity,
@@ -20,7 +20,7 @@ from colmap_autocal.stratified.upgrade import (
     upgrade_model,
     upgrade_observations,
 )
-from colmap_autocal.synthetic import maximum_likelihood_intrinsics, wrong_intrinsics_model
+from colmap_autocal.testing.synthetic import maximum_likelihood_intrinsics, wrong_intrinsics_model
 
 # The metric stage at the default (wide) intrinsics bounds needs far more than a test's
 # budget to close the gap on noisy data; its incumbent is found in the first nodes, so

@@ -25,7 +25,7 @@ from colmap_autocal.handeye.bnb import SIGMA_MIN, HandEyeResult, check_search_op
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog
-from colmap_autocal.observations import Observations
+from colmap_autocal.io.model import Observations
 
 logger = logging.getLogger(__name__)
 

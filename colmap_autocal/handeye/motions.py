@@ -6,7 +6,7 @@ robot, and A = cam_p_from_cam_q from the model (its scale is unknown, only its
 rotation and the direction of its translation are used in the search).  The
 correspondences of a motion are the model's tracks seen in both images: u the
 bearing in image q, v in image p (unit vectors K^-1 x, normalized; lens distortion
-is ignored, as :mod:`colmap_autocal.observations` passes pixels as measured).
+is ignored, as :mod:`colmap_autocal.io.model` passes pixels as measured).
 """
 
 from __future__ import annotations

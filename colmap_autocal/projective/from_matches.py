@@ -66,7 +66,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import MIN_IMAGES, Observations, check_one_camera
+from colmap_autocal.io.model import MIN_IMAGES, Observations, check_one_camera
 from colmap_autocal.projective.bundle import projective_bundle_adjustment, reprojection_residuals, rms
 from colmap_autocal.projective.normalization import image_normalization
 

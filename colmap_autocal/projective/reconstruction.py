@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import Observations
+from colmap_autocal.io.model import Observations
 from colmap_autocal.projective.bundle import BundleResult, projective_bundle_adjustment, reprojection_residuals, rms
 from colmap_autocal.projective.normalization import image_normalization
 

@@ -23,7 +23,7 @@ from typing import Sequence
 
 import numpy as np
 
-from colmap_autocal.export import camera_centres
+from colmap_autocal.io.ply import camera_centres
 from colmap_autocal.io.files import write_text_atomic
 
 WIDTH, HEIGHT = 540, 330

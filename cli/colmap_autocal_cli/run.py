@@ -17,7 +17,7 @@ import numpy as np
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
-from colmap_autocal.scene import SceneOptions, SceneProgress, SceneResult, run_scene
+from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult, run_scene
 from colmap_autocal_cli.progress import BAR_WIDTH, REFRESH_SECONDS, GapProgress
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal.metrics import model_reprojection_rms
-from colmap_autocal.observations import Observations, build_reconstruction
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
 
 logger = logging.getLogger(__name__)
@@ -71,7 +71,7 @@ class SyntheticScene:
     """A true metric scene, its noisy COLMAP model and its projective version.
 
     ``observations`` holds the noisy pixels in the same layout as
-    :func:`colmap_autocal.observations.read_model` gives for ``reconstruction``
+    :func:`colmap_autocal.io.model.read_model` gives for ``reconstruction``
     (image ids 1..m, point ids 1..n, point j of the arrays = point id j+1), and
     ``observations_normalized[k] = T obs_xy[k]``.
     """

@@ -15,9 +15,7 @@ import numpy as np
 from colmap_autocal.projective.normalization import image_normalization
 
 if TYPE_CHECKING:
-    import pycolmap
-
-    from colmap_autocal.synthetic import GridLines
+    from colmap_autocal.testing.synthetic import GridLines
 
 
 def normalized_intrinsics(K_pixels: np.ndarray, image_size: tuple[float, float]) -> np.ndarray:
@@ -137,44 +135,3 @@ def plane_orthogonality_deviation_deg(points: np.ndarray, grid: GridLines) -> fl
     return float(
         np.mean([90.0 - angle_between_lines_deg(normals[a], normals[b]) for a, b in ((0, 1), (0, 2), (1, 2))])
     )
-
-
-def reprojection_rms(
-    cameras: np.ndarray,
-    points: np.ndarray,
-    obs_image: np.ndarray,
-    obs_point: np.ndarray,
-    obs_xy: np.ndarray,
-) -> float:
-    """Reprojection RMS over image coordinates: sqrt of the mean of squared x and y residuals.
-
-    The project's one RMS convention (as ProjectiveReconstruction's): pure noise of
-    std sigma per coordinate gives sigma. ``cameras`` (m, 3, 4) are any projection
-    matrices (K[R|t] for pixels, normalized or projective ones for normalized
-    coordinates); ``points`` (n, 3) or homogeneous (n, 4); units of ``obs_xy``.
-    """
-    points = np.asarray(points, float)
-    X = np.hstack([points, np.ones((len(points), 1))]) if points.shape[1] == 3 else points
-    uvw = np.einsum("kij,kj->ki", np.asarray(cameras, float)[obs_image], X[obs_point])
-    residual = uvw[:, :2] / uvw[:, 2:] - obs_xy
-    return float(np.sqrt(np.mean(residual**2)))
-
-
-def model_reprojection_rms(reconstruction: pycolmap.Reconstruction) -> float:
-    """:func:`reprojection_rms` of a pycolmap model, through its own camera models (distortion included).
-
-    Observations pycolmap cannot project (point behind its camera) are left out.
-    """
-    squared, count = 0.0, 0
-    for point in reconstruction.points3D.values():
-        for element in point.track.elements:
-            image = reconstruction.image(element.image_id)
-            if not image.has_pose:
-                continue
-            projected = image.project_point(point.xyz)
-            if projected is None:  # behind the camera
-                continue
-            observed = np.asarray(image.points2D[element.point2D_idx].xy)
-            squared += float(np.sum((np.asarray(projected) - observed) ** 2))
-            count += 2
-    return float(np.sqrt(squared / count)) if count else float("nan")

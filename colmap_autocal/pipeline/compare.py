@@ -27,12 +27,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal import sfm
+from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.observations import observations_from_reconstruction
-from colmap_autocal.report import jsonable, write_json_atomic
-from colmap_autocal.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
-from colmap_autocal.sfm import Intrinsics
+from colmap_autocal.reprojection import model_reprojection_errors
+from colmap_autocal.io.model import observations_from_reconstruction
+from colmap_autocal.reporting.json_report import jsonable, write_json_atomic
+from colmap_autocal.pipeline.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
+from colmap_autocal.pipeline.colmap import Intrinsics
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
 
 logger = logging.getLogger(__name__)
@@ -156,7 +157,7 @@ def compare_database(
         upgrade = None
     if upgrade is not None:
         certified_seconds = base_seconds + time.perf_counter() - start
-        certified_error = float(np.mean(sfm.reprojection_errors(upgrade.reconstruction)))
+        certified_error = float(np.mean(model_reprojection_errors(upgrade.reconstruction)))
         bundle = bundle_adjust_model(upgrade.reconstruction, options.refine_distortion)
         seconds = base_seconds + time.perf_counter() - start
         Kc, Kb = upgrade.K_certified, bundle.K_after
@@ -169,7 +170,7 @@ def compare_database(
         # PINHOLE keeps no skew: the written camera's is zero by construction.
         rows.append(MethodRow(
             "colmap_autocal", Intrinsics(fx=Kb[0, 0], fy=Kb[1, 1], cx=Kb[0, 2], cy=Kb[1, 2], skew=0.0),
-            float(np.mean(sfm.reprojection_errors(upgrade.reconstruction))), seconds, registered, total,
+            float(np.mean(model_reprojection_errors(upgrade.reconstruction))), seconds, registered, total,
             certified=upgrade.certified, note="" if upgrade.certified else "a stage stopped on a limit",
         ))
     return Comparison(scene=scene, rows=tuple(rows), truth=truth, image_size=_image_size(upgrade, incremental),
@@ -237,15 +238,6 @@ def _compare_claimed_scene(scene: Path, names: list[str], truth, options: Upgrad
                                   options=options, seed=seed, features_seconds=features_seconds, progress=progress)
     write_json_atomic(paths["compare_json"], comparison_dict(comparison))
     return comparison
-
-
-def compare_synthetic(case: str, work_dir: str | Path, *, seed: int = 0,
-                      options: UpgradeOptions = UpgradeOptions(bundle_adjust=True),
-                      progress: SceneProgress | None = None) -> Comparison:
-    """Compare on a seeded ``pycolmap.synthesize_dataset`` case of :data:`colmap_autocal.sfm.SYNTHETIC_CASES`."""
-    data = sfm.synthesize_case(case, work_dir, seed=seed)
-    return compare_database(data.database_path, Path(work_dir) / "methods", scene=f"{case} (seed {seed})",
-                            truth=data.true_intrinsics, options=options, seed=seed, progress=progress)
 
 
 def comparison_dict(comparison: Comparison) -> dict:

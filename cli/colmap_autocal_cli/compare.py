@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from colmap_autocal.compare import compare_scene, format_table
-from colmap_autocal.scene import scene_paths
+from colmap_autocal.pipeline.compare import compare_scene, format_table
+from colmap_autocal.pipeline.scene import scene_paths
 from colmap_autocal_cli.progress import GapProgress
 from colmap_autocal_cli.run import ConsoleProgress, native_stderr_silenced
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args

@@ -38,10 +38,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal import sfm
+from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.export import export_ply, model_arrays
+from colmap_autocal.reprojection import model_reprojection_errors
+from colmap_autocal.io.ply import export_ply, model_arrays
 from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.handeye import (
     CalibrationResult,
@@ -54,9 +55,9 @@ from colmap_autocal.handeye import report as handeye_report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
-from colmap_autocal.html_report import ReportData, write_report
-from colmap_autocal.observations import Observations, observations_from_reconstruction, read_model, write_reconstruction
-from colmap_autocal.report import jsonable, upgrade_report, write_json_atomic
+from colmap_autocal.reporting.html_report import ReportData, write_report
+from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
+from colmap_autocal.reporting.json_report import jsonable, upgrade_report, write_json_atomic
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
 
 logger = logging.getLogger(__name__)
@@ -147,7 +148,7 @@ def check_scene(scene_dir: str | Path) -> tuple[list[str], dict[str, tuple[int, 
 
 
 def _model_errors(path: Path) -> np.ndarray:
-    return sfm.reprojection_errors(pycolmap.Reconstruction(str(path)))
+    return model_reprojection_errors(pycolmap.Reconstruction(str(path)))
 
 
 def _projective_errors(result: UpgradeResult) -> np.ndarray:
@@ -286,7 +287,7 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
     write_reconstruction(upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text)
 
     errors_before = _projective_errors(upgrade) if source == "database.db" else _model_errors(input_path)
-    errors_after = sfm.reprojection_errors(upgrade.reconstruction)
+    errors_after = model_reprojection_errors(upgrade.reconstruction)
 
     handeye = data = None
     if log is not None:
