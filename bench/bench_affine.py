@@ -50,14 +50,15 @@ import time
 
 import numpy as np
 
-from colmap_autocal.testing.metrics import delta_f, delta_p, delta_s, delta_uv, parallelism_deviation_deg
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.reconstruction import projective_reconstruction
-from colmap_autocal.stratified.affine import VIEW_SCALINGS, affine_upgrade
+from colmap_autocal.stratified.affine import affine_upgrade
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
+from colmap_autocal.stratified.modulus import VIEW_SCALINGS
 from colmap_autocal.testing.baselines import lm_affine_upgrade
+from colmap_autocal.testing.metrics import delta_f, delta_p, delta_s, delta_uv, parallelism_deviation_deg
 from colmap_autocal.testing.synthetic import grid_scene, random_scene
 
 # Table 1 of the paper: (sigma %, m) -> (Delta p, pi_inf(1) mean, std, pi_inf(2) mean, std)

@@ -7,11 +7,15 @@ import pytest
 from scipy.optimize import linprog
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.testing.metrics import delta_p
 from colmap_autocal.projective.chirality import QuasiAffineFrame, quasi_affine_frames
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
 from colmap_autocal.stratified import affine as AF
+from colmap_autocal.stratified import modulus as MO
+from colmap_autocal.stratified import modulus_relaxation as MR
+from colmap_autocal.stratified import polytope as PO
+from colmap_autocal.testing import reference_solvers as RS
 from colmap_autocal.testing.baselines import lm_affine_upgrade
+from colmap_autocal.testing.metrics import delta_p
 from colmap_autocal.testing.synthetic import random_scene
 
 
@@ -35,14 +39,14 @@ def noisy():
     scene = random_scene(8, 0.5, 3)
     rec = projective_reconstruction(scene.observations)
     frames = quasi_affine_frames(rec)
-    problem = AF.FrameProblem(AF.modulus_coefficients(rec.cameras), frames[0], refine=True)
+    problem = AF.FrameProblem(MO.modulus_coefficients(rec.cameras), frames[0], refine=True)
     return rec, frames, problem
 
 
 def test_coefficients_are_exactly_affine():
     rng = np.random.default_rng(0)
     cameras = np.concatenate([np.eye(3, 4)[None], rng.normal(size=(4, 3, 4))])
-    coefficients = AF.modulus_coefficients(cameras)
+    coefficients = MO.modulus_coefficients(cameras)
     for _ in range(5):
         p = rng.normal(size=3)
         q = np.append(p, 1.0)
@@ -57,16 +61,16 @@ def test_coefficients_are_exactly_affine():
 def test_frame_objective_is_13_and_jacobian(noisy):
     rec, frames, problem = noisy
     frame = frames[0]
-    coefficients = AF.modulus_coefficients(rec.cameras)
+    coefficients = MO.modulus_coefficients(rec.cameras)
     rng = np.random.default_rng(1)
     for _ in range(5):
         v = rng.uniform(frame.box_lower, frame.box_upper)
-        p = AF.plane_from_v(frame.H_qa, v)[:3]
-        assert AF.frame_objective(problem.forms, v) == pytest.approx(AF.modulus_objective(coefficients, p), rel=1e-9)
-        J = AF.frame_jacobian(problem.forms, v)
+        p = MO.plane_from_v(frame.H_qa, v)[:3]
+        assert MO.frame_objective(problem.forms, v) == pytest.approx(MO.modulus_objective(coefficients, p), rel=1e-9)
+        J = MO.frame_jacobian(problem.forms, v)
         h = 1e-6
         numeric = np.stack(
-            [(AF.frame_residuals(problem.forms, v + h * e) - AF.frame_residuals(problem.forms, v - h * e)) / (2 * h)
+            [(MO.frame_residuals(problem.forms, v + h * e) - MO.frame_residuals(problem.forms, v - h * e)) / (2 * h)
              for e in np.eye(3)], axis=1)
         assert np.allclose(J, numeric, rtol=1e-5, atol=1e-7)
 
@@ -79,7 +83,7 @@ def test_bounds_over_box_and_polytope_match_lps(noisy):
     for _ in range(6):
         a, b = rng.uniform(lower, upper), rng.uniform(lower, upper)
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        bounds = AF.linear_bounds(W, problem.facets, lo, hi)
+        bounds = PO.linear_bounds(W, problem.facets, lo, hi)
         A_ub, b_ub = -frames[0].inequalities[:, :3], frames[0].inequalities[:, 3]
         for k in (0, len(W) // 2, len(W) - 1):
             res = linprog(W[k, :3], A_ub=A_ub, b_ub=b_ub, bounds=list(zip(lo, hi)), method="highs")
@@ -110,7 +114,7 @@ def test_lower_bound_never_exceeds_the_objective(noisy):
         if node.lower_bound == math.inf:
             assert len(feasible) == 0
             continue
-        values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+        values = np.array([MO.frame_objective(problem.forms, v) for v in feasible])
         assert np.all(node.lower_bound <= values + 1e-9)
         if node.point is not None:
             assert node.lower_bound <= node.value + 1e-9
@@ -122,14 +126,14 @@ def test_lower_bound_never_exceeds_the_objective(noisy):
 @pytest.mark.parametrize("exact_halves", [False, True])
 def test_clarabel_matrices_equal_the_cvxpy_reference(noisy, exact_halves):
     _, _, problem = noisy
-    relaxation = AF.ModulusRelaxation(problem.forms, problem.facets, exact_halves=exact_halves)
+    relaxation = MR.ModulusRelaxation(problem.forms, problem.facets, exact_halves=exact_halves)
     rng = np.random.default_rng(4)
     for lo, hi in list(_boxes(problem, rng, 3)) + [(problem.lower, problem.upper)]:
         bounds = problem.bounds(lo, hi)
         if bounds is None:
             continue
         fast = relaxation.solve(lo, hi, bounds)
-        reference, _ = AF.reference_relaxation(problem.forms, problem.facets, lo, hi, bounds, exact_halves)
+        reference, _ = RS.modulus_relaxation_reference(problem.forms, problem.facets, lo, hi, bounds, exact_halves)
         assert fast.lower_bound == pytest.approx(reference, rel=1e-5, abs=1e-9)
 
 
@@ -154,18 +158,18 @@ def test_noisy_scene_certified_and_not_beaten_by_lm(noisy):
     assert lm.feasible_plane is not None
     assert result.upper_bound <= lm.feasible_objective + 1e-7
     assert result.lower_bound <= result.upper_bound
-    coefficients = AF.modulus_coefficients(rec.cameras)
-    assert AF.modulus_objective(coefficients, result.plane_at_infinity[:3]) == pytest.approx(result.upper_bound)
+    coefficients = MO.modulus_coefficients(rec.cameras)
+    assert MO.modulus_objective(coefficients, result.plane_at_infinity[:3]) == pytest.approx(result.upper_bound)
     # the default objective (determinant scaling): its certified value is its own (13), below LM's plane too
     default = AF.affine_upgrade(rec, frames, refine=True, max_seconds=60)
     assert default.certified and default.view_scaling == "determinant"
-    scaled = AF.scale_views(coefficients, AF.reference_plane(frames[0])[:3])
-    assert AF.modulus_objective(scaled, default.plane_at_infinity[:3]) == pytest.approx(default.upper_bound)
-    assert default.upper_bound <= AF.modulus_objective(scaled, lm.feasible_plane[:3] / lm.feasible_plane[3]) + 1e-7
+    scaled = MO.scale_views(coefficients, AF.reference_plane(frames[0])[:3])
+    assert MO.modulus_objective(scaled, default.plane_at_infinity[:3]) == pytest.approx(default.upper_bound)
+    assert default.upper_bound <= MO.modulus_objective(scaled, lm.feasible_plane[:3] / lm.feasible_plane[3]) + 1e-7
     lm_default = lm_affine_upgrade(rec, frames, restarts=10, seed=0)
     assert lm_default.feasible_plane is not None
     assert lm_default.feasible_objective == pytest.approx(
-        AF.modulus_objective(scaled, lm_default.feasible_plane[:3]), rel=1e-9
+        MO.modulus_objective(scaled, lm_default.feasible_plane[:3]), rel=1e-9
     )
     assert default.upper_bound <= lm_default.feasible_objective + 1e-7
 
@@ -174,17 +178,17 @@ def test_scale_views_is_the_objective_of_scaled_cameras(noisy):
     rec, frames, _ = noisy
     p_hat = AF.reference_plane(frames[0])[:3]
     assert frames[0].contains(frames[0].plane_in_frame(np.append(p_hat, 1.0)))
-    scaled = AF.scale_views(AF.modulus_coefficients(rec.cameras), p_hat)
+    scaled = MO.scale_views(MO.modulus_coefficients(rec.cameras), p_hat)
     H = rec.cameras[1:, :, :3] - rec.cameras[1:, :, 3:] * p_hat
     s = np.abs(np.linalg.det(H)) ** (-1.0 / 3.0)
     cameras = rec.cameras.copy()
     cameras[1:] *= s[:, None, None]
-    explicit = AF.modulus_coefficients(cameras)
+    explicit = MO.modulus_coefficients(cameras)
     for name in ("alpha", "beta", "gamma"):
         assert np.allclose(getattr(scaled, name), getattr(explicit, name), rtol=1e-10, atol=1e-12)
     assert np.allclose(np.abs(scaled.gamma @ np.append(p_hat, 1.0)), 1.0)
     with pytest.raises(AutocalError, match="camera centre"):
-        AF.scale_views(AF.modulus_coefficients(rec.cameras), _plane_through_centre(rec.cameras[1]))
+        MO.scale_views(MO.modulus_coefficients(rec.cameras), _plane_through_centre(rec.cameras[1]))
 
 
 def _plane_through_centre(P):
@@ -212,14 +216,14 @@ def test_determinant_scaling_is_gauge_free(noisy):
     moved = rec.cameras @ G
     moved[1:] /= np.linalg.norm(moved[1:], axis=(1, 2), keepdims=True)
     p_hat = AF.reference_plane(frames[0])[:3]
-    original = AF.scale_views(AF.modulus_coefficients(rec.cameras), p_hat)
-    transformed = AF.scale_views(AF.modulus_coefficients(moved), (p_hat + w) / c)
+    original = MO.scale_views(MO.modulus_coefficients(rec.cameras), p_hat)
+    transformed = MO.scale_views(MO.modulus_coefficients(moved), (p_hat + w) / c)
     for _ in range(3):
         p = p_hat + 0.05 * rng.normal(size=3)
-        r = AF.modulus_residuals(original, p)
-        assert np.allclose(AF.modulus_residuals(transformed, (p + w) / c), r, rtol=1e-7, atol=1e-12)
-        unit = AF.modulus_residuals(AF.modulus_coefficients(moved), (p + w) / c)
-        ratios = unit / AF.modulus_residuals(AF.modulus_coefficients(rec.cameras), p)
+        r = MO.modulus_residuals(original, p)
+        assert np.allclose(MO.modulus_residuals(transformed, (p + w) / c), r, rtol=1e-7, atol=1e-12)
+        unit = MO.modulus_residuals(MO.modulus_coefficients(moved), (p + w) / c)
+        ratios = unit / MO.modulus_residuals(MO.modulus_coefficients(rec.cameras), p)
         assert np.ptp(ratios) > 0.1 * np.max(np.abs(ratios))  # unit norm reweights the views
 
 
@@ -254,7 +258,7 @@ def test_infeasible_chirality_is_refused(noisy):
 
 def test_bounds_tightening_keeps_every_point_below_the_cap(noisy):
     _, _, problem = noisy
-    relaxation = AF.ModulusRelaxation(problem.forms, problem.facets, cap=True)
+    relaxation = MR.ModulusRelaxation(problem.forms, problem.facets, cap=True)
     rng = np.random.default_rng(5)
     kept, shrunk, emptied = 0, 0, 0
     for lo, hi in list(_boxes(problem, rng, 10)) + [(problem.lower, problem.upper)]:
@@ -265,7 +269,7 @@ def test_bounds_tightening_keeps_every_point_below_the_cap(noisy):
         feasible = samples[np.all(problem.facets[:, :3] @ samples.T + problem.facets[:, 3:] > 0, axis=0)]
         if len(feasible) < 10:
             continue
-        values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+        values = np.array([MO.frame_objective(problem.forms, v) for v in feasible])
         for quantile in (0.02, 0.3):
             cap = float(np.quantile(values, quantile))
             result = relaxation.tighten(lo, hi, bounds, cap)
@@ -294,7 +298,7 @@ def test_node_bound_with_tightening_holds_for_the_whole_box(noisy):
             feasible = samples[np.all(problem.facets[:, :3] @ samples.T + problem.facets[:, 3:] > 0, axis=0)]
             if len(feasible) < 10:
                 continue
-            values = np.array([AF.frame_objective(problem.forms, v) for v in feasible])
+            values = np.array([MO.frame_objective(problem.forms, v) for v in feasible])
             problem.best_value = float(np.quantile(values, 0.1))  # an incumbent the box can beat
             node = problem.bound(lo, hi)
             assert np.all(node.lower_bound <= values + 1e-9)

@@ -5,6 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.stratified.diac_relaxation import DiacRelaxation
 from colmap_autocal.stratified.intrinsics import (
     IntrinsicsBounds,
     diac_box,
@@ -13,14 +14,9 @@ from colmap_autocal.stratified.intrinsics import (
     diac_vector,
     normalize_intrinsics,
 )
+from colmap_autocal.stratified.metric import diac_objective, metric_upgrade, normalize_homographies
 from colmap_autocal.testing.linear_diac import linear_diac
-from colmap_autocal.stratified.metric import (
-    DiacRelaxation,
-    diac_objective,
-    metric_upgrade,
-    normalize_homographies,
-    relaxation_reference,
-)
+from colmap_autocal.testing.reference_solvers import diac_relaxation_reference as relaxation_reference
 
 IMAGE = (1024, 768)
 K_TRUE = np.array([[1000.0, 2.0, 540.0], [0.0, 1020.0, 370.0], [0.0, 0.0, 1.0]])

@@ -6,7 +6,9 @@ coordinates (x_norm = T x_pix, ``image_normalization``), with P_1 = [I|0].  We m
 lambda_i h3_i^T omega h3_i = 1, over the DIAC domain D of the intrinsics bounds, by
 best-first branch and bound on the five entries (w11, w12, w13, w22, w23) only,
 whatever the number of views.  A node's lower bound is relaxation (28): McCormick rows
-(A.4) for v_i = lambda_i omega and bounds L_i <= lambda_i <= U_i from the small SDPs (26).
+(A.4) for v_i = lambda_i omega and bounds L_i <= lambda_i <= U_i from the small SDPs (26),
+both assembled for Clarabel in :mod:`colmap_autocal.stratified.diac_relaxation` (with
+their own choices beyond the paper: the lifted equality, (26) from box corners).
 
 Choices beyond the paper, each valid (every feasible point of (24) satisfies them):
 
@@ -17,26 +19,12 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   conditioning of the relaxation does; each H_i is divided by the cube root of its
   determinant (22) so that lambda_i ~ 1 and the solver tolerances mean the same for
   every view.
-* The lifted equality h3_i^T V_i h3_i = 1 (the image of lambda_i h3^T omega h3 = 1 under
-  V_i = lambda_i omega, linear in V_i) is kept in (28).  The paper keeps only
-  L_i <= lambda_i <= U_i; then lambda_i is free inside its interval, the objective is
-  not stationary in it, and the relaxation gap shrinks only linearly with the box
-  (measured: a box of width 1e-3 around the optimum of a noisy 5-view problem still
-  has gap 3e-5 > epsilon, against 1.6e-7 with the equality).  ``lifted_equality=False``
-  gives the paper's (28) for comparison.
-* The 2m SDPs (26): h^T omega h is linear, so when the maximizing and minimizing
-  corners of the box are themselves >= eps I they solve (26) exactly (most nodes once
-  boxes are small).  Otherwise the 2m SDPs are solved as one block-separable Clarabel
-  problem (the blocks share nothing, so its optimum is each block's optimum); L_i, U_i
-  are widened by a relative 1e-6, far above Clarabel's 1e-8 tolerances, so solver
-  error cannot make them invalid.
 * Bound tightening at the root (``tighten``): with the incumbent's value f, the min and
   max of each DIAC entry over relaxation (28) plus ||residual||^2 <= f + epsilon (a
   second-order cone) bound every omega that can still beat the incumbent; repeated
   until it stalls, it shrinks the default box (w11 in [0.36, 400]) to a few 1e-3 per
   entry in 6-14 rounds, and the search then closes the gap in 1-2 nodes instead of
   150-450 (the depth of bisection down to the optimum's neighbourhood was the cost).
-* Both bounding problems are built once; a node only updates the constraint data.
 * The upper bound is (24) at the relaxation's omega; when it improves the incumbent it
   is refined by bounded least squares (optional, ``refine``), which does not affect
   the certificate.
@@ -50,13 +38,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-import clarabel
 import numpy as np
 import scipy.optimize
-import scipy.sparse as sp
 
 from colmap_autocal.bnb.search import BnBResult, NodeBound, Progress, branch_and_bound
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.stratified.diac_relaxation import DiacRelaxation, SolverFailure
 from colmap_autocal.stratified.intrinsics import (
     IntrinsicsBounds,
     diac_box,
@@ -68,8 +55,6 @@ from colmap_autocal.stratified.intrinsics import (
 
 logger = logging.getLogger(__name__)
 
-_DIAC_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2))
-_BOUND_MARGIN = 1e-6  # relative widening of the SDP bounds (26) against solver error
 # The data fix the calibration only if the Jacobian of (24) in the five DIAC entries has
 # full rank; below this singular-value ratio it is rank deficient to numerical precision.
 RANK_TOLERANCE = 1e-7
@@ -132,359 +117,6 @@ def diac_residuals(omega: np.ndarray, H: np.ndarray) -> np.ndarray:
 def diac_objective(omega: np.ndarray, H: np.ndarray) -> float:
     """Objective (24) at omega (omega_33 = 1), lambda_i from the equality constraint."""
     return float(np.sum(diac_residuals(omega, H) ** 2))
-
-
-def _symmetric_basis() -> np.ndarray:
-    E = np.zeros((6, 3, 3))
-    for n, (j, k) in enumerate(_DIAC_INDEX + ((2, 2),)):
-        E[n, j, k] = E[n, k, j] = 1.0
-    return E
-
-
-def _psd_rows(eps: float) -> tuple[list[tuple[int, float]], np.ndarray]:
-    """Clarabel's PSD triangle (columnwise upper, off-diagonals * sqrt 2) of omega - eps I.
-
-    Returns, per cone row, the (DIAC entry, coefficient) of -A and the constant b.
-    """
-    r2 = math.sqrt(2.0)
-    entries = [(0, 1.0), (1, r2), (3, 1.0), (2, r2), (4, r2), (None, 0.0)]
-    b = np.array([-eps, 0.0, -eps, 0.0, 0.0, 1.0 - eps])
-    return entries, b
-
-
-class _CscBuilder:
-    """A fixed sparsity pattern whose values are given in construction (COO) order."""
-
-    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> None:
-        order = np.arange(1, len(rows) + 1, dtype=float)
-        pattern = sp.coo_matrix((order, (rows, cols)), shape=shape).tocsc()
-        if pattern.nnz != len(rows):
-            raise ValueError("duplicate entries in a sparsity pattern")
-        self.permutation = pattern.data.astype(int) - 1
-        self.pattern = pattern
-
-    def matrix(self, values: np.ndarray) -> sp.csc_matrix:
-        A = self.pattern.copy()
-        A.data = np.asarray(values, dtype=float)[self.permutation]
-        return A
-
-    def data(self, values: np.ndarray) -> np.ndarray:
-        return np.asarray(values, dtype=float)[self.permutation]
-
-
-def _settings() -> clarabel.DefaultSettings:
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.presolve_enable = False  # both needed for in-place data updates
-    settings.input_sparse_dropzeros = False
-    settings.chordal_decomposition_enable = False
-    return settings
-
-
-_SOLVED = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
-_INFEASIBLE = (clarabel.SolverStatus.PrimalInfeasible,)
-
-
-class DiacRelaxation:
-    """Relaxation (28) and the bound SDPs (26) for fixed (normalized) H, built once."""
-
-    def __init__(self, H: np.ndarray, min_eigenvalue: float, lifted_equality: bool = True) -> None:
-        self.H = np.asarray(H, dtype=float)
-        self.lifted_equality = lifted_equality
-        self.eps = float(min_eigenvalue)
-        self.m = len(self.H)
-        h = self.H[:, 2, :]
-        # h^T omega h = c . w + h_3^2, c over (w11, w12, w13, w22, w23)
-        self.c = np.stack(
-            [h[:, 0] ** 2, 2 * h[:, 0] * h[:, 1], 2 * h[:, 0] * h[:, 2], h[:, 1] ** 2, 2 * h[:, 1] * h[:, 2]], axis=1
-        )
-        self.c0 = h[:, 2] ** 2
-        self.h_norm_sq = np.sum(h**2, axis=1)
-        self._build_lambda_problem()
-        self._build_relaxation()
-        self._lambda_solver = None
-        self._relaxation_solver = None
-        self.sdp_solves = 0
-        self.sdp_seconds = 0.0
-
-    # --- the SDPs (26): 2m blocks of 5 variables, only b changes per node ---------------
-    def _build_lambda_problem(self) -> None:
-        m, blocks = self.m, 2 * self.m
-        rows, cols, vals = [], [], []
-        for j in range(blocks):  # box rows: +w <= u, -w <= -l
-            for k in range(5):
-                rows += [10 * j + k, 10 * j + 5 + k]
-                cols += [5 * j + k, 5 * j + k]
-                vals += [1.0, -1.0]
-        psd_entries, psd_b = _psd_rows(self.eps)
-        base = 10 * blocks
-        for j in range(blocks):
-            for r, (entry, coef) in enumerate(psd_entries):
-                if entry is not None:
-                    rows.append(base + 6 * j + r)
-                    cols.append(5 * j + entry)
-                    vals.append(-coef)
-        n_rows = base + 6 * blocks
-        self._lam_A = sp.coo_matrix((vals, (rows, cols)), shape=(n_rows, 5 * blocks)).tocsc()
-        self._lam_P = sp.csc_matrix((5 * blocks, 5 * blocks))
-        sign = np.tile([-1.0, 1.0], m)  # even block: maximize, odd block: minimize
-        self._lam_q = (sign[:, None] * np.repeat(self.c, 2, axis=0)).ravel()
-        self._lam_b_psd = np.tile(psd_b, blocks)
-        self._lam_cones = [clarabel.NonnegativeConeT(base)] + [clarabel.PSDTriangleConeT(3)] * blocks
-
-    def lambda_bounds(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None, float]:
-        """(L, U, solver seconds): L_i <= lambda_i <= U_i over the box with omega >= eps I (26).
-
-        h^T omega h is linear, so over the bare box its max and min sit at corners; when
-        every such corner is itself >= eps I it solves the SDP (26) exactly and no solver
-        is needed (the usual case once boxes are small).  (None, None, t) when the box
-        holds no omega >= eps I.
-        """
-        positive = self.c >= 0.0
-        corners = np.concatenate([np.where(positive, upper, lower), np.where(positive, lower, upper)])  # max, min
-        matrices = np.zeros((2 * self.m, 3, 3))
-        for n, (j, k) in enumerate(_DIAC_INDEX):
-            matrices[:, j, k] = matrices[:, k, j] = corners[:, n]
-        matrices[:, 2, 2] = 1.0
-        seconds = 0.0
-        if np.all(np.linalg.eigvalsh(matrices)[:, 0] >= self.eps):
-            quad_max = np.einsum("ij,ij->i", self.c, corners[: self.m]) + self.c0
-            quad_min = np.einsum("ij,ij->i", self.c, corners[self.m :]) + self.c0
-        else:
-            box_b = np.tile(np.concatenate([upper, -lower]), 2 * self.m)
-            b = np.concatenate([box_b, self._lam_b_psd])
-            if self._lambda_solver is None:
-                self._lambda_solver = clarabel.DefaultSolver(
-                    self._lam_P, self._lam_q, self._lam_A, b, self._lam_cones, _settings()
-                )
-            else:
-                self._lambda_solver.update(b=b)
-            t0 = time.perf_counter()
-            solution = self._lambda_solver.solve()
-            seconds = time.perf_counter() - t0
-            self.sdp_solves += 1
-            self.sdp_seconds += seconds
-            if solution.status in _INFEASIBLE:
-                return None, None, seconds
-            if solution.status not in _SOLVED:
-                raise _SolverFailure(f"bound SDPs (26): {solution.status}")
-            x = np.asarray(solution.x).reshape(2 * self.m, 5)
-            quad_max = np.einsum("ij,ij->i", self.c, x[0::2]) + self.c0
-            quad_min = np.einsum("ij,ij->i", self.c, x[1::2]) + self.c0
-        quad_min = np.maximum(quad_min * (1.0 - _BOUND_MARGIN), self.eps * self.h_norm_sq)
-        return 1.0 / (quad_max * (1.0 + _BOUND_MARGIN)), 1.0 / quad_min, seconds
-
-    # --- relaxation (28): variables w (5), then per view v_i (5) and lambda_i -----------
-    def _build_relaxation(self) -> None:
-        m = self.m
-        n = 5 + 6 * m
-        E = _symmetric_basis()
-        # residual_i = omega - H V_i H^T = M_i x + vec(E33)
-        M = np.zeros((9 * m, n))
-        for i, H in enumerate(self.H):
-            M[9 * i : 9 * i + 9, 0:5] = E[:5].reshape(5, 9).T
-            mapped = H @ E @ H.T  # (6, 3, 3): images of the basis, the last is E33 (lambda_i)
-            M[9 * i : 9 * i + 9, 5 + 6 * i : 11 + 6 * i] = -mapped.reshape(6, 9).T
-        c = np.tile(E[5].ravel(), m)
-        self._P = sp.triu(sp.csc_matrix(2.0 * M.T @ M)).tocsc()
-        self._q = 2.0 * M.T @ c
-        self._constant = float(c @ c)
-        self._M, self._c_res = M, c
-
-        rows, cols = [], []
-        # box on w (rows 0..9), lambda bounds (10..10+2m): constant coefficients
-        for k in range(5):
-            rows += [k, 5 + k]
-            cols += [k, k]
-        lam_col = 5 + 6 * np.arange(m) + 5
-        for i in range(m):
-            rows += [10 + 2 * i, 11 + 2 * i]
-            cols += [int(lam_col[i])] * 2
-        const_vals = [1.0, -1.0] * 5 + [1.0, -1.0] * m
-        # McCormick (28): for view i, entry k, four rows of (v, w, lambda)
-        base = 10 + 2 * m
-        i_idx, k_idx, t_idx = np.meshgrid(np.arange(m), np.arange(5), np.arange(4), indexing="ij")
-        mc_rows = base + 4 * (5 * i_idx + k_idx) + t_idx
-        mc_rows = np.repeat(mc_rows[..., None], 3, axis=-1)
-        mc_cols = np.stack([5 + 6 * i_idx + k_idx, k_idx, 5 + 6 * i_idx + 5], axis=-1)
-        self._n_mccormick = 20 * m
-        psd_base = base + 20 * m
-        psd_entries, psd_b = _psd_rows(self.eps)
-        psd_rows, psd_cols, psd_vals = [], [], []
-        for r, (entry, coef) in enumerate(psd_entries):
-            if entry is not None:
-                psd_rows.append(psd_base + r)
-                psd_cols.append(entry)
-                psd_vals.append(-coef)
-        # the lifted equality h3_i^T V_i h3_i = 1 (zero cone, after the PSD rows)
-        eq_rows, eq_cols, eq_vals = [], [], []
-        if self.lifted_equality:
-            for i in range(m):
-                for k in range(6):
-                    eq_rows.append(psd_base + 6 + i)
-                    eq_cols.append(5 + 6 * i + k)
-                    eq_vals.append(self.c[i, k] if k < 5 else self.c0[i])
-        n_eq = m if self.lifted_equality else 0
-        all_rows = np.concatenate([rows, mc_rows.ravel(), psd_rows, eq_rows]).astype(int)
-        all_cols = np.concatenate([cols, mc_cols.ravel(), psd_cols, eq_cols]).astype(int)
-        self._n_rows = psd_base + 6 + n_eq
-        self._relax_A = _CscBuilder(all_rows, all_cols, (self._n_rows, n))
-        self._const_vals = np.array(const_vals)
-        self._psd_vals = np.array(psd_vals + eq_vals)
-        self._psd_b = np.concatenate([psd_b, np.ones(n_eq)])
-        self._relax_cones = [clarabel.NonnegativeConeT(psd_base), clarabel.PSDTriangleConeT(3)]
-        if n_eq:
-            self._relax_cones.append(clarabel.ZeroConeT(n_eq))
-        self.n = n
-
-    def _relaxation_data(self, lower, upper, L, U) -> tuple[np.ndarray, np.ndarray]:
-        l, u = lower[None, :], upper[None, :]
-        Lc, Uc = L[:, None], U[:, None]
-        one = np.ones((self.m, 5))
-        # rows: v - U w - l lam <= -U l ; v - L w - u lam <= -L u ;
-        #       -v + L w + l lam <= L l ; -v + U w + u lam <= U u
-        coefficients = np.stack(
-            [
-                np.stack([one, -Uc * one, -l * one], -1),
-                np.stack([one, -Lc * one, -u * one], -1),
-                np.stack([-one, Lc * one, l * one], -1),
-                np.stack([-one, Uc * one, u * one], -1),
-            ],
-            axis=2,
-        )  # (m, 5, 4, 3)
-        rhs = np.stack([-Uc * l, -Lc * u, Lc * l, Uc * u], axis=-1)  # (m, 5, 4)
-        values = np.concatenate([self._const_vals, coefficients.ravel(), self._psd_vals])
-        lam_b = np.stack([U, -L], axis=1).ravel()
-        b = np.concatenate([upper, -lower, lam_b, rhs.ravel(), self._psd_b])
-        return values, b
-
-    def relaxation(self, lower, upper, L, U) -> tuple[float, np.ndarray | None, float]:
-        """(lower bound, w of the minimizer, solver seconds) of relaxation (28) on the box."""
-        values, b = self._relaxation_data(lower, upper, L, U)
-        if self._relaxation_solver is None:
-            A = self._relax_A.matrix(values)
-            self._relaxation_solver = clarabel.DefaultSolver(self._P, self._q, A, b, self._relax_cones, _settings())
-        else:
-            self._relaxation_solver.update(A=self._relax_A.data(values), b=b)
-        t0 = time.perf_counter()
-        solution = self._relaxation_solver.solve()
-        seconds = time.perf_counter() - t0
-        if solution.status in _INFEASIBLE:
-            return math.inf, None, seconds
-        if solution.status not in _SOLVED:
-            raise _SolverFailure(f"relaxation (28): {solution.status}")
-        value = min(solution.obj_val, solution.obj_val_dual) + self._constant
-        return max(value, 0.0), np.asarray(solution.x[:5]), seconds
-
-    def tighten(self, lower: np.ndarray, upper: np.ndarray, value_bound: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """Shrink the box to the points whose objective (24) can be <= ``value_bound``.
-
-        Optimality-based bound tightening: min and max of each w_k over relaxation (28)
-        with the extra constraint ||residual|| <= sqrt(value_bound) (a second-order
-        cone).  Every omega of the box with (24) <= value_bound lifts to a feasible point
-        of it, so the global optimum stays inside.  A solve that does not succeed leaves
-        its side of the box as it was.  Returns (lower, upper, solver seconds).
-        """
-        L, U, seconds = self.lambda_bounds(lower, upper)
-        if L is None:
-            return lower, upper, seconds
-        values, b = self._relaxation_data(lower, upper, L, U)
-        A = sp.vstack([self._relax_A.matrix(values), sp.csc_matrix((1, self.n)), sp.csc_matrix(-self._M)]).tocsc()
-        b = np.concatenate([b, [math.sqrt(value_bound)], self._c_res])
-        cones = self._relax_cones + [clarabel.SecondOrderConeT(1 + len(self._c_res))]
-        P = sp.csc_matrix((self.n, self.n))
-        new_lower, new_upper = lower.copy(), upper.copy()
-        solver = None
-        for k in range(5):
-            for sense in (1.0, -1.0):
-                q = np.zeros(self.n)
-                q[k] = sense
-                if solver is None:
-                    solver = clarabel.DefaultSolver(P, q, A, b, cones, _settings())
-                else:
-                    solver.update(q=q)
-                t0 = time.perf_counter()
-                solution = solver.solve()
-                seconds += time.perf_counter() - t0
-                if solution.status not in _SOLVED:
-                    continue
-                # the smaller of the primal and dual objectives bounds the minimum from
-                # below up to solver tolerance (1e-8), which the margin covers
-                value = sense * min(solution.obj_val, solution.obj_val_dual)
-                margin = 1e-7 * (upper[k] - lower[k]) + 1e-7 * (1.0 + abs(value))
-                if sense > 0:
-                    new_lower[k] = min(max(lower[k], value - margin), upper[k])
-                else:
-                    new_upper[k] = max(min(upper[k], value + margin), new_lower[k])
-        return new_lower, new_upper, seconds
-
-    def lower_bound(self, lower: np.ndarray, upper: np.ndarray) -> tuple[float, np.ndarray | None, float]:
-        """Bound SDPs (26) then relaxation (28): (lower bound, w, solver seconds)."""
-        L, U, t_lambda = self.lambda_bounds(lower, upper)
-        if L is None:
-            return math.inf, None, t_lambda
-        value, w, t_relax = self.relaxation(lower, upper, L, U)
-        return value, w, t_lambda + t_relax
-
-
-class _SolverFailure(RuntimeError):
-    pass
-
-
-def relaxation_reference(
-    H: np.ndarray, lower: np.ndarray, upper: np.ndarray, min_eigenvalue: float, lifted_equality: bool = True
-) -> float:
-    """Plain cvxpy statement of (26) and (28) on one box: the readable reference.
-
-    ``H`` must already be normalized as metric_upgrade does.  Returns +inf if the box
-    holds no omega >= eps I.  Slow (2m + 1 problems rebuilt); for tests only.
-    """
-    import cvxpy as cp
-
-    m = len(H)
-    eps_I = min_eigenvalue * np.eye(3)
-
-    def domain(W):
-        cons = [W[2, 2] == 1, W - eps_I >> 0]
-        for n, (j, k) in enumerate(_DIAC_INDEX):
-            cons += [W[j, k] >= lower[n], W[j, k] <= upper[n]]
-        return cons
-
-    L, U = np.zeros(m), np.zeros(m)
-    for i in range(m):
-        h = H[i, 2]
-        values = []
-        for sense in (cp.Maximize, cp.Minimize):
-            W = cp.Variable((3, 3), symmetric=True)
-            problem = cp.Problem(sense(h @ W @ h), domain(W))
-            problem.solve(solver=cp.CLARABEL)
-            if problem.status in ("infeasible", "infeasible_inaccurate"):
-                return math.inf
-            values.append(problem.value)
-        L[i], U[i] = 1.0 / values[0], 1.0 / max(values[1], min_eigenvalue * float(h @ h))
-
-    W = cp.Variable((3, 3), symmetric=True)
-    V = [cp.Variable((3, 3), symmetric=True) for _ in range(m)]
-    lam = cp.Variable(m)
-    cons = domain(W) + [lam >= L, lam <= U]
-    for i in range(m):
-        cons.append(V[i][2, 2] == lam[i])
-        if lifted_equality:  # h3^T V_i h3 = lambda_i h3^T omega h3 = 1, linear in V_i
-            cons.append(H[i, 2] @ V[i] @ H[i, 2] == 1)
-        for n, (j, k) in enumerate(_DIAC_INDEX):
-            v, w, lo, hi = V[i][j, k], W[j, k], lower[n], upper[n]
-            cons += [  # (28), i.e. (A.4) with x = omega_jk, y = lambda_i
-                v <= U[i] * w + lo * lam[i] - U[i] * lo,
-                v <= L[i] * w + hi * lam[i] - L[i] * hi,
-                v >= L[i] * w + lo * lam[i] - L[i] * lo,
-                v >= U[i] * w + hi * lam[i] - U[i] * hi,
-            ]
-    objective = sum(cp.sum_squares(W - H[i] @ V[i] @ H[i].T) for i in range(m))
-    problem = cp.Problem(cp.Minimize(objective), cons)
-    problem.solve(solver=cp.CLARABEL)
-    if problem.status in ("infeasible", "infeasible_inaccurate"):
-        return math.inf
-    return float(problem.value)
 
 
 def _feasible(w: np.ndarray, lower: np.ndarray, upper: np.ndarray, eps: float) -> bool:
@@ -588,7 +220,7 @@ def metric_upgrade(
     def bound(box_lower: np.ndarray, box_upper: np.ndarray) -> NodeBound:
         try:
             value, w, seconds = relaxation.lower_bound(box_lower, box_upper)
-        except _SolverFailure as failure:
+        except SolverFailure as failure:
             logger.warning("metric upgrade: %s on box %s..%s; box kept open", failure, box_lower, box_upper)
             return NodeBound(lower_bound=math.nan)
         if w is None:

@@ -11,13 +11,13 @@ from scipy.optimize import least_squares
 
 from colmap_autocal.projective.chirality import QuasiAffineFrame
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction
-from colmap_autocal.stratified.affine import (
+from colmap_autocal.stratified.affine import reference_plane
+from colmap_autocal.stratified.modulus import (
     VIEW_SCALINGS,
     modulus_coefficients,
     modulus_objective,
     modulus_polynomial_residuals,
     plane_from_v,
-    reference_plane,
     scale_views,
 )
 
