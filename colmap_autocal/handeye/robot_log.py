@@ -3,8 +3,9 @@
 Formats, chosen by the file's extension:
 
 * ``.csv``: header ``image_name,tx,ty,tz,qw,qx,qy,qz``, one row per image, the
-  quaternion scalar first as in COLMAP's images.txt.  Blank lines and lines starting
-  with ``#`` are ignored.
+  quaternion scalar first as in COLMAP's images.txt.  The columns are found by their
+  names, so a log that stores the scalar last says so by its header
+  (``...,qx,qy,qz,qw``).  Blank lines and lines starting with ``#`` are ignored.
 * ``.tum`` or ``.txt``: a TUM trajectory, rows ``timestamp tx ty tz qx qy qz qw``
   (scalar LAST, as TUM defines it).  Rows carry no image names, so images are
   matched by time: each image's timestamp is taken from ``image_timestamps`` when
@@ -16,7 +17,12 @@ Formats, chosen by the file's extension:
 * ``.json`` (and ``.yaml``/``.yml`` when PyYAML is importable): either a mapping
   ``{image_name: 4x4}`` or a list of ``{"image_name": ..., "base_from_gripper": 4x4}``.
 
-Units are kept as given: the hand-eye translation comes out in the log's units.
+Files are UTF-8 text (a byte-order mark is dropped) or UTF-16 with its byte-order
+mark; anything else is refused naming the first bad byte.  JSON objects with a key
+twice are refused rather than silently keeping the last value.
+
+Units are kept as given: the hand-eye translation comes out in the log's units;
+translations beyond ``MAX_TRANSLATION`` are refused as corrupt.
 Quaternions whose norm is within ``QUATERNION_NORM_TOL`` of 1 are normalized (logs
 print 4-6 decimals); farther ones are errors, as they are not rotations.  Matrices
 must have the last row (0, 0, 0, 1) and a rotation block within ``ROTATION_TOL`` of
@@ -25,7 +31,9 @@ orthonormal with determinant +1; such a block is projected onto SO(3).
 
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import json
 import logging
 import math
@@ -46,6 +54,11 @@ ROTATION_TOL = 1e-3
 LAST_ROW_TOL = 1e-9
 DEFAULT_MAX_TIME_OFFSET = 0.02  # seconds
 NANOSECOND_DIGITS = 16
+MAX_TRANSLATION = 1e9  # robot units: beyond any workcell in mm, a corrupt or misparsed value
+MAX_TEXT_BYTES = 512 * 2**20  # a log this large is not a robot log; refuse before reading it into memory
+# A scalar-last log read as scalar-first: the column read as qz is never negative (the writer's
+# sign convention for its scalar) while the one read as qw is.  Below this many rows, chance.
+ORDER_HINT_MIN_ROWS = 8
 
 
 @dataclass(frozen=True)
@@ -59,6 +72,76 @@ class RobotLog:
 
     def __len__(self) -> int:
         return len(self.image_names)
+
+
+def _check_file(path: Path, what: str) -> None:
+    """A regular file: a folder or a FIFO (whose open would block) is refused before opening it."""
+    if not path.exists():
+        raise AutocalError(f"no such {what}", path)
+    if path.is_dir():
+        raise AutocalError(f"is a folder, not a {what}", path)
+    if not path.is_file():
+        raise AutocalError(f"not a regular file (a pipe or device?), expected a {what}", path)
+
+
+def _decode(data: bytes, path: Path) -> str:
+    """UTF-8 (BOM dropped) or BOM-marked UTF-16 text; AutocalError naming the first undecodable byte."""
+    if data[:2] in (codecs.BOM_UTF16_LE, codecs.BOM_UTF16_BE):
+        encoding, start = "utf-16", 0  # the codec reads and drops the BOM itself
+    else:
+        encoding, start = "utf-8", len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
+    try:
+        text = data[start:].decode(encoding)
+    except UnicodeDecodeError as error:
+        offset = start + error.start
+        raise AutocalError(f"not {encoding.upper()} text (byte 0x{data[offset]:02x} at offset {offset})", path) from None
+    if "\0" in text:
+        raise AutocalError(f"holds a NUL character at offset {text.index(chr(0))}: a binary file, not text", path)
+    return text
+
+
+def _read_text(path: Path, what: str) -> str:
+    """The whole text of a log file, every failure an AutocalError naming it."""
+    _check_file(path, what)
+    try:
+        size = path.stat().st_size
+        if size > MAX_TEXT_BYTES:
+            raise AutocalError(f"is {size} bytes; a {what} over {MAX_TEXT_BYTES // 2**20} MiB is refused", path)
+        with path.open("rb") as handle:
+            data = handle.read(MAX_TEXT_BYTES + 1)
+    except OSError as error:
+        raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+    return _decode(data, path)
+
+
+def _csv_rows(text: str, path: Path) -> list[tuple[int, list[str]]]:
+    """(line number, fields) of the non-blank, non-comment rows."""
+    try:
+        return [
+            (n, row)
+            for n, row in enumerate(csv.reader(io.StringIO(text, newline="")), start=1)
+            if row and not row[0].lstrip().startswith("#")
+        ]
+    except csv.Error as error:
+        raise AutocalError(f"not a valid CSV file ({error})", path) from None
+
+
+def _check_translation(t: np.ndarray, path: Path, where: str) -> None:
+    if not np.all(np.abs(t) <= MAX_TRANSLATION):
+        raise AutocalError(
+            f"{where}: translation {t.tolist()} is beyond {MAX_TRANSLATION:g} robot units (corrupt or misparsed?)",
+            path,
+        )
+
+
+def _warn_if_scalar_last(q_wxyz: np.ndarray, path: Path) -> None:
+    """Say so when every row looks like a scalar-last quaternion read as scalar-first (see ORDER_HINT_MIN_ROWS)."""
+    if len(q_wxyz) >= ORDER_HINT_MIN_ROWS and np.all(q_wxyz[:, 3] >= 0) and np.any(q_wxyz[:, 0] < 0):
+        logger.warning(
+            "%s: the rows look like scalar-last quaternions (the qz column is never negative, qw is); "
+            "if the log stores qx,qy,qz,qw, name the columns so in its header",
+            path,
+        )
 
 
 def _rotation_from_quaternion(q_wxyz: np.ndarray, path: Path, where: str) -> np.ndarray:
@@ -77,12 +160,13 @@ def _rotation_from_quaternion(q_wxyz: np.ndarray, path: Path, where: str) -> np.
 def _check_transform(matrix: object, path: Path, where: str) -> np.ndarray:
     try:
         m = np.asarray(matrix, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise AutocalError(f"{where}: base_from_gripper is not a 4x4 matrix of numbers", path) from None
     if m.shape != (4, 4):
         raise AutocalError(f"{where}: base_from_gripper has shape {m.shape}, expected 4x4", path)
     if not np.all(np.isfinite(m)):
         raise AutocalError(f"{where}: base_from_gripper holds a non-finite value", path)
+    _check_translation(m[:3, 3], path, where)
     if np.max(np.abs(m[3] - [0, 0, 0, 1])) > LAST_ROW_TOL:
         raise AutocalError(f"{where}: the last row of base_from_gripper is {m[3].tolist()}, expected [0, 0, 0, 1]", path)
     r = m[:3, :3]
@@ -100,6 +184,7 @@ def _check_transform(matrix: object, path: Path, where: str) -> np.ndarray:
 
 
 def _pose(t: Sequence[float], q_wxyz: Sequence[float], path: Path, where: str) -> np.ndarray:
+    _check_translation(np.asarray(t, float), path, where)
     out = np.eye(4)
     out[:3, :3] = _rotation_from_quaternion(np.asarray(q_wxyz, float), path, where)
     out[:3, 3] = t
@@ -128,18 +213,24 @@ def _finish(names: list[str], poses: list[np.ndarray], where: list[str], path: P
 
 
 def _read_csv(path: Path) -> RobotLog:
-    names, poses, where = [], [], []
-    with path.open(newline="") as handle:
-        rows = [(n, row) for n, row in enumerate(csv.reader(handle), start=1) if row and not row[0].lstrip().startswith("#")]
+    names, poses, where, quaternions = [], [], [], []
+    rows = _csv_rows(_read_text(path, "robot log"), path)
     if not rows:
         raise AutocalError("the robot log is empty", path)
     line, header = rows[0]
-    if tuple(f.strip() for f in header) != CSV_HEADER:
-        raise AutocalError(f"line {line}: expected the header {','.join(CSV_HEADER)}, got {','.join(header)}", path)
+    columns = [f.strip() for f in header]
+    if sorted(columns) != sorted(CSV_HEADER):
+        raise AutocalError(
+            f"line {line}: expected the header {','.join(CSV_HEADER)} (columns in any order), got {','.join(header)}",
+            path,
+        )
+    # CSV_HEADER order: image_name, tx, ty, tz, qw, qx, qy, qz.
+    order = [columns.index(name) for name in CSV_HEADER]
     for line, row in rows[1:]:
         w = f"line {line}"
         if len(row) != len(CSV_HEADER):
             raise AutocalError(f"{w}: malformed row, {len(row)} fields instead of {len(CSV_HEADER)}", path)
+        row = [row[k] for k in order]
         name = row[0].strip()
         if not name:
             raise AutocalError(f"{w}: malformed row, empty image_name", path)
@@ -147,6 +238,9 @@ def _read_csv(path: Path) -> RobotLog:
         names.append(name)
         poses.append(_pose(values[:3], values[3:], path, w))
         where.append(w)
+        quaternions.append(values[3:])
+    if columns.index("qw") < columns.index("qz"):  # a header saying scalar last needs no hint
+        _warn_if_scalar_last(np.array(quaternions).reshape(-1, 4), path)
     return _finish(names, poses, where, path)
 
 
@@ -169,11 +263,30 @@ def _read_entries(data: object, path: Path) -> RobotLog:
     return _finish(names, poses, where, path)
 
 
+def _unique_keys(path: Path):
+    """A JSON object hook refusing a key given twice (json keeps the last one silently)."""
+
+    def hook(pairs: list[tuple[str, object]]) -> dict:
+        out: dict = {}
+        for key, value in pairs:
+            if key in out:
+                raise AutocalError(f"the key '{key}' appears twice in one JSON object", path)
+            out[key] = value
+        return out
+
+    return hook
+
+
 def _read_json(path: Path) -> RobotLog:
+    text = _read_text(path, "robot log")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(text, object_pairs_hook=_unique_keys(path))
     except json.JSONDecodeError as error:
         raise AutocalError(f"line {error.lineno}: not valid JSON ({error.msg})", path) from None
+    except ValueError as error:  # e.g. an integer beyond Python's digit limit
+        raise AutocalError(f"not valid JSON ({error})", path) from None
+    except RecursionError:
+        raise AutocalError("not a robot log: JSON nested too deeply", path) from None
     return _read_entries(data, path)
 
 
@@ -183,9 +296,11 @@ def _read_yaml(path: Path) -> RobotLog:
     except ImportError:
         raise AutocalError("reading YAML needs PyYAML (pip install pyyaml); or give the log as CSV or JSON", path) from None
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(_read_text(path, "robot log"))
     except yaml.YAMLError as error:
         raise AutocalError(f"not valid YAML ({error})", path) from None
+    except RecursionError:
+        raise AutocalError("not a robot log: YAML nested too deeply", path) from None
     return _read_entries(data, path)
 
 
@@ -208,19 +323,16 @@ def timestamp_from_name(name: str) -> float | None:
 def read_timestamps(path: str | Path) -> dict[str, float]:
     """A CSV ``image_name,timestamp`` (seconds), header optional."""
     path = Path(path)
-    if not path.is_file():
-        raise AutocalError("no such timestamps file", path)
     out: dict[str, float] = {}
-    with path.open(newline="") as handle:
-        for line, row in enumerate(csv.reader(handle), start=1):
-            if not row or row[0].lstrip().startswith("#") or (line == 1 and row[0].strip() == "image_name"):
-                continue
-            if len(row) != 2:
-                raise AutocalError(f"line {line}: malformed row, expected image_name,timestamp", path)
-            stamp = _parse_floats(row[1:], path, f"line {line}")[0]
-            if row[0].strip() in out:
-                raise AutocalError(f"line {line}: image '{row[0].strip()}' appears twice", path)
-            out[row[0].strip()] = float(stamp)
+    for line, row in _csv_rows(_read_text(path, "timestamps file"), path):
+        if line == 1 and row[0].strip() == "image_name":
+            continue
+        if len(row) != 2:
+            raise AutocalError(f"line {line}: malformed row, expected image_name,timestamp", path)
+        stamp = _parse_floats(row[1:], path, f"line {line}")[0]
+        if row[0].strip() in out:
+            raise AutocalError(f"line {line}: image '{row[0].strip()}' appears twice", path)
+        out[row[0].strip()] = float(stamp)
     return out
 
 
@@ -233,7 +345,7 @@ def _read_tum(
     if image_names is None:
         raise AutocalError("a TUM trajectory is matched to images by time: the model's image names are needed", path)
     stamps, poses, lines = [], [], []
-    for line, text in enumerate(path.read_text().splitlines(), start=1):
+    for line, text in enumerate(_read_text(path, "robot log").splitlines(), start=1):
         text = text.strip()
         if not text or text.startswith("#"):
             continue
@@ -293,18 +405,14 @@ def read_robot_log(
     TUM trajectory by time.
     """
     path = Path(path)
-    if not path.is_file():
-        raise AutocalError("no such robot log", path)
+    _check_file(path, "robot log")
     suffix = path.suffix.lower()
-    try:
-        if suffix == ".csv":
-            return _read_csv(path)
-        if suffix == ".json":
-            return _read_json(path)
-        if suffix in (".yaml", ".yml"):
-            return _read_yaml(path)
-        if suffix in (".tum", ".txt"):
-            return _read_tum(path, image_names, image_timestamps, max_time_offset)
-    except UnicodeDecodeError:
-        raise AutocalError("the robot log is not a text file", path) from None
+    if suffix == ".csv":
+        return _read_csv(path)
+    if suffix == ".json":
+        return _read_json(path)
+    if suffix in (".yaml", ".yml"):
+        return _read_yaml(path)
+    if suffix in (".tum", ".txt"):
+        return _read_tum(path, image_names, image_timestamps, max_time_offset)
     raise AutocalError(f"unknown robot log format '{suffix}' (expected .csv, .tum/.txt, .json, .yaml)", path)

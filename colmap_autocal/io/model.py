@@ -11,6 +11,7 @@ import pycolmap
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, replace_folder, resolved
+from colmap_autocal.io.validate import cameras_file, check_binary_model, check_camera, text_model_culprit
 
 logger = logging.getLogger(__name__)
 
@@ -79,6 +80,8 @@ def check_one_camera(cameras: dict[int, pycolmap.Camera], source: str | Path | N
                 f"single_camera was asked for but the images have different sizes {sorted(sizes)}", source
             )
         logger.info("treating %d COLMAP cameras as one physical camera", len(cameras))
+    for cid, cam in cameras.items():
+        check_camera(cid, cam, cameras_file(source))
     for cid, cam in cameras.items():
         extra = np.asarray(cam.params, float)[np.asarray(cam.extra_params_idxs(), dtype=np.int64)]
         if np.any(np.abs(extra) > 0):
@@ -171,10 +174,11 @@ def read_model(path: str | Path, *, single_camera: bool = False) -> Observations
         raise AutocalError("no such model folder", path)
     if not path.is_dir():
         raise AutocalError("not a folder; expected a COLMAP model folder (cameras, images, points3D)", path)
+    check_binary_model(path)  # before pycolmap, which trusts the files' counts (io/validate.py)
     try:
         reconstruction = pycolmap.Reconstruction(str(path))
     except Exception as error:  # pycolmap raises ValueError/RuntimeError with C++ file:line prefixes
-        raise AutocalError(f"cannot read a COLMAP model here ({error})", path) from error
+        raise AutocalError(f"cannot read a COLMAP model here ({error})", text_model_culprit(path) or path) from error
     return observations_from_reconstruction(reconstruction, source=path, single_camera=single_camera)
 
 

@@ -30,6 +30,22 @@ _DIAC_INDEX = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2))
 
 Interval = tuple[float, float]
 
+# The CLI option that sets each range, so a refused range names what the user typed.
+OPTION = {
+    "fx": "--focal-range",
+    "fy": "--focal-range",
+    "focal_factors": "--focal-range",
+    "cx": "--principal-point-range",
+    "cy": "--principal-point-range",
+    "skew": "--skew-max",
+}
+# Focal lengths are refused beyond these multiples of the larger image side: past them the
+# DIAC box's entries (squares of the normalized focal) lose all precision or overflow.
+MIN_FOCAL_FACTOR = 1e-2
+MAX_FOCAL_FACTOR = 1e3
+MAX_SKEW = 1.0  # |K_12| / fx: a 45-degree pixel shear; anything larger is not a camera
+MAX_FOCAL_PIXELS = 1e9  # before the image size is known: MAX_FOCAL_FACTOR times a million-pixel side
+
 
 @dataclass(frozen=True)
 class IntrinsicsBounds:
@@ -48,6 +64,10 @@ class IntrinsicsBounds:
     skew: Interval = (-0.01, 0.01)
     focal_factors: Interval = (0.3, 10.0)  # default focal range, in units of the larger side
 
+    def __post_init__(self) -> None:
+        # What needs no image size is refused at once, so a CLI fails before reading the model.
+        _check_ranges(self)
+
     def resolved(self, image_size: tuple[float, float]) -> "IntrinsicsBounds":
         """All ranges explicit for this image size, validated (AutocalError if not)."""
         width, height = _image_size(image_size)
@@ -62,9 +82,7 @@ class IntrinsicsBounds:
             skew=_interval("skew", self.skew),
             focal_factors=(lo_factor, hi_factor),
         )
-        for name in ("fx", "fy"):
-            if getattr(resolved, name)[0] <= 0.0:
-                raise AutocalError(f"intrinsics bounds: the {name} range {getattr(resolved, name)} must be positive")
+        _check_against_image(resolved, width, height)
         return resolved
 
     def parameters_at_bounds(
@@ -98,16 +116,57 @@ def _image_size(image_size: tuple[float, float]) -> tuple[float, float]:
     return width, height
 
 
+def _refuse(name: str, problem: str) -> AutocalError:
+    return AutocalError(f"intrinsics bounds ({OPTION[name]}): {problem}")
+
+
 def _interval(name: str, value) -> Interval:
     try:
         lo, hi = (float(x) for x in value)
     except (TypeError, ValueError):
-        raise AutocalError(f"intrinsics bounds: {name} must be a (low, high) pair, got {value!r}") from None
+        raise _refuse(name, f"{name} must be a (low, high) pair, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise AutocalError(f"intrinsics bounds: the {name} range ({lo}, {hi}) is not finite")
+        raise _refuse(name, f"the {name} range ({lo}, {hi}) is not finite")
     if lo > hi:
-        raise AutocalError(f"intrinsics bounds: the {name} range ({lo}, {hi}) is inverted (low > high)")
+        raise _refuse(name, f"the {name} range ({lo}, {hi}) is inverted (low > high)")
     return lo, hi
+
+
+def _check_ranges(b: IntrinsicsBounds) -> None:
+    """The image-independent checks: pairs, finite, ordered, positive focal, bounded focal and skew."""
+    for name in ("fx", "fy", "cx", "cy"):
+        if getattr(b, name) is None:
+            continue
+        lo, hi = _interval(name, getattr(b, name))
+        if name in ("fx", "fy") and (lo <= 0.0 or hi > MAX_FOCAL_PIXELS):
+            raise _refuse(name, f"the {name} range ({lo:g}, {hi:g}) px must lie within (0, {MAX_FOCAL_PIXELS:g}]")
+    lo, hi = _interval("focal_factors", b.focal_factors)
+    if lo < MIN_FOCAL_FACTOR or hi > MAX_FOCAL_FACTOR:
+        raise _refuse(
+            "focal_factors",
+            f"the focal factors ({lo:g}, {hi:g}) must lie within {MIN_FOCAL_FACTOR:g}x..{MAX_FOCAL_FACTOR:g}x",
+        )
+    lo, hi = _interval("skew", b.skew)
+    if max(abs(lo), abs(hi)) > MAX_SKEW:
+        raise _refuse("skew", f"the skew range ({lo:g}, {hi:g}) exceeds {MAX_SKEW:g} (|K_12| / fx)")
+
+
+def _check_against_image(b: IntrinsicsBounds, width: float, height: float) -> None:
+    """Ranges that no camera of this image size can meet: a focal far from the image side, a principal point off it."""
+    side = max(width, height)
+    lo_focal, hi_focal = MIN_FOCAL_FACTOR * side, MAX_FOCAL_FACTOR * side
+    for name in ("fx", "fy"):
+        lo, hi = getattr(b, name)
+        if lo < lo_focal or hi > hi_focal:
+            raise _refuse(
+                name,
+                f"the {name} range ({lo:g}, {hi:g}) px leaves {lo_focal:g}..{hi_focal:g} px "
+                f"({MIN_FOCAL_FACTOR:g}x to {MAX_FOCAL_FACTOR:g}x the larger side of a {width:g}x{height:g} image)",
+            )
+    for name, size in (("cx", width), ("cy", height)):
+        lo, hi = getattr(b, name)
+        if lo < 0.0 or hi > size:
+            raise _refuse(name, f"the {name} range ({lo:g}, {hi:g}) px leaves the image (0..{size:g} px)")
 
 
 # Interval arithmetic (Moore): exact ranges of +, *, square on independent intervals.
