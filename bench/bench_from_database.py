@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colmap_autocal.io.model import read_model
+from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.stratified.upgrade import upgrade_observations
 from colmap_autocal.testing.synthetic import random_scene, write_database
 
@@ -43,7 +43,7 @@ def run_one(m: int, seed: int, noise: float, folder: Path) -> dict:
     scene = random_scene(m, noise, seed)
     path = write_database(scene, folder / f"m{m}_s{seed}.db", seed=seed, wrong_matches=3, spurious_tracks=5)
     start = time.perf_counter()
-    observations = read_model(path)
+    observations = read_input(path)
     sfm_seconds = time.perf_counter() - start
     from_database = upgrade_observations(observations)
     from_model = upgrade_observations(scene.observations)

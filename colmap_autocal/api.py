@@ -16,7 +16,8 @@ import pycolmap
 
 from colmap_autocal.handeye import CalibrationResult, RobotLog, handeye_data_from_model, read_robot_log
 from colmap_autocal.handeye import calibrate_hand_eye as _calibrate_hand_eye_data
-from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model
+from colmap_autocal.io.model import Observations, observations_from_reconstruction
+from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult
 from colmap_autocal.pipeline.scene import run_scene as _run_scene
 from colmap_autocal.stratified.upgrade import StageProgress, UpgradeOptions, UpgradeResult, upgrade_observations
@@ -27,7 +28,7 @@ RobotPoses = str | Path | RobotLog | Mapping[str, np.ndarray]
 def _observations(model: pycolmap.Reconstruction | str | Path, single_camera: bool) -> Observations:
     if isinstance(model, pycolmap.Reconstruction):
         return observations_from_reconstruction(model, source=None, single_camera=single_camera)
-    return read_model(model, single_camera=single_camera)
+    return read_input(model, single_camera=single_camera)
 
 
 def upgrade(

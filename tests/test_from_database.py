@@ -1,6 +1,7 @@
-"""A COLMAP database (no model) -> projective SfM -> the unchanged pipeline."""
+"""A COLMAP database (no model) -> projective SfM -> the unchanged pipeline; databases read through private copies."""
 
 import hashlib
+import shutil
 import sqlite3
 
 import numpy as np
@@ -9,15 +10,11 @@ import pytest
 
 from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.model import read_model
-from colmap_autocal.projective.from_matches import (
-    SfmOptions,
-    canonical_cameras,
-    read_database,
-    resection_dlt,
-    track_components,
-    triangulate,
-)
+from colmap_autocal.io.database import copy_database, read_database, track_components
+from colmap_autocal.pipeline.colmap import colmap_incremental
+from colmap_autocal.pipeline.scene import read_database_observations
+from colmap_autocal.projective.incremental import read_input
+from colmap_autocal.projective.multiview import canonical_cameras, resection_dlt, triangulate
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
 from colmap_autocal.stratified.upgrade import upgrade_observations
 from colmap_autocal.testing.synthetic import write_database
@@ -49,7 +46,7 @@ def noisy(tmp_path_factory):
     path = tmp_path_factory.mktemp("noisy") / "database.db"
     write_database(scene, path, seed=0, wrong_matches=4, spurious_tracks=5)
     before = _digest(path)
-    observations = read_model(path)
+    observations = read_input(path)
     assert _digest(path) == before  # the input is only read
     return scene, observations
 
@@ -79,7 +76,7 @@ def test_outlier_tracks_do_not_survive_in_two_views(tmp_path):
     scene = synthetic.random_scene(20, 0.1, seed=0)
     path = tmp_path / "database.db"
     write_database(scene, path, seed=0, wrong_matches=3, spurious_tracks=5)
-    observations = read_model(path)
+    observations = read_input(path)
     true_point = true_points(scene, observations)
     assert len(set(true_point.tolist())) == observations.num_points
     assert np.bincount(observations.obs_point).min() >= 3
@@ -101,7 +98,7 @@ def test_pipeline_recovers_K_from_a_database(tmp_path, noise_percent, tolerance)
     scene = synthetic.random_scene(10, noise_percent, seed=1)
     path = tmp_path / "database.db"
     write_database(scene, path, seed=1, wrong_matches=3, spurious_tracks=3)
-    observations = read_model(path)
+    observations = read_input(path)
     result = upgrade_observations(observations)
     assert result.certified
     error = np.abs(result.K_certified - scene.K) / scene.K[0, 0]
@@ -156,13 +153,13 @@ def test_two_view_and_resection_geometry():
 
 def test_bad_databases_give_one_line_errors(tmp_path):
     with pytest.raises(AutocalError, match="no such database file") as error:
-        read_model(tmp_path / "missing.db")
+        read_input(tmp_path / "missing.db")
     assert "missing.db" in str(error.value)
 
     text = tmp_path / "text.db"
     text.write_text("not a database at all\n" * 10)
     with pytest.raises(AutocalError, match="not a COLMAP database") as error:
-        read_model(text)
+        read_input(text)
     assert "text.db" in str(error.value)
 
     other = tmp_path / "other.db"
@@ -171,12 +168,12 @@ def test_bad_databases_give_one_line_errors(tmp_path):
     connection.commit()
     connection.close()
     with pytest.raises(AutocalError, match="not a COLMAP database"):
-        read_model(other)
+        read_input(other)
 
     empty = tmp_path / "empty.db"
     pycolmap.Database.open(str(empty)).close()
     with pytest.raises(AutocalError, match="no images") as error:
-        read_model(empty)
+        read_input(empty)
     assert "empty.db" in str(error.value)
 
 
@@ -198,7 +195,7 @@ def test_too_few_verified_pairs(tmp_path):
     finally:
         database.close()
     with pytest.raises(AutocalError, match="1 verified image pair") as error:
-        read_model(path)
+        read_input(path)
     assert "database.db" in str(error.value)
 
 
@@ -207,14 +204,14 @@ def test_views_that_cannot_be_registered_are_left_out(tmp_path, caplog):
     path = tmp_path / "database.db"
     write_database(scene, path, seed=3, garbage_images=(4,))
     with caplog.at_level("WARNING"):
-        observations = read_model(path)
+        observations = read_input(path)
     assert observations.num_images == 4 and 5 not in observations.image_ids
     assert "img004.jpg" in caplog.text
 
     path = tmp_path / "two.db"
     write_database(scene, path, seed=3, garbage_images=(2, 3, 4))
     with pytest.raises(AutocalError, match="only 2 image") as error:
-        read_model(path)
+        read_input(path)
     assert "two.db" in str(error.value)
 
 
@@ -225,8 +222,8 @@ def test_different_cameras_need_single_camera(tmp_path):
     path = tmp_path / "database.db"
     write_database(scene, path, seed=4, cameras=cameras)
     with pytest.raises(AutocalError, match="single_camera"):
-        read_model(path)
-    assert read_model(path, single_camera=True).num_images == 4
+        read_input(path)
+    assert read_input(path, single_camera=True).num_images == 4
 
 
 def test_unverified_and_small_pairs_are_ignored(tmp_path):
@@ -245,7 +242,7 @@ def test_unverified_and_small_pairs_are_ignored(tmp_path):
         database.write_two_view_geometry(3, 4, geometry)
     finally:
         database.close()
-    tracks = read_database(path, options=SfmOptions(min_num_matches=15))
+    tracks = read_database(path, min_num_matches=15)
     kept = {tuple(sorted(tracks.image_ids[p])) for p in tracks.pairs}
     assert kept == {(1, 3), (1, 4), (2, 3), (2, 4)}
 
@@ -261,7 +258,7 @@ def test_database_verified_by_colmap(tmp_path):
         tmp_path, seed=3, true_intrinsics=Intrinsics(1100.0, 1100.0, 592.0, 444.0), num_frames=6,
         num_points3D=120, point2D_noise_px=noise_px,
     )
-    observations = read_model(dataset.database_path)
+    observations = read_input(dataset.database_path)
     assert observations.num_images == dataset.truth.num_reg_images() == 6
     assert observations.num_points >= 0.9 * dataset.truth.num_points3D()
     reconstruction = projective_reconstruction(observations)
@@ -304,6 +301,77 @@ def test_a_wal_mode_database_folder_is_left_untouched(tmp_path):
     assert connection.execute("PRAGMA journal_mode=WAL").fetchone()[0] == "wal"
     connection.close()
     before = {p.name: _digest(p) for p in tmp_path.iterdir()}
-    observations = read_model(path)
+    observations = read_input(path)
     assert observations.num_images == 6
     assert {p.name: _digest(p) for p in tmp_path.iterdir()} == before
+
+
+def _wal_only_database(source, folder):
+    """A copy of ``source`` whose rows all wait in its -wal file: committed, never checkpointed.
+
+    The schema is in the main file; the rows are written in WAL mode with automatic
+    checkpoints off, and both files are copied while the writer is still open (closing
+    the last connection would checkpoint).
+    """
+    live = folder / "live"
+    live.mkdir()
+    pycolmap.Database.open(str(live / "database.db")).close()
+    writer = sqlite3.connect(live / "database.db")
+    try:
+        assert writer.execute("PRAGMA journal_mode=WAL").fetchone()[0] == "wal"
+        writer.execute("PRAGMA wal_autocheckpoint=0")
+        writer.execute("ATTACH DATABASE ? AS source", (str(source),))
+        tables = [row[0] for row in writer.execute(
+            "SELECT name FROM source.sqlite_master WHERE type='table' AND name NOT LIKE 'sqlite_%'"
+        )]
+        for table in tables:
+            writer.execute(f"INSERT INTO main.{table} SELECT * FROM source.{table}")
+        writer.commit()
+        frozen = folder / "frozen"
+        frozen.mkdir()
+        for name in ("database.db", "database.db-wal"):
+            shutil.copyfile(live / name, frozen / name)
+    finally:
+        writer.close()
+    path = frozen / "database.db"
+    main_only = folder / "main_only.db"
+    shutil.copyfile(path, main_only)
+    reader = sqlite3.connect(main_only)
+    assert reader.execute("SELECT COUNT(*) FROM images").fetchone()[0] == 0  # nothing checkpointed
+    reader.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def wal_database(tmp_path_factory):
+    scene = synthetic.random_scene(6, 0.0, seed=4)
+    folder = tmp_path_factory.mktemp("wal")
+    write_database(scene, folder / "source.db", seed=4)
+    return scene, _wal_only_database(folder / "source.db", folder)
+
+
+def test_committed_pages_in_the_wal_file_are_read_by_the_projective_sfm(wal_database):
+    scene, path = wal_database
+    before = {p.name: _digest(p) for p in path.parent.iterdir()}
+    assert read_input(path).num_images == scene.num_views
+    assert read_database_observations(path, single_camera=False).num_images == scene.num_views
+    assert {p.name: _digest(p) for p in path.parent.iterdir()} == before
+
+
+def test_committed_pages_in_the_wal_file_reach_the_mapper(wal_database, tmp_path):
+    scene, path = wal_database
+    result = colmap_incremental(path, tmp_path / "incremental")
+    assert result.num_images == scene.num_views
+
+
+def test_a_copy_never_replays_a_stale_wal_file(wal_database, tmp_path):
+    scene, path = wal_database
+    destination = copy_database(path, tmp_path / "database.db")
+    assert (tmp_path / "database.db-wal").is_file()
+    other = tmp_path / "other.db"
+    pycolmap.Database.open(str(other)).close()  # no rows, no -wal
+    copy_database(other, destination)
+    assert not (tmp_path / "database.db-wal").exists()
+    reader = sqlite3.connect(destination)
+    assert reader.execute("SELECT COUNT(*) FROM images").fetchone()[0] == 0
+    reader.close()

@@ -8,6 +8,7 @@ import pytest
 from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import read_model, write_metric_model
+from colmap_autocal.projective.incremental import read_input
 
 ARRAY_FIELDS = (
     "image_ids",
@@ -103,8 +104,8 @@ def test_missing_folder_file_and_database_give_one_line_errors(tmp_path):
     a_file.write_text("x")
     with pytest.raises(AutocalError, match="not a folder"):
         read_model(a_file)
-    with pytest.raises(AutocalError, match="database") as error:
-        read_model(tmp_path / "database.db")
+    with pytest.raises(AutocalError, match="no such database file") as error:
+        read_input(tmp_path / "database.db")
     assert "database.db" in str(error.value)
 
 

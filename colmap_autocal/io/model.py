@@ -150,26 +150,13 @@ def observations_from_reconstruction(
     )
 
 
-def _is_sqlite(path: Path) -> bool:
-    try:
-        with open(path, "rb") as file:
-            return file.read(16) == b"SQLite format 3\x00"
-    except OSError:
-        return False
-
-
 def read_model(path: str | Path, *, single_camera: bool = False) -> Observations:
-    """Read a COLMAP model folder (binary or text) or a ``database.db`` into :class:`Observations`.
+    """Read a COLMAP model folder (binary or text) into :class:`Observations`.
 
-    A database has no model: its views are registered by the projective SfM of
-    :mod:`colmap_autocal.projective.from_matches` (``model_frame=False``).
+    A ``database.db`` has no model: :func:`colmap_autocal.projective.incremental.read_input`
+    reads either, registering a database's views by projective SfM (``model_frame=False``).
     """
     path = Path(path)
-    if path.suffix == ".db" or (path.is_file() and _is_sqlite(path)):
-        # Imported here: the SfM module builds on this one.
-        from colmap_autocal.projective.from_matches import observations_from_database
-
-        return observations_from_database(path, single_camera=single_camera)
     if not path.exists():
         raise AutocalError("no such model folder", path)
     if not path.is_dir():

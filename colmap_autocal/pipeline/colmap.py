@@ -31,6 +31,7 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.database import copy_database
 from colmap_autocal.reprojection import model_reprojection_errors
 
 logger = logging.getLogger(__name__)
@@ -230,7 +231,8 @@ def _private_copy(database_path: Path, output_dir: Path) -> Path:
 
     Merely opening a database with pycolmap rewrites the file, and view-graph
     calibration rewrites its cameras and two-view geometries: an input database (a
-    user's ``SCENE/database.db``, or the one the peers share) is only ever copied.
+    user's ``SCENE/database.db``, or the one the peers share) is only ever copied
+    (:func:`~colmap_autocal.io.database.copy_database`).
     """
     if not database_path.is_file():
         raise AutocalError("database does not exist", database_path)
@@ -240,8 +242,7 @@ def _private_copy(database_path: Path, output_dir: Path) -> Path:
     if (output_dir / "sparse").exists():
         shutil.rmtree(output_dir / "sparse")
     (output_dir / "sparse").mkdir(parents=True)
-    shutil.copyfile(database_path, local)
-    return local
+    return copy_database(database_path, local)  # with its -wal: committed pages may wait there
 
 
 def _num_database_images(database_path: Path) -> int:
@@ -303,6 +304,33 @@ def _mapper_result(
     )
 
 
+def _largest_mapped(
+    method: str,
+    stage: str,
+    models: dict[int, pycolmap.Reconstruction],
+    output_dir: Path,
+    database_path: Path,
+    local_database: Path,
+    start: float,
+    view_graph_intrinsics: tuple[Intrinsics, ...] | None = None,
+) -> MapperResult:
+    """The largest of a mapper's ``models`` (``output_dir/sparse/<k>``) as a result, logged under ``stage``.
+
+    ``start`` is the mapping's ``time.perf_counter()``; errors name the input
+    ``database_path``, the image count comes from the mapper's ``local_database``.
+    """
+    seconds = time.perf_counter() - start
+    index, model = _largest(models, database_path)
+    result = _mapper_result(
+        method, model, output_dir / "sparse" / str(index), local_database, seconds, view_graph_intrinsics
+    )
+    logger.info(
+        "%s: %d/%d images, %d points, mean error %.3f px, %.1f s",
+        stage, result.num_registered, result.num_images, result.num_points3D, result.mean_reprojection_error, seconds,
+    )
+    return result
+
+
 def colmap_incremental(
     database_path: str | Path,
     output_dir: str | Path,
@@ -344,14 +372,10 @@ def colmap_incremental(
         local_database, output_dir if image_dir is None else Path(image_dir), output_dir / "sparse", options,
         initial_image_pair_callback=initial_pair, next_image_callback=next_image,
     )
-    seconds = time.perf_counter() - start
-    index, model = _largest(models, database_path)
-    progress("incremental mapping", total, total)
-    result = _mapper_result("colmap_incremental", model, output_dir / "sparse" / str(index), local_database, seconds)
-    logger.info(
-        "incremental mapping: %d/%d images, %d points, mean error %.3f px, %.1f s",
-        result.num_registered, result.num_images, result.num_points3D, result.mean_reprojection_error, seconds,
+    result = _largest_mapped(
+        "colmap_incremental", "incremental mapping", models, output_dir, database_path, local_database, start
     )
+    progress("incremental mapping", total, total)
     return result
 
 
@@ -388,16 +412,10 @@ def colmap_global(
     models = pycolmap.global_mapping(
         local_database, output_dir if image_dir is None else Path(image_dir), output_dir / "sparse", options
     )
-    seconds = time.perf_counter() - start
-    index, model = _largest(models, database_path)
+    result = _largest_mapped(
+        "colmap_global", "global mapping", models, output_dir, database_path, local_database, start, view_graph
+    )
     progress("global mapping", 1, 1)
-    result = _mapper_result(
-        "colmap_global", model, output_dir / "sparse" / str(index), local_database, seconds, view_graph
-    )
-    logger.info(
-        "global mapping: %d/%d images, %d points, mean error %.3f px, %.1f s",
-        result.num_registered, result.num_images, result.num_points3D, result.mean_reprojection_error, seconds,
-    )
     return result
 
 

@@ -6,7 +6,7 @@ The scene-folder contract (DESIGN.md)::
     SCENE/images/            required; readable images (searched recursively, as COLMAP does)
     SCENE/sparse/0/          optional COLMAP model (intrinsics unknown or wrong): upgraded as it is
     SCENE/database.db        optional COLMAP database (used when there is no model): its matches
-                             go through the projective SfM of projective/from_matches.py
+                             go through the projective SfM of projective/incremental.py
     SCENE/robot_poses.csv    optional robot log (base_from_gripper per image): hand-eye calibration
     SCENE/autocal/           everything this module writes, and nothing anywhere else:
         colmap/              COLMAP's work files (features, matches, mapper models) when it ran
@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import shutil
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -57,6 +55,7 @@ from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.reporting.html_report import ReportData, write_report
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
+from colmap_autocal.projective.incremental import observations_from_database
 from colmap_autocal.reporting.json_report import jsonable, upgrade_report, write_json_atomic
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
 
@@ -175,32 +174,12 @@ def _colmap_model(paths: dict[str, Path], options: SceneOptions, progress: Scene
     return mapped.model_path, summary
 
 
-@contextlib.contextmanager
-def database_copy(database: Path) -> Iterator[Path]:
-    """A private copy of a user's database (with its WAL file, where committed pages may wait).
-
-    Even a read-only SQLite connection to a database in WAL mode (pycolmap's) creates
-    ``-shm`` and ``-wal`` files beside it; copying the bytes first writes nothing there.
-    """
-    with tempfile.TemporaryDirectory(prefix="colmap-autocal-scene-db-") as folder:
-        copy = Path(folder) / DATABASE_FILE
-        try:
-            shutil.copyfile(database, copy)
-            wal = database.with_name(database.name + "-wal")
-            if wal.is_file():
-                shutil.copyfile(wal, copy.with_name(copy.name + "-wal"))
-        except OSError as error:
-            raise AutocalError(f"cannot read the database ({error.strerror})", database) from error
-        yield copy
-
-
 def read_database_observations(database: Path, *, single_camera: bool) -> Observations:
-    """:func:`read_model` of a database through a private copy; errors name the user's file."""
-    with database_copy(database) as copy:
-        try:
-            return replace(read_model(copy, single_camera=single_camera), source=database)
-        except AutocalError as error:
-            raise AutocalError(error.problem, database) from None
+    """:func:`observations_from_database` (one private copy of the file); errors name the user's file."""
+    try:
+        return observations_from_database(database, single_camera=single_camera)
+    except AutocalError as error:
+        raise AutocalError(error.problem, database) from None
 
 
 def _read_input(paths: dict[str, Path], options: SceneOptions, progress: SceneProgress

@@ -1,4 +1,12 @@
-"""Projective re-expression of a COLMAP model (normalized image coordinates)."""
+"""Projective re-expression of a COLMAP model or of a database's projective SfM.
+
+The first stage of the stratified upgrade of Chandraker et al. (IJCV 2010): image
+coordinates normalized per image (x_n = T x_pix, :mod:`colmap_autocal.projective.normalization`),
+the start P_i = T_i K_i [R_i|t_i] of the model (or the SfM's cameras), a projective
+bundle adjustment (:mod:`colmap_autocal.projective.bundle`), then the change of frame
+to the paper's P_1 = [I|0] (eq. (3)-(4)).  Homogeneous points are conditioned by the
+projective analogue of Hartley's normalization (H&Z 4.4.4, :func:`whitening`).
+"""
 
 from __future__ import annotations
 
@@ -11,6 +19,7 @@ import numpy as np
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import Observations
 from colmap_autocal.projective.bundle import BundleResult, projective_bundle_adjustment, reprojection_residuals, rms
+from colmap_autocal.projective.multiview import whitening
 from colmap_autocal.projective.normalization import image_normalization
 
 logger = logging.getLogger(__name__)
@@ -117,11 +126,6 @@ def point_homography(X_from: np.ndarray, X_to: np.ndarray) -> np.ndarray:
     the projective analogue of Hartley's normalization. Used to compare a
     projective reconstruction with a known scene (eq. 3).
     """
-    def whitening(X):
-        X = X / np.linalg.norm(X, axis=1, keepdims=True)
-        values, vectors = np.linalg.eigh(X.T @ X / len(X))
-        return (vectors / np.sqrt(values)) @ vectors.T
-
     N_from, N_to = whitening(X_from), whitening(X_to)
     A_pts, B_pts = X_from @ N_from.T, X_to @ N_to.T
     A_pts = A_pts / np.linalg.norm(A_pts, axis=1, keepdims=True)
@@ -209,9 +213,7 @@ def _from_initial(
         raise AutocalError("the initial reconstruction has a point on a camera's principal plane", observations.source)
 
     # Condition the homogeneous coordinates for the BA (second moment of the unit points to I).
-    unit = points / np.linalg.norm(points, axis=1, keepdims=True)
-    values, vectors = np.linalg.eigh(unit.T @ unit / n)
-    W = (vectors / np.sqrt(np.maximum(values, 1e-12 * values[-1]))) @ vectors.T
+    W = whitening(points)
     ba = projective_bundle_adjustment(
         cameras @ np.linalg.inv(W), points @ W.T, observations.obs_image, observations.obs_point, xy,
         max_iterations=max_iterations,

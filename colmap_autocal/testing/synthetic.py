@@ -32,7 +32,6 @@ import pycolmap
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
-from colmap_autocal.stratified.upgrade import bundle_adjustment_options
 
 logger = logging.getLogger(__name__)
 
@@ -413,7 +412,12 @@ def wrong_intrinsics_model(
     model = pycolmap.Reconstruction(scene.reconstruction)
     for camera in model.cameras.values():
         camera.params = [f_wrong, f_wrong, cx + principal_point_offset, cy + principal_point_offset]
-    pycolmap.bundle_adjustment(model, bundle_adjustment_options(refine_intrinsics=False))
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = False
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    pycolmap.bundle_adjustment(model, options)
     logger.info(
         "wrong-intrinsics model: reprojection RMS %.3f px (noise %.3f px)",
         model_reprojection_rms(model),
@@ -430,7 +434,10 @@ def maximum_likelihood_intrinsics(reconstruction: pycolmap.Reconstruction) -> tu
     a default stopping rule happens to stop.
     """
     reconstruction = pycolmap.Reconstruction(reconstruction)
-    options = bundle_adjustment_options(refine_intrinsics=True)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = True
+    options.refine_extra_params = False
+    options.print_summary = False
     solver = options.ceres.solver_options
     solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
     solver.max_num_iterations = 1000
