@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from colmap_autocal.handeye.baselines import METHODS, _opencv, opencv_baselines, solution_residual
-from colmap_autocal.handeye.bnb import solve_branch_and_bound
+from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import refine_from_starts, tracks_from_observations
 from colmap_autocal.handeye.geometry import vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
@@ -199,7 +199,7 @@ def planar(args) -> None:
 
 
 def timing(args) -> None:
-    """The timing task; with --before-module, the same task through a saved copy of bnb.py first, side by side."""
+    """The timing task; with --before-module, the same task through a saved copy of the search module first, side by side."""
     scene = ball_scene(0, args.noise, n_points=315, n_poses=10, seed=7)
     data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose, scene.obs_point,
                               scene.obs_xy, consecutive=True, max_correspondences=None)
@@ -210,7 +210,7 @@ def timing(args) -> None:
           f"{os.getloadavg()[0]:.2f} (machine shared: wall times are noisy, CPU times less so)")
     solvers = {"after": solve_branch_and_bound}
     if args.before_module:
-        solvers = {"before": _load_bnb_copy(args.before_module).solve_branch_and_bound, **solvers}
+        solvers = {"before": _load_search_copy(args.before_module).solve_branch_and_bound, **solvers}
     runs = {}
     for name, solver in solvers.items():
         cpu, wall = _cpu_seconds(), time.perf_counter()
@@ -237,7 +237,7 @@ def timing(args) -> None:
     for label, cell in rows:
         print(f"{label:40}" + "".join(f"{cell(*run):>22}" for run in runs.values()))
     print("* LP times: CPU time of the solving thread since this change (HiGHS's getRunTime, wall clock, in copies "
-          "of bnb.py before it: inflated on a loaded machine); the ratio divides all CPU by the search's HiGHS time")
+          "of the former bnb.py before it: inflated on a loaded machine); the ratio divides all CPU by the search's HiGHS time")
     print(f"paper: 85 s on 8 threads in C++; target < 60 s on 2 cores; true X's residual "
           f"{solution_residual(data, scene.cam_from_gripper)[0]:.6g} rad")
     if "before" in runs:
@@ -263,8 +263,13 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def _load_bnb_copy(path: str):
-    """A saved copy of colmap_autocal/handeye/bnb.py as a module of its own (registered so workers can unpickle it)."""
+def _load_search_copy(path: str):
+    """A saved module defining solve_branch_and_bound as a module of its own (registered so workers can unpickle it).
+
+    A copy of colmap_autocal/handeye/search.py imports the installed algorithms.py, lp.py and pool.py,
+    so it compares the driver only.  Copies of the former bnb.py no longer load: they call geometry
+    functions whose signatures have since changed.
+    """
     spec = importlib.util.spec_from_file_location("bnb_before", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules["bnb_before"] = module
@@ -285,7 +290,7 @@ def main() -> None:
     parser.add_argument("--noise", type=float, default=1e-3, help="timing task noise (rad)")
     parser.add_argument("--max-seconds", type=float, default=None)
     parser.add_argument("--before-module", default=None,
-                        help="timing: also run a saved copy of bnb.py (a file path) on the same task, side by side")
+                        help="timing: also run a saved copy of handeye/search.py (a file path) on the same task, side by side")
     parser.add_argument("--deformation", type=float, default=GRID_DEFORMATION,
                         help="planar: bend of the believed grid, relative to its side (paper: 5%%)")
     args = parser.parse_args()

@@ -75,7 +75,7 @@ def sample_views(
         el = rng.uniform(*elevation)
         d = rng.uniform(*distance)
         aim = target + rng.uniform(-target_jitter, target_jitter, 3)
-        cam_from_world = look_at(aim + d * spherical_direction(az, el), aim, roll_deg=rng.uniform(-max_roll, max_roll))
+        cam_from_world = look_at(aim + d * spherical_direction(az, el), aim, roll=np.radians(rng.uniform(-max_roll, max_roll)))
         if coverage(planes, K, cam_from_world) >= MIN_COVERAGE:
             views.append((az, cam_from_world))
     return [view for _, view in sorted(views, key=lambda item: item[0])]

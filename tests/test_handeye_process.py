@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.bnb import solve_branch_and_bound
+from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, calibrate_hand_eye
 from colmap_autocal.handeye.motions import build_handeye_data
 from colmap_autocal.testing.handeye_scenes import ball_scene
@@ -21,7 +21,7 @@ from colmap_autocal.testing.handeye_scenes import ball_scene
 # Runs the full search (no start: no pruning until it finds candidates) on two workers: it lasts minutes.
 _CHILD = textwrap.dedent(
     """
-    from colmap_autocal.handeye.bnb import solve_branch_and_bound
+    from colmap_autocal.handeye.search import solve_branch_and_bound
     from colmap_autocal.handeye.motions import build_handeye_data
     from colmap_autocal.testing.handeye_scenes import ball_scene
 
@@ -116,7 +116,7 @@ def test_bad_max_correspondences_is_an_error_naming_it(value):
 
 
 def test_workers_are_capped_at_the_cpu_count(data, caplog):
-    with caplog.at_level(logging.WARNING, logger="colmap_autocal.handeye.bnb"):
+    with caplog.at_level(logging.WARNING, logger="colmap_autocal.handeye.search"):
         result = solve_branch_and_bound(data, workers=1000, sigma_min=0.3, lower_bound=False)
     assert result.workers == (os.cpu_count() or 1)
     assert "workers=1000 capped" in caplog.text

@@ -8,14 +8,16 @@ import pytest
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import solution_residual
 from colmap_autocal.handeye.calibrate import calibrate_hand_eye, report, tracks_from_observations
-from colmap_autocal.handeye.geometry import epipolar_residuals, rotation_from_vector, transform_from, vector_from_rotation
-from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.refine import (
-    bundle_refine_hand_eye,
-    refine_hand_eye,
-    sampson_residuals,
-    signed_angular_residuals,
+from colmap_autocal.handeye.geometry import (
+    epipolar_residuals,
+    epipolar_terms,
+    rotation_from_vector,
+    signed_plane_angles,
+    transform_from,
+    vector_from_rotation,
 )
+from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.refine import bundle_refine_hand_eye, refine_hand_eye, sampson_residuals
 from colmap_autocal.testing.handeye_scenes import MOTION_OFFSET, ball_scene
 
 
@@ -56,7 +58,7 @@ def test_sampson_error_is_the_smallest_turn_of_both_bearings_to_first_order():
         v = v - (v @ n) * n + rng.choice([-1, 1]) * rng.uniform(5e-4, 2e-3) * n
         v /= np.linalg.norm(v)
         # R_X = R_B = I, t' = 0, t_B = t: then t_A = t and R_A = I, so w = R_A u = u.
-        predicted = abs(sampson_residuals(np.eye(3), np.zeros(3), np.eye(3)[None], t[None], w[None], v[None], np.zeros(1, int))[0])
+        predicted = abs(sampson_residuals(epipolar_terms(np.eye(3), np.zeros(3), np.eye(3)[None], t[None], w[None], v[None], np.zeros(1, int)))[0])
 
         # Each bearing moves in its tangent plane: x' = (x + B_x a) / |x + B_x a| turns by atan |a|.
         basis_v, basis_w = (np.linalg.svd(x[None])[2][1:].T for x in (v, w))
@@ -81,7 +83,7 @@ def test_angular_residuals_are_the_signed_paper_residuals():
     scene = ball_scene(2, 5e-4, n_points=40, seed=5)
     data = _data(scene)
     args = _args(data, scene.cam_from_gripper)
-    assert np.abs(signed_angular_residuals(*args)) == pytest.approx(epipolar_residuals(*args), abs=1e-12)
+    assert np.abs(signed_plane_angles(epipolar_terms(*args))) == pytest.approx(epipolar_residuals(*args), abs=1e-12)
 
 
 def test_noise_free_data_are_recovered_to_solver_precision():

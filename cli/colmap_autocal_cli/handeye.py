@@ -11,7 +11,7 @@ from colmap_autocal.io.files import check_writable, check_outputs_apart
 from colmap_autocal.reporting.json_report import write_json_atomic
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_robot_log, read_timestamps, report
-from colmap_autocal.handeye.bnb import SIGMA_MIN
+from colmap_autocal.handeye.search import SIGMA_MIN
 from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
 from colmap_autocal.io.model import read_model
 

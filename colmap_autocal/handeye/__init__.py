@@ -1,7 +1,7 @@
 """Globally optimal hand-eye calibration (Heller, Havlena and Pajdla) from a COLMAP model and a robot log."""
 
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
-from colmap_autocal.handeye.bnb import HandEyeResult, solve_branch_and_bound
+from colmap_autocal.handeye.search import HandEyeResult, solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import (
     CalibrationResult,
     ModelHandEyeData,

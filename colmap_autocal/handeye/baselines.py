@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.geometry import epipolar_residuals, transform_from, weak_chirality
+from colmap_autocal.handeye.geometry import epipolar_terms, residual_and_chirality, transform_from
 from colmap_autocal.handeye.motions import HandEyeData
 
 logger = logging.getLogger(__name__)
@@ -45,8 +45,7 @@ def solution_residual(data: HandEyeData, cam_from_gripper: np.ndarray) -> tuple[
     """L-inf epipolar residual of X = cam_from_gripper and whether weak chirality holds for all."""
     r_x, t_x = cam_from_gripper[:3, :3], cam_from_gripper[:3, 3]
     t_prime = -r_x.T @ t_x
-    args = (r_x, t_prime, data.rotation_b, data.t_b, data.u, data.v, data.motion)
-    return float(np.max(epipolar_residuals(*args))), bool(np.all(weak_chirality(*args) >= 0))
+    return residual_and_chirality(epipolar_terms(r_x, t_prime, data.rotation_b, data.t_b, data.u, data.v, data.motion))
 
 
 def translation_and_scale(data: HandEyeData, rotation_x: np.ndarray) -> tuple[np.ndarray, float]:

@@ -21,7 +21,7 @@ import numpy as np
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
-from colmap_autocal.handeye.bnb import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
+from colmap_autocal.handeye.search import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog

@@ -1,4 +1,4 @@
-"""Pure geometry of the hand-eye branch and bound (Heller et al., Sects. 2-5).
+"""Pure geometry of the hand-eye branch and bound (Heller, Havlena, Pajdla, PAMI 2016, Sects. 2-5).
 
 Conventions, used by every module of :mod:`colmap_autocal.handeye`:
 
@@ -16,6 +16,8 @@ Conventions, used by every module of :mod:`colmap_autocal.handeye`:
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -51,18 +53,64 @@ def camera_translations(rotation_x: np.ndarray, t_prime: np.ndarray, rotation_b:
     return t_rob @ rotation_x.T
 
 
-def rotated_bearings_and_translations(
+@dataclass(frozen=True)
+class EpipolarTerms:
+    """The terms of every residual at one (R_X, t') (Sect. 2), one row per correspondence, each (M, 3)."""
+
+    v: np.ndarray  # bearing in the first camera of the motion
+    w: np.ndarray  # R_A u, the bearing in the second camera turned into the first
+    c: np.ndarray  # v x R_A u, the normal of the epipolar plane
+    t: np.ndarray  # t_A of the correspondence's motion
+
+
+def epipolar_terms(
     rotation_x: np.ndarray,
     t_prime: np.ndarray,
     rotation_b: np.ndarray,
     t_b: np.ndarray,
     u: np.ndarray,
+    v: np.ndarray,
     motion: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """R_A u and t_A of each correspondence's motion (Sect. 2), the terms of every residual."""
+) -> EpipolarTerms:
+    """R_A u, c = v x R_A u and t_A of each correspondence's motion (Sect. 2).
+
+    Shapes: rotation_b (n, 3, 3), t_b (n, 3), u and v (M, 3), motion (M,) indices into n.
+    """
     r_a = camera_motions(rotation_x, rotation_b)
     t_a = camera_translations(rotation_x, t_prime, rotation_b, t_b)
-    return np.einsum("kij,kj->ki", r_a[motion], u), t_a[motion]
+    w = np.einsum("kij,kj->ki", r_a[motion], u)
+    return EpipolarTerms(v=v, w=w, c=np.cross(v, w), t=t_a[motion])
+
+
+def plane_angles(terms: EpipolarTerms) -> np.ndarray:
+    """|e_ij| = |angle([v]_x R_A u, t_A) - pi/2| of Sect. 2, one per correspondence.
+
+    Computed as asin(|c.t| / (|c| |t|)), the angle between t_A and the epipolar plane.
+    A vanishing c (v parallel to R_A u) or t_A gives pi/2, the worst value.
+    """
+    c, t = terms.c, terms.t
+    denom = np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1)
+    ratio = np.divide(np.abs(np.sum(c * t, axis=1)), denom, out=np.ones(len(c)), where=denom > 1e-300)
+    return np.arcsin(np.clip(ratio, 0.0, 1.0))
+
+
+def signed_plane_angles(terms: EpipolarTerms) -> np.ndarray:
+    """Signed e_ij of Sect. 2: asin(c . t_A / (|c| |t_A|)) (the terms of Problem 6)."""
+    c, t = terms.c, terms.t
+    denom = np.maximum(np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1), 1e-300)
+    return np.arcsin(np.clip(np.sum(c * t, axis=1) / denom, -1.0, 1.0))
+
+
+def weak_chirality(terms: EpipolarTerms) -> np.ndarray:
+    """t_A . (v - R_A u) / |t_A| per correspondence; >= 0 when the points are in front (module doc)."""
+    norm = np.linalg.norm(terms.t, axis=1)
+    return np.sum(terms.t * (terms.v - terms.w), axis=1) / np.maximum(norm, 1e-300)
+
+
+def residual_and_chirality(terms: EpipolarTerms) -> tuple[float, bool]:
+    """The objective of Problem 1 (max |e_ij|) and whether weak chirality holds for every correspondence."""
+    return float(np.max(plane_angles(terms))), bool(np.all(weak_chirality(terms) >= 0))
+
 
 def epipolar_residuals(
     rotation_x: np.ndarray,
@@ -73,31 +121,8 @@ def epipolar_residuals(
     v: np.ndarray,
     motion: np.ndarray,
 ) -> np.ndarray:
-    """|e_ij| = |angle([v]_x R_A u, t_A) - pi/2| of Sect. 2, one per correspondence.
-
-    Computed as asin(|c.t| / (|c| |t|)), the angle between t_A and the epipolar plane.
-    A vanishing c (v parallel to R_A u) or t_A gives pi/2, the worst value.
-    """
-    w, t = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
-    c = np.cross(v, w)
-    denom = np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1)
-    ratio = np.divide(np.abs(np.sum(c * t, axis=1)), denom, out=np.ones(len(u)), where=denom > 1e-300)
-    return np.arcsin(np.clip(ratio, 0.0, 1.0))
-
-
-def weak_chirality(
-    rotation_x: np.ndarray,
-    t_prime: np.ndarray,
-    rotation_b: np.ndarray,
-    t_b: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    motion: np.ndarray,
-) -> np.ndarray:
-    """t_A . (v - R_A u) / |t_A| per correspondence; >= 0 when the points are in front (module doc)."""
-    w, t = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
-    norm = np.linalg.norm(t, axis=1)
-    return np.sum(t * (v - w), axis=1) / np.maximum(norm, 1e-300)
+    """:func:`plane_angles` at (R_X, t'), from the arrays of :func:`epipolar_terms` (for callers outside)."""
+    return plane_angles(epipolar_terms(rotation_x, t_prime, rotation_b, t_b, u, v, motion))
 
 
 def cube_rotation_radius(sigma: float) -> float:

@@ -34,11 +34,12 @@ from scipy.optimize import least_squares
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.geometry import (
-    epipolar_residuals,
-    rotated_bearings_and_translations,
+    EpipolarTerms,
+    epipolar_terms,
+    residual_and_chirality,
     rotation_from_vector,
+    signed_plane_angles,
     transform_from,
-    weak_chirality,
 )
 from colmap_autocal.handeye.motions import HandEyeData
 
@@ -67,22 +68,14 @@ class RefinedResult:
     intrinsics: np.ndarray | None = None  # (C, 4) fx, fy, cx, cy (pixels) per camera, when refined too
 
 
-def sampson_residuals(
-    rotation_x: np.ndarray,
-    t_prime: np.ndarray,
-    rotation_b: np.ndarray,
-    t_b: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    motion: np.ndarray,
-) -> np.ndarray:
+def sampson_residuals(terms: EpipolarTerms) -> np.ndarray:
     """Signed first-order geometric error of t_A . (v x R_A u) = 0 (the epipolar constraint of Sect. 2).
 
     f / sqrt(|P_v (w x t)|^2 + |P_w (t x v)|^2) with t = t_A / |t_A|, w = R_A u and
     P_x = I - x x^T the projection onto the tangent plane of the unit vector x: the
     angle by which v and w must turn (together, least squares) to meet the constraint.
     """
-    w, t_a = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
+    v, w, t_a = terms.v, terms.w, terms.t
     t = t_a / np.maximum(np.linalg.norm(t_a, axis=1, keepdims=True), 1e-300)
     f = np.sum(t * np.cross(v, w), axis=1)
     grad_v = np.cross(w, t)
@@ -93,23 +86,8 @@ def sampson_residuals(
     return f / np.maximum(norm, GRADIENT_FLOOR)
 
 
-def signed_angular_residuals(
-    rotation_x: np.ndarray,
-    t_prime: np.ndarray,
-    rotation_b: np.ndarray,
-    t_b: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    motion: np.ndarray,
-) -> np.ndarray:
-    """Signed e_ij of Sect. 2: asin(c . t_A / (|c| |t_A|)), c = v x R_A u (the terms of Problem 6)."""
-    w, t_a = rotated_bearings_and_translations(rotation_x, t_prime, rotation_b, t_b, u, motion)
-    c = np.cross(v, w)
-    denom = np.maximum(np.linalg.norm(c, axis=1) * np.linalg.norm(t_a, axis=1), 1e-300)
-    return np.arcsin(np.clip(np.sum(c * t_a, axis=1) / denom, -1.0, 1.0))
-
-
-_RESIDUAL_FUNCTIONS = {"sampson": sampson_residuals, "angular": signed_angular_residuals}
+# "angular": the signed e_ij of Sect. 2, the terms of Problem 6.
+_RESIDUAL_FUNCTIONS = {"sampson": sampson_residuals, "angular": signed_plane_angles}
 
 
 def refine_hand_eye(
@@ -141,7 +119,7 @@ def refine_hand_eye(
 
     def residuals(x: np.ndarray) -> np.ndarray:
         rotation, t_prime = unpack(x)
-        return function(rotation, t_prime, rotation_b, t_b, u, v, motion)
+        return function(epipolar_terms(rotation, t_prime, rotation_b, t_b, u, v, motion))
 
     solution = least_squares(
         residuals, np.concatenate([np.zeros(3), t0]), method="lm" if loss == "linear" else "trf", loss=loss,
@@ -149,20 +127,21 @@ def refine_hand_eye(
     )
     rotation, t_prime = unpack(solution.x)
     t_x = -rotation @ t_prime * unit
-    args = (rotation, t_prime, rotation_b, t_b, u, v, motion)
-    final = function(*args)
+    terms = epipolar_terms(rotation, t_prime, rotation_b, t_b, u, v, motion)
+    final = function(terms)
+    residual_linf, chirality_ok = residual_and_chirality(terms)
     dof = max(len(final) - 6, 1)  # all six are observable: the robot fixes the scale of t'
     noise = float(np.sqrt(np.sum(final**2) / dof))
     rotation_std, translation_std = _standard_deviations(solution.jac, noise, rotation, t_prime, unit)
     result = RefinedResult(
         cam_from_gripper=transform_from(rotation, t_x),
         residual=residual,
-        residual_linf_rad=float(np.max(epipolar_residuals(*args))),
+        residual_linf_rad=residual_linf,
         residual_rms_rad=float(np.sqrt(np.mean(final**2))),
         noise_rad=noise,
         rotation_std_deg=rotation_std,
         translation_std=translation_std,
-        chirality_ok=bool(np.all(weak_chirality(*args) >= 0)),
+        chirality_ok=chirality_ok,
         iterations=int(solution.nfev),
         seconds=time.perf_counter() - start,
         converged=bool(solution.success),
@@ -325,17 +304,18 @@ def bundle_refine_hand_eye(
         translation_std = float(unit * np.sqrt(max(np.trace(covariance[3:6, 3:6]), 0.0)))
     except np.linalg.LinAlgError:
         rotation_std = translation_std = float("inf")
-    args = (rotation, t_prime, np.asarray(data.rotation_b, float), np.asarray(data.t_b, float) / unit,
-            np.asarray(data.u, float), np.asarray(data.v, float), np.asarray(data.motion))
+    residual_linf, chirality_ok = residual_and_chirality(epipolar_terms(
+        rotation, t_prime, np.asarray(data.rotation_b, float), np.asarray(data.t_b, float) / unit,
+        np.asarray(data.u, float), np.asarray(data.v, float), np.asarray(data.motion)))
     result = RefinedResult(
         cam_from_gripper=transform_from(rotation, t_x * unit),
         residual="bundle_intrinsics" if refine_intrinsics else "bundle",
-        residual_linf_rad=float(np.max(epipolar_residuals(*args))),
+        residual_linf_rad=residual_linf,
         residual_rms_rad=float(np.sqrt(np.mean(final**2))),
         noise_rad=noise,
         rotation_std_deg=rotation_std,
         translation_std=translation_std,
-        chirality_ok=bool(np.all(weak_chirality(*args) >= 0)),
+        chirality_ok=chirality_ok,
         iterations=iterations,
         seconds=time.perf_counter() - start,
         converged=converged,

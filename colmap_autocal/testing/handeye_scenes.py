@@ -1,4 +1,4 @@
-"""Seeded synthetic hand-eye scenes of Sect. 7.1 (ball and planar experiments), with ground truth.
+"""Seeded synthetic hand-eye scenes of Heller, Havlena, Pajdla (PAMI 2016), Sect. 7.1 (ball and planar experiments), with ground truth.
 
 World frame = robot base frame.  The true X = cam_from_gripper is random; gripper
 poses are base_from_gripper_k = world_from_cam_k X.  The "model" handed to the
@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.handeye.geometry import transform_from
+from colmap_autocal.testing.render import look_at
 
 BALL_RADIUS = 1000.0  # mm, Sect. 7.1
 FOV_LEVELS = 8  # each ball has half the volume of the previous one
@@ -52,16 +53,9 @@ def random_transform(rng: np.random.Generator, translation_norm: float) -> np.nd
     return transform_from(Rotation.random(random_state=rng).as_matrix(), translation_norm * direction / np.linalg.norm(direction))
 
 
-def look_at(center: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-    """cam_from_world (3, 4) of a camera at ``center`` whose optical axis points at ``target``."""
-    z = target - center
-    z = z / np.linalg.norm(z)
-    helper = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    r = np.array([np.cos(roll) * x + np.sin(roll) * y, -np.sin(roll) * x + np.cos(roll) * y, z])
-    return np.column_stack([r, -r @ center])
+def _up_unless_vertical(z: np.ndarray) -> np.ndarray:
+    """The up rule of these scenes for :func:`render.look_at`: -e_3 unless the viewing direction z is near vertical, then -e_1."""
+    return -np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else -np.array([1.0, 0.0, 0.0])
 
 
 def _noisy_bearings(bearing: np.ndarray, noise_rad: float, rng: np.random.Generator) -> np.ndarray:
@@ -140,7 +134,8 @@ def ball_scene(
         # optical axes and the model scale interchangeable: "approximately" facing the centre, as the paper.
         distance = CAMERA_DISTANCE * rng.uniform(1 - DISTANCE_JITTER, 1 + DISTANCE_JITTER)
         target = rng.normal(scale=LOOK_AT_JITTER * radius, size=3)
-        poses.append(look_at(distance * direction, target, rng.uniform(-ROLL_JITTER, ROLL_JITTER)))
+        # render.look_at's roll turns the other way: the minus keeps the seeded poses.
+        poses.append(look_at(distance * direction, target, _up_unless_vertical, -rng.uniform(-ROLL_JITTER, ROLL_JITTER)))
         axis = np.cross(direction, rng.normal(size=3))
         direction = Rotation.from_rotvec(step * axis / np.linalg.norm(axis)).apply(direction)
     points = rng.normal(size=(n_points, 3))
@@ -178,7 +173,8 @@ def planar_scene(
         center = PLANAR_DISTANCE * rng.uniform(0.9, 1.1) * np.array(
             [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)]
         )
-        poses.append(look_at(center, rng.normal(scale=0.05 * side, size=3) * [1, 1, 0], rng.uniform(0, 2 * np.pi)))
+        target = rng.normal(scale=0.05 * side, size=3) * [1, 1, 0]
+        poses.append(look_at(center, target, _up_unless_vertical, -rng.uniform(0, 2 * np.pi)))
     x_true = random_transform(rng, x_translation)
     scene = _assemble(np.array(poses), grid, noise_rad, rng, x_true, 1.0)
     u = gx.ravel() / (side / 2) * np.pi

@@ -8,6 +8,7 @@ pixel (col, row) covers ``[col, col+1) x [row, row+1)``, so its centre is at
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -120,23 +121,32 @@ def procedural_texture(
     return np.clip(out, 0.0, 1.0)
 
 
-def look_at(center, target, up=(0.0, 0.0, 1.0), roll_deg: float = 0.0) -> np.ndarray:
+def look_at(
+    center: np.ndarray,
+    target: np.ndarray,
+    up: np.ndarray | Callable[[np.ndarray], np.ndarray] = (0.0, 0.0, 1.0),
+    roll: float = 0.0,
+) -> np.ndarray:
     """cam_from_world (3, 4) of a camera at ``center`` whose optical axis (+z) hits ``target``.
 
-    Camera axes follow COLMAP: x right, y down, z forward; ``roll_deg`` turns the
-    camera about its optical axis.
+    The one look-at of the lab (renderer, synthetic scenes, hand-eye scenes).  Camera
+    axes follow COLMAP: x right, y down, z forward.  x = z x up, so that y points away
+    from ``up`` as far as the viewing direction allows; ``up`` is a vector (3,), or a
+    rule giving one from the unit viewing direction z (the synthetic scenes' rules pick
+    a world axis by z).  ``roll`` (rad) then turns the camera about its optical axis:
+    x' = cos(roll) x - sin(roll) y, y' = sin(roll) x + cos(roll) y.
     """
     center = np.asarray(center, float)
     z = np.asarray(target, float) - center
     z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
+    x = np.cross(z, up(z) if callable(up) else np.asarray(up, float))
     if np.linalg.norm(x) < 1e-9:
         raise ValueError("viewing direction parallel to up")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    c, s = np.cos(np.radians(roll_deg)), np.sin(np.radians(roll_deg))
-    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+    c, s = np.cos(roll), np.sin(roll)
+    # Elementwise, not as a matrix product: the scenes' seeded poses were made this way, to the bit.
+    R = np.stack([c * x - s * y, s * x + c * y, z])
     return np.hstack([R, (-R @ center)[:, None]])
 
 

@@ -32,6 +32,8 @@ import pycolmap
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
+from colmap_autocal.testing.render import look_at
+from colmap_autocal.stratified.upgrade import bundle_adjustment_options
 
 logger = logging.getLogger(__name__)
 
@@ -108,18 +110,9 @@ def pixel_intrinsics_of_normalized_identity(image_size: tuple[int, int]) -> np.n
     return np.linalg.inv(image_normalization(width, height))
 
 
-def look_at_pose(centre: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-    """cam_from_world (3, 4) of a camera at ``centre`` whose optical axis points at ``target``."""
-    z = target - centre
-    z = z / np.linalg.norm(z)
-    helper = np.eye(3)[np.argmin(np.abs(z))]
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll), np.sin(roll)
-    x, y = c * x + s * y, -s * x + c * y
-    R = np.stack([x, y, z])
-    return np.hstack([R, (-R @ centre)[:, None]])
+def _up_least_aligned(z: np.ndarray) -> np.ndarray:
+    """The up rule of these scenes for :func:`render.look_at`: minus the world axis least aligned with z."""
+    return -np.eye(3)[np.argmin(np.abs(z))]
 
 
 def project(K: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +159,9 @@ def _random_cameras(
         for _ in range(MAX_CAMERA_TRIES):
             direction = sample_direction(rng)
             centre = target + distance * (1.0 + rng.uniform(-DISTANCE_JITTER, DISTANCE_JITTER)) * direction
-            pose = look_at_pose(centre, target + rng.normal(0.0, LOOK_AT_JITTER, 3), rng.uniform(0.0, 2.0 * np.pi))
+            aim = target + rng.normal(0.0, LOOK_AT_JITTER, 3)
+            # render.look_at's roll turns the other way: the minus keeps the seeded poses.
+            pose = look_at(centre, aim, _up_least_aligned, -rng.uniform(0.0, 2.0 * np.pi))
             if _sees_all(K, image_size, pose, points):
                 poses.append(pose)
                 break
@@ -412,12 +407,7 @@ def wrong_intrinsics_model(
     model = pycolmap.Reconstruction(scene.reconstruction)
     for camera in model.cameras.values():
         camera.params = [f_wrong, f_wrong, cx + principal_point_offset, cy + principal_point_offset]
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = False
-    options.refine_principal_point = False
-    options.refine_extra_params = False
-    options.print_summary = False
-    pycolmap.bundle_adjustment(model, options)
+    pycolmap.bundle_adjustment(model, bundle_adjustment_options(refine_intrinsics=False))
     logger.info(
         "wrong-intrinsics model: reprojection RMS %.3f px (noise %.3f px)",
         model_reprojection_rms(model),
@@ -434,10 +424,7 @@ def maximum_likelihood_intrinsics(reconstruction: pycolmap.Reconstruction) -> tu
     a default stopping rule happens to stop.
     """
     reconstruction = pycolmap.Reconstruction(reconstruction)
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = True
-    options.refine_extra_params = False
-    options.print_summary = False
+    options = bundle_adjustment_options(refine_intrinsics=True)
     solver = options.ceres.solver_options
     solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14
     solver.max_num_iterations = 1000

@@ -1,102 +1,65 @@
-"""Globally optimal hand-eye calibration by branch and bound over rotations (Sects. 4-6).
+"""Algorithms 1 and 2 of Heller, Havlena, Pajdla (PAMI 2016): the feasibility test of one rotation cube.
 
-The search (Algorithm 3) subdivides the cube [-pi, pi]^3 of rotation vectors
-breadth first.  A cube D of half-side sigma is kept when the LP of Problem 5 is
-feasible for the current best residual eps_min; the cone intersections of
-Sect. 5.2 are built for the rotation at the centre with the widened bands
-eps_min + gamma_ij (gamma from :func:`geometry.gamma_bound`, our derivation), the
-constraints selected and pre-tested in 2D as in Algorithm 1 (with one addition for narrow
-fields of view: other bases than the widest-aperture one, see ``_select``).  A feasible LP's t'
-is refined by Problem 6 and gives a candidate solution (Algorithm 2).  The search
-stops when the cubes reach sigma_min: as in Algorithm 3, the children of the last
-level tested (half-side <= sigma_min) are not tested themselves.  A bisection on eps
-over the surviving cubes then gives a certified lower bound of the optimum.
+For a cube D of half-side sigma around the rotation vector R_bar and the current best
+residual eps_min, :meth:`FeasibilityProblem.test_batch` decides whether some rotation
+of D can have a residual below eps_min (Algorithm 2):
+
+* Algorithm 1 (``_select``): per motion, the cone intersections of Sect. 5.2 are
+  built for R_bar with the bands widened to eps_min + gamma_ij (Problem 4; gamma
+  from :func:`geometry.widened_bands`, our derivation), the constraints selected
+  and pre-tested in 2D, with one addition for narrow fields of view: other bases
+  than the widest-aperture one.
+* The LP of Problem 5 (lp.py) over t' decides feasibility; a feasible LP's t' is
+  refined by Problem 6 (:meth:`FeasibilityProblem.refine`) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
 the two of Sect. 5.2; a pair whose pyramid cannot be told apart from its mirror
 image over the whole cube gives no constraint.
 
-Feasibility tests run in worker processes, which get the data once (initializer)
-and then only batches of cube centres.  Speed (bench/bench_handeye.py timing): the
-geometry of a batch of cubes is vectorized over all correspondences of a motion
-(v x R_A u as one matrix product, bands without trigonometry, components as
-separate arrays); an LP is skipped when a known t' (the parent's, or any LP solution
-of the batch) satisfies all its rows, which only ever proves feasibility; the LP goes
-to HiGHS as arrays, without a HighsLp object.
+Speed (bench/bench_handeye.py timing): the geometry of a batch of cubes is
+vectorized over all correspondences of a motion (v x R_A u as one matrix product,
+bands without trigonometry, components as separate arrays); an LP is skipped when a
+known t' (the parent's, or any LP solution of the batch) satisfies all its rows,
+which only ever proves feasibility.
+
+One job (the test of a batch of cubes and its vectorized geometry), hence the length.
 """
 
 from __future__ import annotations
 
-import ctypes
-import logging
 import math
-import multiprocessing
-import numbers
-import operator
-import os
-import signal
-import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import highspy
 import numpy as np
-from threadpoolctl import threadpool_limits
 
-from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.geometry import (
     chirality_margin,
-    cube_meets_ball,
     cube_rotation_radius,
-    epipolar_residuals,
-    widened_bands,
+    EpipolarTerms,
+    epipolar_terms,
     motion_axis_perturbation,
+    residual_and_chirality,
     rotation_from_vector,
-    subdivide,
-    transform_from,
-    weak_chirality,
+    widened_bands,
 )
+from colmap_autocal.handeye.lp import margin_lp_highs, solve_margin_lp
 from colmap_autocal.handeye.motions import HandEyeData
 
-logger = logging.getLogger(__name__)
-
-SIGMA_MIN = 5e-4  # half-side; the paper's stopping criterion 2 sigma_min = 0.001 rad (Sect. 7)
 MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
 CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAINTS
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_ITERATIONS = 8  # Levenberg-Marquardt steps of Problem 6
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
-LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
-MAX_BATCH = 256  # cubes per vectorized feasibility call (larger batches amortize numpy's per-call cost)
-
-# The fixed parts of Problem 5's LP (columns t'_1, t'_2, t'_3, s): maximize s, s <= 1.
-_LP_COST = np.array([0.0, 0.0, 0.0, -1.0])
-_LP_COL_LOWER = np.full(4, -highspy.kHighsInf)
-_LP_COL_UPPER = np.array([highspy.kHighsInf, highspy.kHighsInf, highspy.kHighsInf, 1.0])
-_LP_INTEGRALITY = np.zeros(4, dtype=np.int32)  # all continuous
-_COLWISE = int(highspy.MatrixFormat.kColwise)
-_MINIMIZE = int(highspy.ObjSense.kMinimize)
-
-
-def quiet_highs() -> highspy.Highs:
-    """A HiGHS instance that logs nothing, not even its banner.
-
-    ``highspy.Highs()`` enables its callbacks in the constructor, which prints the
-    banner before output_flag can be set (HiGHS issues #1932, #2749); the core class
-    underneath has the same solver methods and does not.
-    """
-    core = getattr(getattr(highspy, "_core", None), "_Highs", None)
-    # the core class is private: should a release drop it, a banner is the only cost
-    highs = core() if core is not None else highspy.Highs()
-    highs.setOptionValue("output_flag", False)
-    return highs
 
 
 @dataclass(frozen=True)
 class NodeOutcome:
+    """What Algorithm 2 found for one cube."""
+
     feasible: bool
     residual: float  # L-inf residual of the candidate (inf when there is none)
     t_prime: np.ndarray | None  # candidate t' (normalized units)
@@ -106,42 +69,6 @@ class NodeOutcome:
     highs_seconds: float  # CPU time inside HiGHS's run()
     pretest_rejected: bool  # infeasibility decided before any LP (2D pre-test or chirality)
 
-
-@dataclass(frozen=True)
-class LevelStats:
-    sigma: float
-    cubes: int
-    feasible: int
-    lps: int
-    pretest_rejected: int
-    eps_after: float
-
-
-@dataclass(frozen=True)
-class HandEyeResult:
-    """Result of the search; translations in robot units."""
-
-    cam_from_gripper: np.ndarray  # (4, 4) X
-    residual_linf_rad: float  # Problem 1 objective at X
-    lower_bound_rad: float  # certified: no rotation has a residual below this (0 when not computed)
-    nodes: int  # cubes processed
-    seconds: float
-    certified: bool  # the search reached sigma_min without hitting a limit
-    stopped_by: str  # "sigma_min", "no_cube_left", "node_limit", "time_limit"
-    sigma_min: float
-    initial_residual_rad: float  # eps_min the search started from (the start after its local descent)
-    lps: int
-    lp_seconds: float  # total CPU time in the LPs (building + solving), all workers
-    highs_seconds: float  # of which inside HiGHS's run()
-    workers: int
-    levels: tuple[LevelStats, ...] = ()
-    baselines: tuple = field(default=())  # BaselineResult, when asked
-    lower_bound_seconds: float = 0.0  # wall time of the certificate's bisection (included in seconds)
-    lower_bound_lps: int = 0  # LPs of the bisection (not in lps)
-
-    @property
-    def gap_rad(self) -> float:
-        return self.residual_linf_rad - self.lower_bound_rad
 
 
 class FeasibilityProblem:
@@ -174,8 +101,11 @@ class FeasibilityProblem:
 
     def residuals(self, rotation_x: np.ndarray, t_prime: np.ndarray) -> tuple[float, bool]:
         """L-inf residual and weak chirality at (R_X, t'), t' in normalized units."""
-        args = (rotation_x, t_prime, self.rotation_b, self.t_b, self.u, self.v, self.motion)
-        return float(np.max(epipolar_residuals(*args))), bool(np.all(weak_chirality(*args) >= 0))
+        return residual_and_chirality(self.terms(rotation_x, t_prime))
+
+    def terms(self, rotation_x: np.ndarray, t_prime: np.ndarray) -> EpipolarTerms:
+        """:func:`geometry.epipolar_terms` of this problem's correspondences at (R_X, t')."""
+        return epipolar_terms(rotation_x, t_prime, self.rotation_b, self.t_b, self.u, self.v, self.motion)
 
     # -- Problem 6 -------------------------------------------------------------------------
 
@@ -225,29 +155,10 @@ class FeasibilityProblem:
     # -- Problem 5 -------------------------------------------------------------------------
 
     def _solve_lp(self, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
-        """max s subject to rows t' - s >= rhs, s <= 1; returns (s, t', HiGHS seconds)."""
+        """:func:`lp.solve_margin_lp` on this process's HiGHS instance, made at the first call."""
         if self._highs is None:
-            self._highs = quiet_highs()
-            self._highs.setOptionValue("presolve", "off")
-            self._highs.setOptionValue("simplex_strategy", 1)  # dual simplex: the fastest on these 4-column LPs
-        highs = self._highs
-        m = len(rows)
-        # Arrays straight into passModel: filling a HighsLp attribute by attribute cost more than the solve.
-        status = highs.passModel(
-            4, m, 4 * m, _COLWISE, _MINIMIZE, 0.0, _LP_COST, _LP_COL_LOWER, _LP_COL_UPPER,
-            np.ascontiguousarray(rhs), np.full(m, highspy.kHighsInf), np.arange(0, 4 * m, m, dtype=np.int32),
-            np.tile(np.arange(m, dtype=np.int32), 4), np.concatenate([rows.T.ravel(), np.full(m, -1.0)]), _LP_INTEGRALITY,
-        )
-        # CPU time of this thread: on a shared machine HiGHS's own (wall) run time counts other processes too.
-        before = time.thread_time()
-        if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
-            return math.inf, np.zeros(3), time.thread_time() - before
-        own = time.thread_time() - before
-        if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-            # Never prune on a solver failure: report the cube feasible without a candidate.
-            return math.inf, np.zeros(3), own
-        x = np.array(highs.getSolution().col_value)
-        return float(x[3]), x[:3], own
+            self._highs = margin_lp_highs()
+        return solve_margin_lp(self._highs, rows, rhs)
 
     def test(self, center: np.ndarray, sigma: float, eps: float, hint: np.ndarray | None = None) -> NodeOutcome:
         """Algorithm 2 for one cube of half-side sigma around ``center`` at eps_min = eps."""
@@ -586,405 +497,3 @@ def _dot(a: tuple, b: tuple) -> np.ndarray:
 def _cross(a: tuple, b: tuple) -> tuple:
     """a x b for vectors given as three component arrays."""
     return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
-
-
-# -- worker processes ---------------------------------------------------------------------------
-
-_WORKER_PROBLEM: FeasibilityProblem | None = None
-
-
-_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
-
-
-def _die_with_parent(parent_pid: int | None) -> None:
-    """Have the kernel SIGKILL this worker when the process that forked it dies.
-
-    Without it a killed search (SIGKILL, e.g. a timeout) leaves its workers running,
-    orphaned: nothing in them notices that the parent is gone.
-    """
-    if not sys.platform.startswith("linux"):
-        return  # no equivalent elsewhere: workers still exit with a parent that shuts the pool down
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(ctypes.c_int(_PR_SET_PDEATHSIG), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
-                   ctypes.c_ulong(0), ctypes.c_ulong(0))
-    except (OSError, AttributeError):
-        return
-    # The signal only comes for a death after prctl: a parent that died since the fork has
-    # already left this worker re-parented, so it has to notice by itself.
-    if parent_pid is not None and os.getppid() != parent_pid:
-        os._exit(1)
-
-
-def _init_worker(problem: FeasibilityProblem, parent_pid: int | None = None) -> None:
-    _die_with_parent(parent_pid)
-    global _WORKER_PROBLEM
-    _WORKER_PROBLEM = problem
-    # The matrix products are small: BLAS threads would only compete with the other workers.
-    threadpool_limits(limits=1, user_api="blas")
-
-
-def _run_batch(
-    centers: np.ndarray, hints: np.ndarray, sigma: float, eps: float, problem: FeasibilityProblem | None = None
-) -> list[NodeOutcome]:
-    problem = problem if problem is not None else _WORKER_PROBLEM
-    return problem.test_batch(centers, sigma, eps, hints)
-
-
-class _Tester:
-    """Runs batches of feasibility tests in-process (workers=1) or in a process pool."""
-
-    def __init__(self, problem: FeasibilityProblem, workers: int) -> None:
-        self.problem = problem
-        self.workers = workers
-        self.pool = None
-        if workers > 1:
-            context = multiprocessing.get_context()
-            # The death signal is tied to the thread that forks the worker: the pool forks from the thread
-            # that submits (this one, which outlives the pool), or from the forkserver, whose parent we
-            # cannot name but which exits itself when we die.
-            parent = None if context.get_start_method() == "forkserver" else os.getpid()
-            self.pool = ProcessPoolExecutor(
-                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(problem, parent)
-            )
-
-    def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(cancel_futures=True)
-
-    def run(self, centers: np.ndarray, hints: np.ndarray, sigma: float, eps_of, on_done, should_stop) -> None:
-        """Test ``centers``; eps_of() gives the current eps_min at submission, on_done(slice, outcomes)."""
-        n = len(centers)
-        chunk = int(np.clip(math.ceil(n / (4 * self.workers)), 4, MAX_BATCH)) if self.pool else MAX_BATCH
-        slices = [slice(a, min(n, a + chunk)) for a in range(0, n, chunk)]
-        if self.pool is None:
-            for sl in slices:
-                on_done(sl, _run_batch(centers[sl], hints[sl], sigma, eps_of(), self.problem))
-                if should_stop():
-                    return
-            return
-        pending = {}
-        queue = list(slices)
-        while queue or pending:
-            while queue and len(pending) < 2 * self.workers and not should_stop():
-                sl = queue.pop(0)
-                pending[self.pool.submit(_run_batch, centers[sl], hints[sl], sigma, eps_of())] = sl
-            if not pending:
-                return
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                on_done(pending.pop(future), future.result())
-            if should_stop():
-                queue.clear()
-
-
-def check_search_options(sigma_min: float, workers: int | None, max_seconds: float | None) -> tuple[float, int]:
-    """(sigma_min, workers) of a search, or an AutocalError naming the bad option.
-
-    sigma_min must be finite and > 0 (else the subdivision never stops), max_seconds
-    None or finite and > 0, workers None (one per CPU) or an integer >= 1; more
-    workers than CPUs only contend, so a larger request is capped with a warning.
-    """
-    if not _positive_real(sigma_min):
-        raise AutocalError(f"sigma_min must be a finite number > 0 (rad), got {sigma_min!r}")
-    if max_seconds is not None and not _positive_real(max_seconds):
-        raise AutocalError(f"max_seconds must be a finite number > 0 or None (no limit), got {max_seconds!r}")
-    cpus = os.cpu_count() or 1
-    if workers is None:
-        return float(sigma_min), cpus
-    try:
-        count = operator.index(workers)
-    except TypeError:
-        raise AutocalError(f"workers must be an integer >= 1, got {workers!r}") from None
-    if count < 1:
-        raise AutocalError(f"workers must be at least 1, got {count}")
-    if count > cpus:
-        logger.warning("workers=%d capped at the %d CPU(s) of this machine", count, cpus)
-        count = cpus
-    return float(sigma_min), count
-
-
-def _positive_real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0
-
-
-@threadpool_limits.wrap(limits=1, user_api="blas")  # small matrix products: threads only contend (workers too)
-def solve_branch_and_bound(
-    data: HandEyeData,
-    *,
-    initial: np.ndarray | None = None,
-    sigma_min: float = SIGMA_MIN,
-    workers: int | None = None,
-    max_nodes: int | None = None,
-    max_seconds: float | None = None,
-    max_constraints: int = MAX_CONSTRAINTS,
-    lower_bound: bool = True,
-    root_center: np.ndarray | None = None,
-    root_half_side: float = math.pi,
-) -> HandEyeResult:
-    """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
-
-    eps_min starts at the residual of ``initial`` after a local L-inf descent when it
-    satisfies weak chirality, otherwise at pi/2 (no pruning until the search finds a
-    candidate).  The search covers the cube of rotation vectors of half-side
-    ``root_half_side`` around ``root_center`` (default: [-pi, pi]^3, all rotations);
-    a smaller one is a prior on R_X and the certificate then holds inside it only.
-    ``max_seconds`` None is no time limit; bad options are an AutocalError
-    (:func:`check_search_options`).
-    """
-    sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
-    start_time = time.perf_counter()
-    problem = FeasibilityProblem(data, max_constraints)
-    best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
-    if initial is not None:
-        r0 = np.asarray(initial, float)[:3, :3]
-        t0 = -r0.T @ np.asarray(initial, float)[:3, 3] / problem.unit
-        residual, chiral = problem.residuals(r0, t0)
-        if chiral:
-            # A local L-inf descent first: a lower eps_min prunes far more cubes.
-            best_rotation, best_t, eps = _polish(problem, r0, t0, residual)
-        else:
-            logger.info("the starting solution violates chirality; starting from eps = pi/2")
-    initial_eps = eps
-    logger.info("hand-eye search: %d motions, %d correspondences, eps_min %.6g, %d worker(s)",
-                data.num_motions, data.num_correspondences, eps, workers)
-
-    state = dict(eps=eps, rotation=best_rotation, t=best_t, nodes=0, lps=0, lp_s=0.0, highs_s=0.0)
-    stopped_by = "sigma_min"
-
-    def over_limit() -> str | None:
-        if max_nodes is not None and state["nodes"] >= max_nodes:
-            return "node_limit"
-        if max_seconds is not None and time.perf_counter() - start_time >= max_seconds:
-            return "time_limit"
-        return None
-
-    centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
-    sigma = float(root_half_side)
-    hints = np.full((1, 3), np.nan)
-    levels: list[LevelStats] = []
-    survivors = centers
-    tester = _Tester(problem, workers)
-    try:
-        while True:
-            feasible = np.zeros(len(centers), bool)
-            solutions = np.full((len(centers), 3), np.nan)
-            centre_residuals = np.full(len(centers), math.inf)
-            level_lps = level_pre = 0
-
-            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-                nonlocal level_lps, level_pre
-                for k, outcome in zip(range(sl.start, sl.stop), outcomes):
-                    feasible[k] = outcome.feasible
-                    if outcome.t_prime is not None:
-                        solutions[k] = outcome.t_prime
-                        centre_residuals[k] = outcome.residual
-                    state["nodes"] += 1
-                    if outcome.lp_solved:
-                        level_lps += 1
-                        state["lps"] += 1
-                        state["lp_s"] += outcome.lp_seconds
-                        state["highs_s"] += outcome.highs_seconds
-                    level_pre += outcome.pretest_rejected
-                    if outcome.t_prime is not None and outcome.residual < state["eps"]:
-                        state.update(eps=outcome.residual, rotation=rotation_from_vector(centers[k]), t=outcome.t_prime)
-
-            tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
-            limit = over_limit()
-            levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"]))
-            logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g", sigma, len(centers), feasible.sum(), level_lps, state["eps"])
-            if limit is not None:
-                stopped_by = limit
-                break
-            survivors = centers[feasible]
-            # Children are first tried with their parent's t', else with the incumbent's.
-            known = solutions[feasible]
-            known_residuals = centre_residuals[feasible]
-            known[np.isnan(known[:, 0])] = state["t"]
-            if len(survivors) == 0:
-                stopped_by = "no_cube_left"
-                break
-            if sigma / 2 <= sigma_min:
-                # Algorithm 3 stops when the cubes reach sigma_min: the children of the
-                # survivors are not tested (at sigma_min they would be the largest level by far).
-                break
-            centers = subdivide(survivors, sigma)
-            hints = np.repeat(known, 8, axis=0)
-            sigma /= 2
-            inside = cube_meets_ball(centers, sigma)
-            centers, hints = centers[inside], hints[inside]
-
-        certified = stopped_by in ("sigma_min", "no_cube_left")
-        rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
-        bound, bound_seconds, bound_lps = 0.0, 0.0, 0
-        if certified and lower_bound and stopped_by == "no_cube_left":
-            bound = state["eps"]
-        elif certified and lower_bound:
-            # The certificate may take at most as long as the search did.
-            budget = time.perf_counter() - start_time
-            bound_start = time.perf_counter()
-            bound, bound_lps = _lower_bound(tester, survivors, known, known_residuals, sigma, state["eps"], budget)
-            bound_seconds = time.perf_counter() - bound_start
-    finally:
-        tester.close()
-    t_x = -rotation @ t_prime * problem.unit
-    return HandEyeResult(
-        cam_from_gripper=transform_from(rotation, t_x),
-        residual_linf_rad=residual,
-        lower_bound_rad=min(bound, residual),
-        nodes=state["nodes"],
-        seconds=time.perf_counter() - start_time,
-        certified=certified,
-        stopped_by=stopped_by,
-        sigma_min=sigma_min,
-        initial_residual_rad=initial_eps,
-        lps=state["lps"],
-        lp_seconds=state["lp_s"],
-        highs_seconds=state["highs_s"],
-        workers=workers,
-        levels=tuple(levels),
-        lower_bound_seconds=bound_seconds,
-        lower_bound_lps=bound_lps,
-    )
-
-
-def _lower_bound(
-    tester: _Tester,
-    cubes: np.ndarray,
-    hints: np.ndarray,
-    scores: np.ndarray,
-    sigma: float,
-    eps_best: float,
-    budget_seconds: float,
-) -> tuple[float, int]:
-    """Largest eps (bisection) at which every surviving cube is infeasible: no solution has a smaller residual.
-
-    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  A cube
-    proven infeasible at eps holds no point with a residual <= eps, so it is not tested
-    again at a smaller eps.  One feasible cube ends a step, so the likely ones go first:
-    those found feasible before, at the smallest eps first, then the others by
-    distance to the cube feasible at the smallest eps (before any, by ``scores``, the
-    residual of the search's candidate at the centre), in groups of growing size.  The bisection stops after LOWER_BOUND_STEPS steps or
-    ``budget_seconds``; a step cut short does not raise the bound, so the value returned
-    is always proven.  Returns (bound, LPs solved).
-    """
-    deadline = time.perf_counter() + budget_seconds
-    lo, hi = 0.0, eps_best
-    refuted = np.zeros(len(cubes))  # largest eps at which each cube was proven infeasible
-    feasible_at = np.full(len(cubes), np.inf)  # smallest eps at which each cube was found feasible
-    lps = [0]
-    for _ in range(LOWER_BOUND_STEPS):
-        mid = (lo + hi) / 2
-        todo = np.flatnonzero(refuted < mid)
-        if np.isfinite(feasible_at).any():
-            # Feasible cubes at small eps cluster around the optimum: nearest to the last one first.
-            scores = np.linalg.norm(cubes - cubes[np.argmin(feasible_at)], axis=1)
-        todo = todo[np.lexsort((scores[todo], feasible_at[todo]))]
-        found = [False]
-        tested = [0]
-
-        def run(group: np.ndarray) -> None:
-            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-                tested[0] += len(outcomes)
-                lps[0] += sum(outcome.lp_solved for outcome in outcomes)
-                for k, outcome in zip(group[sl], outcomes):
-                    if outcome.feasible:
-                        found[0] = True
-                        feasible_at[k] = min(feasible_at[k], mid)
-                    else:
-                        refuted[k] = max(refuted[k], mid)
-
-            stop = lambda: found[0] or time.perf_counter() > deadline  # noqa: E731
-            tester.run(cubes[group], hints[group], sigma, lambda: mid, on_done, stop)
-
-        # Groups of growing size: the pool's batches grow with the group, and a feasible cube
-        # among the first stops the step before the others are sent.
-        first = int(np.count_nonzero(np.isfinite(feasible_at[todo])))
-        for group in np.split(todo, sorted({first, first + 32, first + 256})):
-            if found[0] or time.perf_counter() > deadline:
-                break
-            run(group)
-        logger.debug("lower bound: eps %.6g %s, %d of %d cubes tested, %d LPs so far",
-                     mid, "feasible" if found[0] else "refuted", tested[0], len(cubes), lps[0])
-        if found[0]:
-            hi = mid
-        elif tested[0] == len(todo):
-            lo = mid
-        else:
-            logger.info("lower-bound bisection stopped by its time budget at %.6g", lo)
-            break
-    return lo, lps[0]
-
-
-def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Local L-inf descent on (R_X, t') from the search's best point (sequential LP with a trust region).
-
-    It only lowers the upper bound: the certificate does not depend on it.  Keeps
-    weak chirality.  Returns (R_X, t', residual).
-    """
-    residual, chiral = problem.residuals(rotation, t_prime)
-    if not chiral:
-        return rotation, t_prime, eps
-    x = np.concatenate([np.zeros(3), t_prime])
-
-    def signed(xx: np.ndarray) -> np.ndarray:
-        r = rotation_from_vector(xx[:3]) @ rotation
-        r_a = r @ problem.rotation_b @ r.T
-        t_a = (np.einsum("nij,j->ni", problem.rotation_b, xx[3:]) - xx[3:] + problem.t_b) @ r.T
-        w = np.einsum("kij,kj->ki", r_a[problem.motion], problem.u)
-        c = np.cross(problem.v, w)
-        t = t_a[problem.motion]
-        return np.arcsin(np.clip(np.sum(c * t, 1) / (np.linalg.norm(c, axis=1) * np.linalg.norm(t, axis=1)), -1, 1))
-
-    radius = 1e-2
-    highs = quiet_highs()
-    inf = highspy.kHighsInf
-    for _ in range(40):
-        e0 = signed(x)
-        jac = np.empty((len(e0), 6))
-        for k in range(6):
-            step = np.zeros(6)
-            step[k] = 1e-7
-            jac[:, k] = (signed(x + step) - signed(x - step)) / 2e-7
-        # min z  s.t.  -z <= e0 + J dx <= z,  |dx| <= radius.  Within the trust region row k
-        # moves by at most |J_k|_1 radius: rows that stay below the largest guaranteed value
-        # can never bind, and dropping them leaves the LP's optimum unchanged.
-        reach = np.abs(jac).sum(axis=1) * radius
-        binding = np.abs(e0) + reach >= np.max(np.abs(e0) - reach)
-        e0, jac = e0[binding], jac[binding]
-        m = len(e0)
-        a = np.vstack([np.column_stack([jac, -np.ones(m)]), np.column_stack([-jac, -np.ones(m)])])
-        lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = 7, 2 * m
-        lp.col_cost_ = np.r_[np.zeros(6), 1.0]
-        lp.col_lower_ = np.r_[np.full(6, -radius), 0.0]
-        lp.col_upper_ = np.r_[np.full(6, radius), inf]
-        lp.row_lower_ = np.full(2 * m, -inf)
-        lp.row_upper_ = np.r_[-e0, e0]
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = np.arange(0, 7 * 2 * m + 1, 2 * m, dtype=np.int32)
-        lp.a_matrix_.index_ = np.tile(np.arange(2 * m, dtype=np.int32), 7)
-        lp.a_matrix_.value_ = a.T.ravel()
-        highs.clearModel()
-        highs.passModel(lp)
-        highs.run()
-        if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-            break
-        dx = np.array(highs.getSolution().col_value)[:6]
-        candidate = x + dx
-        r_new = rotation_from_vector(candidate[:3]) @ rotation
-        res_new, chiral_new = problem.residuals(r_new, candidate[3:])
-        if chiral_new and res_new < residual - 1e-15:
-            gain = residual - res_new
-            x, residual = candidate, res_new
-            radius = min(radius * 2, 0.1)
-            if gain < 1e-12:
-                break
-        else:
-            radius /= 4
-            if radius < 1e-12:
-                break
-    final_rotation = rotation_from_vector(x[:3]) @ rotation
-    if residual <= eps:
-        return final_rotation, x[3:], residual
-    return rotation, t_prime, eps

@@ -1,0 +1,121 @@
+"""Worker processes for the feasibility tests of the hand-eye branch and bound (Heller, Havlena, Pajdla, PAMI 2016).
+
+Algorithm 3 tests every cube of a level independently (Algorithm 2), so the tests
+run in a process pool.  Each worker gets the :class:`FeasibilityProblem` once (the
+initializer) and then only batches of cube centres.  A worker dies with the process
+that forked it (PR_SET_PDEATHSIG on Linux, and a parent check for a parent that died
+before that), so a killed search leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import multiprocessing
+import os
+import signal
+import sys
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from colmap_autocal.handeye.algorithms import FeasibilityProblem, NodeOutcome
+
+MAX_BATCH = 256  # cubes per vectorized feasibility call (larger batches amortize numpy's per-call cost)
+
+_WORKER_PROBLEM: FeasibilityProblem | None = None
+
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def _die_with_parent(parent_pid: int | None) -> None:
+    """Have the kernel SIGKILL this worker when the process that forked it dies.
+
+    Without it a killed search (SIGKILL, e.g. a timeout) leaves its workers running,
+    orphaned: nothing in them notices that the parent is gone.
+    """
+    if not sys.platform.startswith("linux"):
+        return  # no equivalent elsewhere: workers still exit with a parent that shuts the pool down
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(ctypes.c_int(_PR_SET_PDEATHSIG), ctypes.c_ulong(signal.SIGKILL), ctypes.c_ulong(0),
+                   ctypes.c_ulong(0), ctypes.c_ulong(0))
+    except (OSError, AttributeError):
+        return
+    # The signal only comes for a death after prctl: a parent that died since the fork has
+    # already left this worker re-parented, so it has to notice by itself.
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _init_worker(problem: FeasibilityProblem, parent_pid: int | None = None) -> None:
+    _die_with_parent(parent_pid)
+    global _WORKER_PROBLEM
+    _WORKER_PROBLEM = problem
+    # The matrix products are small: BLAS threads would only compete with the other workers.
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def _run_batch(
+    centers: np.ndarray, hints: np.ndarray, sigma: float, eps: float, problem: FeasibilityProblem | None = None
+) -> list[NodeOutcome]:
+    problem = problem if problem is not None else _WORKER_PROBLEM
+    return problem.test_batch(centers, sigma, eps, hints)
+
+
+class Tester:
+    """Runs batches of feasibility tests in-process (workers=1) or in a process pool."""
+
+    def __init__(self, problem: FeasibilityProblem, workers: int) -> None:
+        self.problem = problem
+        self.workers = workers
+        self.pool = None
+        if workers > 1:
+            context = multiprocessing.get_context()
+            # The death signal is tied to the thread that forks the worker: the pool forks from the thread
+            # that submits (this one, which outlives the pool), or from the forkserver, whose parent we
+            # cannot name but which exits itself when we die.
+            parent = None if context.get_start_method() == "forkserver" else os.getpid()
+            self.pool = ProcessPoolExecutor(
+                max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(problem, parent)
+            )
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+    def run(
+        self,
+        centers: np.ndarray,
+        hints: np.ndarray,
+        sigma: float,
+        eps_of: Callable[[], float],
+        on_done: Callable[[slice, list[NodeOutcome]], None],
+        should_stop: Callable[[], bool],
+    ) -> None:
+        """Test ``centers``; eps_of() gives the current eps_min at submission, on_done(slice, outcomes)."""
+        n = len(centers)
+        chunk = int(np.clip(math.ceil(n / (4 * self.workers)), 4, MAX_BATCH)) if self.pool else MAX_BATCH
+        slices = [slice(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+        if self.pool is None:
+            for sl in slices:
+                on_done(sl, _run_batch(centers[sl], hints[sl], sigma, eps_of(), self.problem))
+                if should_stop():
+                    return
+            return
+        pending = {}
+        queue = list(slices)
+        while queue or pending:
+            while queue and len(pending) < 2 * self.workers and not should_stop():
+                sl = queue.pop(0)
+                pending[self.pool.submit(_run_batch, centers[sl], hints[sl], sigma, eps_of())] = sl
+            if not pending:
+                return
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                on_done(pending.pop(future), future.result())
+            if should_stop():
+                queue.clear()

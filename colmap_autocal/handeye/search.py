@@ -1,0 +1,373 @@
+"""Globally optimal hand-eye calibration by branch and bound over rotations (Heller, Havlena, Pajdla, PAMI 2016).
+
+:func:`solve_branch_and_bound` is Algorithm 3 of the paper: it subdivides the cube
+[-pi, pi]^3 of rotation vectors breadth first.  A cube D of half-side sigma is kept
+when the LP of Problem 5 is feasible for the current best residual eps_min
+(Algorithms 1-2, algorithms.py; the LPs in lp.py, run by the worker processes of
+pool.py).  A feasible LP's t' is refined by Problem 6 and gives a candidate solution.
+The search stops when the cubes reach sigma_min: as in Algorithm 3, the children of
+the last level tested (half-side <= sigma_min) are not tested themselves.
+
+Beyond the paper: the start is polished by a local L-inf descent (a lower eps_min
+prunes far more cubes), so is the search's best point, and a bisection on eps over
+the surviving cubes gives a certified lower bound of the optimum (``_lower_bound``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import numbers
+import operator
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.handeye.algorithms import MAX_CONSTRAINTS, FeasibilityProblem, NodeOutcome
+from colmap_autocal.handeye.geometry import (
+    cube_meets_ball,
+    rotation_from_vector,
+    signed_plane_angles,
+    subdivide,
+    transform_from,
+)
+from colmap_autocal.handeye.lp import quiet_highs, solve_minimax_step
+from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.pool import Tester
+
+logger = logging.getLogger(__name__)
+
+SIGMA_MIN = 5e-4  # half-side; the paper's stopping criterion 2 sigma_min = 0.001 rad (Sect. 7)
+LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
+
+
+@dataclass(frozen=True)
+class LevelStats:
+    """One level of Algorithm 3: cubes of half-side sigma."""
+
+    sigma: float
+    cubes: int
+    feasible: int
+    lps: int
+    pretest_rejected: int
+    eps_after: float
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """Result of the search; translations in robot units."""
+
+    cam_from_gripper: np.ndarray  # (4, 4) X
+    residual_linf_rad: float  # Problem 1 objective at X
+    lower_bound_rad: float  # certified: no rotation has a residual below this (0 when not computed)
+    nodes: int  # cubes processed
+    seconds: float
+    certified: bool  # the search reached sigma_min without hitting a limit
+    stopped_by: str  # "sigma_min", "no_cube_left", "node_limit", "time_limit"
+    sigma_min: float
+    initial_residual_rad: float  # eps_min the search started from (the start after its local descent)
+    lps: int
+    lp_seconds: float  # total CPU time in the LPs (building + solving), all workers
+    highs_seconds: float  # of which inside HiGHS's run()
+    workers: int
+    levels: tuple[LevelStats, ...] = ()
+    baselines: tuple = field(default=())  # BaselineResult, when asked
+    lower_bound_seconds: float = 0.0  # wall time of the certificate's bisection (included in seconds)
+    lower_bound_lps: int = 0  # LPs of the bisection (not in lps)
+
+    @property
+    def gap_rad(self) -> float:
+        return self.residual_linf_rad - self.lower_bound_rad
+
+
+
+def check_search_options(sigma_min: float, workers: int | None, max_seconds: float | None) -> tuple[float, int]:
+    """(sigma_min, workers) of a search, or an AutocalError naming the bad option.
+
+    sigma_min must be finite and > 0 (else the subdivision never stops), max_seconds
+    None or finite and > 0, workers None (one per CPU) or an integer >= 1; more
+    workers than CPUs only contend, so a larger request is capped with a warning.
+    """
+    if not _positive_real(sigma_min):
+        raise AutocalError(f"sigma_min must be a finite number > 0 (rad), got {sigma_min!r}")
+    if max_seconds is not None and not _positive_real(max_seconds):
+        raise AutocalError(f"max_seconds must be a finite number > 0 or None (no limit), got {max_seconds!r}")
+    cpus = os.cpu_count() or 1
+    if workers is None:
+        return float(sigma_min), cpus
+    try:
+        count = operator.index(workers)
+    except TypeError:
+        raise AutocalError(f"workers must be an integer >= 1, got {workers!r}") from None
+    if count < 1:
+        raise AutocalError(f"workers must be at least 1, got {count}")
+    if count > cpus:
+        logger.warning("workers=%d capped at the %d CPU(s) of this machine", count, cpus)
+        count = cpus
+    return float(sigma_min), count
+
+
+def _positive_real(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+@threadpool_limits.wrap(limits=1, user_api="blas")  # small matrix products: threads only contend (workers too)
+def solve_branch_and_bound(
+    data: HandEyeData,
+    *,
+    initial: np.ndarray | None = None,
+    sigma_min: float = SIGMA_MIN,
+    workers: int | None = None,
+    max_nodes: int | None = None,
+    max_seconds: float | None = None,
+    max_constraints: int = MAX_CONSTRAINTS,
+    lower_bound: bool = True,
+    root_center: np.ndarray | None = None,
+    root_half_side: float = math.pi,
+) -> HandEyeResult:
+    """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
+
+    eps_min starts at the residual of ``initial`` after a local L-inf descent when it
+    satisfies weak chirality, otherwise at pi/2 (no pruning until the search finds a
+    candidate).  The search covers the cube of rotation vectors of half-side
+    ``root_half_side`` around ``root_center`` (default: [-pi, pi]^3, all rotations);
+    a smaller one is a prior on R_X and the certificate then holds inside it only.
+    ``max_seconds`` None is no time limit; bad options are an AutocalError
+    (:func:`check_search_options`).
+    """
+    sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
+    start_time = time.perf_counter()
+    problem = FeasibilityProblem(data, max_constraints)
+    best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
+    if initial is not None:
+        r0 = np.asarray(initial, float)[:3, :3]
+        t0 = -r0.T @ np.asarray(initial, float)[:3, 3] / problem.unit
+        residual, chiral = problem.residuals(r0, t0)
+        if chiral:
+            # A local L-inf descent first: a lower eps_min prunes far more cubes.
+            best_rotation, best_t, eps = _polish(problem, r0, t0, residual)
+        else:
+            logger.info("the starting solution violates chirality; starting from eps = pi/2")
+    initial_eps = eps
+    logger.info("hand-eye search: %d motions, %d correspondences, eps_min %.6g, %d worker(s)",
+                data.num_motions, data.num_correspondences, eps, workers)
+
+    state = dict(eps=eps, rotation=best_rotation, t=best_t, nodes=0, lps=0, lp_s=0.0, highs_s=0.0)
+    stopped_by = "sigma_min"
+
+    def over_limit() -> str | None:
+        if max_nodes is not None and state["nodes"] >= max_nodes:
+            return "node_limit"
+        if max_seconds is not None and time.perf_counter() - start_time >= max_seconds:
+            return "time_limit"
+        return None
+
+    centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
+    sigma = float(root_half_side)
+    hints = np.full((1, 3), np.nan)
+    levels: list[LevelStats] = []
+    survivors = centers
+    tester = Tester(problem, workers)
+    try:
+        while True:
+            feasible = np.zeros(len(centers), bool)
+            solutions = np.full((len(centers), 3), np.nan)
+            centre_residuals = np.full(len(centers), math.inf)
+            level_lps = level_pre = 0
+
+            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+                nonlocal level_lps, level_pre
+                for k, outcome in zip(range(sl.start, sl.stop), outcomes):
+                    feasible[k] = outcome.feasible
+                    if outcome.t_prime is not None:
+                        solutions[k] = outcome.t_prime
+                        centre_residuals[k] = outcome.residual
+                    state["nodes"] += 1
+                    if outcome.lp_solved:
+                        level_lps += 1
+                        state["lps"] += 1
+                        state["lp_s"] += outcome.lp_seconds
+                        state["highs_s"] += outcome.highs_seconds
+                    level_pre += outcome.pretest_rejected
+                    if outcome.t_prime is not None and outcome.residual < state["eps"]:
+                        state.update(eps=outcome.residual, rotation=rotation_from_vector(centers[k]), t=outcome.t_prime)
+
+            tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
+            limit = over_limit()
+            levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"]))
+            logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g", sigma, len(centers), feasible.sum(), level_lps, state["eps"])
+            if limit is not None:
+                stopped_by = limit
+                break
+            survivors = centers[feasible]
+            # Children are first tried with their parent's t', else with the incumbent's.
+            known = solutions[feasible]
+            known_residuals = centre_residuals[feasible]
+            known[np.isnan(known[:, 0])] = state["t"]
+            if len(survivors) == 0:
+                stopped_by = "no_cube_left"
+                break
+            if sigma / 2 <= sigma_min:
+                # Algorithm 3 stops when the cubes reach sigma_min: the children of the
+                # survivors are not tested (at sigma_min they would be the largest level by far).
+                break
+            centers = subdivide(survivors, sigma)
+            hints = np.repeat(known, 8, axis=0)
+            sigma /= 2
+            inside = cube_meets_ball(centers, sigma)
+            centers, hints = centers[inside], hints[inside]
+
+        certified = stopped_by in ("sigma_min", "no_cube_left")
+        rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
+        bound, bound_seconds, bound_lps = 0.0, 0.0, 0
+        if certified and lower_bound and stopped_by == "no_cube_left":
+            bound = state["eps"]
+        elif certified and lower_bound:
+            # The certificate may take at most as long as the search did.
+            budget = time.perf_counter() - start_time
+            bound_start = time.perf_counter()
+            bound, bound_lps = _lower_bound(tester, survivors, known, known_residuals, sigma, state["eps"], budget)
+            bound_seconds = time.perf_counter() - bound_start
+    finally:
+        tester.close()
+    t_x = -rotation @ t_prime * problem.unit
+    return HandEyeResult(
+        cam_from_gripper=transform_from(rotation, t_x),
+        residual_linf_rad=residual,
+        lower_bound_rad=min(bound, residual),
+        nodes=state["nodes"],
+        seconds=time.perf_counter() - start_time,
+        certified=certified,
+        stopped_by=stopped_by,
+        sigma_min=sigma_min,
+        initial_residual_rad=initial_eps,
+        lps=state["lps"],
+        lp_seconds=state["lp_s"],
+        highs_seconds=state["highs_s"],
+        workers=workers,
+        levels=tuple(levels),
+        lower_bound_seconds=bound_seconds,
+        lower_bound_lps=bound_lps,
+    )
+
+
+def _lower_bound(
+    tester: Tester,
+    cubes: np.ndarray,
+    hints: np.ndarray,
+    scores: np.ndarray,
+    sigma: float,
+    eps_best: float,
+    budget_seconds: float,
+) -> tuple[float, int]:
+    """Largest eps (bisection) at which every surviving cube is infeasible: no solution has a smaller residual.
+
+    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  A cube
+    proven infeasible at eps holds no point with a residual <= eps, so it is not tested
+    again at a smaller eps.  One feasible cube ends a step, so the likely ones go first:
+    those found feasible before, at the smallest eps first, then the others by
+    distance to the cube feasible at the smallest eps (before any, by ``scores``, the
+    residual of the search's candidate at the centre), in groups of growing size.  The bisection stops after LOWER_BOUND_STEPS steps or
+    ``budget_seconds``; a step cut short does not raise the bound, so the value returned
+    is always proven.  Returns (bound, LPs solved).
+    """
+    deadline = time.perf_counter() + budget_seconds
+    lo, hi = 0.0, eps_best
+    refuted = np.zeros(len(cubes))  # largest eps at which each cube was proven infeasible
+    feasible_at = np.full(len(cubes), np.inf)  # smallest eps at which each cube was found feasible
+    lps = [0]
+    for _ in range(LOWER_BOUND_STEPS):
+        mid = (lo + hi) / 2
+        todo = np.flatnonzero(refuted < mid)
+        if np.isfinite(feasible_at).any():
+            # Feasible cubes at small eps cluster around the optimum: nearest to the last one first.
+            scores = np.linalg.norm(cubes - cubes[np.argmin(feasible_at)], axis=1)
+        todo = todo[np.lexsort((scores[todo], feasible_at[todo]))]
+        found = [False]
+        tested = [0]
+
+        def run(group: np.ndarray) -> None:
+            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+                tested[0] += len(outcomes)
+                lps[0] += sum(outcome.lp_solved for outcome in outcomes)
+                for k, outcome in zip(group[sl], outcomes):
+                    if outcome.feasible:
+                        found[0] = True
+                        feasible_at[k] = min(feasible_at[k], mid)
+                    else:
+                        refuted[k] = max(refuted[k], mid)
+
+            stop = lambda: found[0] or time.perf_counter() > deadline  # noqa: E731
+            tester.run(cubes[group], hints[group], sigma, lambda: mid, on_done, stop)
+
+        # Groups of growing size: the pool's batches grow with the group, and a feasible cube
+        # among the first stops the step before the others are sent.
+        first = int(np.count_nonzero(np.isfinite(feasible_at[todo])))
+        for group in np.split(todo, sorted({first, first + 32, first + 256})):
+            if found[0] or time.perf_counter() > deadline:
+                break
+            run(group)
+        logger.debug("lower bound: eps %.6g %s, %d of %d cubes tested, %d LPs so far",
+                     mid, "feasible" if found[0] else "refuted", tested[0], len(cubes), lps[0])
+        if found[0]:
+            hi = mid
+        elif tested[0] == len(todo):
+            lo = mid
+        else:
+            logger.info("lower-bound bisection stopped by its time budget at %.6g", lo)
+            break
+    return lo, lps[0]
+
+
+def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Local L-inf descent on (R_X, t') from the search's best point (sequential LP with a trust region).
+
+    It only lowers the upper bound: the certificate does not depend on it.  Keeps
+    weak chirality.  Returns (R_X, t', residual).
+    """
+    residual, chiral = problem.residuals(rotation, t_prime)
+    if not chiral:
+        return rotation, t_prime, eps
+    x = np.concatenate([np.zeros(3), t_prime])
+
+    def signed(xx: np.ndarray) -> np.ndarray:
+        return signed_plane_angles(problem.terms(rotation_from_vector(xx[:3]) @ rotation, xx[3:]))
+
+    radius = 1e-2
+    highs = quiet_highs()
+    for _ in range(40):
+        e0 = signed(x)
+        jac = np.empty((len(e0), 6))
+        for k in range(6):
+            step = np.zeros(6)
+            step[k] = 1e-7
+            jac[:, k] = (signed(x + step) - signed(x - step)) / 2e-7
+        # min z  s.t.  -z <= e0 + J dx <= z,  |dx| <= radius.  Within the trust region row k
+        # moves by at most |J_k|_1 radius: rows that stay below the largest guaranteed value
+        # can never bind, and dropping them leaves the LP's optimum unchanged.
+        reach = np.abs(jac).sum(axis=1) * radius
+        binding = np.abs(e0) + reach >= np.max(np.abs(e0) - reach)
+        dx = solve_minimax_step(highs, e0[binding], jac[binding], radius)
+        if dx is None:
+            break
+        candidate = x + dx
+        r_new = rotation_from_vector(candidate[:3]) @ rotation
+        res_new, chiral_new = problem.residuals(r_new, candidate[3:])
+        if chiral_new and res_new < residual - 1e-15:
+            gain = residual - res_new
+            x, residual = candidate, res_new
+            radius = min(radius * 2, 0.1)
+            if gain < 1e-12:
+                break
+        else:
+            radius /= 4
+            if radius < 1e-12:
+                break
+    final_rotation = rotation_from_vector(x[:3]) @ rotation
+    if residual <= eps:
+        return final_rotation, x[3:], residual
+    return rotation, t_prime, eps
