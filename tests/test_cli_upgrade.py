@@ -146,8 +146,10 @@ def test_progress_line_shows_each_stage_gap_closing():
     text = stream.getvalue()
     lines = text.split("\n")
     assert text.startswith("\r") and text.endswith("\n")
-    assert "affine" in lines[0] and "#" * 24 in lines[0] and "1.00e-08" in lines[0]
-    assert "metric" in lines[1] and "1.00e-06" in lines[1]
+    # Each stage's bar is closed on its own line, drawn last full (gap below tolerance).
+    assert len(lines) == 3 and lines[2] == ""
+    assert "affine" in lines[0] and lines[0].endswith("| 100%, gap 1.00e-08 -> 1e-07  nodes      3     0.2 s")
+    assert "metric" in lines[1] and "metric" not in lines[0] and "1.00e-06 -> 1e-05" in lines[1]
     assert gap_fraction(1e-1, 1e-4, 1e-7) == pytest.approx(0.5)
     assert gap_fraction(1e-1, float("inf"), 1e-7) == 0.0
 

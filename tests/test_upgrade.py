@@ -12,11 +12,10 @@ import pytest
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import Observations, observations_from_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
+from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.upgrade import (
     UpgradeOptions,
-    apply_similarity,
     orient_in_front,
-    similarity_alignment,
     upgrade_model,
     upgrade_observations,
 )
@@ -43,8 +42,8 @@ def homography_dlt(X_from: np.ndarray, X_to: np.ndarray) -> np.ndarray:
 
 def aligned_error(points: np.ndarray, truth: np.ndarray) -> float:
     """RMS distance after the best similarity, relative to the truth's RMS spread."""
-    s, R, t = similarity_alignment(points, truth)
-    moved = points @ (s * R).T + t
+    truth_from_points = pycolmap.estimate_sim3d(points, truth).matrix()
+    moved = points @ truth_from_points[:, :3].T + truth_from_points[:, 3]
     spread = np.sqrt(np.mean(np.sum((truth - truth.mean(0)) ** 2, axis=1)))
     return float(np.sqrt(np.mean(np.sum((moved - truth) ** 2, axis=1))) / spread)
 
@@ -88,6 +87,13 @@ def test_noise_free_metric_model_is_the_true_scene_up_to_a_similarity(noise_free
     # Gauge of the output: aligned onto the input model (its units and placement).
     assert aligned_error(points, observations.points_xyz) < 0.05
     assert np.linalg.norm(points.mean(0) - observations.points_xyz.mean(0)) < 0.05 * np.ptp(observations.points_xyz)
+    # Placed by the least-squares similarity onto the input: a second alignment finds nothing left to do.
+    input_from_output = pycolmap.estimate_sim3d(points, observations.points_xyz)
+    assert input_from_output.scale == pytest.approx(1.0, abs=1e-9)
+    assert np.allclose(input_from_output.rotation.matrix(), np.eye(3), atol=1e-9)
+    assert np.linalg.norm(input_from_output.translation) < 1e-9 * np.ptp(observations.points_xyz)
+    # The cameras moved with the points: the placed model still reprojects exactly (noise-free data).
+    assert model_reprojection_rms(reconstruction) < 1e-6
     (camera,) = reconstruction.cameras.values()
     assert camera.model_name == "PINHOLE"
     for image_id, pose in zip(observations.image_ids, scene.cam_from_world):
@@ -193,22 +199,6 @@ def _pure_translation_observations(seed: int) -> Observations:
 def test_pure_translation_is_refused_with_a_clear_error():
     with pytest.raises(AutocalError, match="calibration"):
         upgrade_observations(_pure_translation_observations(0), UpgradeOptions(**FAST))
-
-
-def test_similarity_alignment_and_its_application_recover_a_known_similarity():
-    rng = np.random.default_rng(0)
-    points = rng.normal(size=(30, 3))
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    R = q * np.sign(np.linalg.det(q))
-    s, t = 2.5, np.array([1.0, -2.0, 3.0])
-    s_hat, R_hat, t_hat = similarity_alignment(points, points @ (s * R).T + t)
-    assert s_hat == pytest.approx(s) and np.allclose(R_hat, R) and np.allclose(t_hat, t)
-    # Cameras move with the scene: projections are unchanged.
-    pose = np.hstack([np.eye(3), [[0.0], [0.0], [10.0]]])[None]
-    moved_pose, moved_points = apply_similarity(s, R, t, pose, points)
-    before = points @ pose[0, :, :3].T + pose[0, :, 3]
-    after = moved_points @ moved_pose[0, :, :3].T + moved_pose[0, :, 3]
-    assert np.allclose(after[:, :2] / after[:, 2:], before[:, :2] / before[:, 2:])
 
 
 def test_orient_in_front_undoes_the_point_reflection():

@@ -1,22 +1,33 @@
-"""A one-line progress display of a branch and bound's gap closing (carriage return, stderr).
+"""Progress bars of the CLI (tqdm, stderr): a branch and bound's gap closing, one bar per stage.
 
-The bar fills on a log scale, from the first finite gap of the stage down to its
+The gap bar fills on a log scale, from the first finite gap of the stage down to its
 tolerance, since gaps close over orders of magnitude.  Nothing is drawn when the
 stream is not a terminal (logs, pipes, tests).
 """
 
 from __future__ import annotations
 
-import logging
+import contextlib
 import math
 import sys
-import time
 from typing import TextIO
+
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
 from colmap_autocal.bnb.search import Progress
 
-BAR_WIDTH = 24
 REFRESH_SECONDS = 0.1
+GAP_STEPS = 1000  # resolution of the log-scale gap bar
+GAP_FORMAT = "{desc} |{bar}| {percentage:3.0f}%{postfix}"  # n/1000 and a rate would mean nothing here
+
+
+class Bar(tqdm):
+    """tqdm without its monitor thread: the bars refresh on their own clock (miniters 0), and a
+    thread in the parent would be copied, half-held locks and all, into the hand-eye search's
+    forked workers."""
+
+    monitor_interval = 0
 
 
 def gap_fraction(first_gap: float, gap: float, tolerance: float) -> float:
@@ -30,22 +41,24 @@ def gap_fraction(first_gap: float, gap: float, tolerance: float) -> float:
     return min(max(math.log(first_gap / gap) / math.log(first_gap / tolerance), 0.0), 1.0)
 
 
-def progress_line(stage: str, state: Progress, fraction: float, tolerance: float) -> str:
-    filled = int(round(fraction * BAR_WIDTH))
+def gap_postfix(state: Progress, tolerance: float) -> str:
     gap = state.upper_bound - state.lower_bound
     gap_text = f"{gap:8.2e}" if math.isfinite(gap) else "     inf"
-    return (
-        f"{stage:>7} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] gap {gap_text} -> {tolerance:.0e}"
-        f"  nodes {state.nodes:6d}  {state.seconds:6.1f} s"
-    )
+    return f"gap {gap_text} -> {tolerance:.0e}  nodes {state.nodes:6d}  {state.seconds:6.1f} s"
+
+
+def new_bar(desc: str, total: int, stream: TextIO, bar_format: str, initial: int = 0, postfix: str = "") -> Bar:
+    """A bar left on its own line when closed, redrawn at most every REFRESH_SECONDS."""
+    return Bar(total=total, desc=desc, file=stream, leave=True, mininterval=REFRESH_SECONDS, miniters=0,
+               bar_format=bar_format, initial=initial, postfix=postfix)
 
 
 class GapProgress:
-    """``progress(stage, state)`` callback drawing one line per stage on ``stream``.
+    """``progress(stage, state)`` callback drawing one bar per stage on ``stream``.
 
-    ``state`` None means the stage is over (its line is finished).  ``tolerances`` maps
-    a stage name to its gap tolerance.  As a context manager it also breaks the line
-    before every log record, so warnings never land in the middle of a bar.
+    ``state`` None means the stage is over (its bar is closed).  ``tolerances`` maps a
+    stage name to its gap tolerance.  As a context manager it also sends the root
+    logger's console records through ``tqdm.write``, so warnings never land in a bar.
     """
 
     def __init__(self, tolerances: dict[str, float], stream: TextIO | None = None, enabled: bool | None = None) -> None:
@@ -54,8 +67,8 @@ class GapProgress:
         self.tolerances = tolerances
         self.stage: str | None = None
         self.first_gap = math.inf
-        self.last_draw = -math.inf
-        self.last_state: Progress | None = None
+        self.bar: Bar | None = None
+        self._logging = contextlib.ExitStack()
 
     def __call__(self, stage: str, state: Progress | None) -> None:
         if not self.enabled:
@@ -64,53 +77,34 @@ class GapProgress:
             self.break_line()
             return
         if stage != self.stage:
-            self._finish_line()
-            self.stage, self.first_gap, self.last_draw = stage, math.inf, -math.inf
+            self.break_line()
+            self.stage, self.first_gap = stage, math.inf
         gap = state.upper_bound - state.lower_bound
         if not math.isfinite(self.first_gap) and math.isfinite(gap):
             self.first_gap = gap
-        self.last_state = state
-        now = time.monotonic()
-        if now - self.last_draw >= REFRESH_SECONDS:
-            self._draw(state)
-            self.last_draw = now
-
-    def _draw(self, state: Progress) -> None:
-        tolerance = self.tolerances.get(self.stage, 0.0)
-        gap = state.upper_bound - state.lower_bound
-        line = progress_line(self.stage, state, gap_fraction(self.first_gap, gap, tolerance), tolerance)
-        self.stream.write("\r" + line)
-        self.stream.flush()
-
-    def _finish_line(self) -> None:
-        if self.stage is not None and self.last_state is not None:
-            self._draw(self.last_state)
-            self.stream.write("\n")
-            self.stream.flush()
-        self.last_state = None
+        tolerance = self.tolerances.get(stage, 0.0)
+        steps = round(GAP_STEPS * gap_fraction(self.first_gap, gap, tolerance))
+        if self.bar is None:
+            self.bar = new_bar(f"{stage:>7}", GAP_STEPS, self.stream, GAP_FORMAT, steps, gap_postfix(state, tolerance))
+            return
+        self.bar.set_postfix_str(gap_postfix(state, tolerance), refresh=False)
+        # update() draws only when REFRESH_SECONDS have passed; close() draws the last state.
+        self.bar.update(steps - self.bar.n)
 
     def break_line(self) -> None:
-        """End the line being drawn, so that other output (a log record) starts on its own."""
-        if self.enabled and self.last_state is not None:
-            self._finish_line()
-            self.last_draw = -math.inf
+        """Close the bar being drawn (it stays, finished, on its line)."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
     def close(self) -> None:
-        if self.enabled:
-            self._finish_line()
-            self.stage = None
-        root = logging.getLogger()
-        for handler in root.handlers:
-            handler.removeFilter(self._log_filter)
-
-    def _log_filter(self, record: logging.LogRecord) -> bool:
         self.break_line()
-        return True
+        self.stage = None
+        self._logging.close()
 
     def __enter__(self) -> "GapProgress":
-        # Log records go through the root logger's handlers: break the line before each.
-        for handler in logging.getLogger().handlers:
-            handler.addFilter(self._log_filter)
+        if self.enabled:
+            self._logging.enter_context(logging_redirect_tqdm(tqdm_class=Bar))
         return self
 
     def __exit__(self, *exc) -> None:

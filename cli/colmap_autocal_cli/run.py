@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
-import math
 import os
 import sys
 import time
@@ -18,7 +17,7 @@ from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult, run_scene
-from colmap_autocal_cli.progress import BAR_WIDTH, REFRESH_SECONDS, GapProgress
+from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 
 DESCRIPTION = "calibrate a scene folder end to end (images, optional model and robot log)"
@@ -33,13 +32,21 @@ points.ply, cameras.ply); nothing else under SCENE/ is touched.
 
 """ + EPILOG
 
+STEP_FORMAT = "{desc} |{bar}| {n_fmt}/{total_fmt}{postfix}"  # postfix: the stage's clock
+
 
 @contextlib.contextmanager
 def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
     """Send what C++ libraries write to file descriptor 2 (COLMAP's log lines) to /dev/null.
 
-    pycolmap's glog ignores ``pycolmap.logging.minloglevel`` for most of its lines, so
-    the descriptor itself is redirected; Python's stderr (progress bars, log records,
+    pycolmap's own settings cannot do it (pycolmap 4.2.1, tested in a subprocess with fd 2
+    captured): ``pycolmap.logging.minloglevel = 2``, or ``alsologtostderr = False``,
+    silences feature extraction, matching and incremental mapping, but every
+    ``pycolmap.bundle_adjustment`` call resets minloglevel to 0, alsologtostderr to True
+    and log_dir to "" before it logs, so its own lines and everything after it reach fd 2
+    again.  ``stderrthreshold = 3``, ``logtostderr = False`` and ``verbose_level = -1``
+    leave every INFO line on fd 2; ``logtostdout`` moves them to stdout, the summary's.
+    So the descriptor itself is redirected; Python's stderr (progress bars, log records,
     error messages) keeps the original terminal through a duplicate of it.
     """
     if not enabled:
@@ -69,15 +76,16 @@ def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
 
 
 class ConsoleProgress(SceneProgress):
-    """Counted steps as a bar on one line; branch and bounds through GapProgress (stderr, terminals only)."""
+    """Counted steps as tqdm bars; branch and bounds through GapProgress (stderr, terminals only)."""
 
     def __init__(self, gap: GapProgress, stream: TextIO | None = None, enabled: bool | None = None) -> None:
         self.gap = gap
         self.stream = sys.stderr if stream is None else stream
         self.enabled = self.stream.isatty() if enabled is None else enabled
         self.stage: str | None = None
-        self.started: dict[str, float] = {}  # by stage: a step interrupted by a search keeps its clock
-        self.last_draw = -math.inf
+        self.bar: Bar | None = None
+        # By stage: a step interrupted by a search keeps its clock on its new bar (tqdm's would restart).
+        self.started: dict[str, float] = {}
 
     def step(self, stage: str, done: int, total: int) -> None:
         if not self.enabled:
@@ -87,22 +95,20 @@ class ConsoleProgress(SceneProgress):
             self.gap.break_line()
             self.stage = stage
         now = time.monotonic()
-        started = self.started.setdefault(stage, now)
-        finished = done >= total
-        if finished or now - self.last_draw >= REFRESH_SECONDS:
-            filled = int(round(BAR_WIDTH * done / total)) if total else BAR_WIDTH
-            self.stream.write(f"\r{stage:>34} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {done}/{total}"
-                              f"  {now - started:6.1f} s")
-            self.stream.flush()
-            self.last_draw = now
-        if finished:
+        elapsed = f"{now - self.started.setdefault(stage, now):.1f} s"
+        if self.bar is None:
+            self.bar = new_bar(f"{stage:>34}", total, self.stream, STEP_FORMAT, done, elapsed)
+        else:
+            self.bar.set_postfix_str(elapsed, refresh=False)
+            self.bar.update(done - self.bar.n)
+        if done >= total:
             self._end_line()
 
     def _end_line(self) -> None:
-        if self.stage is not None:
-            self.stream.write("\n")
-            self.stream.flush()
-            self.stage = None
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+        self.stage = None
 
     def search(self, stage: str, state: Progress | None) -> None:
         self._end_line()

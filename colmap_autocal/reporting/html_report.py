@@ -127,18 +127,32 @@ class Axes:
         for t in x_ticks:
             px = self.x(t)
             if self.left - 0.5 <= px <= self.right + 0.5:
-                parts.append(f'<line x1="{px:.1f}" y1="{self.bottom}" x2="{px:.1f}" y2="{self.bottom + 5}" stroke="#333"/>')
-                parts.append(f'<line x1="{px:.1f}" y1="{self.top}" x2="{px:.1f}" y2="{self.bottom}" stroke="#eee"/>')
-                parts.append(f'<text x="{px:.1f}" y="{self.bottom + 19}" text-anchor="middle" font-size="12">'
-                             f"{format_tick(t)}</text>")
+                parts += tick((px, self.bottom, px, self.bottom + 5), (px, self.top, px, self.bottom),
+                              (px, self.bottom + 19), "middle", t)
         for t in y_ticks:
             py = self.y(t)
             if self.top - 0.5 <= py <= self.bottom + 0.5:
-                parts.append(f'<line x1="{self.left - 5}" y1="{py:.1f}" x2="{self.left}" y2="{py:.1f}" stroke="#333"/>')
-                parts.append(f'<line x1="{self.left}" y1="{py:.1f}" x2="{self.right}" y2="{py:.1f}" stroke="#eee"/>')
-                parts.append(f'<text x="{self.left - 8}" y="{py + 4:.1f}" text-anchor="end" font-size="12">'
-                             f"{format_tick(t)}</text>")
+                parts += tick((self.left - 5, py, self.left, py), (self.left, py, self.right, py),
+                              (self.left - 8, py + 4), "end", t)
         return parts
+
+
+def coordinate(value: float) -> str:
+    """An SVG coordinate: computed positions (floats) to 0.1 px, the frame's integer edges as they are."""
+    return f"{value:.1f}" if isinstance(value, float) else str(value)
+
+
+def line(ends: tuple[float, float, float, float], colour: str) -> str:
+    x1, y1, x2, y2 = map(coordinate, ends)
+    return f'<line x1="{x1}" y1="{y1}" x2="{x2}" y2="{y2}" stroke="{colour}"/>'
+
+
+def tick(mark: tuple[float, float, float, float], grid: tuple[float, float, float, float],
+         label_at: tuple[float, float], anchor: str, value: float) -> list[str]:
+    """One axis tick: its mark and its grid line across the frame (x1, y1, x2, y2), its label."""
+    x, y = map(coordinate, label_at)
+    return [line(mark, "#333"), line(grid, "#eee"),
+            f'<text x="{x}" y="{y}" text-anchor="{anchor}" font-size="12">{format_tick(value)}</text>']
 
 
 def svg(name: str, title: str, body: list[str], width: int = WIDTH, height: int = HEIGHT) -> str:

@@ -25,7 +25,7 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TypeVar
 
 import numpy as np
 import pycolmap
@@ -54,6 +54,7 @@ logger = logging.getLogger(__name__)
 # ``progress(stage, state)``: stage is "affine" or "metric", state the search's snapshot,
 # then None once when the stage is over.
 StageProgress = Callable[[str, Progress | None], None]
+StageResult = TypeVar("StageResult", AffineResult, MetricResult)
 
 # Camera model the distortion is refined in: fx, fy, cx, cy, k1, k2, p1, p2.
 DISTORTION_MODEL = "OPENCV"
@@ -151,29 +152,6 @@ class UpgradeResult:
         return bool(self.affine.certified and self.metric.certified)
 
 
-def similarity_alignment(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(s, R, t) minimizing sum ||s R x + t - y||^2 with R a proper rotation (Umeyama 1991)."""
-    mu_x, mu_y = source.mean(axis=0), target.mean(axis=0)
-    x, y = source - mu_x, target - mu_y
-    U, S, Vt = np.linalg.svd(y.T @ x / len(x))
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1.0
-    R = U @ D @ Vt
-    variance = np.mean(np.sum(x**2, axis=1))
-    s = float(np.trace(np.diag(S) @ D) / variance)
-    return s, R, mu_y - s * R @ mu_x
-
-
-def apply_similarity(
-    s: float, R: np.ndarray, t: np.ndarray, cam_from_world: np.ndarray, points: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move a metric scene by X' = s R X + t: cam_from_world' = [R_c R^T | s t_c - R_c R^T t]."""
-    rotations = cam_from_world[:, :, :3] @ R.T
-    translations = s * cam_from_world[:, :, 3] - rotations @ t
-    return np.concatenate([rotations, translations[:, :, None]], axis=2), points @ (s * R).T + t
-
-
 def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
     """(k,) depth of each observed point in the camera that observes it."""
     return depths(poses, points)[obs_image, obs_point]
@@ -206,18 +184,18 @@ def common_image_size(observations: Observations) -> tuple[int, int]:
     return int(sizes[0][0]), int(sizes[0][1])
 
 
-def _stage_progress(progress: StageProgress | None, stage: str) -> Callable[[Progress], None] | None:
-    if progress is None:
-        return None
-    return lambda state: progress(stage, state)
+def _searched(stage: str, search: Callable[..., StageResult], progress: StageProgress | None, *args, **kwargs) -> StageResult:
+    """``search(*args, **kwargs)``, one branch and bound, its snapshots sent to ``progress`` as ``stage``.
 
-
-def _final_progress(progress: StageProgress | None, stage: str, result) -> None:
-    """The stage's last snapshot (the search reports only those before each branching), then None."""
+    The stage's last snapshot is sent once more at the end (the search reports only those
+    before each branching), then None.
+    """
+    result = search(*args, progress=None if progress is None else lambda state: progress(stage, state), **kwargs)
     if progress is not None:
         if result.history:
             progress(stage, result.history[-1])
         progress(stage, None)
+    return result
 
 
 def _chirality_frames(reconstruction: ProjectiveReconstruction, options: UpgradeOptions):
@@ -232,6 +210,16 @@ def _chirality_frames(reconstruction: ProjectiveReconstruction, options: Upgrade
             logger.warning("%s; searching both signs of the camera centres", error)
             delta = None
     return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
+
+
+def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool = False) -> pycolmap.BundleAdjustmentOptions:
+    """pycolmap options refining poses and points, the focal lengths and principal point with
+    ``refine_intrinsics``, the distortion with ``refine_distortion``; no summary printed."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = refine_intrinsics
+    options.refine_extra_params = refine_distortion
+    options.print_summary = False
+    return options
 
 
 def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> BundleAdjustment:
@@ -249,12 +237,7 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
         fx, fy, cx, cy = (float(v) for v in camera.params)
         camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
         camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = True
-    options.refine_principal_point = True
-    options.refine_extra_params = refine_distortion
-    options.print_summary = False
-    pycolmap.bundle_adjustment(reconstruction, options)
+    pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
     result = BundleAdjustment(
@@ -298,33 +281,21 @@ def upgrade_observations(
     frames = _chirality_frames(projective, options)
     stage_seconds["chirality"] = time.perf_counter() - clock
 
-    affine = affine_upgrade(
-        projective,
-        frames,
-        epsilon=options.affine_epsilon,
-        refine=options.affine_refine,
-        max_nodes=options.affine_max_nodes,
-        max_seconds=options.affine_max_seconds,
-        progress=_stage_progress(progress, "affine"),
+    affine = _searched(
+        "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
+        refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
     )
     stage_seconds["affine"] = affine.seconds
-    _final_progress(progress, "affine", affine)
     if not affine.certified:  # affine_upgrade has logged it already
         warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
 
     p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
     H_inf = infinite_homographies(projective.cameras, p)
-    metric = metric_upgrade(
-        H_inf,
-        image_size,
-        options.bounds,
-        epsilon=options.metric_epsilon,
-        max_nodes=options.metric_max_nodes,
-        max_seconds=options.metric_max_seconds,
-        progress=_stage_progress(progress, "metric"),
+    metric = _searched(
+        "metric", metric_upgrade, progress, H_inf, image_size, options.bounds, epsilon=options.metric_epsilon,
+        max_nodes=options.metric_max_nodes, max_seconds=options.metric_max_seconds,
     )
     stage_seconds["metric"] = metric.seconds
-    _final_progress(progress, "metric", metric)
     if metric.message:  # metric_upgrade has logged it already
         warnings.append(f"metric stage: {metric.message}")
     stage_warnings = len(warnings)
@@ -339,8 +310,6 @@ def upgrade_observations(
             f"{behind} of {len(observations.obs_image)} observations lie behind their camera in the metric model "
             "(wrong plane at infinity or intrinsics, or outlier tracks)"
         )
-    if options.align_to_input and observations.model_frame:
-        poses, points = apply_similarity(*similarity_alignment(points, observations.points_xyz), poses, points)
     if not observations.model_frame:
         logger.info(
             "database input: the metric model keeps eq. (4)'s gauge (first camera at the origin, arbitrary scale) and "
@@ -356,6 +325,13 @@ def upgrade_observations(
     reconstruction = build_reconstruction(
         observations, K_certified, poses, points, skew_warning_tol=math.inf
     )
+    if options.align_to_input and observations.model_frame:
+        # The least-squares similarity of the points onto the input's (Umeyama); None when degenerate.
+        input_from_metric = pycolmap.estimate_sim3d(points, observations.points_xyz)
+        if input_from_metric is None:
+            warnings.append("the points are degenerate for a similarity: the metric model keeps eq. (4)'s gauge")
+        else:
+            reconstruction.transform(input_from_metric)
     rms_metric = model_reprojection_rms(reconstruction)
     stage_seconds["metric_model"] = time.perf_counter() - clock
 
