@@ -150,7 +150,8 @@ def timing_report(timings) -> None:
         solver = [r.solver_seconds / r.nodes for r in runs]
         per_solve = [r.solver_seconds / max(r.conic_solves, 1) for r in runs]
         print(f"  m = {m:2d}: {1e3 * statistics.median(per_node):6.2f} ms/node, Clarabel "
-              f"{1e3 * statistics.median(solver):6.2f} ms/node, {1e3 * statistics.median(per_solve):5.2f} ms/solve (overhead {statistics.median(per_node) / statistics.median(solver) - 1:4.2f}x), "
+              f"{1e3 * statistics.median(solver):6.2f} ms/node, {1e3 * statistics.median(per_solve):5.2f} ms/solve "
+              f"(overhead {statistics.median(per_node) / statistics.median(solver) - 1:4.2f}x), "
               f"affine stage median {statistics.median([r.seconds for r in runs]):.2f} s over {len(runs)} runs")
 
 

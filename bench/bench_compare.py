@@ -21,8 +21,8 @@ from pathlib import Path
 
 import pycolmap
 
-from colmap_autocal.pipeline.compare import Comparison, compare_scene, comparison_dict, format_table, intrinsics_errors
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.pipeline.compare import Comparison, compare_scene, comparison_dict, format_table, intrinsics_errors
 from colmap_autocal.testing.datasets import SYNTHETIC_CASES, compare_synthetic
 from colmap_autocal_cli.run import native_stderr_silenced
 

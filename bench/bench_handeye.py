@@ -45,11 +45,17 @@ import cv2
 import numpy as np
 
 from colmap_autocal.handeye.baselines import METHODS, _opencv, opencv_baselines, solution_residual
-from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import refine_from_starts, tracks_from_observations
 from colmap_autocal.handeye.geometry import vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.testing.handeye_scenes import FOV_LEVELS, GRID_DEFORMATION, PLANAR_FOVS_DEG, ball_scene, planar_scene
+from colmap_autocal.handeye.search import solve_branch_and_bound
+from colmap_autocal.testing.handeye_scenes import (
+    FOV_LEVELS,
+    GRID_DEFORMATION,
+    PLANAR_FOVS_DEG,
+    ball_scene,
+    planar_scene,
+)
 
 PAPER_FOVS_DEG = (119, 85, 66, 52, 40, 31, 24, 19)
 PAPER_NOISE = tuple(np.round(np.arange(11) * 1e-4, 6))

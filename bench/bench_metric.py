@@ -40,9 +40,9 @@ from scipy.spatial.transform import Rotation
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.stratified.intrinsics import normalize_intrinsics
-from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
+from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.testing.synthetic import maximum_likelihood_intrinsics, random_scene, wrong_intrinsics_model
 
 IMAGE = (1024, 768)

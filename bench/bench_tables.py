@@ -94,6 +94,13 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
+from colmap_autocal.stratified.intrinsics import diac_box, diac_vector
+from colmap_autocal.stratified.metric import MetricResult, diac_objective, metric_upgrade, normalize_homographies
+from colmap_autocal.stratified.metric_model import infinite_homographies, metric_points, metric_upgrade_transform
+from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, bundle_adjust_model, upgrade_observations
+from colmap_autocal.testing.baselines import lm_affine_upgrade
+from colmap_autocal.testing.linear_diac import linear_diac
 from colmap_autocal.testing.metrics import (
     affine_points,
     delta_f,
@@ -103,13 +110,6 @@ from colmap_autocal.testing.metrics import (
     orthogonality_deviation_deg,
     parallelism_deviation_deg,
 )
-from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
-from colmap_autocal.testing.baselines import lm_affine_upgrade
-from colmap_autocal.stratified.intrinsics import diac_box, diac_vector
-from colmap_autocal.testing.linear_diac import linear_diac
-from colmap_autocal.stratified.metric import MetricResult, diac_objective, metric_upgrade, normalize_homographies
-from colmap_autocal.stratified.metric_model import infinite_homographies, metric_points, metric_upgrade_transform
-from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, bundle_adjust_model, upgrade_observations
 from colmap_autocal.testing.synthetic import NOISE_REFERENCES, SyntheticScene, grid_scene, random_scene
 
 # Table 1: (sigma %, m) -> (Delta f, Delta uv, Delta s, pi_inf(2) mean, omega* mean, omega* std)

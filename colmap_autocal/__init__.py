@@ -5,14 +5,16 @@
 >>> result.K, result.affine.certified, result.metric.certified  # doctest: +SKIP
 """
 
-__version__ = "0.1.0"
+import importlib.metadata
 
 from colmap_autocal.api import calibrate_hand_eye, run_scene, upgrade
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye import CalibrationResult
-from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.pipeline.scene import SceneOptions, SceneResult
+from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult
+
+__version__ = importlib.metadata.version("colmap-autocal")
 
 __all__ = [
     "AutocalError",

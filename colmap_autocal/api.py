@@ -17,9 +17,9 @@ import pycolmap
 from colmap_autocal.handeye import CalibrationResult, RobotLog, handeye_data_from_model, read_robot_log
 from colmap_autocal.handeye import calibrate_hand_eye as _calibrate_hand_eye_data
 from colmap_autocal.io.model import Observations, observations_from_reconstruction
-from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult
 from colmap_autocal.pipeline.scene import run_scene as _run_scene
+from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.stratified.upgrade import StageProgress, UpgradeOptions, UpgradeResult, upgrade_observations
 
 RobotPoses = str | Path | RobotLog | Mapping[str, np.ndarray]

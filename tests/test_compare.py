@@ -12,6 +12,8 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.pipeline.colmap import Intrinsics
 from colmap_autocal.pipeline.compare import (
     Comparison,
     MethodRow,
@@ -20,8 +22,6 @@ from colmap_autocal.pipeline.compare import (
     intrinsics_errors,
     read_truth,
 )
-from colmap_autocal.errors import AutocalError
-from colmap_autocal.pipeline.colmap import Intrinsics
 from colmap_autocal.testing.datasets import synthesize_colmap_dataset
 from colmap_autocal_cli.main import main
 

@@ -8,7 +8,6 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.database import copy_database, read_database, track_components
 from colmap_autocal.pipeline.colmap import colmap_incremental
@@ -16,9 +15,10 @@ from colmap_autocal.pipeline.scene import read_database_observations
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.multiview import canonical_cameras, resection_dlt, triangulate
 from colmap_autocal.projective.reconstruction import point_homography, projective_reconstruction
-from colmap_autocal.stratified.upgrade import upgrade_observations
-from colmap_autocal.testing.synthetic import write_database
 from colmap_autocal.reporting.json_report import upgrade_report
+from colmap_autocal.stratified.upgrade import upgrade_observations
+from colmap_autocal.testing import synthetic
+from colmap_autocal.testing.synthetic import write_database
 
 
 def true_points(scene, observations):

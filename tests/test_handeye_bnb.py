@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from colmap_autocal.handeye.baselines import opencv_baselines, solution_residual
 from colmap_autocal.handeye.algorithms import FeasibilityProblem
-from colmap_autocal.handeye.search import solve_branch_and_bound
+from colmap_autocal.handeye.baselines import opencv_baselines, solution_residual
 from colmap_autocal.handeye.calibrate import calibrate_hand_eye
 from colmap_autocal.handeye.geometry import rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.testing.handeye_scenes import MOTION_OFFSET, ball_scene
 
 

@@ -5,8 +5,8 @@ import json
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from colmap_autocal.testing.handeye_scenes import ball_scene
 from colmap_autocal.io.model import Observations, build_reconstruction
+from colmap_autocal.testing.handeye_scenes import ball_scene
 from colmap_autocal_cli.main import main
 
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, calibrate_hand_eye
 from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.testing.handeye_scenes import ball_scene
 
 # Runs the full search (no start: no pruning until it finds candidates) on two workers: it lasts minutes.

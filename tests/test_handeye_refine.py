@@ -58,7 +58,8 @@ def test_sampson_error_is_the_smallest_turn_of_both_bearings_to_first_order():
         v = v - (v @ n) * n + rng.choice([-1, 1]) * rng.uniform(5e-4, 2e-3) * n
         v /= np.linalg.norm(v)
         # R_X = R_B = I, t' = 0, t_B = t: then t_A = t and R_A = I, so w = R_A u = u.
-        predicted = abs(sampson_residuals(epipolar_terms(np.eye(3), np.zeros(3), np.eye(3)[None], t[None], w[None], v[None], np.zeros(1, int)))[0])
+        terms = epipolar_terms(np.eye(3), np.zeros(3), np.eye(3)[None], t[None], w[None], v[None], np.zeros(1, int))
+        predicted = abs(sampson_residuals(terms)[0])
 
         # Each bearing moves in its tangent plane: x' = (x + B_x a) / |x + B_x a| turns by atan |a|.
         basis_v, basis_w = (np.linalg.svd(x[None])[2][1:].T for x in (v, w))

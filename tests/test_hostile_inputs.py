@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from colmap_autocal.errors import AutocalError
@@ -366,7 +366,7 @@ def _mutated(data: bytes, kind: str, where: float, bit: int, value: int) -> byte
     return bytes(out)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(changes=st.lists(mutations(), min_size=1, max_size=3))
 def test_fuzzed_binary_models_read_or_fail_cleanly(good_model, tmp_path, changes):
     model = tmp_path / "fuzz"
@@ -382,13 +382,14 @@ def test_fuzzed_binary_models_read_or_fail_cleanly(good_model, tmp_path, changes
     assert time.perf_counter() - start < 2.0
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     text=st.lists(st.sampled_from(list("0123456789.,-+eE naix#\n\r\t{}[]\":qwtz_") + ["png", "1e300", "\ufeff"]))
     .map("".join),
     suffix=st.sampled_from((".csv", ".json", ".tum")),
     header=st.booleans(),
 )
+@example(text='"\n', suffix=".csv", header=False)  # a quoted newline in the header once reached the message
 def test_fuzzed_robot_logs_read_or_fail_cleanly(tmp_path, text, suffix, header):
     log = tmp_path / f"log{suffix}"
     log.write_text((HEADER if header and suffix == ".csv" else "") + text)

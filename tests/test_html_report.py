@@ -8,17 +8,8 @@ import re
 import numpy as np
 import pytest
 
-from colmap_autocal.reporting.html_report import (
-    Axes,
-    ReportData,
-    convergence_plot,
-    histogram_plot,
-    log_ticks,
-    nice_ticks,
-    render_report,
-    view_basis,
-    write_report,
-)
+from colmap_autocal.reporting.html_report import ReportData, render_report, write_report
+from colmap_autocal.reporting.svg_plots import Axes, convergence_plot, histogram_plot, log_ticks, nice_ticks, view_basis
 
 BASE_PLOTS = ("convergence-affine", "convergence-metric", "reprojection-before", "reprojection-after", "view-top",
               "view-side")

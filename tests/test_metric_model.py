@@ -8,7 +8,6 @@ from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.stratified.intrinsics import normalize_intrinsics
-from colmap_autocal.testing.linear_diac import least_squares_diac, linear_diac, linear_system
 from colmap_autocal.stratified.metric import normalize_homographies
 from colmap_autocal.stratified.metric_model import (
     infinite_homographies,
@@ -16,6 +15,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_poses,
     metric_upgrade_transform,
 )
+from colmap_autocal.testing.linear_diac import least_squares_diac, linear_diac, linear_system
 from colmap_autocal.testing.synthetic import random_scene
 
 IMAGE = (1024, 768)

@@ -2,8 +2,7 @@ import numpy as np
 import pytest
 
 from colmap_autocal import reprojection
-from colmap_autocal.testing import metrics
-from colmap_autocal.testing import synthetic
+from colmap_autocal.testing import metrics, synthetic
 from colmap_autocal.testing.synthetic import GridLines
 
 

@@ -5,10 +5,10 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal.testing import synthetic
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import read_model, write_metric_model
 from colmap_autocal.projective.incremental import read_input
+from colmap_autocal.testing import synthetic
 
 ARRAY_FIELDS = (
     "image_ids",

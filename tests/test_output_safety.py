@@ -18,7 +18,6 @@ import pytest
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, replace_folder, write_text_atomic
-from test_run_scene import assert_one_line_error, model_scene, run_cli
 
 
 def tree(root: Path) -> dict[str, str]:
@@ -42,64 +41,64 @@ def handeye_inputs(tmp_path):
 
 
 @pytest.mark.parametrize("report", ["LOG", "MODEL/images.bin", "MODEL/x.json", "MODEL"])
-def test_handeye_report_never_goes_over_or_into_its_inputs(handeye_inputs, capsys, report):
+def test_handeye_report_never_goes_over_or_into_its_inputs(handeye_inputs, report, cli, one_line_error):
     root, model, log = handeye_inputs
     before = tree(root)
     target = report.replace("LOG", str(log)).replace("MODEL", str(model))
-    code, _, err = run_cli(capsys, "handeye", str(model), str(log), "--report", target)
-    assert_one_line_error(code, err, "refusing to write the report")
+    code, _, err = cli("handeye", str(model), str(log), "--report", target)
+    one_line_error(code, err, "refusing to write the report")
     assert tree(root) == before
 
 
-def test_handeye_report_through_a_symlink_to_the_log_is_refused(handeye_inputs, capsys):
+def test_handeye_report_through_a_symlink_to_the_log_is_refused(handeye_inputs, cli, one_line_error):
     root, model, log = handeye_inputs
     (root / "out").mkdir()
     (root / "out" / "report.json").symlink_to(log)
     before = tree(root)
-    code, _, err = run_cli(capsys, "handeye", str(model), str(log), "--report", str(root / "out" / "report.json"))
-    assert_one_line_error(code, err, "refusing to write the report", "robot log")
+    code, _, err = cli("handeye", str(model), str(log), "--report", str(root / "out" / "report.json"))
+    one_line_error(code, err, "refusing to write the report", "robot log")
     assert tree(root) == before
 
 
 @pytest.mark.parametrize("command", ["handeye", "upgrade"])
-def test_an_unwritable_or_folder_report_fails_before_any_work(handeye_inputs, capsys, command):
+def test_an_unwritable_or_folder_report_fails_before_any_work(handeye_inputs, command, cli, one_line_error):
     root, model, log = handeye_inputs
     (root / "a_folder").mkdir()
     before = tree(root)
     for report, fragment in (("/proc/x.json", "cannot write the report"), (str(root / "a_folder"), "is a folder")):
         args = [str(model), str(log)] if command == "handeye" else [str(model), str(root / "out")]
         start = time.perf_counter()
-        code, _, err = run_cli(capsys, command, *args, "--report", report)
-        assert_one_line_error(code, err, fragment)
+        code, _, err = cli(command, *args, "--report", report)
+        one_line_error(code, err, fragment)
         assert time.perf_counter() - start < 2.0
         assert tree(root) == before  # no model written, no .tmp left
 
 
-def test_upgrade_output_through_a_symlink_to_the_input_is_refused(tmp_path, capsys):
-    scene, _ = model_scene(tmp_path, 4)
+def test_upgrade_output_through_a_symlink_to_the_input_is_refused(tmp_path, cli, one_line_error, model_scene):
+    scene, _ = model_scene(4)
     model = scene / "sparse" / "0"
     (tmp_path / "out").symlink_to(model)
     before = tree(scene)
-    code, _, err = run_cli(capsys, "upgrade", str(model), str(tmp_path / "out"))
-    assert_one_line_error(code, err, "refusing to write the output model")
+    code, _, err = cli("upgrade", str(model), str(tmp_path / "out"))
+    one_line_error(code, err, "refusing to write the output model")
     assert tree(scene) == before
 
 
 @pytest.mark.parametrize("link", ["autocal->images", "autocal->sparse/0", "autocal->.", "autocal/sparse->../sparse/0"])
-def test_run_never_writes_into_the_scene_inputs_through_symlinks(tmp_path, capsys, link):
-    scene, _ = model_scene(tmp_path, 4)
+def test_run_never_writes_into_the_scene_inputs_through_symlinks(link, cli, one_line_error, model_scene):
+    scene, _ = model_scene(4)
     (scene / "robot_poses.csv").write_text("image_name,tx,ty,tz,qw,qx,qy,qz\n")
     name, target = link.split("->")
     (scene / name).parent.mkdir(parents=True, exist_ok=True)
     (scene / name).symlink_to(target, target_is_directory=True)
     before = tree(scene)
-    code, _, err = run_cli(capsys, "run", str(scene))
-    assert_one_line_error(code, err, "refusing to write")
+    code, _, err = cli("run", str(scene))
+    one_line_error(code, err, "refusing to write")
     assert tree(scene) == before
 
 
-def test_a_second_run_on_a_busy_scene_says_so(tmp_path, capsys):
-    scene, _ = model_scene(tmp_path, 4)
+def test_a_second_run_on_a_busy_scene_says_so(cli, one_line_error, model_scene):
+    scene, _ = model_scene(4)
     holder = subprocess.Popen(
         [sys.executable, "-c",
          "import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDONLY); fcntl.flock(fd, fcntl.LOCK_EX); "
@@ -109,8 +108,8 @@ def test_a_second_run_on_a_busy_scene_says_so(tmp_path, capsys):
     try:
         assert holder.stdout.readline().strip() == "locked"
         before = tree(scene)
-        code, _, err = run_cli(capsys, "run", str(scene))
-        assert_one_line_error(code, err, "another colmap-autocal run or compare is working on this scene")
+        code, _, err = cli("run", str(scene))
+        one_line_error(code, err, "another colmap-autocal run or compare is working on this scene")
         assert tree(scene) == before
     finally:
         holder.kill()

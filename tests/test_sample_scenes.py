@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from colmap_autocal.testing.render import TexturedPlane, cast_rays, render, sample_texture
 from colmap_autocal.pipeline.colmap import list_images
+from colmap_autocal.testing.render import TexturedPlane, cast_rays, render, sample_texture
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_scenes"
 SCENES = ["corner", "robot_arm"]

@@ -13,11 +13,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.pipeline.colmap import DEFAULT_FOCAL_FACTOR, Intrinsics, build_database, colmap_global, colmap_incremental, reconstruct_from_images
-from colmap_autocal.testing.datasets import SYNTHETIC_CASES
+from colmap_autocal.pipeline.colmap import (
+    DEFAULT_FOCAL_FACTOR,
+    Intrinsics,
+    build_database,
+    colmap_global,
+    colmap_incremental,
+    reconstruct_from_images,
+)
 from colmap_autocal.reprojection import model_reprojection_errors as reprojection_errors
-from colmap_autocal.testing.datasets import synthesize_case
-from colmap_autocal.testing.datasets import synthesize_colmap_dataset
+from colmap_autocal.testing.datasets import SYNTHETIC_CASES, synthesize_case, synthesize_colmap_dataset
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_scenes"
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from colmap_autocal.testing import synthetic
 from colmap_autocal.reprojection import model_reprojection_rms, reprojection_rms
+from colmap_autocal.testing import synthetic
 from colmap_autocal.testing.metrics import orthogonality_deviation_deg, parallelism_deviation_deg, plane_normal
 
 IDENTITY_POSE = np.hstack([np.eye(3), np.zeros((3, 1))])

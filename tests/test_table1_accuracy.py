@@ -21,8 +21,8 @@ import numpy as np
 import pycolmap
 import pytest
 
-from colmap_autocal.testing.metrics import delta_f, delta_s, delta_uv, normalized_intrinsics
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
+from colmap_autocal.testing.metrics import delta_f, delta_s, delta_uv, normalized_intrinsics
 from colmap_autocal.testing.synthetic import random_scene
 
 SIGMA, VIEWS, TRIALS = 0.1, 10, 10

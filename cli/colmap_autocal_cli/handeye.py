@@ -7,13 +7,13 @@ import argparse
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.files import check_writable, check_outputs_apart
-from colmap_autocal.reporting.json_report import write_json_atomic
-from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_robot_log, read_timestamps, report
-from colmap_autocal.handeye.search import SIGMA_MIN
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
+from colmap_autocal.handeye.search import SIGMA_MIN
+from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import read_model
+from colmap_autocal.reporting.json_report import write_json_atomic
 
 DESCRIPTION = "globally optimal hand-eye calibration from a metric model and a robot log"
 

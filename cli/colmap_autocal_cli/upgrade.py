@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.files import check_writable, check_outputs_apart
+from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model

@@ -1,7 +1,6 @@
 """Globally optimal hand-eye calibration (Heller, Havlena and Pajdla) from a COLMAP model and a robot log."""
 
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
-from colmap_autocal.handeye.search import HandEyeResult, solve_branch_and_bound
 from colmap_autocal.handeye.calibrate import (
     CalibrationResult,
     ModelHandEyeData,
@@ -14,6 +13,7 @@ from colmap_autocal.handeye.calibrate import (
 from colmap_autocal.handeye.motions import HandEyeData, build_handeye_data
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog, read_robot_log, read_timestamps
+from colmap_autocal.handeye.search import HandEyeResult, solve_branch_and_bound
 
 __all__ = [
     "BaselineResult",

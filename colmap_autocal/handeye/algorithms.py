@@ -36,9 +36,9 @@ import highspy
 import numpy as np
 
 from colmap_autocal.handeye.geometry import (
+    EpipolarTerms,
     chirality_margin,
     cube_rotation_radius,
-    EpipolarTerms,
     epipolar_terms,
     motion_axis_perturbation,
     residual_and_chirality,

@@ -21,10 +21,10 @@ import numpy as np
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
-from colmap_autocal.handeye.search import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog
+from colmap_autocal.handeye.search import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
 from colmap_autocal.io.model import Observations
 
 logger = logging.getLogger(__name__)
@@ -244,7 +244,10 @@ def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | 
         "lp_seconds": result.lp_seconds,
         "highs_seconds": result.highs_seconds,
         "workers": result.workers,
-        "motions": [list(map(str, (data.pose_names[p], data.pose_names[q]))) if data.pose_names else [int(p), int(q)] for p, q in data.pairs],
+        "motions": [
+            [str(data.pose_names[p]), str(data.pose_names[q])] if data.pose_names else [int(p), int(q)]
+            for p, q in data.pairs
+        ],
         "correspondences": data.num_correspondences,
     }
     if result.refined is not None:

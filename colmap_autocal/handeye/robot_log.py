@@ -221,7 +221,7 @@ def _read_csv(path: Path) -> RobotLog:
     columns = [f.strip() for f in header]
     if sorted(columns) != sorted(CSV_HEADER):
         raise AutocalError(
-            f"line {line}: expected the header {','.join(CSV_HEADER)} (columns in any order), got {','.join(header)}",
+            f"line {line}: expected the header {','.join(CSV_HEADER)} (columns in any order), got {','.join(header)!r}",
             path,
         )
     # CSV_HEADER order: image_name, tx, ty, tz, qw, qx, qy, qz.

@@ -199,7 +199,8 @@ def solve_branch_and_bound(
             tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
             limit = over_limit()
             levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"]))
-            logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g", sigma, len(centers), feasible.sum(), level_lps, state["eps"])
+            logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g",
+                        sigma, len(centers), feasible.sum(), level_lps, state["eps"])
             if limit is not None:
                 stopped_by = limit
                 break

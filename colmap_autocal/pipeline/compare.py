@@ -27,13 +27,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.reprojection import model_reprojection_errors
 from colmap_autocal.io.model import observations_from_reconstruction
-from colmap_autocal.reporting.json_report import jsonable, write_json_atomic
-from colmap_autocal.pipeline.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
+from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.pipeline.colmap import Intrinsics
+from colmap_autocal.pipeline.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
+from colmap_autocal.reporting.json_report import jsonable, write_json_atomic
+from colmap_autocal.reprojection import model_reprojection_errors
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
 
 logger = logging.getLogger(__name__)

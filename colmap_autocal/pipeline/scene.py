@@ -36,12 +36,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.reprojection import model_reprojection_errors
-from colmap_autocal.io.ply import export_ply, model_arrays
-from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.handeye import (
     CalibrationResult,
     calibrate_hand_eye,
@@ -53,10 +49,14 @@ from colmap_autocal.handeye import report as handeye_report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
-from colmap_autocal.reporting.html_report import ReportData, write_report
+from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
+from colmap_autocal.io.ply import export_ply, model_arrays
+from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.projective.incremental import observations_from_database
+from colmap_autocal.reporting.html_report import ReportData, write_report
 from colmap_autocal.reporting.json_report import jsonable, upgrade_report, write_json_atomic
+from colmap_autocal.reprojection import model_reprojection_errors
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
 
 logger = logging.getLogger(__name__)

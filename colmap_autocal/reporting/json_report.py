@@ -10,6 +10,7 @@ any feasible point) become ``null``, so the file is strict JSON.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import json
 import math
 import platform
@@ -84,10 +85,8 @@ def versions() -> dict[str, str]:
     import pycolmap
     import scipy
 
-    import colmap_autocal
-
     return {
-        "colmap_autocal": colmap_autocal.__version__,
+        "colmap_autocal": importlib.metadata.version("colmap-autocal"),
         "pycolmap": pycolmap.__version__,
         "numpy": np.__version__,
         "scipy": scipy.__version__,

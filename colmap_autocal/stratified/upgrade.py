@@ -33,11 +33,11 @@ import pycolmap
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
-from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.io.model import Observations, build_reconstruction, write_reconstruction
-from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
+from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade

@@ -29,11 +29,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
-from colmap_autocal.testing.render import look_at
+from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.upgrade import bundle_adjustment_options
+from colmap_autocal.testing.render import look_at
 
 logger = logging.getLogger(__name__)
 
