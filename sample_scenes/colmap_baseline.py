@@ -23,9 +23,8 @@ import pycolmap
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.pipeline.colmap import Intrinsics, build_database, colmap_global, colmap_incremental
-from colmap_autocal.testing.datasets import SYNTHETIC_CASES
 from colmap_autocal.reprojection import model_reprojection_errors as reprojection_errors
-from colmap_autocal.testing.datasets import synthesize_case
+from colmap_autocal.testing.datasets import SYNTHETIC_CASES, synthesize_case
 
 HERE = Path(__file__).resolve().parent
 HEADER = (
