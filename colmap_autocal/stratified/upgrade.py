@@ -272,6 +272,7 @@ def upgrade_observations(
     warnings: list[str] = []
     stage_seconds: dict[str, float] = {}
     image_size = common_image_size(observations)
+    options.bounds.resolved(image_size)  # impossible ranges for this image fail here, before any numerics
 
     clock = time.perf_counter()
     projective = projective_reconstruction(observations)
