@@ -7,26 +7,29 @@ Formats, chosen by the file's extension:
   names, so a log that stores the scalar last says so by its header
   (``...,qx,qy,qz,qw``).  Blank lines and lines starting with ``#`` are ignored.
 * ``.tum`` or ``.txt``: a TUM trajectory, rows ``timestamp tx ty tz qx qy qz qw``
-  (scalar LAST, as TUM defines it).  Rows carry no image names, so images are
-  matched by time: each image's timestamp is taken from ``image_timestamps`` when
-  given (CLI: ``--timestamps FILE`` with rows ``image_name,timestamp``), otherwise
-  from its name, whose stem (``1305031102.175304.png`` -> ``1305031102.175304``)
-  must be a number of seconds (an integer stem of 16 or more digits is read as
-  nanoseconds, the ROS convention).  The nearest row within ``max_time_offset``
-  seconds is used, without interpolation; images farther from every row get no pose.
-* ``.json`` (and ``.yaml``/``.yml`` when PyYAML is importable): either a mapping
-  ``{image_name: 4x4}`` or a list of ``{"image_name": ..., "base_from_gripper": 4x4}``.
+  (scalar LAST, as TUM defines it).
+* a ROS bag (``.bag``, a ROS 2 bag folder, ``.db3``/``.mcap``): poses from a PoseStamped
+  topic or the /tf chain between two frames (rosbag_log.py, ``bag=BagTopics(...)``).
+* ``.json`` or ``.yaml``/``.yml``: either a mapping ``{image_name: 4x4}`` or a list of
+  ``{"image_name": ..., "base_from_gripper": 4x4}``; YAML may also be the sample file
+  of easy_handeye or MoveIt Calibration (calibration_samples.py), which names no
+  images: sample k is the k-th of the given ``image_names`` in name order (the
+  capture order of names like frame_0001.png), and the counts must agree.
+
+Trajectories (TUM, bags) carry no image names, so images are matched by time: each
+image's timestamp is taken from ``image_timestamps`` when given (CLI: ``--timestamps
+FILE`` with rows ``image_name,timestamp``), otherwise from its name, whose stem
+(``1305031102.175304.png`` -> ``1305031102.175304``) must be a number of seconds (an
+integer stem of 16 or more digits is read as nanoseconds, the ROS convention), plus
+``time_offset`` (time_offset.py estimates it).  Between two rows both within
+``max_time_offset`` seconds the pose is interpolated (SLERP, trajectory.py), else the
+nearest row within ``max_time_offset`` is used; images farther from every row get no pose.
 
 Files are UTF-8 text (a byte-order mark is dropped) or UTF-16 with its byte-order
-mark; anything else is refused naming the first bad byte.  JSON objects with a key
-twice are refused rather than silently keeping the last value.
-
-Units are kept as given: the hand-eye translation comes out in the log's units;
-translations beyond ``MAX_TRANSLATION`` are refused as corrupt.
-Quaternions whose norm is within ``QUATERNION_NORM_TOL`` of 1 are normalized (logs
-print 4-6 decimals); farther ones are errors, as they are not rotations.  Matrices
-must have the last row (0, 0, 0, 1) and a rotation block within ``ROTATION_TOL`` of
-orthonormal with determinant +1; such a block is projected onto SO(3).
+mark; anything else is refused naming the first bad byte.  JSON objects and YAML
+mappings with a key twice are refused rather than silently keeping the last value.
+Pose values are checked as log_values.py says; units are kept as given: the hand-eye
+translation comes out in the log's units.  ``invert``: the log holds gripper_from_base.
 """
 
 from __future__ import annotations
@@ -38,23 +41,23 @@ import json
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.handeye.calibration_samples import load_yaml, sample_poses
+from colmap_autocal.handeye.log_values import check_transform, parse_floats, pose
+from colmap_autocal.handeye.rosbag_log import BagTopics, is_bag, read_bag_trajectory
+from colmap_autocal.handeye.trajectory import Trajectory, inverted, poses_at, sorted_trajectory
 
 logger = logging.getLogger(__name__)
 
 CSV_HEADER = ("image_name", "tx", "ty", "tz", "qw", "qx", "qy", "qz")
-QUATERNION_NORM_TOL = 1e-3
-ROTATION_TOL = 1e-3
-LAST_ROW_TOL = 1e-9
 DEFAULT_MAX_TIME_OFFSET = 0.02  # seconds
+TRAJECTORY_SUFFIXES = (".tum", ".txt")
 NANOSECOND_DIGITS = 16
-MAX_TRANSLATION = 1e9  # robot units: beyond any workcell in mm, a corrupt or misparsed value
 MAX_TEXT_BYTES = 512 * 2**20  # a log this large is not a robot log; refuse before reading it into memory
 # A scalar-last log read as scalar-first: the column read as qz is never negative (the writer's
 # sign convention for its scalar) while the one read as qw is.  Below this many rows, chance.
@@ -126,12 +129,6 @@ def _csv_rows(text: str, path: Path) -> list[tuple[int, list[str]]]:
         raise AutocalError(f"not a valid CSV file ({error})", path) from None
 
 
-def _check_translation(t: np.ndarray, path: Path, where: str) -> None:
-    if not np.all(np.abs(t) <= MAX_TRANSLATION):
-        raise AutocalError(
-            f"{where}: translation {t.tolist()} is beyond {MAX_TRANSLATION:g} robot units (corrupt or misparsed?)",
-            path,
-        )
 
 
 def _warn_if_scalar_last(q_wxyz: np.ndarray, path: Path) -> None:
@@ -144,61 +141,12 @@ def _warn_if_scalar_last(q_wxyz: np.ndarray, path: Path) -> None:
         )
 
 
-def _rotation_from_quaternion(q_wxyz: np.ndarray, path: Path, where: str) -> np.ndarray:
-    """R of a unit quaternion (w, x, y, z); small norm errors are normalized (module doc)."""
-    norm = float(np.linalg.norm(q_wxyz))
-    if not math.isfinite(norm) or abs(norm - 1.0) > QUATERNION_NORM_TOL:
-        raise AutocalError(
-            f"{where}: quaternion norm is {norm:.6g}, not 1 (tolerance {QUATERNION_NORM_TOL:g}); "
-            "is the column order qw,qx,qy,qz?",
-            path,
-        )
-    w, x, y, z = q_wxyz / norm
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def _check_transform(matrix: object, path: Path, where: str) -> np.ndarray:
-    try:
-        m = np.asarray(matrix, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        raise AutocalError(f"{where}: base_from_gripper is not a 4x4 matrix of numbers", path) from None
-    if m.shape != (4, 4):
-        raise AutocalError(f"{where}: base_from_gripper has shape {m.shape}, expected 4x4", path)
-    if not np.all(np.isfinite(m)):
-        raise AutocalError(f"{where}: base_from_gripper holds a non-finite value", path)
-    _check_translation(m[:3, 3], path, where)
-    if np.max(np.abs(m[3] - [0, 0, 0, 1])) > LAST_ROW_TOL:
-        raise AutocalError(f"{where}: the last row of base_from_gripper is {m[3].tolist()}, expected [0, 0, 0, 1]", path)
-    r = m[:3, :3]
-    error = float(np.max(np.abs(r.T @ r - np.eye(3))))
-    if error > ROTATION_TOL or np.linalg.det(r) <= 0:
-        raise AutocalError(
-            f"{where}: the rotation block is not a rotation (|R^T R - I| = {error:.3g}, det = {np.linalg.det(r):.3g}; "
-            f"tolerance {ROTATION_TOL:g})",
-            path,
-        )
-    uu, _, vt = np.linalg.svd(r)
-    out = m.copy()
-    out[:3, :3] = uu @ vt
-    return out
 
 
-def _pose(t: Sequence[float], q_wxyz: Sequence[float], path: Path, where: str) -> np.ndarray:
-    _check_translation(np.asarray(t, float), path, where)
-    out = np.eye(4)
-    out[:3, :3] = _rotation_from_quaternion(np.asarray(q_wxyz, float), path, where)
-    out[:3, 3] = t
-    return out
 
 
-def _parse_floats(fields: Sequence[str], path: Path, where: str) -> np.ndarray:
-    try:
-        values = np.array([float(f) for f in fields])
-    except ValueError:
-        raise AutocalError(f"{where}: malformed row, expected numbers but got {list(fields)}", path) from None
-    if not np.all(np.isfinite(values)):
-        raise AutocalError(f"{where}: malformed row, non-finite value in {list(fields)}", path)
-    return values
 
 
 def _finish(names: list[str], poses: list[np.ndarray], where: list[str], path: Path) -> RobotLog:
@@ -234,9 +182,9 @@ def _read_csv(path: Path) -> RobotLog:
         name = row[0].strip()
         if not name:
             raise AutocalError(f"{w}: malformed row, empty image_name", path)
-        values = _parse_floats(row[1:], path, w)
+        values = parse_floats(row[1:], path, w)
         names.append(name)
-        poses.append(_pose(values[:3], values[3:], path, w))
+        poses.append(pose(values[:3], values[3:], path, w))
         where.append(w)
         quaternions.append(values[3:])
     if columns.index("qw") < columns.index("qz"):  # a header saying scalar last needs no hint
@@ -258,7 +206,7 @@ def _read_entries(data: object, path: Path) -> RobotLog:
         raise AutocalError("expected a mapping image_name -> 4x4 matrix or a list of {image_name, base_from_gripper}", path)
     for name, matrix, w in items:
         names.append(name)
-        poses.append(_check_transform(matrix, path, w))
+        poses.append(check_transform(matrix, path, w))
         where.append(w)
     return _finish(names, poses, where, path)
 
@@ -290,18 +238,27 @@ def _read_json(path: Path) -> RobotLog:
     return _read_entries(data, path)
 
 
-def _read_yaml(path: Path) -> RobotLog:
-    try:
-        import yaml
-    except ImportError:
-        raise AutocalError("reading YAML needs PyYAML (pip install pyyaml); or give the log as CSV or JSON", path) from None
-    try:
-        data = yaml.safe_load(_read_text(path, "robot log"))
-    except yaml.YAMLError as error:
-        raise AutocalError(f"not valid YAML ({error})", path) from None
-    except RecursionError:
-        raise AutocalError("not a robot log: YAML nested too deeply", path) from None
-    return _read_entries(data, path)
+def _read_yaml(path: Path, image_names: Sequence[str] | None) -> RobotLog:
+    data = load_yaml(_read_text(path, "robot log"), path)
+    samples = sample_poses(data, path)
+    if samples is None:
+        return _read_entries(data, path)
+    return _name_samples(samples, image_names, path)
+
+
+def _name_samples(samples: list[tuple[str, np.ndarray]], image_names: Sequence[str] | None, path: Path) -> RobotLog:
+    """Sample k is the k-th image in name order (the file has no names): the counts must agree."""
+    if image_names is None:
+        raise AutocalError("the samples carry no image names: sample k is the k-th image, the image names are needed", path)
+    ordered = sorted(image_names)
+    if len(ordered) != len(samples):
+        raise AutocalError(
+            f"{len(samples)} samples but {len(ordered)} images: sample k is the k-th image in name order, so the "
+            "counts must agree (or give a CSV log with image names)",
+            path,
+        )
+    logger.info("%s: sample k taken as image k in name order (%s first)", path, ordered[0])
+    return _finish(ordered, [m for _, m in samples], [f"{w} ('{n}')" for (w, _), n in zip(samples, ordered)], path)
 
 
 def timestamp_from_name(name: str) -> float | None:
@@ -329,22 +286,16 @@ def read_timestamps(path: str | Path) -> dict[str, float]:
             continue
         if len(row) != 2:
             raise AutocalError(f"line {line}: malformed row, expected image_name,timestamp", path)
-        stamp = _parse_floats(row[1:], path, f"line {line}")[0]
+        stamp = parse_floats(row[1:], path, f"line {line}")[0]
         if row[0].strip() in out:
             raise AutocalError(f"line {line}: image '{row[0].strip()}' appears twice", path)
         out[row[0].strip()] = float(stamp)
     return out
 
 
-def _read_tum(
-    path: Path,
-    image_names: Sequence[str] | None,
-    image_timestamps: Mapping[str, float] | None,
-    max_time_offset: float,
-) -> RobotLog:
-    if image_names is None:
-        raise AutocalError("a TUM trajectory is matched to images by time: the model's image names are needed", path)
-    stamps, poses, lines = [], [], []
+def read_tum_trajectory(path: Path) -> Trajectory:
+    """The rows of a TUM file ``timestamp tx ty tz qx qy qz qw`` in time order."""
+    stamps, poses, where = [], [], []
     for line, text in enumerate(_read_text(path, "robot log").splitlines(), start=1):
         text = text.strip()
         if not text or text.startswith("#"):
@@ -353,43 +304,66 @@ def _read_tum(
         w = f"line {line}"
         if len(fields) != 8:
             raise AutocalError(f"{w}: malformed row, {len(fields)} fields instead of 8 (timestamp tx ty tz qx qy qz qw)", path)
-        values = _parse_floats(fields, path, w)
+        values = parse_floats(fields, path, w)
         stamps.append(values[0])
         # TUM stores the quaternion scalar last.
-        poses.append(_pose(values[1:4], [values[7], values[4], values[5], values[6]], path, w))
-        lines.append(line)
-    if not stamps:
-        raise AutocalError("the trajectory holds no poses", path)
-    stamps_arr = np.array(stamps)
-    order = np.argsort(stamps_arr, kind="stable")
-    sorted_stamps = stamps_arr[order]
-    duplicated = np.flatnonzero(np.diff(sorted_stamps) == 0)
-    if len(duplicated):
-        a, b = order[duplicated[0]], order[duplicated[0] + 1]
-        raise AutocalError(f"lines {lines[a]} and {lines[b]} have the same timestamp {stamps_arr[a]}", path)
-    names, chosen, where, unnamed = [], [], [], []
+        poses.append(pose(values[1:4], [values[7], values[4], values[5], values[6]], path, w))
+        where.append(w)
+    return sorted_trajectory(np.array(stamps), np.array(poses).reshape(-1, 4, 4), where, path)
+
+
+def image_stamps(
+    image_names: Sequence[str], image_timestamps: Mapping[str, float] | None, source: Path | None
+) -> dict[str, float]:
+    """Each image's timestamp: from the mapping when given, else from its name (module doc)."""
+    stamps = {}
+    unnamed = []
     for name in image_names:
         stamp = image_timestamps.get(name) if image_timestamps is not None else timestamp_from_name(name)
         if stamp is None:
             unnamed.append(name)
-            continue
-        k = int(np.searchsorted(sorted_stamps, stamp))
-        near = [c for c in (k - 1, k) if 0 <= c < len(sorted_stamps)]
-        best = min(near, key=lambda c: abs(sorted_stamps[c] - stamp))
-        if abs(sorted_stamps[best] - stamp) <= max_time_offset:
-            names.append(name)
-            chosen.append(poses[order[best]])
-            where.append(f"line {lines[order[best]]}")
+        else:
+            stamps[name] = float(stamp)
     if unnamed and image_timestamps is None:
         raise AutocalError(
             f"{len(unnamed)} image name(s) such as '{unnamed[0]}' hold no timestamp; give a timestamps file "
             "(image_name,timestamp)",
-            path,
+            source,
         )
     if unnamed:
         logger.warning("%d image(s) such as %s have no timestamp in the mapping", len(unnamed), unnamed[0])
-    logger.info("matched %d of %d images to the trajectory within %.3g s", len(names), len(image_names), max_time_offset)
-    return _finish(names, chosen, where, path) if names else RobotLog((), np.zeros((0, 4, 4)), (), path)
+    return stamps
+
+
+def log_from_trajectory(
+    trajectory: Trajectory,
+    stamps: Mapping[str, float],
+    *,
+    max_time_offset: float = DEFAULT_MAX_TIME_OFFSET,
+    time_offset: float = 0.0,
+) -> RobotLog:
+    """The pose of each image at its timestamp + ``time_offset`` on the log's clock (module doc)."""
+    names = list(stamps)
+    times = np.array([stamps[n] for n in names], float) + time_offset
+    poses, valid, nearest = poses_at(trajectory, times, max_time_offset)
+    keep = np.flatnonzero(valid)
+    logger.info(
+        "matched %d of %d images to the trajectory within %.3g s (time offset %.4g s)",
+        len(keep), len(names), max_time_offset, time_offset,
+    )
+    if not len(keep):
+        return RobotLog((), np.zeros((0, 4, 4)), (), trajectory.source)
+    where = [trajectory.where[nearest[k]] for k in keep]
+    return _finish([names[k] for k in keep], list(poses[keep]), where, trajectory.source)
+
+
+def read_trajectory(path: str | Path, bag: BagTopics | None = None) -> Trajectory | None:
+    """The timed trajectory of a TUM file or a ROS bag; None for the formats keyed by image name."""
+    path = Path(path)
+    if is_bag(path):
+        return read_bag_trajectory(path, bag or BagTopics())
+    _check_file(path, "robot log")
+    return read_tum_trajectory(path) if path.suffix.lower() in TRAJECTORY_SUFFIXES else None
 
 
 def read_robot_log(
@@ -398,21 +372,39 @@ def read_robot_log(
     image_names: Sequence[str] | None = None,
     image_timestamps: Mapping[str, float] | None = None,
     max_time_offset: float = DEFAULT_MAX_TIME_OFFSET,
+    time_offset: float = 0.0,
+    invert: bool = False,
+    bag: BagTopics | None = None,
 ) -> RobotLog:
     """Read a robot log in any of the formats of the module docstring.
 
-    ``image_names`` (the model's) and ``image_timestamps`` are used only to match a
-    TUM trajectory by time.
+    ``image_names`` (the model's) are needed to match a trajectory (TUM, bag) by time,
+    with ``image_timestamps``, ``max_time_offset`` and ``time_offset`` (seconds added
+    to an image's time to get the log's), and to name the samples of a file without
+    names.  ``invert``: the log holds gripper_from_base.
     """
     path = Path(path)
-    _check_file(path, "robot log")
+    trajectory = read_trajectory(path, bag)
+    if trajectory is not None:
+        if image_names is None:
+            raise AutocalError("a trajectory is matched to images by time: the model's image names are needed", path)
+        if invert:
+            trajectory = inverted(trajectory)
+        stamps = image_stamps(image_names, image_timestamps, path)
+        return log_from_trajectory(trajectory, stamps, max_time_offset=max_time_offset, time_offset=time_offset)
+    log = _read_named(path, image_names)
+    return replace(log, base_from_gripper=np.linalg.inv(log.base_from_gripper)) if invert else log
+
+
+def _read_named(path: Path, image_names: Sequence[str] | None) -> RobotLog:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return _read_csv(path)
     if suffix == ".json":
         return _read_json(path)
     if suffix in (".yaml", ".yml"):
-        return _read_yaml(path)
-    if suffix in (".tum", ".txt"):
-        return _read_tum(path, image_names, image_timestamps, max_time_offset)
-    raise AutocalError(f"unknown robot log format '{suffix}' (expected .csv, .tum/.txt, .json, .yaml)", path)
+        return _read_yaml(path, image_names)
+    raise AutocalError(
+        f"unknown robot log format '{suffix}' (expected .csv, .tum/.txt, .json, .yaml, a ROS .bag or ROS 2 bag folder)",
+        path,
+    )
