@@ -7,10 +7,12 @@ import argparse
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_robot_log, read_timestamps, report
+from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_timestamps, report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
+from colmap_autocal.handeye.rosbag_log import BagTopics
 from colmap_autocal.handeye.search import SIGMA_MIN
+from colmap_autocal.handeye.time_offset import SyncedLog, read_synchronized_log
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import read_model
 from colmap_autocal.reporting.json_report import write_json_atomic
@@ -24,7 +26,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "robot_log",
         help="robot log: CSV image_name,tx,ty,tz,qw,qx,qy,qz (base_from_gripper), TUM trajectory (.tum/.txt), "
-        "or JSON/YAML 4x4 matrices by image name",
+        "JSON/YAML 4x4 matrices by image name, easy_handeye or MoveIt samples (.yaml), or a ROS bag",
     )
     parser.add_argument("--report", help="write the JSON report to this file")
     parser.add_argument("--baselines", action="store_true", help="add the OpenCV methods' results to the report")
@@ -41,9 +43,41 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--refine-intrinsics", action="store_true",
         help="the bundle refinement also frees fx, fy, cx, cy (when the model's K is doubtful)",
     )
-    parser.add_argument("--timestamps", help="CSV image_name,timestamp for matching a TUM trajectory")
+    add_robot_log_arguments(parser)
     parser.add_argument("--skip-missing", action="store_true", help="ignore log images that are not in the model")
     parser.set_defaults(func=run_command)
+
+
+def add_robot_log_arguments(parser: argparse.ArgumentParser) -> None:
+    """How to read the robot log: shared by `handeye` and `run`."""
+    parser.add_argument("--timestamps", help="CSV image_name,timestamp for matching a trajectory (TUM, bag) by time")
+    parser.add_argument("--time-offset", type=float, metavar="S",
+                        help="seconds added to an image's time to get the log's (default: estimated for a TUM/bag log)")
+    parser.add_argument("--invert", action="store_true", help="the log holds gripper_from_base, not base_from_gripper")
+    parser.add_argument("--pose-topic", metavar="TOPIC", help="bag: the geometry_msgs/PoseStamped topic of the gripper")
+    parser.add_argument("--tf-frames", nargs=2, metavar=("BASE", "GRIPPER"), help="bag: the /tf frames of base and gripper")
+
+
+def bag_topics(args: argparse.Namespace) -> BagTopics:
+    base, gripper = args.tf_frames or (None, None)
+    return BagTopics(args.pose_topic, base, gripper, getattr(args, "image_topic", None))
+
+
+def sync_lines(synced: SyncedLog) -> list[str]:
+    """What was done to the robot log's clock and direction, for the console."""
+    lines = []
+    if synced.estimate is not None:
+        e = synced.estimate
+        lines.append(f"robot log time offset {e.offset * 1e3:+.1f} ms (estimated over +-{e.window:g} s on {e.images} images; "
+                     f"fast hand-eye residual {e.residual_at_zero:.3g} at 0, {e.residual:.3g} at the estimate; "
+                     "--time-offset S fixes it)")
+    elif synced.time_offset:
+        lines.append(f"robot log time offset {synced.time_offset * 1e3:+.1f} ms (given)")
+    if synced.direction is not None and synced.direction.looks_inverted:
+        d = synced.direction
+        lines.append(f"warning: the robot log looks inverted (residual {d.residual:.3g} as read, {d.residual_inverted:.3g} "
+                     "inverted): is it gripper_from_base? then pass --invert")
+    return lines
 
 
 def _matrix(m: np.ndarray) -> str:
@@ -59,7 +93,11 @@ def run_command(args: argparse.Namespace) -> int:
         check_writable(args.report, "report")
     observations = read_model(args.model)
     timestamps = read_timestamps(args.timestamps) if args.timestamps else None
-    log = read_robot_log(args.robot_log, image_names=observations.image_names, image_timestamps=timestamps)
+    synced = read_synchronized_log(
+        args.robot_log, observations.image_names, observations.cam_from_world, image_timestamps=timestamps,
+        time_offset=args.time_offset, invert=args.invert, bag=bag_topics(args),
+    )
+    log = synced.log
     data = handeye_data_from_model(
         observations, log, skip_unknown=args.skip_missing, max_correspondences=args.max_correspondences
     )
@@ -70,6 +108,8 @@ def run_command(args: argparse.Namespace) -> int:
     if args.report:
         write_json_atomic(args.report, report(result, data, model=args.model, robot_log=args.robot_log))
     status = "certified" if result.certified else f"NOT certified (stopped by {result.stopped_by})"
+    for line in sync_lines(synced):
+        print(line)
     print(f"hand-eye calibration: {data.num_motions} motions, {data.num_correspondences} correspondences")
     print("cam_from_gripper (translation in robot units):")
     print(_matrix(result.cam_from_gripper))
