@@ -9,6 +9,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import TextIO
 
 import numpy as np
@@ -16,7 +17,10 @@ import numpy as np
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
-from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult, run_scene
+from colmap_autocal.handeye.rosbag_log import extract_images
+from colmap_autocal.handeye.time_offset import RobotLogOptions
+from colmap_autocal.pipeline.scene import IMAGES_FOLDER, SceneOptions, SceneProgress, SceneResult, run_scene
+from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 
@@ -135,6 +139,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
                         help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
     parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
+    parser.add_argument("--robot-log", metavar="PATH",
+                        help="robot log in any format (CSV, TUM, JSON/YAML, samples, ROS bag) instead of SCENE/robot_poses.csv")
+    parser.add_argument("--image-topic", metavar="TOPIC",
+                        help="bag: write this Image/CompressedImage topic into SCENE/images/ named by stamp (ns) first")
+    add_robot_log_arguments(parser)
     parser.set_defaults(func=run_command, text=False)
 
 
@@ -147,6 +156,10 @@ def scene_options(args: argparse.Namespace) -> SceneOptions:
     return SceneOptions(
         upgrade=options_from_args(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
         handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds,
+        robot_log=RobotLogOptions(
+            path=Path(args.robot_log) if args.robot_log else None, timestamps=Path(args.timestamps) if args.timestamps else None,
+            time_offset=args.time_offset, invert=args.invert, bag=bag_topics(args),
+        ),
     )
 
 
@@ -194,6 +207,10 @@ def summary(result: SceneResult) -> str:
 
 def run_command(args: argparse.Namespace) -> int:
     options = scene_options(args)
+    if args.image_topic:
+        if not args.robot_log:
+            raise AutocalError("--image-topic reads the bag given by --robot-log")
+        extract_images(Path(args.robot_log), args.image_topic, Path(args.scene) / IMAGES_FOLDER)
     with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
         with GapProgress({"affine": options.upgrade.affine_epsilon, "metric": options.upgrade.metric_epsilon}) as gap:
             result = run_scene(args.scene, options, progress=ConsoleProgress(gap))

@@ -157,3 +157,29 @@ def read_synchronized_log(
         cams = _model_poses([log.image_names[k] for k in known], image_names, cam_from_world)
         direction = check_direction(log.base_from_gripper[known], cams, path)
     return SyncedLog(log, offset, estimate, direction)
+
+
+@dataclass(frozen=True)
+class RobotLogOptions:
+    """How a scene run reads its robot log (defaults: SCENE/robot_poses.csv as written)."""
+
+    path: Path | None = None  # any format of robot_log.py; None: the scene's robot_poses.csv
+    timestamps: Path | None = None  # CSV image_name,timestamp for a timed log
+    time_offset: float | None = None  # None: estimated for a timed log
+    invert: bool = False  # the log holds gripper_from_base
+    bag: BagTopics | None = None
+
+
+def sync_report(synced: SyncedLog) -> dict:
+    """The report's account of the time offset and the direction check."""
+    e, d = synced.estimate, synced.direction
+    return {
+        "time_offset_seconds": synced.time_offset,
+        "time_offset_estimated": e is not None,
+        "residual_at_zero_offset": None if e is None else e.residual_at_zero,
+        "residual_at_offset": None if e is None else e.residual,
+        "offset_images": None if e is None else e.images,
+        "residual_as_read": None if d is None else d.residual,
+        "residual_inverted": None if d is None else d.residual_inverted,
+        "looks_inverted": None if d is None else d.looks_inverted,
+    }

@@ -44,11 +44,13 @@ from colmap_autocal.handeye import (
     handeye_data_from_model,
     match_log_to_model,
     read_robot_log,
+    read_timestamps,
 )
 from colmap_autocal.handeye import report as handeye_report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.time_offset import RobotLogOptions, read_synchronized_log, sync_report
 from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
 from colmap_autocal.io.ply import export_ply, model_arrays
@@ -95,6 +97,7 @@ class SceneOptions:
     handeye_workers: int | None = None  # processes of the hand-eye search (None: all CPUs)
     # The full rotation search takes minutes on 2 cores; past this it stops, reported uncertified.
     handeye_max_seconds: float | None = DEFAULT_MAX_SECONDS
+    robot_log: RobotLogOptions = field(default_factory=RobotLogOptions)  # another log, its clock and direction
 
 
 @dataclass(frozen=True, eq=False)
@@ -254,8 +257,15 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         logger.warning("%d model image(s) are not in SCENE/images/, e.g. %s", len(missing), missing[0])
 
     log = None
-    if paths["robot_log"].is_file():
-        log = read_robot_log(paths["robot_log"])
+    log_options = options.robot_log
+    log_path = log_options.path or paths["robot_log"]
+    stamps = read_timestamps(log_options.timestamps) if log_options.timestamps else None
+    log_args = {"image_timestamps": stamps, "invert": log_options.invert, "bag": log_options.bag}
+    if log_options.path is not None or log_path.is_file():
+        # Checked before the upgrade, at the given offset; the metric model then fixes the offset and direction.
+        log = read_robot_log(
+            log_path, image_names=observations.image_names, time_offset=log_options.time_offset or 0.0, **log_args
+        )
         match_log_to_model(log, observations.image_names, skip_unknown=options.skip_missing_poses)
 
     progress.step("stratified upgrade", 0, 1)
@@ -273,7 +283,10 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         clock = time.perf_counter()
         progress.step("hand-eye branch and bound", 0, 1)
         metric = observations_from_reconstruction(upgrade.reconstruction, source=paths["sparse"])
-        data = handeye_data_from_model(metric, log, skip_unknown=options.skip_missing_poses)
+        synced = read_synchronized_log(
+            log_path, metric.image_names, metric.cam_from_world, time_offset=log_options.time_offset, **log_args
+        )
+        data = handeye_data_from_model(metric, synced.log, skip_unknown=options.skip_missing_poses)
         handeye = calibrate_hand_eye(
             data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds
         )
@@ -295,8 +308,9 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
             for label, e in (("before", errors_before), ("after", errors_after))
         },
         "handeye": None if handeye is None else handeye_report(
-            handeye, data, model=paths["sparse"], robot_log=paths["robot_log"]
+            handeye, data, model=paths["sparse"], robot_log=log_path
         ),
+        "robot_log_sync": None if handeye is None else sync_report(synced),
     })
 
     clock = time.perf_counter()
