@@ -97,7 +97,8 @@ def test_search_in_a_prior_cube_matches_the_ground_truth(noise, seed):
         data, initial=_best_baseline(data), sigma_min=0.0125, workers=1, root_center=center, root_half_side=0.1,
         lower_bound=False,
     )
-    assert result.certified and result.stopped_by == "sigma_min"
+    # Without the lower bound nothing is proven but for noise-free data (residual below the 1e-6 floor).
+    assert result.stopped_by == "sigma_min" and result.certified == (noise == 0)
     rotation_error, translation_error = _errors(result.cam_from_gripper, truth)
     residual, chiral = solution_residual(data, result.cam_from_gripper)
     assert chiral
@@ -124,15 +125,17 @@ def test_search_without_a_starting_point_finds_candidates_itself():
     assert result.residual_linf_rad <= true_residual + 1e-9
 
 
-def test_full_search_from_all_rotations_is_certified_and_lower_bound_is_valid():
+def test_full_search_from_all_rotations_reaches_sigma_min_and_lower_bound_is_valid():
     """Algorithm 3 over [-pi, pi]^3 with a very coarse sigma_min (speed): levels pi .. pi/8, the cubes
-    meeting the ball B_pi only; the certified lower bound is below the optimum."""
+    meeting the ball B_pi only; the proven lower bound is below the optimum.  Cubes of half-side pi/8
+    cannot refute any eps (lower bound 0), so the gap is not closed and the result is not certified."""
     scene = ball_scene(0, 5e-4, n_points=30, n_poses=5, seed=31)
     data = _data(scene)
     truth = scene.cam_from_gripper
     true_residual, _ = solution_residual(data, truth)
     result = calibrate_hand_eye(data, sigma_min=0.3, workers=1, baselines=True)
-    assert result.certified
+    assert result.stopped_by == "sigma_min" and not result.certified
+    assert "gap not closed" in result.stop_reason
     assert len(result.baselines) == 5
     assert result.residual_linf_rad <= true_residual + 1e-9
     assert result.residual_linf_rad <= min(b.residual_linf_rad for b in result.baselines) + 1e-12
@@ -150,6 +153,7 @@ def test_limits_give_an_uncertified_result():
     result = calibrate_hand_eye(data, workers=1, max_nodes=200)
     assert not result.certified and result.stopped_by == "node_limit"
     assert result.lower_bound_rad == 0.0
+    assert "node_limit" in result.stop_reason
 
 
 def test_batch_verdicts_do_not_depend_on_hints_or_batching():
@@ -174,7 +178,8 @@ def test_batch_verdicts_do_not_depend_on_hints_or_batching():
 
 def test_lower_bound_is_below_the_optimum_of_a_small_full_search():
     """The certificate's bisection (cubes refuted at an eps are not retested below it) stays below the optimum,
-    itself at most the true X's residual; a search with the true X as the start cannot end above it."""
+    itself at most the true X's residual; a search with the true X as the start cannot end above it.
+    At sigma_min 0.002 the last cubes' band widening leaves the gap open (about 60 % of the residual)."""
     scene = ball_scene(0, 5e-3, n_points=30, n_poses=5, seed=32)
     data = _data(scene)
     truth = scene.cam_from_gripper
@@ -183,8 +188,9 @@ def test_lower_bound_is_below_the_optimum_of_a_small_full_search():
     result = solve_branch_and_bound(
         data, initial=truth, sigma_min=0.002, workers=1, root_center=center, root_half_side=0.03
     )
-    assert result.certified
+    assert result.stopped_by == "sigma_min" and not result.certified
     assert 0.0 < result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
+    assert result.gap_rad > result.gap_tolerance_rad
     assert result.lower_bound_lps > 0
 
 

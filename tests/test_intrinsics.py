@@ -4,12 +4,17 @@ import pytest
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.stratified.intrinsics import (
     IntrinsicsBounds,
+    contract_diac_box,
     diac_box,
+    diac_from_parameters,
     diac_matrix,
     diac_min_eigenvalue,
     diac_vector,
     intrinsics_from_diac,
+    nearest_parameters,
     normalize_intrinsics,
+    parameter_box,
+    parameters_from_diac,
     pixel_intrinsics,
 )
 
@@ -124,3 +129,31 @@ def test_parameters_at_bounds():
     assert bounds.parameters_at_bounds(K, IMAGE) == ()
     K[0, 1] = 5.0  # skew fixed at 0 by the user
     assert bounds.parameters_at_bounds(K, IMAGE) == ("skew",)
+
+
+def test_contraction_keeps_every_K_of_the_ranges_and_drops_boxes_without_one():
+    """Sub-boxes of the DIAC box around omega(K) for random K of the ranges: the contracted box still holds
+    omega(K); a corner of the DIAC box, where no K of the ranges maps, is dropped."""
+    bounds = IntrinsicsBounds(fx=(800, 1200), fy=(700, 1300), cx=(400, 600), cy=(300, 420), skew=(-0.05, 0.02))
+    lower, upper = diac_box(bounds, IMAGE)
+    p_lower, p_upper = parameter_box(bounds, IMAGE)
+    rng = np.random.default_rng(4)
+    for _ in range(2000):
+        p = rng.uniform(p_lower, p_upper)
+        w = diac_from_parameters(p)
+        np.testing.assert_allclose(parameters_from_diac(w), p, rtol=1e-9, atol=1e-12)
+        width = (upper - lower) * rng.uniform(0.0, 0.05, (2, 5))
+        box = contract_diac_box(w - width[0], w + width[1], p_lower, p_upper)
+        assert box is not None and np.all(box[0] <= w) and np.all(w <= box[1])
+        assert np.all(box[0] >= w - width[0]) and np.all(box[1] <= w + width[1])
+    assert contract_diac_box(lower, lower + 0.05 * (upper - lower), p_lower, p_upper) is None
+
+
+def test_nearest_parameters_clips_the_K_into_the_ranges():
+    bounds = IntrinsicsBounds(fx=(800, 1200), fy=(800, 1200))
+    p_lower, p_upper = parameter_box(bounds, IMAGE)
+    outside = normalize_intrinsics(np.array([[1500.0, 60.0, 512.0], [0, 700.0, 384.0], [0, 0, 1]]), IMAGE)
+    p = nearest_parameters(diac_vector(outside @ outside.T), p_lower, p_upper)
+    K = pixel_intrinsics(intrinsics_from_diac(diac_matrix(diac_from_parameters(p))), IMAGE)
+    np.testing.assert_allclose([K[0, 0], K[1, 1], K[0, 1] / K[0, 0]], [1200.0, 800.0, 0.01], rtol=1e-9)
+    assert nearest_parameters(np.array([1.0, 2.0, 0.0, 1.0, 0.0]), p_lower, p_upper) is None  # indefinite omega

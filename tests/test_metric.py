@@ -177,10 +177,29 @@ def test_node_limit_is_not_certified():
 
 
 def test_estimate_on_the_bounds_is_reported():
+    """True fx 1000, fy 1020 above the ranges: the K returned is inside them (the optimum of the DIAC box,
+    fx 931, skew -0.027, is not a K of the ranges), its (24) is the upper bound, and the lower bound is
+    below (24) at every sampled K of the ranges."""
     H = homographies(np.random.default_rng(12), 5)
-    result = metric_upgrade(H, IMAGE, IntrinsicsBounds(fx=(600, 900), fy=(600, 900)))
-    assert result.certified
-    assert "fx" in result.message and "fy" in result.message
+    bounds = IntrinsicsBounds(fx=(600, 900), fy=(600, 900))
+    result = metric_upgrade(H, IMAGE, bounds, max_nodes=300)
+    K = result.K
+    assert 600 * (1 - 1e-9) <= K[0, 0] <= 900 * (1 + 1e-9) and 600 * (1 - 1e-9) <= K[1, 1] <= 900 * (1 + 1e-9)
+    assert abs(K[0, 1] / K[0, 0]) <= 0.01 * (1 + 1e-9)
+    assert result.upper_bound == pytest.approx(diac_objective(result.omega, normalize_homographies(H)), rel=1e-12)
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        fx, fy, cx, cy, skew = rng.uniform([600, 600, 256, 192, -0.01], [900, 900, 768, 576, 0.01])
+        omega = diac_matrix(diac_vector(_diac_of(np.array([[fx, skew * fx, cx], [0, fy, cy], [0, 0, 1]]))))
+        assert result.lower_bound <= diac_objective(omega, normalize_homographies(H)) + 1e-9
+    assert not result.certified and result.stop_reason == "node_limit"  # the gap 0.3 is reported, not hidden
+    assert "fx" in result.message and "fy" in result.message and "not certified" in result.message
+    assert "fx [600, 900]" in result.scope
+
+
+def _diac_of(K_pix):
+    Kn = normalize_intrinsics(K_pix, IMAGE)
+    return Kn @ Kn.T
 
 
 def test_linear_diac_noise_free_and_projection():

@@ -10,7 +10,10 @@ the last level tested (half-side <= sigma_min) are not tested themselves.
 
 Beyond the paper: the start is polished by a local L-inf descent (a lower eps_min
 prunes far more cubes), so is the search's best point, and a bisection on eps over
-the surviving cubes gives a certified lower bound of the optimum (``_lower_bound``).
+the surviving cubes gives a proven lower bound of the optimum (``_lower_bound``).
+The result is certified only when that bound meets the residual within
+:func:`certificate_tolerance`: reaching sigma_min bounds the rotation's resolution,
+not the residual's gap.
 """
 
 from __future__ import annotations
@@ -43,6 +46,16 @@ logger = logging.getLogger(__name__)
 
 SIGMA_MIN = 5e-4  # half-side; the paper's stopping criterion 2 sigma_min = 0.001 rad (Sect. 7)
 LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
+# The certificate: residual - lower bound <= max(GAP_ABS_TOL, GAP_REL_TOL * residual).  The
+# absolute floor is for noise-free data, whose optimum is 0 to rounding (1e-6 rad, 0.2 arc
+# seconds, is far below any bearing's accuracy and above the LPs' 1e-9 tolerance).  The
+# relative one: 1 % of the L-inf residual is far below that residual's own spread between
+# noise draws, and 40 times the bisection's resolution (eps_best 2^-LOWER_BOUND_STEPS), so
+# the bisection can meet it.  Reaching sigma_min alone proves nothing about the gap: the
+# band widening gamma_ij of the last cubes (Problem 4) is of the order of sqrt(3) sigma
+# (1 + ||beta_i|| / sin phi), often larger than the residual itself.
+GAP_ABS_TOL = 1e-6
+GAP_REL_TOL = 1e-2
 
 
 @dataclass(frozen=True)
@@ -66,8 +79,8 @@ class HandEyeResult:
     lower_bound_rad: float  # certified: no rotation has a residual below this (0 when not computed)
     nodes: int  # cubes processed
     seconds: float
-    certified: bool  # the search reached sigma_min without hitting a limit
-    stopped_by: str  # "sigma_min", "no_cube_left", "node_limit", "time_limit"
+    certified: bool  # reached sigma_min (or emptied the queue) and gap_rad <= gap_tolerance_rad
+    stopped_by: str  # what stopped the search: "sigma_min", "no_cube_left", "node_limit", "time_limit"
     sigma_min: float
     initial_residual_rad: float  # eps_min the search started from (the start after its local descent)
     lps: int
@@ -78,11 +91,34 @@ class HandEyeResult:
     baselines: tuple = field(default=())  # BaselineResult, when asked
     lower_bound_seconds: float = 0.0  # wall time of the certificate's bisection (included in seconds)
     lower_bound_lps: int = 0  # LPs of the bisection (not in lps)
+    gap_tolerance_rad: float = GAP_ABS_TOL  # the certificate's tolerance on gap_rad (certificate_tolerance)
+    stop_reason: str = ""  # one sentence: what stopped the search, the gap and whether it closed
 
     @property
     def gap_rad(self) -> float:
         return self.residual_linf_rad - self.lower_bound_rad
 
+
+
+def certificate_tolerance(residual: float) -> float:
+    """The largest gap (rad) that certifies a residual: max(GAP_ABS_TOL, GAP_REL_TOL * residual)."""
+    return max(GAP_ABS_TOL, GAP_REL_TOL * residual)
+
+
+def certificate_verdict(stopped_by: str, residual: float, lower_bound: float) -> tuple[bool, str]:
+    """(certified, stop_reason): the search reached its resolution and the gap closed to its tolerance.
+
+    A node or time limit leaves cubes untested, so no lower bound holds beyond 0;
+    at sigma_min (or with no cube left) the lower bound of the bisection holds, and the
+    result is certified only when residual - lower_bound <= :func:`certificate_tolerance`.
+    """
+    gap, tolerance = residual - lower_bound, certificate_tolerance(residual)
+    figures = f"gap {gap:.3g} rad (residual {residual:.6g}, lower bound {lower_bound:.6g}), tolerance {tolerance:.3g} rad"
+    if stopped_by not in ("sigma_min", "no_cube_left"):
+        return False, f"stopped by {stopped_by} before reaching sigma_min: {figures}"
+    if gap <= tolerance:
+        return True, f"resolution reached ({stopped_by}), gap closed: {figures}"
+    return False, f"resolution reached ({stopped_by}), gap not closed: {figures}"
 
 
 def check_search_options(sigma_min: float, workers: int | None, max_seconds: float | None) -> tuple[float, int]:
@@ -222,12 +258,11 @@ def solve_branch_and_bound(
             inside = cube_meets_ball(centers, sigma)
             centers, hints = centers[inside], hints[inside]
 
-        certified = stopped_by in ("sigma_min", "no_cube_left")
         rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
         bound, bound_seconds, bound_lps = 0.0, 0.0, 0
-        if certified and lower_bound and stopped_by == "no_cube_left":
+        if lower_bound and stopped_by == "no_cube_left":
             bound = state["eps"]
-        elif certified and lower_bound:
+        elif lower_bound and stopped_by == "sigma_min":
             # The certificate may take at most as long as the search did.
             budget = time.perf_counter() - start_time
             bound_start = time.perf_counter()
@@ -236,6 +271,9 @@ def solve_branch_and_bound(
     finally:
         tester.close()
     t_x = -rotation @ t_prime * problem.unit
+    certified, stop_reason = certificate_verdict(stopped_by, residual, min(bound, residual))
+    if not certified:
+        logger.warning("hand-eye search not certified: %s", stop_reason)
     return HandEyeResult(
         cam_from_gripper=transform_from(rotation, t_x),
         residual_linf_rad=residual,
@@ -253,6 +291,8 @@ def solve_branch_and_bound(
         levels=tuple(levels),
         lower_bound_seconds=bound_seconds,
         lower_bound_lps=bound_lps,
+        gap_tolerance_rad=certificate_tolerance(residual),
+        stop_reason=stop_reason,
     )
 
 

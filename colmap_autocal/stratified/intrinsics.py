@@ -187,6 +187,10 @@ def _square(x: Interval) -> Interval:
     return 0.0, max(x[0] ** 2, x[1] ** 2)
 
 
+def _negate(x: Interval) -> Interval:
+    return -x[1], -x[0]
+
+
 def _abs_max(x: Interval) -> float:
     return max(abs(x[0]), abs(x[1]))
 
@@ -214,6 +218,106 @@ def diac_box(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> tuple
     w22 = _add(_square(b), _square(v))
     entries = (w11, w12, u, w22, v)
     return np.array([e[0] for e in entries]), np.array([e[1] for e in entries])
+
+
+PARAMETERS = ("a", "b", "u", "v", "s")  # K_n = [[a, s a, u], [0, b, v], [0, 0, 1]]
+# Relative widening of the contracted boxes against rounding, so that no K of the ranges is cut.
+_CONTRACTION_MARGIN = 1e-12
+
+
+def parameter_box(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Box [lower, upper] on p = (a, b, u, v, s), the normalized intrinsics (the order of PARAMETERS)."""
+    r = normalized_ranges(bounds, image_size)
+    return np.array([r[k][0] for k in PARAMETERS]), np.array([r[k][1] for k in PARAMETERS])
+
+
+def diac_from_parameters(p: np.ndarray) -> np.ndarray:
+    """(w11, w12, w13, w22, w23) of omega = K_n K_n^T for p = (a, b, u, v, s) (the module docstring's formulas)."""
+    a, b, u, v, s = (float(x) for x in p)
+    return np.array([a * a * (1.0 + s * s) + u * u, s * a * b + u * v, u, b * b + v * v, v])
+
+
+def parameters_from_diac(w: np.ndarray) -> np.ndarray:
+    """p = (a, b, u, v, s) of the K_n with omega = K_n K_n^T; AutocalError if omega is not positive definite."""
+    K = intrinsics_from_diac(diac_matrix(w))
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1] / K[0, 0]])
+
+
+def intrinsics_from_parameters(p: np.ndarray) -> np.ndarray:
+    """K_n = [[a, s a, u], [0, b, v], [0, 0, 1]]."""
+    a, b, u, v, s = (float(x) for x in p)
+    return np.array([[a, s * a, u], [0.0, b, v], [0.0, 0.0, 1.0]])
+
+
+def nearest_parameters(w: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
+    """The K of omega(w), each parameter clipped into its range: a point of the K box near w.
+
+    The DIAC box is only an outer approximation of the DIACs of the K box, so a point
+    of the DIAC box can have its K outside the ranges; the clipped K is inside them
+    (and its omega >= ``diac_min_eigenvalue`` I).  None when omega(w) has no K.
+    """
+    try:
+        p = parameters_from_diac(w)
+    except AutocalError:
+        return None
+    return np.clip(p, lower, upper)
+
+
+def _meet(x: Interval, y: Interval) -> Interval | None:
+    """x intersected with y widened by a relative 1e-12 (rounding never cuts a point of x)."""
+    pad = _CONTRACTION_MARGIN * max(abs(y[0]), abs(y[1]), 1e-300)
+    lo, hi = max(x[0], y[0] - pad), min(x[1], y[1] + pad)
+    return (lo, hi) if lo <= hi else None
+
+
+def _sqrt(x: Interval) -> Interval | None:
+    return None if x[1] < 0.0 else (math.sqrt(max(x[0], 0.0)), math.sqrt(x[1]))
+
+
+def _divide_positive(x: Interval, y: Interval) -> Interval:
+    """x / y for y > 0."""
+    return min(x[0] / y[0], x[0] / y[1]), max(x[1] / y[0], x[1] / y[1])
+
+
+def contract_diac_box(
+    lower: np.ndarray, upper: np.ndarray, p_lower: np.ndarray, p_upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A sub-box of [lower, upper] holding every omega(p) in it with p in [p_lower, p_upper]; None if there is none.
+
+    One forward-backward pass of interval arithmetic on the module docstring's formulas
+    (u = w13, v = w23, b^2 = w22 - v^2, a^2 (1 + s^2) = w11 - u^2, s a b = w12 - u v,
+    then the entries again from the narrowed parameters), each derived range widened
+    by a relative 1e-12 against rounding.  Bounding this box instead of the node's keeps the
+    branch and bound on DIACs that have a K inside the ranges (Sect. 7.3 maps the K
+    box to its bounding DIAC box, a superset).
+    """
+    w = [(float(lo), float(hi)) for lo, hi in zip(lower, upper)]
+    a, b, u, v, s = ((float(lo), float(hi)) for lo, hi in zip(p_lower, p_upper))
+    u, v = _meet(u, w[2]), _meet(v, w[4])
+    if u is None or v is None:
+        return None
+    b_sq = _meet(_square(b), _add(w[3], _negate(_square(v))))
+    a_sq_scaled = _meet(_mul(_square(a), _add((1.0, 1.0), _square(s))), _add(w[0], _negate(_square(u))))
+    if b_sq is None or a_sq_scaled is None:
+        return None
+    b = _meet(b, _sqrt(b_sq))
+    a = _meet(a, _sqrt(_divide_positive(a_sq_scaled, _add((1.0, 1.0), _square(s)))))
+    if a is None or b is None:
+        return None
+    s = _meet(s, _divide_positive(_add(w[1], _negate(_mul(u, v))), _mul(a, b)))
+    if s is None:
+        return None
+    forward = (
+        _add(_mul(_square(a), _add((1.0, 1.0), _square(s))), _square(u)),
+        _add(_mul(s, _mul(a, b)), _mul(u, v)),
+        u,
+        _add(_square(b), _square(v)),
+        v,
+    )
+    out = [_meet(x, y) for x, y in zip(w, forward)]
+    if any(x is None for x in out):
+        return None
+    return np.array([x[0] for x in out]), np.array([x[1] for x in out])
 
 
 def diac_min_eigenvalue(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> float:

@@ -25,9 +25,13 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   until it stalls, it shrinks the default box (w11 in [0.36, 400]) to a few 1e-3 per
   entry in 6-14 rounds, and the search then closes the gap in 1-2 nodes instead of
   150-450 (the depth of bisection down to the optimum's neighbourhood was the cost).
-* The upper bound is (24) at the relaxation's omega; when it improves the incumbent it
-  is refined by bounded least squares (optional, ``refine``), which does not affect
-  the certificate.
+* The DIAC box is the bounding box of the DIACs of the K box, a superset.  Each node's
+  box is contracted (interval arithmetic, ``contract_diac_box``) to the DIACs of K in
+  the ranges, and boxes holding none are dropped; the lower bound over the rest holds
+  for the K box.  The upper bound is (24) at the K of the relaxation's omega clipped
+  into the ranges, so the returned K always satisfies them and ``certified`` holds for
+  the K box given (``MetricResult.scope``); when it improves the incumbent it is
+  refined by bounded least squares over the intrinsics (optional, ``refine``).
 """
 
 from __future__ import annotations
@@ -46,10 +50,16 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.stratified.diac_relaxation import DiacRelaxation, SolverFailure
 from colmap_autocal.stratified.intrinsics import (
     IntrinsicsBounds,
+    contract_diac_box,
     diac_box,
+    diac_from_parameters,
     diac_matrix,
     diac_min_eigenvalue,
     intrinsics_from_diac,
+    intrinsics_from_parameters,
+    nearest_parameters,
+    parameter_box,
+    parameters_from_diac,
     pixel_intrinsics,
 )
 
@@ -87,6 +97,7 @@ class MetricResult:
     sdp_solves: int = 0  # nodes whose bounds (26) needed the SDPs (the rest used box corners)
     sdp_seconds: float = 0.0  # Clarabel time in those SDPs (part of solver_seconds)
     message: str = ""  # empty, or why the result deserves a second look
+    scope: str = ""  # the region the certificate holds for: the intrinsics ranges, resolved
 
     @property
     def gap(self) -> float:
@@ -119,28 +130,19 @@ def diac_objective(omega: np.ndarray, H: np.ndarray) -> float:
     return float(np.sum(diac_residuals(omega, H) ** 2))
 
 
-def _feasible(w: np.ndarray, lower: np.ndarray, upper: np.ndarray, eps: float) -> bool:
-    return bool(np.all(w >= lower) and np.all(w <= upper) and np.linalg.eigvalsh(diac_matrix(w))[0] >= eps)
+def _refine(p0: np.ndarray, H: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Local minimum of (24) from the intrinsics p0 = (a, b, u, v, s) within their ranges (no certificate role).
 
-
-def _refine(w0: np.ndarray, H: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """Local minimum of (24) from w0 within the box (the incumbent only; no certificate role).
-
-    The caller checks the result against omega >= eps I; where the iterates leave the
-    positive definite cone (h3^T omega h3 <= 0 is possible there) the residuals are
-    replaced by a large constant so that the step is rejected.
+    Over the intrinsics rather than the DIAC entries, so that the result is a K of the
+    ranges by construction (every such omega is positive definite: h3^T omega h3 > 0).
     """
-    x = np.clip(w0, lower, upper)
-    free = upper > lower  # entries the bounds fix (e.g. a known principal point) stay put
+    x = np.clip(p0, lower, upper)
+    free = upper > lower  # parameters the bounds fix (e.g. a known principal point) stay put
 
     def residuals(z):
-        w = x.copy()
-        w[free] = z
-        omega = diac_matrix(w)
-        mapped = H @ omega @ H.transpose(0, 2, 1)
-        if not np.all(mapped[:, 2, 2] > 0.0):
-            return np.full(9 * len(H), 1e6)
-        return (omega[None] - mapped / mapped[:, 2, 2][:, None, None]).ravel()
+        p = x.copy()
+        p[free] = z
+        return diac_residuals(diac_matrix(diac_from_parameters(p)), H).ravel()
 
     if not np.any(free):
         return x
@@ -182,6 +184,14 @@ def _calibration_uncertainty(w: np.ndarray, H: np.ndarray, free: np.ndarray) -> 
     return ratio, float(np.max(np.sqrt(np.maximum(variances, 0.0)) / focals(w)))
 
 
+def certificate_scope(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> str:
+    """What the certificate covers: (24) over the K of the resolved ranges (pixels; skew as a fraction of fx)."""
+    b = bounds.resolved(image_size)
+    ranges = ", ".join(f"{name} [{lo:.6g}, {hi:.6g}]" for name, (lo, hi) in
+                       (("fx", b.fx), ("fy", b.fy), ("cx", b.cx), ("cy", b.cy), ("skew", b.skew)))
+    return f"objective (24) over every K with {ranges} (pixels; skew as a fraction of fx)"
+
+
 def metric_upgrade(
     H_inf: np.ndarray,
     image_size: tuple[float, float],
@@ -195,7 +205,14 @@ def metric_upgrade(
     lifted_equality: bool = True,
     progress: Callable[[Progress], None] | None = None,
 ) -> MetricResult:
-    """Globally optimal DIAC (24) by branch and bound over the DIAC box of ``bounds``.
+    """Globally optimal DIAC (24) over the K of ``bounds``, by branch and bound over their DIAC box.
+
+    The DIAC box is the bounding box of the DIACs of the K box (Sect. 7.3), a superset:
+    each node's box is first contracted to the DIACs that have a K in the ranges
+    (:func:`contract_diac_box`), and every upper bound is (24) at a K inside the ranges
+    (:func:`nearest_parameters`, then :func:`_refine` over the intrinsics).  The lower
+    bound, over a superset, holds for the K box; ``certified`` means the returned K,
+    inside the ranges, is within ``epsilon`` of the minimum of (24) over them.
 
     ``H_inf`` (m, 3, 3): infinite homographies in normalized image coordinates (any
     scale per view).  ``epsilon``: absolute gap on (24) at which the result is
@@ -213,31 +230,37 @@ def metric_upgrade(
     start = time.perf_counter()
     H = normalize_homographies(H_inf)
     lower, upper = diac_box(bounds, image_size)
-    eps = diac_min_eigenvalue(bounds, image_size)
+    p_lower, p_upper = parameter_box(bounds, image_size)
+    eps = diac_min_eigenvalue(bounds, image_size)  # omega >= eps I holds for every K of the ranges
     relaxation = DiacRelaxation(H, eps, lifted_equality=lifted_equality)
     best: list = [math.inf, None]  # incumbent value and point, across tightening and search
 
     def bound(box_lower: np.ndarray, box_upper: np.ndarray) -> NodeBound:
+        contracted = contract_diac_box(box_lower, box_upper, p_lower, p_upper)
+        if contracted is None:  # no K of the ranges has its DIAC in this box
+            return NodeBound(lower_bound=math.inf)
+        box_lower, box_upper = contracted
         try:
             value, w, seconds = relaxation.lower_bound(box_lower, box_upper)
         except SolverFailure as failure:
             logger.warning("metric upgrade: %s on box %s..%s; box kept open", failure, box_lower, box_upper)
-            return NodeBound(lower_bound=math.nan)
-        if w is None:
-            return NodeBound(lower_bound=value, solver_seconds=seconds)
-        point = np.clip(w, box_lower, box_upper)
-        if not _feasible(point, lower, upper, eps):
-            return NodeBound(lower_bound=value, solver_seconds=seconds)
-        point_value = diac_objective(diac_matrix(point), H)
+            return NodeBound(lower_bound=math.nan, box_lower=box_lower, box_upper=box_upper)
+        p = None if w is None else nearest_parameters(w, p_lower, p_upper)
+        if p is None:
+            return NodeBound(lower_bound=value, solver_seconds=seconds, box_lower=box_lower, box_upper=box_upper)
+        point_value = diac_objective(diac_matrix(diac_from_parameters(p)), H)
         if refine and point_value < best[0]:
-            refined = _refine(point, H, lower, upper)
-            if _feasible(refined, lower, upper, eps):
-                refined_value = diac_objective(diac_matrix(refined), H)
-                if refined_value < point_value:
-                    point, point_value = refined, refined_value
+            refined = _refine(p, H, p_lower, p_upper)
+            refined_value = diac_objective(diac_matrix(diac_from_parameters(refined)), H)
+            if refined_value < point_value:
+                p, point_value = refined, refined_value
+        point = diac_from_parameters(p)  # the DIAC of a K inside the ranges: an honest upper bound
         if point_value < best[0]:
             best[0], best[1] = point_value, point
-        return NodeBound(lower_bound=value, point=point, value=point_value, solver_seconds=seconds)
+        return NodeBound(
+            lower_bound=value, point=point, value=point_value, solver_seconds=seconds,
+            box_lower=box_lower, box_upper=box_upper,
+        )
 
     box_lower, box_upper = lower, upper
     tightening_seconds, rounds, root_nodes = 0.0, 0, 0
@@ -250,6 +273,10 @@ def metric_upgrade(
         while root.lower_bound < math.inf and best[1] is not None and rounds < MAX_TIGHTENING_ROUNDS:
             new_lower, new_upper, seconds = relaxation.tighten(box_lower, box_upper, best[0] + epsilon)
             tightening_seconds += seconds
+            # The incumbent's K lies in the tightened box, so the contraction is never empty but for rounding.
+            contracted = contract_diac_box(new_lower, new_upper, p_lower, p_upper)
+            if contracted is not None:
+                new_lower, new_upper = contracted
             rounds += 1
             shrink = (new_upper - new_lower) / np.maximum(box_upper - box_lower, 1e-300)
             box_lower, box_upper = new_lower, new_upper
@@ -276,16 +303,17 @@ def metric_upgrade(
             else f"metric upgrade: no feasible DIAC found ({search.stop_reason} after {search.nodes} nodes)"
         )
     # The conditioning diagnostics need the residual at a local minimum, not at an
-    # incumbent a node limit may have left far from one.
-    local = _refine(search.x, H, lower, upper)
-    if not _feasible(local, lower, upper, eps):
-        local = search.x
+    # incumbent a node limit may have left far from one.  Every incumbent is the DIAC of
+    # a K of the ranges, so its parameters only need re-clipping against rounding.
+    p_search = np.clip(parameters_from_diac(search.x), p_lower, p_upper)
+    p_local = _refine(p_search, H, p_lower, p_upper)
+    local = diac_from_parameters(p_local)
     local_value = diac_objective(diac_matrix(local), H)
-    x, upper_bound = search.x, search.upper_bound
+    p_best, upper_bound = p_search, diac_objective(diac_matrix(diac_from_parameters(p_search)), H)
     if refine and local_value < upper_bound:
-        x, upper_bound = local, local_value
-    omega = diac_matrix(x)
-    K_normalized = intrinsics_from_diac(omega)
+        p_best, upper_bound = p_local, local_value
+    K_normalized = intrinsics_from_parameters(p_best)
+    omega = K_normalized @ K_normalized.T
     K = pixel_intrinsics(K_normalized, image_size)
 
     ratio, focal_uncertainty = _calibration_uncertainty(local, H, upper > lower)
@@ -307,7 +335,10 @@ def metric_upgrade(
         messages.append(f"not certified: {search.stop_reason} after {search.nodes} nodes, gap {gap:.3g}")
     at_bounds = bounds.parameters_at_bounds(K, image_size)
     if at_bounds:
-        messages.append(f"the estimate of {', '.join(at_bounds)} lies on or outside the intrinsics bounds: widen them")
+        messages.append(
+            f"the estimate of {', '.join(at_bounds)} lies on the edge of its range (the optimum over the ranges "
+            "given, not beyond them): widen them"
+        )
     message = "; ".join(messages)
     if message:
         logger.warning("metric upgrade: %s", message)
@@ -328,4 +359,5 @@ def metric_upgrade(
         sdp_solves=relaxation.sdp_solves,
         sdp_seconds=relaxation.sdp_seconds,
         message=message,
+        scope=certificate_scope(bounds, image_size),
     )
