@@ -182,7 +182,8 @@ def test_calibration_reports_the_refined_beside_the_certified_solution():
     data = _data(scene)
     truth = scene.cam_from_gripper
     result = calibrate_hand_eye(data, sigma_min=0.3, workers=1)
-    assert result.certified and result.refined is not None
+    # At this coarse resolution the search ends without closing its gap: not certified, still the L-inf optimum's cube.
+    assert result.stopped_by == "sigma_min" and not result.certified and result.refined is not None
     assert result.residual_linf_rad <= solution_residual(data, truth)[0] + 1e-9
     certified_errors = _errors(result.cam_from_gripper, truth)
     refined_errors = _errors(result.refined.cam_from_gripper, truth)
@@ -222,7 +223,7 @@ def test_cli_reports_the_bundle_refinement_of_the_models_tracks(tmp_path, capsys
                  "--refine-intrinsics"]) == 0
     out = json.loads(path.read_text())
     truth = scene.cam_from_gripper
-    assert out["certified"] is True
+    assert out["stopped_by"] == "sigma_min" and out["certified"] is False  # gap not closed at sigma_min 0.3
     refined = out["refined"]
     assert refined["residual"] == "bundle_intrinsics" and refined["certified"] is False
     assert len(refined["intrinsics_fx_fy_cx_cy"]) == 1
