@@ -12,6 +12,13 @@ needed 39 evaluations for 10 views and had not stopped after 100 for 40 views,
 about 3x the time of this solver, which stops after 7-8 iterations.
 The reduced camera system here is (11 (m-1))^2, dense and small.
 
+Robust loss. With ``robust_scale`` c the cost is Cauchy's, sum_k c^2/2 log(1 + ||r_k||^2 / c^2),
+minimized by iteratively reweighted least squares inside the same LM: every
+linearization weighs observation k by w_k = rho'(s_k) = 1 / (1 + s_k / c^2), s_k =
+||r_k||^2 (Triggs et al. 2000, Sect. 3.3, without the second-order correction).  rho is
+concave in s, so the weighted quadratic model majorizes the robust cost around the
+current point (the classical IRLS argument) and accepted steps lower the true cost.
+
 Parametrization. A camera is a point of the unit sphere of R^12 and moves in the
 chart P(d) = q / ||q||, q = P0 + B d, where the columns of B (12x11) are an
 orthonormal basis of P0's orthogonal complement: 11 dof, no scale freedom, and the
@@ -49,6 +56,9 @@ NUM_ANCHORS = 4
 CAMERA_DOF = 11
 POINT_DOF = 3
 DENSE_SCHUR_LIMIT = 20_000_000  # entries of W (160 MB) up to which the Schur product is done dense
+# Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
+# (Holland & Welsch 1977).
+CAUCHY_EFFICIENCY_SCALE = 2.3849
 
 
 @dataclass(frozen=True)
@@ -117,6 +127,40 @@ def rms(residuals: np.ndarray) -> float:
     return float(np.sqrt(np.mean(residuals**2)))
 
 
+def robust_sigma(residual_norms: np.ndarray) -> float:
+    """Noise sigma per coordinate from the norms (k,) of 2D residuals, robust to outliers.
+
+    The 2D analogue of the MAD: for isotropic Gaussian noise ||r||^2 / sigma^2 is
+    chi-square with 2 dof, whose median is 2 ln 2, so sigma = median ||r|| / sqrt(2 ln 2).
+    Up to half the observations may be outliers (breakdown point 50 %).
+    """
+    return float(np.median(residual_norms) / np.sqrt(2.0 * np.log(2.0)))
+
+
+def inlier_threshold(sigma: float | np.ndarray, count: int, alpha: float) -> float | np.ndarray:
+    """Residual norm above which one of ``count`` Gaussian 2D residuals is an outlier.
+
+    The chi-square 2-dof tail is exp(-x / 2); at level alpha / count (Bonferroni) a
+    clean set of ``count`` observations loses any observation with probability <= alpha:
+    threshold^2 = sigma^2 * 2 ln(count / alpha).
+    """
+    return sigma * np.sqrt(2.0 * np.log(max(count, 1) / alpha))
+
+
+def _cost(residuals: np.ndarray, robust_scale: float | np.ndarray | None) -> float:
+    """0.5 sum ||r||^2, or Cauchy's 0.5 sum c^2 log(1 + ||r||^2 / c^2) when a scale c is given."""
+    if robust_scale is None:
+        return 0.5 * float(np.sum(residuals**2))
+    c2 = np.asarray(robust_scale, float) ** 2
+    return 0.5 * float(np.sum(c2 * np.log1p(np.sum(residuals**2, axis=1) / c2)))
+
+
+def _irls_weights(residuals: np.ndarray, robust_scale: float | np.ndarray) -> np.ndarray:
+    """(k,) sqrt of Cauchy's IRLS weights rho'(s) = 1 / (1 + s / c^2), s = ||r||^2."""
+    c2 = np.asarray(robust_scale, float) ** 2
+    return 1.0 / np.sqrt(1.0 + np.sum(residuals**2, axis=1) / c2)
+
+
 def _retract(origin: np.ndarray, bases: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """The chart q/||q||, q = origin + B delta (rows)."""
     q = origin + np.einsum("nij,nj->ni", bases, delta)
@@ -174,8 +218,12 @@ def projective_bundle_adjustment(
     max_iterations: int = 100,
     ftol: float = 1e-10,
     xtol: float = 1e-12,
+    robust_scale: float | np.ndarray | None = None,
 ) -> BundleResult:
     """Projective BA (reprojection error in the units of ``obs_xy``), gauge fixed as above.
+
+    ``robust_scale`` (a float or one per observation, units of ``obs_xy``) switches the
+    squared loss to Cauchy's with that scale (see the module's docstring).
 
     ``cameras`` (m, 3, 4) and ``points`` (n, 4) are the start; camera 0 is held
     fixed. Every projective depth keeps its sign. Stops when an accepted step
@@ -204,13 +252,16 @@ def projective_bundle_adjustment(
     lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
     if not np.all(np.isfinite(lin.residuals)):
         raise AutocalError("the start of the projective bundle adjustment has points on a camera's principal plane")
-    cost = 0.5 * float(np.sum(lin.residuals**2))
+    cost = _cost(lin.residuals, robust_scale)
     rms_initial = rms(lin.residuals)
     damping, growth = 1e-4, 2.0
     iterations, message = 0, f"stopped after {max_iterations} iterations"
     while iterations < max_iterations:
         iterations += 1
         r, Jc, Jp = lin.residuals, lin.J_cam, lin.J_pt
+        if robust_scale is not None:
+            root_w = _irls_weights(r, robust_scale)
+            r, Jc, Jp = r * root_w[:, None], Jc * root_w[:, None, None], Jp * root_w[:, None, None]
         Jc_t, Jp_t = Jc.transpose(0, 2, 1), Jp.transpose(0, 2, 1)
         U = _sum_by(Jc_t @ Jc, by_camera, m)[1:]
         V = _sum_by(Jp_t @ Jp, by_point, n)
@@ -257,7 +308,7 @@ def projective_bundle_adjustment(
             ).reshape(m - 1, 3, 4)
         new_points = _retract(points, lin.pt_bases, d_pt)
         new_residuals = reprojection_residuals(new_cameras, new_points, obs_image, obs_point, obs_xy)
-        new_cost = 0.5 * float(np.sum(new_residuals**2)) if np.all(np.isfinite(new_residuals)) else np.inf
+        new_cost = _cost(new_residuals, robust_scale) if np.all(np.isfinite(new_residuals)) else np.inf
         gradient = np.concatenate([g_cam, g_pt])
         damped = damping * np.concatenate([U_diag.ravel(), V_diag.ravel()]) * step
         predicted = 0.5 * float(step @ (damped - gradient))

@@ -6,23 +6,77 @@ the start P_i = T_i K_i [R_i|t_i] of the model (or the SfM's cameras), a project
 bundle adjustment (:mod:`colmap_autocal.projective.bundle`), then the change of frame
 to the paper's P_1 = [I|0] (eq. (3)-(4)).  Homogeneous points are conditioned by the
 projective analogue of Hartley's normalization (H&Z 4.4.4, :func:`whitening`).
+
+Outliers (:func:`robust_fit`).  The least-squares BA runs first; when its residuals hold
+no outlier by the test below, it is the result (clean data: exactly the plain BA).
+Otherwise Cauchy's loss (scale from the robust sigma) is minimized from the same start,
+the robust sigma is re-estimated, observations failing a chi-square 2-dof test at
+family-wise level OUTLIER_ALPHA are rejected, tracks left with fewer than 2 views and
+images with fewer than 6 observations (an 11-dof camera) are dropped, and the
+least-squares BA is re-run on what is left.  Everything is counted in
+:class:`OutlierRejection`.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.model import Observations
-from colmap_autocal.projective.bundle import BundleResult, projective_bundle_adjustment, reprojection_residuals, rms
+from colmap_autocal.io.model import MIN_IMAGES, MIN_TRACK_LENGTH, Observations
+from colmap_autocal.projective.bundle import (
+    CAUCHY_EFFICIENCY_SCALE,
+    BundleResult,
+    inlier_threshold,
+    projective_bundle_adjustment,
+    reprojection_residuals,
+    rms,
+    robust_sigma,
+)
 from colmap_autocal.projective.multiview import whitening
 from colmap_autocal.projective.normalization import image_normalization
 
 logger = logging.getLogger(__name__)
+
+# Family-wise level of the inlier test: a clean model loses any observation with at most
+# this probability (Bonferroni over its observations, :func:`inlier_threshold`).
+OUTLIER_ALPHA = 0.01
+# A projective camera has 11 dof and each point gives 2 equations: fewer than 6 inlier
+# observations cannot fix an image.
+MIN_IMAGE_OBSERVATIONS = 6
+# Noise floor of the inlier test: keypoints are float32 in COLMAP's database, so pixel
+# coordinates are rounded to float32's resolution (eps * size, rounding std eps * size /
+# sqrt 12); a noise-free model's residuals are below it and must not all become outliers.
+FLOAT32_ROUNDING = float(np.finfo(np.float32).eps) / np.sqrt(12.0)
+# Re-fits on the inliers at most: each one's sigma loses some of the outliers' inflation,
+# and the test settles after one or two.
+MAX_REJECTION_ROUNDS = 5
+
+
+@dataclass(frozen=True)
+class OutlierRejection:
+    """What the robust projective BA rejected (:func:`robust_fit`); indices into the input.
+
+    ``num_dropped_observations`` counts the outliers plus the inlier observations of the
+    tracks and images dropped with them.  ``sigma_pixels`` is the robust noise estimate
+    per image coordinate, of the final inliers' residuals (below the noise by the BA's
+    share of the dof, sqrt(1 - dof / 2k)); observations farther than
+    ``threshold_pixels`` are outliers.
+    """
+
+    num_observations: int
+    num_outliers: int
+    num_dropped_observations: int
+    num_points_dropped: int
+    num_images_dropped: int
+    sigma_pixels: float
+    threshold_pixels: float
+    kept_images: np.ndarray  # (m',) image indices of the input
+    kept_points: np.ndarray  # (n',) point indices of the input
+    kept_observations: np.ndarray  # (k',) observation indices of the input
 
 
 @dataclass(frozen=True)
@@ -62,6 +116,8 @@ class ProjectiveReconstruction:
     # the identity, the "input" RMS is the SfM's, and no input frame exists (no quasi-affine
     # plane (0, 0, 0, 1) to fix delta, planes are reported in this projective frame).
     has_input_frame: bool = True
+    # None: every input observation kept (no outlier test ran, e.g. a hand-built reconstruction).
+    outliers: OutlierRejection | None = None
 
     @property
     def num_images(self) -> int:
@@ -141,6 +197,156 @@ def point_homography(X_from: np.ndarray, X_to: np.ndarray) -> np.ndarray:
     return np.linalg.inv(N_to) @ H @ N_from
 
 
+def pixel_scales(observations: Observations) -> np.ndarray:
+    """(k,) pixels per normalized unit of each observation (half the larger image side)."""
+    return 0.5 * np.max(observations.image_sizes, axis=1).astype(float)[observations.obs_image]
+
+
+def consistent_subset(
+    inliers: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(kept images, kept points, kept observations) indices left by the ``inliers`` mask (k,).
+
+    A track needs MIN_TRACK_LENGTH inlier views, an image MIN_IMAGE_OBSERVATIONS inlier
+    observations; dropping one can starve the other, so both are repeated to a fixed point.
+    """
+    keep = np.asarray(inliers, bool).copy()
+    while True:
+        track = np.bincount(obs_point[keep], minlength=num_points)
+        seen = np.bincount(obs_image[keep], minlength=num_images)
+        starved = keep & ((track[obs_point] < MIN_TRACK_LENGTH) | (seen[obs_image] < MIN_IMAGE_OBSERVATIONS))
+        if not starved.any():
+            return np.flatnonzero(seen > 0), np.flatnonzero(track > 0), np.flatnonzero(keep)
+        keep &= ~starved
+
+
+def _reindexed(index: np.ndarray, kept: np.ndarray, count: int) -> np.ndarray:
+    """``index`` (into 0..count-1) renumbered into the ``kept`` subset (all of index in it)."""
+    new = np.full(count, -1, dtype=np.int64)
+    new[kept] = np.arange(len(kept))
+    return new[index]
+
+
+def restrict_observations(observations: Observations, rejection: OutlierRejection | None) -> Observations:
+    """The input's tracks without what ``rejection`` dropped, images and points renumbered."""
+    if rejection is None or rejection.num_dropped_observations == 0:
+        return observations
+    images, points, kept = rejection.kept_images, rejection.kept_points, rejection.kept_observations
+    start = observations.projective_start
+    return Observations(
+        image_ids=observations.image_ids[images],
+        image_names=tuple(observations.image_names[i] for i in images),
+        camera_ids=observations.camera_ids[images],
+        image_sizes=observations.image_sizes[images],
+        point_ids=observations.point_ids[points],
+        obs_image=_reindexed(observations.obs_image[kept], images, observations.num_images),
+        obs_point=_reindexed(observations.obs_point[kept], points, observations.num_points),
+        obs_xy=observations.obs_xy[kept],
+        cam_from_world=observations.cam_from_world[images],
+        K=observations.K[images],
+        points_xyz=observations.points_xyz[points],
+        source=observations.source,
+        model_frame=observations.model_frame,
+        projective_start=None if start is None else (start[0][images], start[1][points]),
+    )
+
+
+def _pixel_noise(
+    cameras: np.ndarray, points: np.ndarray, observations: Observations, xy: np.ndarray, kept: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Residual norms (k',) in pixels of the ``kept`` observations, and their robust sigma.
+
+    The sigma is floored at float32's rounding of the pixel coordinates (FLOAT32_ROUNDING).
+    """
+    image, point = observations.obs_image[kept], observations.obs_point[kept]
+    residuals = reprojection_residuals(cameras, points, image, point, xy[kept])
+    norms = np.linalg.norm(residuals, axis=1) * pixel_scales(observations)[kept]
+    floor = FLOAT32_ROUNDING * float(np.max(observations.image_sizes))
+    return norms, max(robust_sigma(norms), floor)
+
+
+def robust_fit(
+    cameras: np.ndarray,
+    points: np.ndarray,
+    observations: Observations,
+    xy: np.ndarray,
+    max_iterations: int,
+) -> tuple[BundleResult, OutlierRejection]:
+    """Projective BA robust to outlier observations (see the module's docstring).
+
+    ``cameras`` (m, 3, 4), ``points`` (n, 4) start the BA, ``xy`` (k, 2) the normalized
+    observations.  Returns the final least-squares BA, on the kept images and points
+    only, and what was dropped.
+    """
+    start = time.perf_counter()
+    obs_image, obs_point = observations.obs_image, observations.obs_point
+    m, n, k = observations.num_images, observations.num_points, len(obs_image)
+    every = np.arange(k)
+    least_squares = projective_bundle_adjustment(
+        cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations
+    )
+    norms, sigma = _pixel_noise(least_squares.cameras, least_squares.points, observations, xy, every)
+    threshold = float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
+    if np.all(norms <= threshold):
+        everything = OutlierRejection(k, 0, 0, 0, 0, sigma, threshold, np.arange(m), np.arange(n), every)
+        return least_squares, everything
+
+    # Outliers inflate the least-squares sigma; Cauchy's fit from the start gives the
+    # inliers back their own residuals, and a second pass at its sigma settles the scale.
+    scale_px = pixel_scales(observations)
+    iterations = least_squares.iterations
+    for _ in range(2):
+        fit = projective_bundle_adjustment(
+            cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations,
+            robust_scale=CAUCHY_EFFICIENCY_SCALE * sigma / scale_px,
+        )
+        cameras, points, iterations = fit.cameras.copy(), fit.points.copy(), iterations + fit.iterations
+        norms, sigma = _pixel_noise(cameras, points, observations, xy, every)
+    inliers = norms <= float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
+    # Least squares on the inliers; their own sigma is below the robust fit's (which the
+    # outliers still inflate), so the test is repeated until it rejects nothing new.
+    for _ in range(MAX_REJECTION_ROUNDS):
+        images, kept_points, kept = consistent_subset(inliers, obs_image, obs_point, m, n)
+        if len(images) < MIN_IMAGES:
+            raise AutocalError(
+                f"only {len(images)} image(s) keep {MIN_IMAGE_OBSERVATIONS} or more inlier observations after "
+                f"outlier rejection (robust noise {sigma:.3g} px); self-calibration needs {MIN_IMAGES}",
+                observations.source,
+            )
+        refit = projective_bundle_adjustment(
+            cameras[images], points[kept_points],
+            _reindexed(obs_image[kept], images, m), _reindexed(obs_point[kept], kept_points, n), xy[kept],
+            max_iterations=max_iterations,
+        )
+        iterations += refit.iterations
+        cameras[images], points[kept_points] = refit.cameras, refit.points
+        norms, sigma = _pixel_noise(cameras, points, observations, xy, kept)
+        threshold = float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
+        if np.all(norms <= threshold):
+            break
+        inliers[kept[norms > threshold]] = False
+    rejection = OutlierRejection(
+        num_observations=k,
+        num_outliers=int(np.sum(~inliers)),
+        num_dropped_observations=k - len(kept),
+        num_points_dropped=n - len(kept_points),
+        num_images_dropped=m - len(images),
+        sigma_pixels=sigma,
+        threshold_pixels=threshold,
+        kept_images=images,
+        kept_points=kept_points,
+        kept_observations=kept,
+    )
+    logger.warning(
+        "projective BA: %d of %d observations are outliers (robust noise %.3g px, threshold %.3g px); dropped "
+        "%d observations, %d points and %d images with them",
+        rejection.num_outliers, k, sigma, threshold, rejection.num_dropped_observations,
+        rejection.num_points_dropped, rejection.num_images_dropped,
+    )
+    seconds = time.perf_counter() - start
+    return replace(refit, iterations=iterations, seconds=seconds), rejection
+
+
 def projective_reconstruction(
     observations: Observations,
     *,
@@ -176,25 +382,19 @@ def projective_reconstruction(
         raise AutocalError("the model has a 3D point on a camera's principal plane", observations.source)
 
     N = similarity_normalization(observations.points_xyz)
-    ba = projective_bundle_adjustment(
-        P_input @ np.linalg.inv(N),
-        X_input @ N.T,
-        observations.obs_image,
-        observations.obs_point,
-        xy,
-        max_iterations=max_iterations,
-    )
+    ba, rejection = robust_fit(P_input @ np.linalg.inv(N), X_input @ N.T, observations, xy, max_iterations)
 
     # The input's plane at infinity in the BA frame: N is affine, so it stays (0, 0, 0, 1).
     H0 = first_camera_frame(ba.cameras[0], np.linalg.solve(N.T, [0.0, 0.0, 0.0, 1.0]))
     from_input = np.linalg.inv(H0) @ N
     from_input /= np.linalg.norm(from_input)
     result = _in_first_camera_frame(
-        observations, ba, H0, T, xy, input_residuals, from_input=from_input, has_input_frame=True, start=start
+        observations, ba, H0, T, xy, input_residuals, rejection,
+        from_input=from_input, has_input_frame=True, start=start,
     )
     logger.info(
         "projective reconstruction: %d images, %d points; reprojection RMS %.3f px (input model) -> %.3f px",
-        m, n, result.input_rms_pixels, result.rms_pixels,
+        result.num_images, result.num_points, result.input_rms_pixels, result.rms_pixels,
     )
     return result
 
@@ -214,19 +414,17 @@ def _from_initial(
 
     # Condition the homogeneous coordinates for the BA (second moment of the unit points to I).
     W = whitening(points)
-    ba = projective_bundle_adjustment(
-        cameras @ np.linalg.inv(W), points @ W.T, observations.obs_image, observations.obs_point, xy,
-        max_iterations=max_iterations,
-    )
+    ba, rejection = robust_fit(cameras @ np.linalg.inv(W), points @ W.T, observations, xy, max_iterations)
     # No input plane at infinity: any plane off camera 1's centre fixes the gauge row.
     H0 = first_camera_frame(ba.cameras[0], np.array([0.0, 0.0, 0.0, 1.0]))
     result = _in_first_camera_frame(
-        observations, ba, H0, T, xy, input_residuals, from_input=np.eye(4), has_input_frame=False, start=start
+        observations, ba, H0, T, xy, input_residuals, rejection,
+        from_input=np.eye(4), has_input_frame=False, start=start,
     )
     logger.info(
         "projective reconstruction from a given start (no input model frame): %d images, %d points; "
         "reprojection RMS %.3f px -> %.3f px",
-        m, n, result.input_rms_pixels, result.rms_pixels,
+        result.num_images, result.num_points, result.input_rms_pixels, result.rms_pixels,
     )
     return result
 
@@ -238,12 +436,17 @@ def _in_first_camera_frame(
     T: np.ndarray,
     xy: np.ndarray,
     input_residuals: np.ndarray,
+    rejection: OutlierRejection,
     *,
     from_input: np.ndarray,
     has_input_frame: bool,
     start: float,
 ) -> ProjectiveReconstruction:
-    """The bundle-adjusted reconstruction in the frame P_1 = [I|0], cameras and points at unit norm."""
+    """The bundle-adjusted reconstruction in the frame P_1 = [I|0], cameras and points at unit norm.
+
+    ``ba`` covers the images, points and observations ``rejection`` kept; the input RMS
+    is over every input observation.
+    """
     cameras = ba.cameras @ H0
     points = ba.points @ np.linalg.inv(H0).T
     if not np.allclose(cameras[0], np.eye(3, 4), atol=1e-9):
@@ -251,22 +454,26 @@ def _in_first_camera_frame(
     cameras[1:] /= np.linalg.norm(cameras[1:], axis=(1, 2), keepdims=True)
     cameras[0] = np.eye(3, 4)
     points /= np.linalg.norm(points, axis=1, keepdims=True)
-    scale_px = 0.5 * np.max(observations.image_sizes, axis=1).astype(float)[observations.obs_image]
-    residuals = reprojection_residuals(cameras, points, observations.obs_image, observations.obs_point, xy)
+    scale_px = pixel_scales(observations)
+    kept = rejection.kept_observations
+    obs_image = _reindexed(observations.obs_image[kept], rejection.kept_images, observations.num_images)
+    obs_point = _reindexed(observations.obs_point[kept], rejection.kept_points, observations.num_points)
+    residuals = reprojection_residuals(cameras, points, obs_image, obs_point, xy[kept])
     return ProjectiveReconstruction(
         cameras=cameras,
         points=points,
-        normalization=T,
+        normalization=T[rejection.kept_images],
         rms_normalized=rms(residuals),
-        rms_pixels=rms(residuals * scale_px[:, None]),
+        rms_pixels=rms(residuals * scale_px[kept, None]),
         input_rms_pixels=rms(input_residuals * scale_px[:, None]),
         from_input=from_input,
         seconds=time.perf_counter() - start,
         input_rms_normalized=rms(input_residuals),
-        obs_image=observations.obs_image,
-        obs_point=observations.obs_point,
-        obs_normalized=xy,
+        obs_image=obs_image,
+        obs_point=obs_point,
+        obs_normalized=xy[kept],
         ba_iterations=ba.iterations,
         ba_seconds=ba.seconds,
         has_input_frame=has_input_frame,
+        outliers=rejection,
     )

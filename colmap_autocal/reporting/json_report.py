@@ -95,6 +95,22 @@ def versions() -> dict[str, str]:
     }
 
 
+def _outliers(result) -> dict | None:
+    """Counts of the projective stage's outlier rejection (None when it did not run)."""
+    rejection = result.outliers
+    if rejection is None:
+        return None
+    return {
+        "observations": int(rejection.num_observations),
+        "outliers": int(rejection.num_outliers),
+        "observations_dropped": int(rejection.num_dropped_observations),
+        "points_dropped": int(rejection.num_points_dropped),
+        "images_dropped": int(rejection.num_images_dropped),
+        "noise_sigma_pixels": _number(rejection.sigma_pixels),
+        "threshold_pixels": _number(rejection.threshold_pixels),
+    }
+
+
 def upgrade_report(result) -> dict:
     """The JSON-ready report of an :class:`~colmap_autocal.stratified.upgrade.UpgradeResult`."""
     options = result.options
@@ -130,6 +146,7 @@ def upgrade_report(result) -> dict:
             "metric": _number(result.rms_metric),
         },
         "observations_behind_cameras": int(result.behind_cameras),
+        "outliers": _outliers(result),
         "bundle_adjustment": None
         if bundle is None
         else {

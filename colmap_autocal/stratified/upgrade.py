@@ -16,6 +16,11 @@ X -> -X, t -> -t reprojects identically and flips every depth.  The sign that pu
 majority of the observed points in front is kept; any observation left behind its
 camera is counted and reported (it means the plane at infinity or K is wrong, or the
 track is an outlier).
+
+Outliers.  The projective stage rejects outlier observations (and the tracks and images
+left too thin by them, :func:`colmap_autocal.projective.reconstruction.robust_fit`); every
+later stage, and the model written out, uses the tracks it kept.  The result counts
+what was dropped.
 """
 
 from __future__ import annotations
@@ -36,7 +41,12 @@ from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import Observations, build_reconstruction, write_reconstruction
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.incremental import read_input
-from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.projective.reconstruction import (
+    OutlierRejection,
+    ProjectiveReconstruction,
+    projective_reconstruction,
+    restrict_observations,
+)
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
@@ -146,6 +156,7 @@ class UpgradeResult:
     warnings: tuple[str, ...] = ()
     input_path: Path | None = None
     output_path: Path | None = None
+    outliers: OutlierRejection | None = None
 
     @property
     def certified(self) -> bool:
@@ -277,6 +288,15 @@ def upgrade_observations(
     clock = time.perf_counter()
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
+    num_input_observations = len(observations.obs_image)
+    rejection = projective.outliers
+    if rejection is not None and rejection.num_dropped_observations:
+        warnings.append(
+            f"{rejection.num_outliers} of {rejection.num_observations} observations are outliers (robust noise "
+            f"{rejection.sigma_pixels:.3g} px); dropped {rejection.num_dropped_observations} observations, "
+            f"{rejection.num_points_dropped} points and {rejection.num_images_dropped} images"
+        )
+    observations = restrict_observations(observations, rejection)  # the tracks every later stage uses
 
     clock = time.perf_counter()
     frames = _chirality_frames(projective, options)
@@ -359,7 +379,7 @@ def upgrade_observations(
         rms_projective=projective.rms_pixels,
         rms_metric=rms_metric,
         behind_cameras=behind,
-        num_observations=len(observations.obs_image),
+        num_observations=num_input_observations,
         bundle_adjustment=bundle,
         options=options,
         seconds=time.perf_counter() - start,
@@ -369,6 +389,7 @@ def upgrade_observations(
         num_points=observations.num_points,
         warnings=tuple(warnings),
         input_path=observations.source,
+        outliers=rejection,
     )
     logger.info(
         "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",
