@@ -11,9 +11,9 @@ import logging
 import sys
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal_cli import compare, handeye, run, upgrade
+from colmap_autocal_cli import batch, compare, handeye, run, upgrade
 
-SUBCOMMANDS = (upgrade, handeye, run, compare)
+SUBCOMMANDS = (upgrade, handeye, run, compare, batch)
 
 
 def build_parser() -> argparse.ArgumentParser:
