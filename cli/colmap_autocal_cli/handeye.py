@@ -6,6 +6,7 @@ import argparse
 
 import numpy as np
 
+from colmap_autocal.checks import flags_report, handeye_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_timestamps, report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
@@ -16,6 +17,7 @@ from colmap_autocal.handeye.time_offset import SyncedLog, read_synchronized_log
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import read_model
 from colmap_autocal.reporting.json_report import write_json_atomic
+from colmap_autocal_cli.upgrade import failed_checks
 
 DESCRIPTION = "globally optimal hand-eye calibration from a metric model and a robot log"
 
@@ -105,8 +107,11 @@ def run_command(args: argparse.Namespace) -> int:
         data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds,
         refine_intrinsics=args.refine_intrinsics,
     )
+    flags = handeye_checks(result)
     if args.report:
-        write_json_atomic(args.report, report(result, data, model=args.model, robot_log=args.robot_log))
+        write_json_atomic(args.report, {
+            **report(result, data, model=args.model, robot_log=args.robot_log), "checks": flags_report(flags)
+        })
     status = "certified" if result.certified else f"NOT certified (stopped by {result.stopped_by})"
     for line in sync_lines(synced):
         print(line)
@@ -134,4 +139,4 @@ def run_command(args: argparse.Namespace) -> int:
         print(f"  OpenCV {b.method:<10} residual {b.residual_linf_rad:.6g} rad{'' if b.chirality_ok else ' (violates chirality)'}")
     if args.report:
         print(f"report: {args.report}")
-    return 0
+    return failed_checks("handeye", flags)

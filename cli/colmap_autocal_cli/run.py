@@ -22,7 +22,7 @@ from colmap_autocal.handeye.time_offset import RobotLogOptions
 from colmap_autocal.pipeline.scene import IMAGES_FOLDER, SceneOptions, SceneProgress, SceneResult, run_scene
 from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
-from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
+from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, failed_checks, options_from_args
 
 DESCRIPTION = "calibrate a scene folder end to end (images, optional model and robot log)"
 
@@ -215,4 +215,4 @@ def run_command(args: argparse.Namespace) -> int:
         with GapProgress({"affine": options.upgrade.affine_epsilon, "metric": options.upgrade.metric_epsilon}) as gap:
             result = run_scene(args.scene, options, progress=ConsoleProgress(gap))
     print(summary(result))
-    return 0
+    return failed_checks("run", result.checks)

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 import numpy as np
 
+from colmap_autocal.checks import Flag, flags_report, upgrade_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
@@ -15,6 +17,8 @@ from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, che
 from colmap_autocal_cli.progress import GapProgress
 
 DESCRIPTION = "upgrade an uncalibrated COLMAP model to metric with certified intrinsics"
+# Exit code of a result written out but failing a check (colmap_autocal.checks); bad input is 2.
+EXIT_CHECK_FAILED = 3
 
 EPILOG = """\
 Ranges of the intrinsics (the search region of the metric stage; the result is
@@ -150,6 +154,13 @@ def summary(result: UpgradeResult) -> str:
     return "\n".join(lines)
 
 
+def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:
+    """Each flag as one stderr line; EXIT_CHECK_FAILED when there is one, else 0."""
+    for flag in flags:
+        print(f"colmap-autocal {command}: check failed: {flag.message}", file=sys.stderr)
+    return EXIT_CHECK_FAILED if flags else 0
+
+
 def run_command(args: argparse.Namespace) -> int:
     options = options_from_args(args)
     check_output_path(args.input, args.output)
@@ -157,9 +168,10 @@ def run_command(args: argparse.Namespace) -> int:
         check_report_path(args.report, args.input, args.output)
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
         result = upgrade_model(args.input, args.output, options, progress=progress)
+    flags = upgrade_checks(result)
     if args.report is not None:
-        write_json_atomic(args.report, upgrade_report(result))
+        write_json_atomic(args.report, {**upgrade_report(result), "checks": flags_report(flags)})
     print(summary(result))
     if args.report is not None:
         print(f"  report: {args.report}")
-    return 0
+    return failed_checks("upgrade", flags)

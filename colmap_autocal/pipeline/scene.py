@@ -37,6 +37,7 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.bnb.search import Progress
+from colmap_autocal.checks import Flag, flags_report, handeye_checks, upgrade_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye import (
     CalibrationResult,
@@ -117,6 +118,7 @@ class SceneResult:
     files: dict[str, Path]
     seconds: float
     stage_seconds: dict[str, float]
+    checks: tuple[Flag, ...] = ()  # failed result checks (colmap_autocal.checks), upgrade then hand-eye
 
 
 def scene_paths(scene_dir: str | Path) -> dict[str, Path]:
@@ -293,7 +295,9 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         progress.step("hand-eye branch and bound", 1, 1)
         stage_seconds["handeye"] = time.perf_counter() - clock
 
+    checks = upgrade_checks(upgrade) + (() if handeye is None else handeye_checks(handeye))
     report = upgrade_report(upgrade)
+    report["checks"] = flags_report(checks)
     report["upgrade_seconds"] = report["seconds"]
     report.update({
         "scene": str(scene.resolve()),
@@ -342,5 +346,5 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
     return SceneResult(
         scene_dir=scene, output_dir=paths["output"], source=source, input_path=input_path, upgrade=upgrade,
         handeye=handeye, handeye_data=data, errors_before=errors_before, errors_after=errors_after, report=report,
-        files=files, seconds=time.perf_counter() - start, stage_seconds=stage_seconds,
+        files=files, seconds=time.perf_counter() - start, stage_seconds=stage_seconds, checks=checks,
     )

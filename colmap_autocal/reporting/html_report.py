@@ -210,11 +210,16 @@ def render_report(data: ReportData) -> str:
                     "points' main axis (model units)", "least-spread axis, towards the cameras")
     )
     warnings = "".join(f"<li class='warn'>{html.escape(w)}</li>" for w in report.get("warnings", []))
+    # Failed result checks go right under the title: the certificates below do not outweigh them.
+    checks = "".join(f"<li class='bad'>{html.escape(c['message'])}</li>" for c in report.get("checks") or [])
     versions = ", ".join(f"{k} {v}" for k, v in (report.get("versions") or {}).items())
     return (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
         f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>"
-        f"<h1>{html.escape(title)}</h1>{summary}"
+        f"<h1>{html.escape(title)}</h1>"
+        + (f"<section id='checks'><h2 class='bad'>Checks failed: do not trust this result</h2><ul>{checks}</ul>"
+           "</section>" if checks else "")
+        + summary
         + intrinsics_section(report)
         + f"<section><h2>Branch and bound convergence</h2><div class='plots'>{convergence}</div></section>"
         + "<section><h2>Reprojection errors</h2><p>Per observation, pixels; errors above the axis are counted "
