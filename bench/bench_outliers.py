@@ -27,10 +27,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.pipeline.colmap import reconstruct_from_images
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjustment_options, upgrade_observations
 
+COLUMNS = ("fraction", "injected", "counted", "dropped", "sigma_px", "fx_%", "fy_%", "cx_px", "cy_px",
+           "certified", "projective_s", "total_s")
 SCENE = Path(__file__).resolve().parents[1] / "sample_scenes" / "corner"
 
 
@@ -83,11 +86,14 @@ def main() -> None:
         model = reconstruct_from_images(images, Path(folder) / "work")
     observations = sum(len(p.track.elements) for p in model.points3D.values())
     print(f"corner: {model.num_reg_images()} images, {len(model.points3D)} points, {observations} observations")
-    rows = [run(model, K_true, fraction, args.seed) for fraction in args.fractions]
-    columns = list(rows[0])
-    print("  ".join(f"{c:>12}" for c in columns))
-    for row in rows:
-        print("  ".join(f"{v:>12.3f}" if isinstance(v, float) else f"{v!s:>12}" for v in row.values()))
+    print("  ".join(f"{c:>12}" for c in COLUMNS))
+    for fraction in args.fractions:
+        try:
+            row = run(model, K_true, fraction, args.seed)
+        except AutocalError as error:  # a failure is a result of the study: print it and go on
+            print(f"{fraction:>12.3f}  error: {error}", flush=True)
+            continue
+        print("  ".join(f"{v:>12.3f}" if isinstance(v, float) else f"{v!s:>12}" for v in row.values()), flush=True)
 
 
 if __name__ == "__main__":
