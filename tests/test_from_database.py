@@ -221,8 +221,10 @@ def test_different_cameras_need_single_camera(tmp_path):
                for f in (1200.0, 1300.0, 1400.0, 1500.0)]
     path = tmp_path / "database.db"
     write_database(scene, path, seed=4, cameras=cameras)
-    with pytest.raises(AutocalError, match="single_camera"):
-        read_input(path)
+    observations = read_input(path)  # four cameras of one view each: no pair of views of one camera
+    assert observations.camera_ids.tolist() == [1, 2, 3, 4]
+    with pytest.raises(AutocalError, match="give 0.*--single-camera"):
+        upgrade_observations(observations)
     assert read_input(path, single_camera=True).num_images == 4
 
 

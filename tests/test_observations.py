@@ -142,12 +142,10 @@ def _pinhole(f, width=1000, height=1000):
     return pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[f, f, width / 2, height / 2])
 
 
-def test_several_cameras_need_the_single_camera_option(tmp_path):
+def test_several_cameras_are_read_with_their_ids(tmp_path):
     rec, _ = _model(num_images=4, cameras=[_pinhole(500), _pinhole(510), _pinhole(505), _pinhole(500)])
     folder = _write(rec, tmp_path / "multi")
-    with pytest.raises(AutocalError, match="different cameras") as error:
-        read_model(folder)
-    assert "single_camera=True" in str(error.value) and "--single-camera" in str(error.value)
+    assert read_model(folder).camera_ids.tolist() == [1, 2, 3, 4]  # grouped by stratified/groups.py
     obs = read_model(folder, single_camera=True)
     assert obs.camera_ids.tolist() == [1, 2, 3, 4]
     np.testing.assert_allclose(obs.K[:, 0, 0], [500, 510, 505, 500])

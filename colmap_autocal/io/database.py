@@ -34,7 +34,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.model import MIN_IMAGES, check_one_camera
+from colmap_autocal.io.model import MIN_IMAGES, check_cameras
 
 logger = logging.getLogger(__name__)
 
@@ -203,8 +203,8 @@ def read_database(
 
     Pairs count with at least ``min_num_matches`` inliers and a verified configuration
     (WATERMARK ones too unless ``ignore_watermarks``).  The one-physical-camera rule
-    of :func:`~colmap_autocal.io.model.check_one_camera` applies (several differing
-    cameras need ``single_camera``).  The file is only read, through :func:`private_copy`.
+    of :func:`~colmap_autocal.io.model.check_cameras` applies (each camera id is one
+    physical camera unless ``single_camera``).  The file is only read, through :func:`private_copy`.
     """
     path = Path(path)
     with private_copy(path) as copy:
@@ -234,7 +234,7 @@ def read_database(
     if missing:
         raise AutocalError(f"the database's images refer to missing camera(s) {missing}", path)
     used = {int(im.camera_id): cameras[int(im.camera_id)] for im in images}
-    check_one_camera(used, path, single_camera)
+    check_cameras(used, path, single_camera)
 
     index_of = {int(im.image_id): k for k, im in enumerate(images)}
     num_keypoints = np.array([len(keypoints[int(im.image_id)]) for im in images], dtype=np.int64)

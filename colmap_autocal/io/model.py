@@ -57,29 +57,26 @@ class Observations:
         return len(self.point_ids)
 
 
-def _camera_signature(camera: pycolmap.Camera) -> tuple:
-    return (camera.model_name, int(camera.width), int(camera.height), tuple(np.asarray(camera.params, float)))
+def check_cameras(cameras: dict[int, pycolmap.Camera], source: str | Path | None, single_camera: bool) -> None:
+    """The model's COLMAP cameras: each id is one physical camera (calibrated on its own,
+    :mod:`colmap_autocal.stratified.groups`), even when its parameters equal another's
+    (COLMAP writes one starting guess for every folder of one image size).  With
+    ``single_camera`` all are one camera, which needs one image size.
 
-
-def check_one_camera(cameras: dict[int, pycolmap.Camera], source: str | Path | None, single_camera: bool) -> None:
-    """One physical camera: differing COLMAP cameras need ``single_camera`` (and one image size).
-
-    Identical duplicates are accepted silently; distortion parameters are warned about.
+    Distortion parameters are warned about.
     """
-    signatures = {cid: _camera_signature(cam) for cid, cam in cameras.items()}
-    if len(set(signatures.values())) > 1:
-        sizes = {sig[1:3] for sig in signatures.values()}
-        if not single_camera:
-            raise AutocalError(
-                f"the model has {len(cameras)} different cameras (ids {sorted(cameras)}) but one physical camera "
-                "is assumed; if they are one camera, use single_camera=True (CLI: --single-camera)",
-                source,
-            )
+    if single_camera and len(cameras) > 1:
+        sizes = {(int(cam.width), int(cam.height)) for cam in cameras.values()}
         if len(sizes) > 1:
             raise AutocalError(
                 f"single_camera was asked for but the images have different sizes {sorted(sizes)}", source
             )
         logger.info("treating %d COLMAP cameras as one physical camera", len(cameras))
+    elif len(cameras) > 1:
+        logger.info(
+            "%d COLMAP cameras (ids %s): each is calibrated as its own physical camera "
+            "(single_camera / --single-camera if they are one)", len(cameras), sorted(cameras),
+        )
     for cid, cam in cameras.items():
         check_camera(cid, cam, cameras_file(source))
     for cid, cam in cameras.items():
@@ -101,9 +98,8 @@ def observations_from_reconstruction(
 ) -> Observations:
     """Registered images and their tracks of length >= 2 as arrays.
 
-    Several COLMAP cameras that differ (model, size or parameters) are refused
-    unless ``single_camera`` says they are one physical camera; identical
-    duplicates are accepted silently. Errors name ``source``.
+    Each COLMAP camera id is one physical camera unless ``single_camera`` says all
+    are one (:func:`check_cameras`). Errors name ``source``.
     """
     image_ids = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
     if len(image_ids) < MIN_IMAGES:
@@ -113,7 +109,7 @@ def observations_from_reconstruction(
         )
     images = [reconstruction.image(int(i)) for i in image_ids]
     cameras = {int(im.camera_id): reconstruction.camera(int(im.camera_id)) for im in images}
-    check_one_camera(cameras, source, single_camera)
+    check_cameras(cameras, source, single_camera)
 
     index_of_image = {int(i): k for k, i in enumerate(image_ids)}
     point_ids = []
@@ -176,34 +172,44 @@ def build_reconstruction(
     points_xyz: np.ndarray,
     *,
     skew_warning_tol: float = 1e-3,
+    image_camera: np.ndarray | None = None,
+    camera_ids: tuple[int, ...] | None = None,
 ) -> pycolmap.Reconstruction:
-    """A pycolmap Reconstruction with one PINHOLE camera K, the given poses and points.
+    """A pycolmap Reconstruction with PINHOLE cameras K, the given poses and points.
 
-    Image ids and names, image sizes and tracks come from ``observations``;
-    ``cam_from_world[i]`` must be a rotation and translation (metric). PINHOLE has
-    no skew: a skew above ``skew_warning_tol`` * fx is dropped with a warning.
+    ``K`` (3, 3) is one camera (id 1) for every image; (G, 3, 3) is G cameras, image i
+    seeing ``K[image_camera[i]]``, with ids ``camera_ids`` (default 1..G).  Image ids and
+    names, image sizes and tracks come from ``observations``; ``cam_from_world[i]``
+    must be a rotation and translation (metric). PINHOLE has no skew: a skew above
+    ``skew_warning_tol`` * fx is dropped with a warning.
     """
-    K = np.asarray(K, float) / K[2, 2]
+    K = np.asarray(K, float)
+    K = (K / K[..., 2:, 2:]).reshape(-1, 3, 3)
+    image_camera = np.zeros(observations.num_images, np.int64) if image_camera is None else np.asarray(image_camera)
+    camera_ids = tuple(range(1, len(K) + 1)) if camera_ids is None else tuple(int(c) for c in camera_ids)
     cam_from_world = np.asarray(cam_from_world, float)
     points_xyz = np.asarray(points_xyz, float)
     m, n = observations.num_images, observations.num_points
     if cam_from_world.shape != (m, 3, 4) or points_xyz.shape != (n, 3):
         raise ValueError(f"expected poses ({m},3,4) and points ({n},3), got {cam_from_world.shape}, {points_xyz.shape}")
-    if abs(K[0, 1]) > skew_warning_tol * abs(K[0, 0]):
-        logger.warning("skew %.3g px is dropped: a COLMAP PINHOLE camera has none", K[0, 1])
-    sizes = np.unique(observations.image_sizes, axis=0)
-    if len(sizes) > 1:
-        raise AutocalError(
-            f"one camera is written but the images have different sizes {sizes.tolist()}", observations.source
-        )
-    width, height = (int(v) for v in sizes[0])
+    if image_camera.shape != (m,) or len(camera_ids) != len(K):
+        raise ValueError(f"expected image_camera ({m},) and {len(K)} camera ids, got {image_camera.shape}, {camera_ids}")
 
     reconstruction = pycolmap.Reconstruction()
-    camera_id = 1
-    camera = pycolmap.Camera(
-        model="PINHOLE", width=width, height=height, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], camera_id=camera_id
-    )
-    reconstruction.add_camera_with_trivial_rig(camera)
+    for g, (Kg, camera_id) in enumerate(zip(K, camera_ids)):
+        if abs(Kg[0, 1]) > skew_warning_tol * abs(Kg[0, 0]):
+            logger.warning("skew %.3g px is dropped: a COLMAP PINHOLE camera has none", Kg[0, 1])
+        sizes = np.unique(observations.image_sizes[image_camera == g], axis=0)
+        if len(sizes) != 1:
+            raise AutocalError(
+                f"camera {camera_id} is written for images of {len(sizes)} sizes {sizes.tolist()}", observations.source
+            )
+        width, height = (int(v) for v in sizes[0])
+        camera = pycolmap.Camera(
+            model="PINHOLE", width=width, height=height, params=[Kg[0, 0], Kg[1, 1], Kg[0, 2], Kg[1, 2]],
+            camera_id=camera_id,
+        )
+        reconstruction.add_camera_with_trivial_rig(camera)
     point2d_index = np.empty(len(observations.obs_image), dtype=np.int64)
     for i, image_id in enumerate(observations.image_ids):
         rows = np.flatnonzero(observations.obs_image == i)
@@ -212,7 +218,7 @@ def build_reconstruction(
         image = pycolmap.Image(
             name=observations.image_names[i],
             keypoints=observations.obs_xy[rows],
-            camera_id=camera_id,
+            camera_id=camera_ids[image_camera[i]],
             image_id=int(image_id),
         )
         reconstruction.add_image_with_trivial_frame(image, pose)

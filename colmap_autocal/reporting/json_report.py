@@ -111,6 +111,28 @@ def _outliers(result) -> dict | None:
     }
 
 
+def _cameras(result) -> list[dict]:
+    """One entry per physical camera (stratified/groups.py): its written K, the metric stage's and certificate."""
+    entries = []
+    for calibration, K_written in zip(result.cameras, result.K_written):
+        metric = calibration.metric
+        entries.append({
+            "camera_id": calibration.group.camera_id,
+            "input_camera_ids": list(calibration.group.input_camera_ids),
+            "num_images": len(calibration.group.views),
+            "image_size": list(calibration.group.image_size),
+            "K": jsonable(K_written),
+            "K_certified": None if metric is None else jsonable(metric.K),
+            "certified": calibration.certified,
+            "metric": None if metric is None else {
+                "lower_bound": _number(metric.lower_bound), "upper_bound": _number(metric.upper_bound),
+                "nodes": int(metric.nodes), "stop_reason": metric.stop_reason, "message": metric.message,
+            },
+            "message": calibration.message,
+        })
+    return entries
+
+
 def upgrade_report(result) -> dict:
     """The JSON-ready report of an :class:`~colmap_autocal.stratified.upgrade.UpgradeResult`."""
     options = result.options
@@ -134,6 +156,7 @@ def upgrade_report(result) -> dict:
         "seconds": float(result.seconds),
         "certified": bool(result.certified),
         "K_certified": jsonable(result.K_certified),
+        "cameras": _cameras(result),
         "skew": float(result.skew),
         "skew_fraction": float(result.skew / result.K_certified[0, 0]),
         "image_size": list(result.image_size),

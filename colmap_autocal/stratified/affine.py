@@ -78,6 +78,7 @@ from colmap_autocal.stratified.modulus import (
     frame_objective,
     frame_residuals,
     modulus_coefficients,
+    pair_modulus_coefficients,
     plane_from_v,
     scale_views,
 )
@@ -360,6 +361,7 @@ def affine_upgrade(
     max_seconds: float = math.inf,
     progress: Callable[[Progress], None] | None = None,
     view_scaling: str = "determinant",
+    pairs: np.ndarray | None = None,
 ) -> AffineResult:
     """The globally optimal plane at infinity of (13) over the chirality regions ``frames``.
 
@@ -376,13 +378,20 @@ def affine_upgrade(
     ``view_scaling`` weights the views of (13): "unit" keeps the reconstruction's
     unit-norm cameras, "determinant" applies :func:`scale_views` at the
     :func:`reference_plane` of the first frame (one objective for every frame).
+    ``pairs`` (M, 2): the pairs of views (r, j) of one camera whose modulus constraints
+    make (13) when the model holds several cameras
+    (:func:`colmap_autocal.stratified.modulus.pair_modulus_coefficients`); None: every
+    view with the first, the paper's (13).
     """
     start = time.perf_counter()
     if not frames:
         raise AutocalError("no quasi-affine frame: the chiral inequalities are infeasible")
     if view_scaling not in VIEW_SCALINGS:
         raise AutocalError(f"view_scaling must be one of {VIEW_SCALINGS}, got {view_scaling!r}")
-    coefficients = modulus_coefficients(reconstruction.cameras)
+    if pairs is None:
+        coefficients = modulus_coefficients(reconstruction.cameras)
+    else:
+        coefficients = pair_modulus_coefficients(reconstruction.cameras, pairs)
     if view_scaling == "determinant":
         coefficients = scale_views(coefficients, reference_plane(frames[0])[:3])
     problems = [FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon) for frame in frames]

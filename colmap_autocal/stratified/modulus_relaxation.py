@@ -51,13 +51,13 @@ class TermBounds:
 
 
 def term_intervals(forms: FrameForms, bounds: TermBounds) -> tuple[np.ndarray, ...]:
-    """x and y of the 2M terms z = x^(1/3) y: f_j = c_j^(1/3) a_j, g_j = d^(1/3) b_j.
+    """x and y of the 2M terms z = x^(1/3) y: f_j = c_j^(1/3) a_j, g_j = x_j^(1/3) b_j (x_j = d for one camera).
 
     Returns (x_index, y_index, x_l, x_u, y_l, y_u): indices are rows of W.
     """
     M = forms.num_views
     j = np.arange(M)
-    x_index = np.concatenate([2 * M + j, np.full(M, 3 * M)])
+    x_index = np.concatenate([2 * M + j, forms.g_rows])
     y_index = np.concatenate([j, M + j])
     return (
         x_index,

@@ -49,13 +49,23 @@ from colmap_autocal.projective.reconstruction import (
 )
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
+from colmap_autocal.stratified.groups import (
+    GroupCalibration,
+    calibrate_groups,
+    camera_groups,
+    camera_label,
+    first_view_calibration,
+    group_metric_poses,
+    group_warnings,
+    image_groups,
+    modulus_pairs,
+)
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
 from colmap_autocal.stratified.metric_model import (
     depths,
     infinite_homographies,
     metric_points,
-    metric_poses,
     metric_upgrade_transform,
 )
 
@@ -157,10 +167,16 @@ class UpgradeResult:
     input_path: Path | None = None
     output_path: Path | None = None
     outliers: OutlierRejection | None = None
+    # One per physical camera (COLMAP camera id), the first view's first; ``K`` and
+    # ``metric`` above are the first's.  K_written: the written model's K per camera.
+    cameras: tuple[GroupCalibration, ...] = ()
+    K_written: tuple[np.ndarray, ...] = ()
 
     @property
     def certified(self) -> bool:
-        return bool(self.affine.certified and self.metric.certified)
+        """Both stages certified, for every camera (one that kept its input K is not)."""
+        groups_certified = all(c.certified for c in self.cameras)
+        return bool(self.affine.certified and self.metric.certified and groups_certified)
 
 
 def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
@@ -182,17 +198,6 @@ def orient_in_front(
         points = -points
         d = -d
     return poses, points, int(np.sum(d <= 0))
-
-
-def common_image_size(observations: Observations) -> tuple[int, int]:
-    """The one image size of a single physical camera (AutocalError if sizes differ)."""
-    sizes = np.unique(np.asarray(observations.image_sizes), axis=0)
-    if len(sizes) != 1:
-        raise AutocalError(
-            f"the images have different sizes {sizes.tolist()}; one camera with constant intrinsics is assumed",
-            observations.source,
-        )
-    return int(sizes[0][0]), int(sizes[0][1])
 
 
 def _searched(stage: str, search: Callable[..., StageResult], progress: StageProgress | None, *args, **kwargs) -> StageResult:
@@ -241,13 +246,13 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
     """
     start = time.perf_counter()
     rms_before = model_reprojection_rms(reconstruction)
-    (camera_id,) = reconstruction.cameras.keys()
-    camera = reconstruction.camera(camera_id)
-    K_before = camera.calibration_matrix()
+    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
+    K_before = reconstruction.camera(camera_id).calibration_matrix()
     if refine_distortion:
-        fx, fy, cx, cy = (float(v) for v in camera.params)
-        camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
-        camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
+        for camera in reconstruction.cameras.values():
+            fx, fy, cx, cy = (float(v) for v in camera.params)
+            camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
+            camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
     pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
@@ -282,8 +287,8 @@ def upgrade_observations(
     start = time.perf_counter()
     warnings: list[str] = []
     stage_seconds: dict[str, float] = {}
-    image_size = common_image_size(observations)
-    options.bounds.resolved(image_size)  # impossible ranges for this image fail here, before any numerics
+    for group in camera_groups(observations, options.single_camera):
+        options.bounds.resolved(group.image_size)  # impossible ranges for an image fail here, before any numerics
 
     clock = time.perf_counter()
     projective = projective_reconstruction(observations)
@@ -297,6 +302,8 @@ def upgrade_observations(
             f"{rejection.num_points_dropped} points and {rejection.num_images_dropped} images"
         )
     observations = restrict_observations(observations, rejection)  # the tracks every later stage uses
+    groups = camera_groups(observations, options.single_camera)
+    image_size = groups[0].image_size
 
     clock = time.perf_counter()
     frames = _chirality_frames(projective, options)
@@ -305,6 +312,7 @@ def upgrade_observations(
     affine = _searched(
         "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
         refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
+        pairs=modulus_pairs(groups),
     )
     stage_seconds["affine"] = affine.seconds
     if not affine.certified:  # affine_upgrade has logged it already
@@ -312,18 +320,18 @@ def upgrade_observations(
 
     p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
     H_inf = infinite_homographies(projective.cameras, p)
-    metric = _searched(
-        "metric", metric_upgrade, progress, H_inf, image_size, options.bounds, epsilon=options.metric_epsilon,
+    calibrations = calibrate_groups(H_inf, groups, observations.K, lambda H_group, size: _searched(
+        "metric", metric_upgrade, progress, H_group, size, options.bounds, epsilon=options.metric_epsilon,
         max_nodes=options.metric_max_nodes, max_seconds=options.metric_max_seconds,
-    )
-    stage_seconds["metric"] = metric.seconds
-    if metric.message:  # metric_upgrade has logged it already
-        warnings.append(f"metric stage: {metric.message}")
+    ))
+    metric = next(c.metric for c in calibrations if c.metric is not None)
+    stage_seconds["metric"] = sum(c.metric.seconds for c in calibrations if c.metric is not None)
+    warnings.extend(group_warnings(calibrations))  # metric_upgrade has logged its messages already
     stage_warnings = len(warnings)
 
     clock = time.perf_counter()
-    H = metric_upgrade_transform(metric.K_normalized, p)
-    poses = metric_poses(projective.cameras, H, metric.K_normalized)
+    H = metric_upgrade_transform(first_view_calibration(calibrations, H_inf), p)
+    poses = group_metric_poses(projective.cameras, H, calibrations)
     points = metric_points(projective.points, H)
     poses, points, behind = orient_in_front(poses, points, observations.obs_image, observations.obs_point)
     if behind:
@@ -337,14 +345,17 @@ def upgrade_observations(
             "plane_at_infinity is given in the projective frame (there is no input model frame)"
         )
 
-    K_certified = metric.K
+    K_certified = calibrations[0].K
     skew = float(K_certified[0, 1])
-    if abs(skew) > options.skew_warning_tol * abs(K_certified[0, 0]):
-        warnings.append(
-            f"skew {skew:.3g} px ({skew / K_certified[0, 0]:.2g} of fx) is dropped: a COLMAP PINHOLE camera has none"
-        )
+    for c in calibrations:
+        if abs(c.K[0, 1]) > options.skew_warning_tol * abs(c.K[0, 0]):
+            warnings.append(
+                f"{camera_label(c, calibrations)}skew {c.K[0, 1]:.3g} px ({c.K[0, 1] / c.K[0, 0]:.2g} of fx) is "
+                "dropped: a COLMAP PINHOLE camera has none"
+            )
     reconstruction = build_reconstruction(
-        observations, K_certified, poses, points, skew_warning_tol=math.inf
+        observations, np.array([c.K for c in calibrations]), poses, points, skew_warning_tol=math.inf,
+        image_camera=image_groups(groups, observations.num_images), camera_ids=tuple(g.camera_id for g in groups),
     )
     if options.align_to_input and observations.model_frame:
         # The least-squares similarity of the points onto the input's (Umeyama); None when degenerate.
@@ -357,11 +368,10 @@ def upgrade_observations(
     stage_seconds["metric_model"] = time.perf_counter() - clock
 
     bundle = None
-    K_final = reconstruction.camera(next(iter(reconstruction.cameras))).calibration_matrix()
     if options.bundle_adjust:
         bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
         stage_seconds["bundle_adjustment"] = bundle.seconds
-        K_final = bundle.K_after
+    K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
 
     for message in warnings[stage_warnings:]:
         logger.warning("upgrade: %s", message)
@@ -390,6 +400,8 @@ def upgrade_observations(
         warnings=tuple(warnings),
         input_path=observations.source,
         outliers=rejection,
+        cameras=calibrations,
+        K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
     )
     logger.info(
         "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",
