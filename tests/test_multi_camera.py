@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
@@ -14,6 +15,7 @@ from colmap_autocal.stratified.modulus import modulus_coefficients, modulus_resi
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.multi_camera import multi_camera_model
 from colmap_autocal.testing.synthetic import random_scene
+from colmap_autocal_cli.main import main
 
 SIZE = (1024, 768)
 K_A = np.array([[950.0, 0.0, 512.0], [0.0, 950.0, 384.0], [0.0, 0.0, 1.0]])
@@ -93,3 +95,15 @@ def test_the_report_lists_every_camera():
     assert [c["camera_id"] for c in cameras] == [1, 2] and [c["num_images"] for c in cameras] == [8, 8]
     for entry, K_true in zip(cameras, (K_A, K_B)):
         assert entry["certified"] and abs(entry["K"][0][0] / K_true[0, 0] - 1) < 0.02
+
+
+def test_cli_keeps_the_cameras_apart_unless_single_camera(tmp_path, capsys):
+    model = multi_camera_model([K_A, K_B], 8, 0.1, seed=6, K_start=K_START, image_size=SIZE)
+    (tmp_path / "in").mkdir()
+    model.write_binary(str(tmp_path / "in"))
+    assert main(["upgrade", str(tmp_path / "in"), str(tmp_path / "out"), "--max-seconds", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "2 cameras" in out and "camera 1 (8 images)" in out and "camera 2 (8 images)" in out
+    assert len(pycolmap.Reconstruction(str(tmp_path / "out")).cameras) == 2
+    main(["upgrade", str(tmp_path / "in"), str(tmp_path / "merged"), "--single-camera", "--max-seconds", "2"])
+    assert len(pycolmap.Reconstruction(str(tmp_path / "merged")).cameras) == 1

@@ -13,6 +13,7 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
 from colmap_autocal_cli.progress import GapProgress
 
@@ -41,8 +42,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("input", help="COLMAP model folder (bin or txt) or database.db")
-    parser.add_argument("output", help="folder that receives the metric COLMAP model (not the input, nor inside it)")
+    parser.add_argument(
+        "input", help="COLMAP model folder (bin or txt), a folder of sub-models (sparse/ holding 0/, 1/, ...) "
+        "or database.db",
+    )
+    parser.add_argument(
+        "output", help="folder that receives the metric COLMAP model (OUTPUT/0, OUTPUT/1, ... for sub-models; "
+        "not the input, nor inside it)",
+    )
     parser.add_argument("--report", metavar="FILE.json", help="write the JSON report to this file")
     add_search_arguments(parser)
     parser.add_argument("--bundle-adjust", action="store_true", help="refine the metric model with pycolmap BA (K too)")
@@ -54,6 +61,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
     )
     parser.add_argument("--text", action="store_true", help="write the model as text files instead of binary")
+    parser.add_argument(
+        "--largest", action="store_true", help="a folder of sub-models: upgrade only the one with the most images"
+    )
     parser.set_defaults(func=run_command)
 
 
@@ -132,6 +142,14 @@ def summary(result: UpgradeResult) -> str:
         f"  K (pixels): fx {K[0, 0]:.3f}  fy {K[1, 1]:.3f}  cx {K[0, 2]:.3f}  cy {K[1, 2]:.3f}  "
         f"(skew {result.skew:.3g} px dropped: COLMAP cameras have none)",
     ]
+    if len(result.cameras) > 1:
+        lines[1] = f"  {len(result.cameras)} cameras, K of each (pixels; skew dropped: COLMAP cameras have none):"
+        for calibration, K in zip(result.cameras, result.K_written):
+            status = "certified" if calibration.certified else calibration.message or "NOT certified"
+            lines.append(
+                f"    camera {calibration.group.camera_id} ({len(calibration.group.views)} images): fx {K[0, 0]:.3f}  "
+                f"fy {K[1, 1]:.3f}  cx {K[0, 2]:.3f}  cy {K[1, 2]:.3f}  [{status}]"
+            )
     bundle = result.bundle_adjustment
     if bundle is not None:
         Kc = result.K_certified
@@ -166,6 +184,8 @@ def run_command(args: argparse.Namespace) -> int:
     check_output_path(args.input, args.output)
     if args.report is not None:
         check_report_path(args.report, args.input, args.output)
+    if submodel_folders(args.input):
+        return _run_submodels(args, options)
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
         result = upgrade_model(args.input, args.output, options, progress=progress)
     flags = upgrade_checks(result)
@@ -173,5 +193,27 @@ def run_command(args: argparse.Namespace) -> int:
         write_json_atomic(args.report, {**upgrade_report(result), "checks": flags_report(flags)})
     print(summary(result))
     if args.report is not None:
+        print(f"  report: {args.report}")
+    return failed_checks("upgrade", flags)
+
+
+def _run_submodels(args: argparse.Namespace, options: UpgradeOptions) -> int:
+    """A folder of sub-models: each (or the largest) into OUTPUT/<name>, one report listing them."""
+    with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
+        submodels = upgrade_submodels(args.input, args.output, options, largest=args.largest, progress=progress)
+    entries, flags = [], ()
+    for sub in submodels:
+        entry = {"name": sub.name, "input": str(sub.input_path), "registered_images": sub.num_images}
+        if sub.result is None:
+            print(f"sub-model {sub.name} ({sub.num_images} images): not upgraded: {sub.error}")
+            entries.append({**entry, "certified": False, "error": sub.error})
+            continue
+        sub_flags = upgrade_checks(sub.result)
+        flags += sub_flags
+        entries.append({**entry, **upgrade_report(sub.result), "checks": flags_report(sub_flags)})
+        print(f"sub-model {sub.name} ({sub.num_images} images):")
+        print(summary(sub.result))
+    if args.report is not None:
+        write_json_atomic(args.report, {"input": args.input, "largest_only": args.largest, "submodels": entries})
         print(f"  report: {args.report}")
     return failed_checks("upgrade", flags)
