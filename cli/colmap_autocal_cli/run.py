@@ -19,10 +19,25 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.handeye.rosbag_log import extract_images
 from colmap_autocal.handeye.time_offset import RobotLogOptions
-from colmap_autocal.pipeline.scene import IMAGES_FOLDER, SceneOptions, SceneProgress, SceneResult, run_scene
+from colmap_autocal.io.undistort import check_undistort_output, undistort_model
+from colmap_autocal.pipeline.scene import (
+    IMAGES_FOLDER,
+    SceneOptions,
+    SceneProgress,
+    SceneResult,
+    run_scene,
+    scene_paths,
+)
 from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
-from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, failed_checks, options_from_args
+from colmap_autocal_cli.upgrade import (
+    EPILOG,
+    add_search_arguments,
+    add_undistort_arguments,
+    failed_checks,
+    options_from_args,
+    undistorted_line,
+)
 
 DESCRIPTION = "calibrate a scene folder end to end (images, optional model and robot log)"
 
@@ -144,6 +159,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--image-topic", metavar="TOPIC",
                         help="bag: write this Image/CompressedImage topic into SCENE/images/ named by stamp (ns) first")
     add_robot_log_arguments(parser)
+    add_undistort_arguments(parser)
     parser.set_defaults(func=run_command, text=False)
 
 
@@ -211,8 +227,16 @@ def run_command(args: argparse.Namespace) -> int:
         if not args.robot_log:
             raise AutocalError("--image-topic reads the bag given by --robot-log")
         extract_images(Path(args.robot_log), args.image_topic, Path(args.scene) / IMAGES_FOLDER)
+    paths = scene_paths(args.scene)
+    if args.undistort_to is not None:  # checked before any work; SCENE/autocal/ is replaced by every run
+        check_undistort_output(args.undistort_to, {
+            "images": paths["images"], "scene model": paths["model"], "database": paths["database"],
+            "scene output": paths["output"],
+        })
     with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
         with GapProgress({"affine": options.upgrade.affine_epsilon, "metric": options.upgrade.metric_epsilon}) as gap:
             result = run_scene(args.scene, options, progress=ConsoleProgress(gap))
     print(summary(result))
+    if args.undistort_to is not None:
+        print(undistorted_line(undistort_model(paths["sparse"], paths["images"], args.undistort_to)))
     return failed_checks("run", result.checks)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from colmap_autocal.checks import Flag, flags_report, upgrade_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
+from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
@@ -64,6 +66,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--largest", action="store_true", help="a folder of sub-models: upgrade only the one with the most images"
     )
+    add_undistort_arguments(parser)
+    parser.add_argument("--image-path", metavar="DIR", help="the model's images (for --undistort-to)")
     parser.set_defaults(func=run_command)
 
 
@@ -77,6 +81,14 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
     parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
     parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+
+
+def add_undistort_arguments(parser: argparse.ArgumentParser) -> None:
+    """--undistort-to (shared by upgrade and run)."""
+    parser.add_argument(
+        "--undistort-to", metavar="DIR", help="also write undistorted images with PINHOLE cameras of the calibrated "
+        "K and their model (COLMAP's undistorter: DIR/images, DIR/sparse, DIR/stereo), for dense MVS or splatting",
+    )
 
 
 def parse_focal_range(values: list[str]) -> dict:
@@ -184,6 +196,12 @@ def run_command(args: argparse.Namespace) -> int:
     check_output_path(args.input, args.output)
     if args.report is not None:
         check_report_path(args.report, args.input, args.output)
+    if args.undistort_to is not None:
+        if args.image_path is None:
+            raise AutocalError("--undistort-to needs the model's images: --image-path DIR")
+        check_undistort_output(
+            args.undistort_to, {"input": args.input, "output model": args.output, "images": args.image_path}
+        )
     if submodel_folders(args.input):
         return _run_submodels(args, options)
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
@@ -192,9 +210,16 @@ def run_command(args: argparse.Namespace) -> int:
     if args.report is not None:
         write_json_atomic(args.report, {**upgrade_report(result), "checks": flags_report(flags)})
     print(summary(result))
+    if args.undistort_to is not None:
+        print(undistorted_line(undistort_model(args.output, args.image_path, args.undistort_to, text=options.text)))
     if args.report is not None:
         print(f"  report: {args.report}")
     return failed_checks("upgrade", flags)
+
+
+def undistorted_line(undistorted: Undistorted) -> str:
+    cameras = ", ".join(f"camera {c[0]} {c[1]} {c[2]}x{c[3]}" for c in undistorted.cameras)
+    return f"  undistorted: {undistorted.num_images} images -> {undistorted.path} ({cameras})"
 
 
 def _run_submodels(args: argparse.Namespace, options: UpgradeOptions) -> int:
@@ -213,6 +238,11 @@ def _run_submodels(args: argparse.Namespace, options: UpgradeOptions) -> int:
         entries.append({**entry, **upgrade_report(sub.result), "checks": flags_report(sub_flags)})
         print(f"sub-model {sub.name} ({sub.num_images} images):")
         print(summary(sub.result))
+        if args.undistort_to is not None:
+            undistorted = undistort_model(
+                sub.result.output_path, args.image_path, Path(args.undistort_to) / sub.name, text=options.text
+            )
+            print(undistorted_line(undistorted))
     if args.report is not None:
         write_json_atomic(args.report, {"input": args.input, "largest_only": args.largest, "submodels": entries})
         print(f"  report: {args.report}")
