@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
@@ -52,3 +53,18 @@ def test_cli_upgrade_of_a_sparse_folder_reports_each(sparse, tmp_path, capsys):
     assert "sub-model 0 (12 images)" in out and "sub-model 1 (8 images)" in out
     assert main(["upgrade", str(sparse), str(tmp_path / "one"), "--largest", "--report", str(report)]) == 0
     assert [s["name"] for s in json.loads(report.read_text())["submodels"]] == ["0"]
+
+
+def test_run_calibrates_every_submodel_of_the_scene(sparse, cli, noise_images):
+    scene = sparse.parent
+    models = [pycolmap.Reconstruction(str(sparse / folder)) for folder in ("0", "1")]
+    noise_images(scene / "images", sorted({image.name for model in models for image in model.images.values()}))
+    code, out, err = cli("run", scene, "--max-seconds", "5")
+    assert code == 0, err
+    report = json.loads((scene / "autocal" / "report.json").read_text())
+    assert [(s["name"], s["registered_images"]) for s in report["submodels"]] == [("0", 12), ("1", 8)]
+    for entry in report["submodels"]:
+        assert entry["certified"] and abs(entry["K"][0][0][0] / F_TRUE[entry["name"]] - 1) < 5e-3
+    assert (scene / "autocal" / "submodels" / "1" / "cameras.bin").is_file() and "sub-model 1 (8 images)" in out
+    assert cli("run", scene, "--largest", "--max-seconds", "5")[0] == 0
+    assert [s["name"] for s in json.loads((scene / "autocal" / "report.json").read_text())["submodels"]] == ["0"]

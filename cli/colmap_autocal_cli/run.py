@@ -160,6 +160,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help="bag: write this Image/CompressedImage topic into SCENE/images/ named by stamp (ns) first")
     add_robot_log_arguments(parser)
     add_undistort_arguments(parser)
+    parser.add_argument("--largest", action="store_true",
+                        help="calibrate only the main model (SCENE/sparse/0 or the mapper's largest), not the other "
+                        "sub-models (SCENE/autocal/submodels/<k>)")
     parser.set_defaults(func=run_command, text=False)
 
 
@@ -171,7 +174,7 @@ def scene_options(args: argparse.Namespace) -> SceneOptions:
     args.bundle_adjust = not args.no_bundle_adjust
     return SceneOptions(
         upgrade=options_from_args(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
-        handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds,
+        handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds, largest=args.largest,
         robot_log=RobotLogOptions(
             path=Path(args.robot_log) if args.robot_log else None, timestamps=Path(args.timestamps) if args.timestamps else None,
             time_offset=args.time_offset, invert=args.invert, bag=bag_topics(args),
@@ -215,6 +218,10 @@ def summary(result: SceneResult) -> str:
                          f"{refined.rotation_std_deg:.2g} deg / {refined.translation_std:.2g} robot units")
     for message in upgrade.warnings:
         lines.append(f"  warning: {message}")
+    for sub in report["submodels"][1:]:
+        status = sub["error"] or ("certified" if sub["certified"] else "NOT certified")
+        f = ", ".join(f"fx {K[0][0]:.3f}" for K in sub["K"] or [])
+        lines.append(f"  sub-model {sub['name']} ({sub['registered_images']} images): {status} {f} -> {sub['output']}")
     stages = ", ".join(f"{k} {v:.1f}" for k, v in result.stage_seconds.items() if k != "total")
     lines.append(f"  time: {result.seconds:.1f} s ({stages})")
     lines.append(f"  results in {result.output_dir}: sparse/, report.json, report.html, points.ply, cameras.ply")

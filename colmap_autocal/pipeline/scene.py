@@ -60,6 +60,7 @@ from colmap_autocal.projective.incremental import observations_from_database
 from colmap_autocal.reporting.html_report import ReportData, write_report
 from colmap_autocal.reporting.json_report import jsonable, upgrade_report, write_json_atomic
 from colmap_autocal.reprojection import model_reprojection_errors
+from colmap_autocal.stratified.submodels import SubmodelResult, sibling_submodels, submodel_entry, upgrade_folders
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
 
 logger = logging.getLogger(__name__)
@@ -99,6 +100,8 @@ class SceneOptions:
     # The full rotation search takes minutes on 2 cores; past this it stops, reported uncertified.
     handeye_max_seconds: float | None = DEFAULT_MAX_SECONDS
     robot_log: RobotLogOptions = field(default_factory=RobotLogOptions)  # another log, its clock and direction
+    # Only the main model (SCENE/sparse/0, or the mapper's largest), not the other sub-models next to it.
+    largest: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,7 +132,7 @@ def scene_paths(scene_dir: str | Path) -> dict[str, Path]:
         "images": scene / IMAGES_FOLDER, "model": scene / MODEL_FOLDER, "database": scene / DATABASE_FILE,
         "robot_log": scene / ROBOT_LOG_FILE, "output": out, "colmap": out / "colmap", "sparse": out / "sparse",
         "report_json": out / "report.json", "report_html": out / "report.html",
-        "points_ply": out / "points.ply", "cameras_ply": out / "cameras.ply",
+        "points_ply": out / "points.ply", "cameras_ply": out / "cameras.ply", "submodels": out / "submodels",
         "compare": out / "compare", "compare_json": out / "compare.json",
     }
 
@@ -217,7 +220,7 @@ def _describe(source: str, colmap: dict | None) -> str:
 
 
 SCENE_INPUTS = ("images", "model", "database", "robot_log")
-SCENE_OUTPUT_FOLDERS = frozenset({"output", "colmap", "sparse", "compare"})
+SCENE_OUTPUT_FOLDERS = frozenset({"output", "colmap", "sparse", "compare", "submodels"})
 SCENE_BUSY = "another colmap-autocal run or compare is working on this scene; try again when it has finished"
 
 
@@ -295,6 +298,10 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         progress.step("hand-eye branch and bound", 1, 1)
         stage_seconds["handeye"] = time.perf_counter() - clock
 
+    # The other sub-models (several connected parts of the view graph): each calibrated on its own.
+    others = () if options.largest or source == "database.db" else sibling_submodels(input_path)
+    submodels = upgrade_folders(others, paths["submodels"], options.upgrade, progress.search)
+
     checks = upgrade_checks(upgrade) + (() if handeye is None else handeye_checks(handeye))
     report = upgrade_report(upgrade)
     report["checks"] = flags_report(checks)
@@ -315,6 +322,8 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
             handeye, data, model=paths["sparse"], robot_log=log_path
         ),
         "robot_log_sync": None if handeye is None else sync_report(synced),
+        "submodels": [submodel_entry(SubmodelResult(input_path.name, input_path, upgrade.num_images, upgrade))]
+        + [submodel_entry(sub) for sub in submodels] if source != "database.db" else [],
     })
 
     clock = time.perf_counter()

@@ -72,21 +72,50 @@ def upgrade_submodels(
     folders = submodel_folders(input_path)
     if not folders:
         raise AutocalError("no sub-model folders (0/, 1/, ...) holding COLMAP models here", input_path)
-    sizes = {folder: registered_images(folder) for folder in folders}
     if largest:
+        sizes = {folder: registered_images(folder) for folder in folders}
         folders = (max(folders, key=lambda folder: sizes[folder]),)
-    results = []
-    for folder in folders:
-        logger.info("sub-model %s: %d registered images", folder.name, sizes[folder])
-        try:
-            result = upgrade_model(folder, Path(output_dir) / folder.name, options, progress)
-        except AutocalError as error:
-            logger.warning("sub-model %s not upgraded: %s", folder.name, error)
-            results.append(SubmodelResult(folder.name, folder, sizes[folder], None, str(error)))
-            continue
-        results.append(SubmodelResult(folder.name, folder, sizes[folder], result))
+    results = upgrade_folders(folders, output_dir, options, progress)
     if all(r.result is None for r in results):
         raise AutocalError(
             "no sub-model could be upgraded: " + "; ".join(f"{r.name}: {r.error}" for r in results), input_path
         )
+    return results
+
+
+def upgrade_folders(
+    folders: tuple[Path, ...], output_dir: str | Path, options: UpgradeOptions, progress: StageProgress | None = None
+) -> tuple[SubmodelResult, ...]:
+    """Each model folder upgraded into ``output_dir/<its name>``; a failure is recorded, not raised."""
+    results = []
+    for folder in folders:
+        size = registered_images(folder)
+        logger.info("sub-model %s: %d registered images", folder.name, size)
+        try:
+            result = upgrade_model(folder, Path(output_dir) / folder.name, options, progress)
+        except AutocalError as error:
+            logger.warning("sub-model %s not upgraded: %s", folder.name, error)
+            results.append(SubmodelResult(folder.name, folder, size, None, str(error)))
+            continue
+        results.append(SubmodelResult(folder.name, folder, size, result))
     return tuple(results)
+
+
+def sibling_submodels(model_path: str | Path) -> tuple[Path, ...]:
+    """The other sub-models next to ``model_path`` (a mapper's ``sparse/<k>``); () when it has none."""
+    model_path = Path(model_path)
+    return tuple(f for f in submodel_folders(model_path.parent) if f.resolve() != model_path.resolve())
+
+
+def submodel_entry(sub: SubmodelResult) -> dict:
+    """The report's line for one sub-model: size, certificate, K of each camera, output or error."""
+    result = sub.result
+    return {
+        "name": sub.name,
+        "input": str(sub.input_path),
+        "registered_images": sub.num_images,
+        "certified": bool(result is not None and result.certified),
+        "K": None if result is None else [K.tolist() for K in result.K_written],
+        "output": None if result is None else str(result.output_path),
+        "error": sub.error,
+    }
