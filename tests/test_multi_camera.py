@@ -11,7 +11,15 @@ from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.reporting.json_report import upgrade_report
 from colmap_autocal.stratified.groups import camera_groups, first_view_calibration
-from colmap_autocal.stratified.modulus import modulus_coefficients, modulus_residuals, pair_modulus_coefficients
+from colmap_autocal.stratified.modulus import (
+    frame_forms,
+    frame_jacobian,
+    frame_residuals,
+    modulus_coefficients,
+    modulus_residuals,
+    pair_modulus_coefficients,
+    scale_views,
+)
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.multi_camera import multi_camera_model
 from colmap_autocal.testing.synthetic import random_scene
@@ -34,6 +42,21 @@ def test_pair_coefficients_reduce_to_the_papers_and_vanish_at_the_true_plane():
     pairs = pair_modulus_coefficients(P, np.array([[2, 3], [2, 5], [4, 1]]))
     assert np.max(np.abs(modulus_residuals(pairs, q))) < 1e-9
     assert np.min(np.abs(modulus_residuals(pairs, q + 0.05))) > 1e-3
+
+
+def test_pair_residuals_in_a_search_frame_equal_those_in_p_and_their_jacobian_is_exact():
+    scene = random_scene(7, 0.0, seed=3)
+    pairs = np.array([[0, 1], [0, 2], [3, 4], [3, 5], [6, 2]])
+    coefficients = scale_views(pair_modulus_coefficients(scene.projective_cameras, pairs), scene.plane_at_infinity[:3] + 0.02)
+    rng = np.random.default_rng(0)
+    H_qa = np.linalg.qr(rng.normal(size=(4, 4)))[0] + np.eye(4)  # any invertible change of the search variable
+    forms, v = frame_forms(coefficients, H_qa), 0.1 * rng.normal(size=3)
+    pi = H_qa.T @ np.append(v, 1.0)
+    np.testing.assert_allclose(frame_residuals(forms, v), modulus_residuals(coefficients, pi[:3] / pi[3]), atol=1e-12)
+    step = 1e-6
+    numeric = np.array([(frame_residuals(forms, v + step * e) - frame_residuals(forms, v - step * e)) / (2 * step)
+                        for e in np.eye(3)]).T
+    np.testing.assert_allclose(frame_jacobian(forms, v), numeric, atol=1e-6 * np.abs(numeric).max())
 
 
 def test_two_cameras_with_one_starting_guess_are_calibrated_each():
