@@ -9,6 +9,7 @@ import pytest
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
+from colmap_autocal.reporting.html_report import cameras_and_submodels
 from colmap_autocal.reporting.json_report import upgrade_report
 from colmap_autocal.stratified.groups import camera_groups, first_view_calibration
 from colmap_autocal.stratified.modulus import (
@@ -130,3 +131,12 @@ def test_cli_keeps_the_cameras_apart_unless_single_camera(tmp_path, capsys):
     assert len(pycolmap.Reconstruction(str(tmp_path / "out")).cameras) == 2
     main(["upgrade", str(tmp_path / "in"), str(tmp_path / "merged"), "--single-camera", "--max-seconds", "2"])
     assert len(pycolmap.Reconstruction(str(tmp_path / "merged")).cameras) == 1
+
+
+def test_the_html_report_tables_the_cameras():
+    model = multi_camera_model([K_A, K_B], 8, 0.1, seed=5, K_start=K_START, image_size=SIZE)
+    result = upgrade_observations(observations_from_reconstruction(model), UpgradeOptions(metric_max_seconds=5.0))
+    page = cameras_and_submodels(upgrade_report(result))
+    assert "Cameras (one K each" in page and page.count("certified</span>") == 2
+    for c in result.cameras:
+        assert f"{c.K[0, 0]:.2f}" in page

@@ -84,6 +84,25 @@ def _k_entries(K) -> list[float | None]:
     return [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]
 
 
+def cameras_and_submodels(report: dict) -> str:
+    """Tables of the physical cameras (when several) and of the sub-models (when several); '' otherwise."""
+    parts = []
+    cameras = report.get("cameras") or []
+    if len(cameras) > 1:
+        rows = [[_num(c["camera_id"]), _num(c["num_images"])] + [_num(v, 2) for v in _k_entries(c["K"])[:4]]
+                + [_badge(bool(c["certified"])), html.escape(c.get("message") or "")] for c in cameras]
+        parts.append("<h3>Cameras (one K each, one plane at infinity)</h3>" + _table(
+            ["camera", "images", "f<sub>x</sub>", "f<sub>y</sub>", "c<sub>x</sub>", "c<sub>y</sub>", "certificate",
+             "message"], rows, "numbers"))
+    submodels = report.get("submodels") or []
+    if len(submodels) > 1:
+        rows = [[html.escape(s["name"]), _num(s["registered_images"]), _badge(bool(s["certified"])),
+                 html.escape(s.get("output") or s.get("error") or "")] for s in submodels]
+        parts.append("<h3>Sub-models (each its own certificate)</h3>"
+                     + _table(["sub-model", "images", "certificate", "output or error"], rows, "numbers"))
+    return "".join(parts)
+
+
 def intrinsics_section(report: dict) -> str:
     bundle = report.get("bundle_adjustment")
     columns = [("input model (COLMAP's guess)", report.get("input_K")),
@@ -117,7 +136,7 @@ def intrinsics_section(report: dict) -> str:
         "<section><h2>Intrinsics</h2>"
         f"<p>Whole upgrade: {verdict} &mdash; the certified K is the global optimum of the paper's objectives "
         "within the search region below, to the stated gaps.</p>"
-        f"{k_table}<h3>Certificates</h3>{certificate}"
+        f"{k_table}{cameras_and_submodels(report)}<h3>Certificates</h3>{certificate}"
         f"<p>Search region (pixels): {bounds_text or '&ndash;'}.<br>Plane at infinity ({frame}): ({plane_text}).</p>"
         "</section>"
     )
