@@ -112,7 +112,7 @@ def run_command(args: argparse.Namespace) -> int:
         write_json_atomic(args.report, {
             **report(result, data, model=args.model, robot_log=args.robot_log), "checks": flags_report(flags)
         })
-    status = "certified" if result.certified else f"NOT certified (stopped by {result.stopped_by})"
+    status = "certified" if result.certified else f"NOT certified: {result.stop_reason}"
     for line in sync_lines(synced):
         print(line)
     print(f"hand-eye calibration: {data.num_motions} motions, {data.num_correspondences} correspondences")

@@ -206,7 +206,7 @@ def summary(result: SceneResult) -> str:
                      f"after {errors['after']['mean']:.3f}")
     if result.handeye is not None:
         he = result.handeye
-        status = "certified" if he.certified else f"NOT certified (stopped by {he.stopped_by})"
+        status = "certified" if he.certified else f"NOT certified: {he.stop_reason}"
         t = he.cam_from_gripper[:3, 3]
         lines.append(f"  hand-eye: L-inf residual {np.degrees(he.residual_linf_rad):.4g} deg, {status}; "
                      f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}) robot units")

@@ -145,6 +145,7 @@ def upgrade_report(result) -> dict:
     metric["omega"] = jsonable(result.metric.omega)
     metric["focal_uncertainty"] = _number(result.metric.focal_uncertainty)
     metric["message"] = result.metric.message
+    metric["scope"] = result.metric.scope
     bundle = result.bundle_adjustment
     report = {
         "K": jsonable(result.K),
