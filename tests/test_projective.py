@@ -135,8 +135,8 @@ def test_bundle_from_perturbed_projective_truth(monkeypatch):
     residuals = reprojection_residuals(result.cameras, result.points, o.obs_image, o.obs_point,
                                        scene.observations_normalized)
     assert rms(residuals) == pytest.approx(result.rms)
-    # The sparse Schur product (large models) gives the same optimum as the dense one.
-    monkeypatch.setattr(bundle, "DENSE_SCHUR_LIMIT", 0)
+    # The sparse factorization of the reduced system (large models) gives the same optimum as the dense one.
+    monkeypatch.setattr(bundle, "DENSE_SOLVE_LIMIT", 0)
     sparse = projective_bundle_adjustment(P_start, X_start, o.obs_image, o.obs_point, scene.observations_normalized)
     assert sparse.rms == pytest.approx(result.rms, rel=1e-9)
     np.testing.assert_allclose(sparse.points, result.points, atol=1e-9)

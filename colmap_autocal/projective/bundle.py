@@ -10,7 +10,7 @@ lsmr and jac_sparsity, x_scale="jac") reaches the same optimum but crawls near
 it: from a 40 px start (same charts and gauge, random scenes at 0.1% noise) it
 needed 39 evaluations for 10 views and had not stopped after 100 for 40 views,
 about 3x the time of this solver, which stops after 7-8 iterations.
-The reduced camera system here is (11 (m-1))^2, dense and small.
+The reduced camera system is (11 (m-1))^2: block-sparse, factored dense while small.
 
 Robust loss. With ``robust_scale`` c the cost is Cauchy's, sum_k c^2/2 log(1 + ||r_k||^2 / c^2),
 minimized by iteratively reweighted least squares inside the same LM: every
@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+import scipy.sparse.linalg
 from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
@@ -55,7 +56,11 @@ logger = logging.getLogger(__name__)
 NUM_ANCHORS = 4
 CAMERA_DOF = 11
 POINT_DOF = 3
-DENSE_SCHUR_LIMIT = 20_000_000  # entries of W (160 MB) up to which the Schur product is done dense
+# Unknowns of the reduced camera system up to which it is factored dense (Cholesky, about
+# 0.1 s at 1000 on one core); above, it is sparse for a COLMAP model (each image shares
+# points with a few neighbours) and SuperLU's fill-reducing factorization is far cheaper
+# (4400 unknowns of a 400-image orbit: 4.5 s dense, under 1 s sparse).
+DENSE_SOLVE_LIMIT = 1_000
 # Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
 # (Holland & Welsch 1977).
 CAUCHY_EFFICIENCY_SCALE = 2.3849
@@ -147,6 +152,28 @@ def inlier_threshold(sigma: float | np.ndarray, count: int, alpha: float) -> flo
     return sigma * np.sqrt(2.0 * np.log(max(count, 1) / alpha))
 
 
+def tail_threshold(residual_norms: np.ndarray, count: int, alpha: float, floor: float) -> float:
+    """Residual norm above which one of ``count`` residuals is an outlier, for heavy-tailed noise.
+
+    Real keypoints are not Gaussian: their localization error grows with the detection
+    scale, and a clean COLMAP model's residual norms reach 10x their median (the
+    sample scene corner: median 0.28 px, 99 % quantile 2.4 px, maximum 4.2 px), so the
+    Gaussian test (:func:`inlier_threshold`) rejects a tenth of them.  The tail here is
+    Weibull's, P(||r|| > t) = exp(-(t / lambda)^kappa), through the quartiles of the
+    norms (k,) (breakdown point 25 %): kappa = 2 is the Gaussian (Rayleigh) case, where
+    the threshold is :func:`inlier_threshold`'s; kappa is capped at 2 (never a lighter tail
+    than the Gaussian).  Bonferroni at level alpha / count as there:
+    threshold = lambda ln(count / alpha)^(1 / kappa).  Norms are floored at ``floor`` > 0
+    (the coordinates' rounding), so a noise-free model keeps its observations.
+    """
+    t1, t2 = np.quantile(np.maximum(residual_norms, floor), [0.25, 0.75])
+    z1, z2 = np.log(-np.log(0.75)), np.log(-np.log(0.25))  # Weibull's log-log quantile levels
+    spread = np.log(t2 / t1)
+    kappa = 2.0 if spread <= 0.0 else min(2.0, (z2 - z1) / spread)
+    scale = t1 / np.exp(z1 / kappa)
+    return float(scale * np.log(max(count, 1) / alpha) ** (1.0 / kappa))
+
+
 def _cost(residuals: np.ndarray, robust_scale: float | np.ndarray | None) -> float:
     """0.5 sum ||r||^2, or Cauchy's 0.5 sum c^2 log(1 + ||r||^2 / c^2) when a scale c is given."""
     if robust_scale is None:
@@ -180,6 +207,68 @@ def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray], count: 
     present = np.diff(np.append(starts, len(order))) > 0
     out[present] = np.add.reduceat(blocks[order], starts[present], axis=0)
     return out
+
+
+@dataclass(frozen=True)
+class _BlockLayout:
+    """Where the (camera, point) blocks of the free observations (k',) go in block-sparse (BSR) matrices.
+
+    The Schur complement Y W^T is a product of two BSR matrices, 11x3 blocks by 3x11
+    blocks, done block by block in compiled code: its cost is sum over points of the
+    track length squared, never the dense (11 m) x (3 n) size.
+    """
+
+    by_camera: np.ndarray  # (k',) order of the observations by (camera, point)
+    camera_rows: np.ndarray  # (m' + 1,) BSR row pointers of the camera x point matrix
+    by_point: np.ndarray  # (k',) order by (point, camera)
+    point_rows: np.ndarray  # (n + 1,) BSR row pointers of the point x camera matrix
+    point_cols: np.ndarray  # (k',) point of each block, by_camera order
+    camera_cols: np.ndarray  # (k',) camera of each block, by_point order
+    num_cameras: int
+    num_points: int
+
+    @staticmethod
+    def of(camera: np.ndarray, point: np.ndarray, num_cameras: int, num_points: int) -> _BlockLayout:
+        by_camera, by_point = np.lexsort((point, camera)), np.lexsort((camera, point))
+        return _BlockLayout(
+            by_camera=by_camera,
+            camera_rows=np.searchsorted(camera[by_camera], np.arange(num_cameras + 1)),
+            by_point=by_point,
+            point_rows=np.searchsorted(point[by_point], np.arange(num_points + 1)),
+            point_cols=point[by_camera],
+            camera_cols=camera[by_point],
+            num_cameras=num_cameras,
+            num_points=num_points,
+        )
+
+    def camera_by_point(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
+        """(11 m', 3 n) BSR matrix of the per-observation (k', 11, 3) blocks."""
+        shape = (CAMERA_DOF * self.num_cameras, POINT_DOF * self.num_points)
+        return scipy.sparse.bsr_matrix((blocks[self.by_camera], self.point_cols, self.camera_rows), shape=shape)
+
+    def point_by_camera(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
+        """(3 n, 11 m') BSR matrix of the per-observation (k', 3, 11) blocks."""
+        shape = (POINT_DOF * self.num_points, CAMERA_DOF * self.num_cameras)
+        return scipy.sparse.bsr_matrix((blocks[self.by_point], self.camera_cols, self.point_rows), shape=shape)
+
+    def block_diagonal(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
+        """(11 m', 11 m') BSR matrix of the (m', 11, 11) diagonal blocks."""
+        m = self.num_cameras
+        return scipy.sparse.bsr_matrix((blocks, np.arange(m), np.arange(m + 1)), shape=(CAMERA_DOF * m,) * 2)
+
+
+def _solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
+    """S^-1 rhs for the (symmetric positive definite) reduced camera system; LinAlgError if singular."""
+    if S.shape[0] == 0:
+        return np.zeros(0)
+    if S.shape[0] <= DENSE_SOLVE_LIMIT:
+        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(S.toarray()), rhs)
+    try:
+        # Minimum degree on S's (symmetric) pattern: little fill for banded or clustered views.
+        factor = scipy.sparse.linalg.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A")
+    except RuntimeError as error:  # SuperLU: "Factor is exactly singular"
+        raise np.linalg.LinAlgError(str(error)) from error
+    return factor.solve(rhs)
 
 
 class _Linearization:
@@ -242,12 +331,8 @@ def projective_bundle_adjustment(
     anchor_mask[anchors] = True
     centre0 = camera_centre(cameras[0])
     by_camera, by_point = _group(obs_image, m), _group(obs_point, n)
-    num_cam = CAMERA_DOF * (m - 1)
     free_obs = obs_image > 0
-    w_rows = (CAMERA_DOF * (obs_image[free_obs] - 1))[:, None, None] + np.arange(CAMERA_DOF)[None, :, None]
-    w_cols = (POINT_DOF * obs_point[free_obs])[:, None, None] + np.arange(POINT_DOF)[None, None, :]
-    w_rows, w_cols = np.broadcast_arrays(w_rows, w_cols)
-    w_rows, w_cols = w_rows.ravel(), w_cols.ravel()
+    layout = _BlockLayout.of(obs_image[free_obs] - 1, obs_point[free_obs], m - 1, n)
 
     lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
     if not np.all(np.isfinite(lin.residuals)):
@@ -280,24 +365,18 @@ def projective_bundle_adjustment(
         # Solve [[U, W], [W^T, V]] + damping * diag = -g with the points eliminated.
         Vd = V + damping * np.einsum("ni,ij->nij", V_diag, np.eye(POINT_DOF))
         V_inv = np.linalg.inv(Vd)
-        Y_blocks = W_blocks @ V_inv[obs_point[free_obs]]
-        W = scipy.sparse.csr_matrix((W_blocks.ravel(), (w_rows, w_cols)), shape=(num_cam, POINT_DOF * n))
-        Y = scipy.sparse.csr_matrix((Y_blocks.ravel(), (w_rows, w_cols)), shape=(num_cam, POINT_DOF * n))
-        # Fully visible scenes make W dense: a BLAS product beats the sparse one by far.
-        if num_cam * POINT_DOF * n <= DENSE_SCHUR_LIMIT:
-            S = -(Y.toarray() @ W.toarray().T)
-        else:
-            S = -(Y @ W.T).toarray()
+        Y = layout.camera_by_point(W_blocks @ V_inv[obs_point[free_obs]])
+        W_t = layout.point_by_camera(W_blocks.transpose(0, 2, 1))
         Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
-        S += scipy.linalg.block_diag(*Ud) if m > 1 else np.zeros((0, 0))
+        S = layout.block_diagonal(Ud) - Y @ W_t
         rhs = -g_cam + Y @ g_pt
         try:
-            d_cam = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), rhs) if num_cam else np.zeros(0)
+            d_cam = _solve_reduced(S, rhs)
         except np.linalg.LinAlgError:
             damping *= growth
             growth *= 2.0
             continue
-        d_pt = (V_inv @ (-g_pt - W.T @ d_cam).reshape(n, POINT_DOF, 1))[:, :, 0]
+        d_pt = (V_inv @ (-g_pt - W_t @ d_cam).reshape(n, POINT_DOF, 1))[:, :, 0]
         d_pt[anchor_mask, POINT_DOF - 1] = 0.0
         step = np.concatenate([d_cam, d_pt.ravel()])
 

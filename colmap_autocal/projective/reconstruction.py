@@ -8,12 +8,13 @@ to the paper's P_1 = [I|0] (eq. (3)-(4)).  Homogeneous points are conditioned by
 projective analogue of Hartley's normalization (H&Z 4.4.4, :func:`whitening`).
 
 Outliers (:func:`robust_fit`).  The least-squares BA runs first; when its residuals hold
-no outlier by the test below, it is the result (clean data: exactly the plain BA).
-Otherwise Cauchy's loss (scale from the robust sigma) is minimized from the same start,
-the robust sigma is re-estimated, observations failing a chi-square 2-dof test at
-family-wise level OUTLIER_ALPHA are rejected, tracks left with fewer than 2 views and
-images with fewer than 6 observations (an 11-dof camera) are dropped, and the
-least-squares BA is re-run on what is left.  Everything is counted in
+no outlier by a test on a Weibull tail fitted to them (real keypoints' tails are heavier
+than the Gaussian, :func:`colmap_autocal.projective.bundle.tail_threshold`), it is the
+result (clean data: exactly the plain BA).  Otherwise Cauchy's loss (scale from the robust
+sigma) is minimized from the same start in two passes, observations failing a
+chi-square 2-dof test at family-wise level OUTLIER_ALPHA are rejected, tracks left with
+fewer than 2 views and images with fewer than 6 observations (an 11-dof camera) are
+dropped, and the least-squares BA is re-run on what is left.  Everything is counted in
 :class:`OutlierRejection`.
 """
 
@@ -35,6 +36,7 @@ from colmap_autocal.projective.bundle import (
     reprojection_residuals,
     rms,
     robust_sigma,
+    tail_threshold,
 )
 from colmap_autocal.projective.multiview import whitening
 from colmap_autocal.projective.normalization import image_normalization
@@ -253,16 +255,18 @@ def restrict_observations(observations: Observations, rejection: OutlierRejectio
 
 def _pixel_noise(
     cameras: np.ndarray, points: np.ndarray, observations: Observations, xy: np.ndarray, kept: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """Residual norms (k',) in pixels of the ``kept`` observations, and their robust sigma.
+) -> tuple[np.ndarray, float, float]:
+    """Residual norms (k',) in pixels of the ``kept`` observations, their robust sigma, its Gaussian threshold.
 
-    The sigma is floored at float32's rounding of the pixel coordinates (FLOAT32_ROUNDING).
+    The sigma is floored at float32's rounding of the pixel coordinates (FLOAT32_ROUNDING);
+    the threshold is :func:`inlier_threshold`'s over all k observations of the input.
     """
     image, point = observations.obs_image[kept], observations.obs_point[kept]
     residuals = reprojection_residuals(cameras, points, image, point, xy[kept])
     norms = np.linalg.norm(residuals, axis=1) * pixel_scales(observations)[kept]
     floor = FLOAT32_ROUNDING * float(np.max(observations.image_sizes))
-    return norms, max(robust_sigma(norms), floor)
+    sigma = max(robust_sigma(norms), floor)
+    return norms, sigma, float(inlier_threshold(sigma, len(observations.obs_image), OUTLIER_ALPHA))
 
 
 def robust_fit(
@@ -285,14 +289,22 @@ def robust_fit(
     least_squares = projective_bundle_adjustment(
         cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations
     )
-    norms, sigma = _pixel_noise(least_squares.cameras, least_squares.points, observations, xy, every)
-    threshold = float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
-    if np.all(norms <= threshold):
+    norms, sigma, threshold = _pixel_noise(least_squares.cameras, least_squares.points, observations, xy, every)
+    # Whether outliers are there at all: against the heavy tail of real keypoints, so a clean
+    # COLMAP model keeps every observation.  The rejection below stays Gaussian (it drops some
+    # of that tail): a tail fitted to contaminated residuals let outliers through on corner at
+    # 10-20 % (points left with depths of both signs).
+    tail = tail_threshold(norms, k, OUTLIER_ALPHA, FLOAT32_ROUNDING * float(np.max(observations.image_sizes)))
+    if np.all(norms <= max(threshold, tail)):
         everything = OutlierRejection(k, 0, 0, 0, 0, sigma, threshold, np.arange(m), np.arange(n), every)
         return least_squares, everything
 
     # Outliers inflate the least-squares sigma; Cauchy's fit from the start gives the
     # inliers back their own residuals, and a second pass at its sigma settles the scale.
+    # Converged passes: stopped early (relative decrease 1e-3, graduated scales) they left
+    # outliers that split points' depth signs on corner at 20 %.
+    # Not from the least-squares optimum: with 20 % outliers the projective fit drifts far
+    # from the model (sigma 62 px on tests/test_outliers.py's scene) and Cauchy's stays there.
     scale_px = pixel_scales(observations)
     iterations = least_squares.iterations
     for _ in range(2):
@@ -301,8 +313,8 @@ def robust_fit(
             robust_scale=CAUCHY_EFFICIENCY_SCALE * sigma / scale_px,
         )
         cameras, points, iterations = fit.cameras.copy(), fit.points.copy(), iterations + fit.iterations
-        norms, sigma = _pixel_noise(cameras, points, observations, xy, every)
-    inliers = norms <= float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
+        norms, sigma, threshold = _pixel_noise(cameras, points, observations, xy, every)
+    inliers = norms <= threshold
     # Least squares on the inliers; their own sigma is below the robust fit's (which the
     # outliers still inflate), so the test is repeated until it rejects nothing new.
     for _ in range(MAX_REJECTION_ROUNDS):
@@ -320,8 +332,7 @@ def robust_fit(
         )
         iterations += refit.iterations
         cameras[images], points[kept_points] = refit.cameras, refit.points
-        norms, sigma = _pixel_noise(cameras, points, observations, xy, kept)
-        threshold = float(inlier_threshold(sigma, k, OUTLIER_ALPHA))
+        norms, sigma, threshold = _pixel_noise(cameras, points, observations, xy, kept)
         if np.all(norms <= threshold):
             break
         inliers[kept[norms > threshold]] = False
