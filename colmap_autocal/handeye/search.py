@@ -9,8 +9,9 @@ The search stops when the cubes reach sigma_min: as in Algorithm 3, the children
 the last level tested (half-side <= sigma_min) are not tested themselves.
 
 Beyond the paper: the start is polished by a local L-inf descent (a lower eps_min
-prunes far more cubes), so is the search's best point, and a bisection on eps over
-the surviving cubes gives a proven lower bound of the optimum (``_lower_bound``).
+prunes far more cubes), so is the search's best point, and the surviving cubes,
+subdivided past sigma_min where an eps below the residual cannot refute them, give a
+proven lower bound of the optimum (lower_bound.py).
 The result is certified only when that bound meets the residual within
 :func:`certificate_tolerance`: reaching sigma_min bounds the rotation's resolution,
 not the residual's gap.
@@ -37,7 +38,9 @@ from colmap_autocal.handeye.geometry import (
     signed_plane_angles,
     subdivide,
     transform_from,
+    vector_from_rotation,
 )
+from colmap_autocal.handeye.lower_bound import refined_lower_bound
 from colmap_autocal.handeye.lp import quiet_highs, solve_minimax_step
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.pool import Tester
@@ -45,17 +48,16 @@ from colmap_autocal.handeye.pool import Tester
 logger = logging.getLogger(__name__)
 
 SIGMA_MIN = 5e-4  # half-side; the paper's stopping criterion 2 sigma_min = 0.001 rad (Sect. 7)
-LOWER_BOUND_STEPS = 12  # bisection steps on eps for the certificate
 # The certificate: residual - lower bound <= max(GAP_ABS_TOL, GAP_REL_TOL * residual).  The
 # absolute floor is for noise-free data, whose optimum is 0 to rounding (1e-6 rad, 0.2 arc
 # seconds, is far below any bearing's accuracy and above the LPs' 1e-9 tolerance).  The
 # relative one: 1 % of the L-inf residual is far below that residual's own spread between
-# noise draws, and 40 times the bisection's resolution (eps_best 2^-LOWER_BOUND_STEPS), so
-# the bisection can meet it.  Reaching sigma_min alone proves nothing about the gap: the
+# noise draws, and reached by lower_bound.py in about 7 halvings of the gap.  Reaching sigma_min alone proves nothing about the gap: the
 # band widening gamma_ij of the last cubes (Problem 4) is of the order of sqrt(3) sigma
 # (1 + ||beta_i|| / sin phi), often larger than the residual itself.
 GAP_ABS_TOL = 1e-6
 GAP_REL_TOL = 1e-2
+LOWER_BOUND_MIN_SECONDS = 5.0  # wall time the lower bound may always take (search.py, lower_bound.py)
 
 
 @dataclass(frozen=True)
@@ -89,8 +91,8 @@ class HandEyeResult:
     workers: int
     levels: tuple[LevelStats, ...] = ()
     baselines: tuple = field(default=())  # BaselineResult, when asked
-    lower_bound_seconds: float = 0.0  # wall time of the certificate's bisection (included in seconds)
-    lower_bound_lps: int = 0  # LPs of the bisection (not in lps)
+    lower_bound_seconds: float = 0.0  # wall time of the certificate's lower bound (included in seconds)
+    lower_bound_lps: int = 0  # LPs of the lower bound (not in lps)
     gap_tolerance_rad: float = GAP_ABS_TOL  # the certificate's tolerance on gap_rad (certificate_tolerance)
     stop_reason: str = ""  # one sentence: what stopped the search, the gap and whether it closed
 
@@ -109,7 +111,7 @@ def certificate_verdict(stopped_by: str, residual: float, lower_bound: float) ->
     """(certified, stop_reason): the search reached its resolution and the gap closed to its tolerance.
 
     A node or time limit leaves cubes untested, so no lower bound holds beyond 0;
-    at sigma_min (or with no cube left) the lower bound of the bisection holds, and the
+    at sigma_min (or with no cube left) the proven lower bound (lower_bound.py) holds, and the
     result is certified only when residual - lower_bound <= :func:`certificate_tolerance`.
     """
     gap, tolerance = residual - lower_bound, certificate_tolerance(residual)
@@ -212,7 +214,6 @@ def solve_branch_and_bound(
         while True:
             feasible = np.zeros(len(centers), bool)
             solutions = np.full((len(centers), 3), np.nan)
-            centre_residuals = np.full(len(centers), math.inf)
             level_lps = level_pre = 0
 
             def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
@@ -221,7 +222,6 @@ def solve_branch_and_bound(
                     feasible[k] = outcome.feasible
                     if outcome.t_prime is not None:
                         solutions[k] = outcome.t_prime
-                        centre_residuals[k] = outcome.residual
                     state["nodes"] += 1
                     if outcome.lp_solved:
                         level_lps += 1
@@ -243,7 +243,6 @@ def solve_branch_and_bound(
             survivors = centers[feasible]
             # Children are first tried with their parent's t', else with the incumbent's.
             known = solutions[feasible]
-            known_residuals = centre_residuals[feasible]
             known[np.isnan(known[:, 0])] = state["t"]
             if len(survivors) == 0:
                 stopped_by = "no_cube_left"
@@ -263,11 +262,19 @@ def solve_branch_and_bound(
         if lower_bound and stopped_by == "no_cube_left":
             bound = state["eps"]
         elif lower_bound and stopped_by == "sigma_min":
-            # The certificate may take at most as long as the search did.
-            budget = time.perf_counter() - start_time
+            # The certificate may take as long as the search did, and at least LOWER_BOUND_MIN_SECONDS:
+            # a search of a fraction of a second leaves too little time to subdivide anything.
+            budget = max(time.perf_counter() - start_time, LOWER_BOUND_MIN_SECONDS)
             bound_start = time.perf_counter()
-            bound, bound_lps = _lower_bound(tester, survivors, known, known_residuals, sigma, state["eps"], budget)
+            proof = refined_lower_bound(tester, survivors, known, sigma, residual, certificate_tolerance, budget,
+                                        vector_from_rotation(rotation))
+            bound, bound_lps = proof.bound, proof.lps
             bound_seconds = time.perf_counter() - bound_start
+            logger.info("lower bound %.6g of residual %.6g: %d cube tests down to half-side %.3g in %.1f s",
+                        bound, residual, proof.tests, proof.finest_sigma, bound_seconds)
+            if proof.residual < residual:
+                # The subdivision met a better point than the search: polish it (the bound stands).
+                rotation, t_prime, residual = _polish(problem, proof.rotation, proof.t_prime, proof.residual)
     finally:
         tester.close()
     t_x = -rotation @ t_prime * problem.unit
@@ -294,74 +301,6 @@ def solve_branch_and_bound(
         gap_tolerance_rad=certificate_tolerance(residual),
         stop_reason=stop_reason,
     )
-
-
-def _lower_bound(
-    tester: Tester,
-    cubes: np.ndarray,
-    hints: np.ndarray,
-    scores: np.ndarray,
-    sigma: float,
-    eps_best: float,
-    budget_seconds: float,
-) -> tuple[float, int]:
-    """Largest eps (bisection) at which every surviving cube is infeasible: no solution has a smaller residual.
-
-    Every cube pruned during the search was infeasible at an eps_min >= eps_best.  A cube
-    proven infeasible at eps holds no point with a residual <= eps, so it is not tested
-    again at a smaller eps.  One feasible cube ends a step, so the likely ones go first:
-    those found feasible before, at the smallest eps first, then the others by
-    distance to the cube feasible at the smallest eps (before any, by ``scores``, the
-    residual of the search's candidate at the centre), in groups of growing size.  The bisection stops after LOWER_BOUND_STEPS steps or
-    ``budget_seconds``; a step cut short does not raise the bound, so the value returned
-    is always proven.  Returns (bound, LPs solved).
-    """
-    deadline = time.perf_counter() + budget_seconds
-    lo, hi = 0.0, eps_best
-    refuted = np.zeros(len(cubes))  # largest eps at which each cube was proven infeasible
-    feasible_at = np.full(len(cubes), np.inf)  # smallest eps at which each cube was found feasible
-    lps = [0]
-    for _ in range(LOWER_BOUND_STEPS):
-        mid = (lo + hi) / 2
-        todo = np.flatnonzero(refuted < mid)
-        if np.isfinite(feasible_at).any():
-            # Feasible cubes at small eps cluster around the optimum: nearest to the last one first.
-            scores = np.linalg.norm(cubes - cubes[np.argmin(feasible_at)], axis=1)
-        todo = todo[np.lexsort((scores[todo], feasible_at[todo]))]
-        found = [False]
-        tested = [0]
-
-        def run(group: np.ndarray) -> None:
-            def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-                tested[0] += len(outcomes)
-                lps[0] += sum(outcome.lp_solved for outcome in outcomes)
-                for k, outcome in zip(group[sl], outcomes):
-                    if outcome.feasible:
-                        found[0] = True
-                        feasible_at[k] = min(feasible_at[k], mid)
-                    else:
-                        refuted[k] = max(refuted[k], mid)
-
-            stop = lambda: found[0] or time.perf_counter() > deadline  # noqa: E731
-            tester.run(cubes[group], hints[group], sigma, lambda: mid, on_done, stop)
-
-        # Groups of growing size: the pool's batches grow with the group, and a feasible cube
-        # among the first stops the step before the others are sent.
-        first = int(np.count_nonzero(np.isfinite(feasible_at[todo])))
-        for group in np.split(todo, sorted({first, first + 32, first + 256})):
-            if found[0] or time.perf_counter() > deadline:
-                break
-            run(group)
-        logger.debug("lower bound: eps %.6g %s, %d of %d cubes tested, %d LPs so far",
-                     mid, "feasible" if found[0] else "refuted", tested[0], len(cubes), lps[0])
-        if found[0]:
-            hi = mid
-        elif tested[0] == len(todo):
-            lo = mid
-        else:
-            logger.info("lower-bound bisection stopped by its time budget at %.6g", lo)
-            break
-    return lo, lps[0]
 
 
 def _polish(problem: FeasibilityProblem, rotation: np.ndarray, t_prime: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, float]:

@@ -1,0 +1,184 @@
+"""The certificate's lower bound of the hand-eye branch and bound (Heller, Havlena, Pajdla, PAMI 2016).
+
+Algorithm 3 stops at sigma_min, where the band widening gamma_ij of Problem 4 (of the
+order of sqrt(3) sigma (1 + ||beta_i|| / sin phi)) is often larger than the residual
+itself: no eps > 0 can be refuted on cubes of that size, and a bisection over them
+proves nothing.  :func:`refined_lower_bound` keeps subdividing, past sigma_min, only
+the cubes that an eps below the residual cannot refute.
+
+Why it is valid: a cube refuted by Algorithm 2 at eps (Problem 5 infeasible, a
+relaxation of Problem 3) holds no rotation with a residual <= eps, and every cube
+pruned by the search was refuted at an eps_min >= the final residual.  The leaves
+(refuted or not) always tile the survivors of the search, so min over the leaves of
+the eps each was refuted at bounds the residual of every rotation from below.
+
+Why it is fast: near a sharp L-inf minimum f*, the cubes of half-side sigma not refuted
+at f* - Delta lie where f <= f* - Delta + gamma(sigma); the region shrinks with sigma and
+is empty once gamma(sigma) < Delta, so the leaves stay few, level after level.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from colmap_autocal.handeye.algorithms import NodeOutcome
+from colmap_autocal.handeye.geometry import rotation_from_vector, subdivide
+from colmap_autocal.handeye.pool import Tester
+
+logger = logging.getLogger(__name__)
+
+SIGMA_FLOOR = 1e-9  # rad: finer cubes are below the LPs' 1e-9 tolerance; a leaf feasible here ends the bound
+BISECTION_STEPS = 8  # of the first, subdivision-free bound (_bisect_at_one_size)
+MAX_LEAVES = 2_000_000  # memory guard: a bound that needs more leaves stops at the last proven value
+
+
+@dataclass(frozen=True)
+class LowerBound:
+    """What :func:`refined_lower_bound` proved, and the best point it met on the way."""
+
+    bound: float  # no rotation has a residual below this
+    lps: int
+    tests: int  # cube tests, all levels
+    finest_sigma: float  # smallest half-side reached
+    residual: float  # best candidate residual seen (inf: none below the incumbent)
+    rotation: np.ndarray | None  # its R_X
+    t_prime: np.ndarray | None  # its t' (normalized units)
+
+
+def next_target(lower: float, residual: float, tolerance: float) -> float:
+    """The next eps to refute: half the gap residual - lower from 0, then a quarter of it, ending at residual - tolerance.
+
+    From lower 0 the targets are 1/2, 5/8, 23/32, ... of the residual: the first one
+    already meets the issue's 0.5, and smaller steps after it each need about one
+    level of subdivision more, so a time budget cut short loses little.
+    """
+    step = (residual - lower) / (2 if lower == 0 else 4)
+    # A hair inside the tolerance, so that residual - target <= tolerance survives rounding.
+    return min(lower + step, residual - tolerance * (1 - 1e-9))
+
+
+def _bisect_at_one_size(
+    tester: Tester, centers: np.ndarray, hints: np.ndarray, sigma: float, upper: float, deadline: float
+) -> float:
+    """Largest eps (BISECTION_STEPS steps below ``upper``) refuting every cube as it is, without subdividing.
+
+    Cheap where the cubes are already small enough: a step ends at its first feasible cube, and
+    ``centers`` come nearest to the incumbent first, where the feasible ones cluster.  A step cut
+    short by the deadline does not raise the value, so it is always proven.
+    """
+    lo, hi = 0.0, upper
+    for _ in range(BISECTION_STEPS):
+        mid = (lo + hi) / 2
+        found, tested = [False], [0]
+
+        def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+            tested[0] += len(outcomes)
+            found[0] |= any(outcome.feasible for outcome in outcomes)
+
+        tester.run(centers, hints, sigma, lambda: mid, on_done, lambda: found[0] or time.perf_counter() > deadline)
+        if found[0]:
+            hi = mid
+        elif tested[0] == len(centers):
+            lo = mid
+        else:
+            break
+    return lo
+
+
+def refined_lower_bound(
+    tester: Tester,
+    cubes: np.ndarray,
+    hints: np.ndarray,
+    sigma: float,
+    residual: float,
+    tolerance_of,
+    budget_seconds: float,
+    incumbent: np.ndarray | None = None,
+) -> LowerBound:
+    """Largest proven eps at which every point of the surviving ``cubes`` (half-side sigma) is refuted.
+
+    Targets from :func:`next_target`; for each, the leaves not yet refuted at it are tested
+    at it, the largest first; a leaf found feasible is replaced by its 8 children (hint: its
+    t'), which inherit its proven bound.  When all leaves are refuted at the target, the
+    bound becomes the target and the next one is tried, until residual - bound <=
+    ``tolerance_of(residual)``, ``budget_seconds``, SIGMA_FLOOR or MAX_LEAVES.  A
+    candidate better than ``residual`` lowers the residual (and the targets).  The bound starts
+    from :func:`_bisect_at_one_size` on half the budget (cubes sorted by distance to the
+    ``incumbent`` rotation vector), which is what a search whose cubes are already fine needs.
+    """
+    deadline = time.perf_counter() + budget_seconds
+    centers, leaf_hints = np.asarray(cubes, float), np.asarray(hints, float)
+    if incumbent is not None and len(centers):
+        order = np.argsort(np.linalg.norm(centers - incumbent, axis=1), kind="stable")
+        centers, leaf_hints = centers[order], leaf_hints[order]
+    lower = _bisect_at_one_size(tester, centers, leaf_hints, sigma, residual,
+                                time.perf_counter() + budget_seconds / 2) if len(centers) else 0.0
+    sigmas = np.full(len(centers), float(sigma))
+    refuted = np.full(len(centers), lower)  # largest eps at which each leaf was refuted
+    best = dict(residual=residual, rotation=None, t=None)
+    counts = dict(lps=0, tests=0)
+    finest = float(sigma)
+    while residual - lower > tolerance_of(residual):
+        target = next_target(lower, residual, tolerance_of(residual))
+        if target <= lower:
+            break  # no progress left in floating point
+        reached = True
+        while reached:
+            todo = np.flatnonzero(refuted < target)
+            if len(todo) == 0:
+                break
+            s = float(np.max(sigmas[todo]))
+            group = todo[sigmas[todo] == s]
+            feasible = np.zeros(len(group), bool)
+            solutions = np.full((len(group), 3), np.nan)
+
+            def on_done(sl: slice, outcomes: list[NodeOutcome], group=group, feasible=feasible, solutions=solutions) -> None:
+                for n, outcome in zip(range(sl.start, sl.stop), outcomes):
+                    counts["tests"] += 1
+                    counts["lps"] += outcome.lp_solved
+                    feasible[n] = outcome.feasible
+                    if outcome.t_prime is not None:
+                        solutions[n] = outcome.t_prime
+                        if outcome.residual < best["residual"]:
+                            best.update(residual=outcome.residual, rotation=rotation_from_vector(centers[group[n]]),
+                                        t=outcome.t_prime)
+
+            tester.run(centers[group], leaf_hints[group], s, lambda: target, on_done,
+                       lambda: time.perf_counter() > deadline)
+            if time.perf_counter() > deadline:
+                reached = False
+                logger.info("lower bound stopped by its time budget at %.6g (target %.6g)", lower, target)
+                break
+            refuted[group[~feasible]] = target
+            split = group[feasible]
+            if len(split) == 0:
+                continue
+            if s / 2 < SIGMA_FLOOR or len(centers) + 7 * len(split) > MAX_LEAVES:
+                reached = False
+                logger.info("lower bound stopped at %.6g: %d leaves of half-side %.3g feasible at %.6g",
+                            lower, len(split), s, target)
+                break
+            known = np.where(np.isnan(solutions[feasible]), leaf_hints[split], solutions[feasible])
+            keep = np.ones(len(centers), bool)
+            keep[split] = False
+            centers = np.concatenate([centers[keep], subdivide(centers[split], s)])
+            leaf_hints = np.concatenate([leaf_hints[keep], np.repeat(known, 8, axis=0)])
+            refuted = np.concatenate([refuted[keep], np.repeat(refuted[split], 8)])
+            sigmas = np.concatenate([sigmas[keep], np.full(8 * len(split), s / 2)])
+            finest = min(finest, s / 2)
+            if best["residual"] < residual:
+                residual = best["residual"]
+                if target >= residual - tolerance_of(residual):
+                    break  # the target is no longer below the residual by the tolerance: retarget
+        if not reached:
+            break
+        if np.all(refuted >= target):
+            lower = target
+            logger.debug("lower bound %.6g proven on %d leaves (finest half-side %.3g)", lower, len(centers), finest)
+    return LowerBound(min(lower, residual), counts["lps"], counts["tests"], finest,
+                      best["residual"] if best["rotation"] is not None else math.inf, best["rotation"], best["t"])

@@ -1,0 +1,36 @@
+"""The certificate's lower bound (handeye/lower_bound.py): target schedule and validity against the truth."""
+
+import numpy as np
+import pytest
+
+from colmap_autocal.handeye.baselines import solution_residual
+from colmap_autocal.handeye.geometry import vector_from_rotation
+from colmap_autocal.handeye.lower_bound import next_target
+from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.search import solve_branch_and_bound
+from colmap_autocal.testing.handeye_scenes import ball_scene
+
+
+def test_targets_halve_then_quarter_the_gap_and_end_at_the_tolerance():
+    assert next_target(0.0, 1.0, 0.01) == pytest.approx(0.5)
+    assert next_target(0.5, 1.0, 0.01) == pytest.approx(0.625)
+    assert next_target(0.97, 1.0, 0.05) == pytest.approx(0.95)  # never above residual - tolerance
+    lower, steps = 0.0, 0
+    while 1.0 - lower > 0.01 and steps < 100:
+        lower, steps = next_target(lower, 1.0, 0.01), steps + 1
+    assert lower == pytest.approx(0.99) and 1.0 - lower <= 0.01 and steps < 20
+
+
+@pytest.mark.parametrize("fov_level", [0, 5])  # 119 and 31 degrees
+def test_subdivided_lower_bound_stays_below_the_truth(fov_level):
+    """Whatever the subdivision past sigma_min proves, it is below the residual found and the true X's."""
+    scene = ball_scene(fov_level, 5e-4, n_points=30, n_poses=8, seed=61)
+    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
+                              scene.obs_point, scene.obs_xy, consecutive=True)
+    truth = scene.cam_from_gripper
+    true_residual, _ = solution_residual(data, truth)
+    result = solve_branch_and_bound(data, initial=truth, sigma_min=0.002, workers=1,
+                                    root_center=vector_from_rotation(truth[:3, :3]) + 0.01, root_half_side=0.03)
+    assert 0.0 <= result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
+    assert result.certified == (result.gap_rad <= result.gap_tolerance_rad)
+    assert np.isfinite(result.lower_bound_seconds) and result.lower_bound_seconds < 15
