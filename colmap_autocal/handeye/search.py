@@ -265,6 +265,8 @@ def solve_branch_and_bound(
             # The certificate may take as long as the search did, and at least LOWER_BOUND_MIN_SECONDS:
             # a search of a fraction of a second leaves too little time to subdivide anything.
             budget = max(time.perf_counter() - start_time, LOWER_BOUND_MIN_SECONDS)
+            if max_seconds is not None:  # the user's time limit covers the certificate too
+                budget = min(budget, max(max_seconds - (time.perf_counter() - start_time), 0.0))
             bound_start = time.perf_counter()
             proof = refined_lower_bound(tester, survivors, known, sigma, residual, certificate_tolerance, budget,
                                         vector_from_rotation(rotation))
