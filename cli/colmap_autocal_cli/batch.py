@@ -24,7 +24,7 @@ BATCH_EPILOG = f"""\
 Every SCENE is a scene folder as for `colmap-autocal run` (its results go to
 SCENE/autocal/). Scenes run as Dask tasks, one BLAS thread and one hand-eye process
 each: on a distributed.LocalCluster of this machine (--workers processes, one thread
-each), or on the Dask scheduler at --scheduler ADDRESS (e.g. tcp://10.0.0.5:8786),
+each), or on the Dask scheduler at --scheduler ADDRESS (e.g. tcp://scheduler-host:8786),
 whose workers must have colmap-autocal installed and see the scene folders at the
 same absolute paths. A failing scene is a failed row of the summary (with its
 one-line error); the others go on. The summary table is printed and written
