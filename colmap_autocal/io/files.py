@@ -104,6 +104,24 @@ def check_writable(path: str | Path, what: str = "file", *, folder: bool = False
         raise AutocalError(f"cannot write the {what} here ({error.strerror})", path) from error
 
 
+def check_replaceable(folder: str | Path, expected: frozenset[str], holds: str) -> None:
+    """AutocalError when the existing ``folder`` holds entries outside ``expected`` (it would be replaced whole).
+
+    ``holds`` names what the folder may hold, for the message ("a COLMAP model").
+    """
+    target = resolved(folder)
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise AutocalError("the output exists and is not a folder", folder)
+    foreign = sorted(p.name for p in target.iterdir() if p.name not in expected)
+    if foreign:
+        raise AutocalError(
+            f"the output folder holds files that are not {holds} ({', '.join(foreign[:3])}); refusing to replace it",
+            folder,
+        )
+
+
 def _user_permissions(path: Path, folder: bool) -> None:
     # mkstemp and mkdtemp create private entries; results get the user's usual permissions.
     umask = os.umask(0)

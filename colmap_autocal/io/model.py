@@ -10,7 +10,7 @@ import numpy as np
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.files import check_outputs_apart, replace_folder, resolved
+from colmap_autocal.io.files import check_outputs_apart, check_replaceable, replace_folder
 from colmap_autocal.io.validate import cameras_file, check_binary_model, check_camera, text_model_culprit
 
 logger = logging.getLogger(__name__)
@@ -239,17 +239,7 @@ MODEL_FILES = frozenset(
 
 def _check_output(output_dir: Path, source: Path | None) -> None:
     check_outputs_apart({"output model": output_dir}, {"input model": source}, folders=frozenset({"output model"}))
-    output = resolved(output_dir)
-    if output.exists():
-        if not output.is_dir():
-            raise AutocalError("the output exists and is not a folder", output_dir)
-        foreign = sorted(p.name for p in output.iterdir() if p.name not in MODEL_FILES)
-        if foreign:
-            raise AutocalError(
-                f"the output folder holds files that are not a COLMAP model ({', '.join(foreign[:3])}); "
-                "refusing to replace it",
-                output_dir,
-            )
+    check_replaceable(output_dir, MODEL_FILES, "a COLMAP model")
 
 
 def write_metric_model(

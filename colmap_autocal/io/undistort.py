@@ -23,7 +23,7 @@ from typing import Mapping
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.files import check_outputs_apart, check_writable, replace_folder, resolved
+from colmap_autocal.io.files import check_outputs_apart, check_replaceable, check_writable, replace_folder
 
 logger = logging.getLogger(__name__)
 
@@ -44,15 +44,7 @@ class Undistorted:
 def check_undistort_output(output_dir: str | Path, inputs: Mapping[str, str | Path | None]) -> None:
     """AutocalError when ``output_dir`` is, contains or lies in an input, holds foreign files, or cannot be written."""
     check_outputs_apart({LABEL: output_dir}, inputs, folders=frozenset({LABEL}))
-    output = resolved(Path(output_dir))
-    if output.is_dir():
-        foreign = sorted(p.name for p in output.iterdir() if p.name not in UNDISTORTED_ENTRIES)
-        if foreign:
-            raise AutocalError(
-                f"the {LABEL} folder holds files COLMAP's undistorter does not write ({', '.join(foreign[:3])}); "
-                "refusing to replace it",
-                output_dir,
-            )
+    check_replaceable(output_dir, UNDISTORTED_ENTRIES, "what COLMAP's undistorter writes")
     check_writable(output_dir, f"{LABEL} folder", folder=True)
 
 
