@@ -178,6 +178,7 @@ def upgrade_report(result) -> dict:
             "rms_after": _number(bundle.rms_after),
             "K_before": jsonable(bundle.K_before),
             "K_after": jsonable(bundle.K_after),
+            "K_std_pixels": jsonable(bundle.K_std),
             "camera_model": bundle.camera_model,
             "distortion": list(bundle.distortion),
             "seconds": float(bundle.seconds),

@@ -68,6 +68,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
+from colmap_autocal.stratified.uncertainty import intrinsics_std
 
 logger = logging.getLogger(__name__)
 
@@ -129,6 +130,7 @@ class BundleAdjustment:
     distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
     camera_model: str
     seconds: float
+    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
 
 
 @dataclass(frozen=True, eq=False)
@@ -263,6 +265,7 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
         K_after=camera.calibration_matrix(),
         distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
         camera_model=camera.model_name,
+        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id],
         seconds=time.perf_counter() - start,
     )
     logger.info(
