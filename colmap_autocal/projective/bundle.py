@@ -194,19 +194,30 @@ def _retract(origin: np.ndarray, bases: np.ndarray, delta: np.ndarray) -> np.nda
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _group(index: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """Order and segment starts that sum per-observation blocks by ``index`` (np.add.reduceat)."""
+def _group(index: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Order, starts of the non-empty segments and mask of the seen ids, to sum blocks by ``index``."""
     order = np.argsort(index, kind="stable")
-    return order, np.searchsorted(index[order], np.arange(count))
-
-
-def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray], count: int) -> np.ndarray:
-    """(count, ...) sums of the per-observation ``blocks`` per camera or point (zeros if unseen)."""
-    order, starts = grouping
-    out = np.zeros((count,) + blocks.shape[1:])
+    starts = np.searchsorted(index[order], np.arange(count))
     present = np.diff(np.append(starts, len(order))) > 0
-    out[present] = np.add.reduceat(blocks[order], starts[present], axis=0)
+    return order, starts[present], present
+
+
+def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray, np.ndarray], count: int) -> np.ndarray:
+    """(count, ...) sums of the per-observation ``blocks`` per camera or point (zeros if unseen)."""
+    order, starts, present = grouping
+    out = np.zeros((count,) + blocks.shape[1:])
+    out[present] = np.add.reduceat(blocks[order], starts, axis=0)
     return out
+
+
+def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera c of the camera-sorted observations rows[c]:rows[c+1]: (J^T J, J^T r), one GEMM each."""
+    m = len(rows) - 1
+    U, g = np.zeros((m, CAMERA_DOF, CAMERA_DOF)), np.zeros((m, CAMERA_DOF))
+    for c in range(m):
+        A = J[rows[c] : rows[c + 1]].reshape(-1, CAMERA_DOF)
+        U[c], g[c] = A.T @ A, A.T @ r[rows[c] : rows[c + 1]].ravel()
+    return U, g
 
 
 @dataclass(frozen=True)
@@ -272,12 +283,16 @@ def _solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
 
 
 class _Linearization:
-    """Residuals and Jacobian blocks at the centre of the current charts."""
+    """Residuals and Jacobian blocks at the centre of the current charts.
 
-    def __init__(self, cameras, points, anchors, centre0, obs_image, obs_point, obs_xy):
+    The observations are sorted by camera, camera c's at rows[c]:rows[c+1], so that each
+    camera's Jacobian blocks are one GEMM with its chart basis.
+    """
+
+    def __init__(self, cameras, points, anchor_mask, centre0, obs_image, obs_point, obs_xy, rows):
         m = len(cameras)
         self.cam_bases = orthonormal_complement(cameras.reshape(m, 12))
-        self.pt_bases = _point_bases(points, anchors, centre0)
+        self.pt_bases = _point_bases(points, np.flatnonzero(anchor_mask), centre0)
         P = cameras[obs_image]
         X = points[obs_point]
         y = (P @ X[:, :, None])[:, :, 0]
@@ -288,10 +303,12 @@ class _Linearization:
         D[:, :, 2] = -y[:, :2] * (inv**2)[:, None]
         # At the chart centre d(q/||q||) = B (P0, X0 unit and B orthogonal to them).
         dr_dP = (D[:, :, :, None] * X[:, None, None, :]).reshape(len(y), 2, 12)
-        self.J_cam = dr_dP @ self.cam_bases[obs_image]
-        self.J_cam[obs_image == 0] = 0.0  # camera 0 is the gauge
+        self.J_cam = np.zeros((len(y), 2, CAMERA_DOF))  # camera 0 is the gauge: its blocks stay 0
+        for c in range(1, m):
+            s, e = rows[c], rows[c + 1]
+            self.J_cam[s:e] = (dr_dP[s:e].reshape(-1, 12) @ self.cam_bases[c]).reshape(e - s, 2, CAMERA_DOF)
         self.J_pt = (D @ P) @ self.pt_bases[obs_point]
-        self.J_pt[np.isin(obs_point, anchors), :, POINT_DOF - 1] = 0.0  # the anchors' c0 direction
+        self.J_pt[anchor_mask[obs_point], :, POINT_DOF - 1] = 0.0  # the anchors' c0 direction
 
 
 # The reduced camera systems are a few hundred unknowns: one BLAS thread solves them
@@ -330,11 +347,22 @@ def projective_bundle_adjustment(
     anchor_mask = np.zeros(n, bool)
     anchor_mask[anchors] = True
     centre0 = camera_centre(cameras[0])
-    by_camera, by_point = _group(obs_image, m), _group(obs_point, n)
-    free_obs = obs_image > 0
-    layout = _BlockLayout.of(obs_image[free_obs] - 1, obs_point[free_obs], m - 1, n)
+    # Observations sorted once by (camera, point): camera c's are rows[c]:rows[c+1], the free
+    # ones (cameras 1..) a contiguous tail, in the order of the camera x point BSR blocks.
+    sort = np.lexsort((obs_point, obs_image))
+    obs_image, obs_point, obs_xy = obs_image[sort], obs_point[sort], obs_xy[sort]
+    if robust_scale is not None and np.ndim(robust_scale) > 0:
+        robust_scale = np.asarray(robust_scale, float)[sort]
+    rows = np.searchsorted(obs_image, np.arange(m + 1))
+    by_point = _group(obs_point, n)
+    free = slice(rows[1], None)
+    free_point = obs_point[free]
+    layout = _BlockLayout.of(obs_image[free] - 1, free_point, m - 1, n)
 
-    lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
+    def linearize(cameras: np.ndarray, points: np.ndarray) -> _Linearization:
+        return _Linearization(cameras, points, anchor_mask, centre0, obs_image, obs_point, obs_xy, rows)
+
+    lin = linearize(cameras, points)
     if not np.all(np.isfinite(lin.residuals)):
         raise AutocalError("the start of the projective bundle adjustment has points on a camera's principal plane")
     cost = _cost(lin.residuals, robust_scale)
@@ -347,13 +375,13 @@ def projective_bundle_adjustment(
         if robust_scale is not None:
             root_w = _irls_weights(r, robust_scale)
             r, Jc, Jp = r * root_w[:, None], Jc * root_w[:, None, None], Jp * root_w[:, None, None]
-        Jc_t, Jp_t = Jc.transpose(0, 2, 1), Jp.transpose(0, 2, 1)
-        U = _sum_by(Jc_t @ Jc, by_camera, m)[1:]
+        Jp_t = Jp.transpose(0, 2, 1)
+        U, g_cam = _camera_gram(Jc, r, rows[1:])
+        g_cam = g_cam.ravel()
         V = _sum_by(Jp_t @ Jp, by_point, n)
-        g_cam = _sum_by((Jc_t @ r[:, :, None])[:, :, 0], by_camera, m)[1:].ravel()
         g_pt = _sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
         V[anchor_mask, POINT_DOF - 1, POINT_DOF - 1] = 1.0  # the fixed direction: a regular, zero-gradient slot
-        W_blocks = Jc_t[free_obs] @ Jp[free_obs]
+        W_blocks = Jc[free].transpose(0, 2, 1) @ Jp[free]
         U_diag = np.maximum(np.einsum("mii->mi", U), 1e-12 * max(1.0, float(np.max(U, initial=0.0))))
         V_diag = np.maximum(np.einsum("nii->ni", V), 1e-12)
         if not np.isfinite(g_cam).all() or not np.isfinite(g_pt).all():
@@ -365,7 +393,7 @@ def projective_bundle_adjustment(
         # Solve [[U, W], [W^T, V]] + damping * diag = -g with the points eliminated.
         Vd = V + damping * np.einsum("ni,ij->nij", V_diag, np.eye(POINT_DOF))
         V_inv = np.linalg.inv(Vd)
-        Y = layout.camera_by_point(W_blocks @ V_inv[obs_point[free_obs]])
+        Y = layout.camera_by_point(W_blocks @ V_inv[free_point])
         W_t = layout.point_by_camera(W_blocks.transpose(0, 2, 1))
         Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
         S = layout.block_diagonal(Ud) - Y @ W_t
@@ -397,7 +425,7 @@ def projective_bundle_adjustment(
             growth = 2.0
             reduction = (cost - new_cost) / cost
             cameras, points, cost = new_cameras, new_points, new_cost
-            lin = _Linearization(cameras, points, anchors, centre0, obs_image, obs_point, obs_xy)
+            lin = linearize(cameras, points)
             if reduction < ftol:
                 message = "relative cost reduction below ftol"
                 break
