@@ -30,7 +30,8 @@ import pycolmap
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.pipeline.colmap import reconstruct_from_images
-from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjustment_options, upgrade_observations
+from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
+from colmap_autocal.testing.outliers import with_random_pixel_outliers
 
 COLUMNS = ("fraction", "injected", "counted", "dropped", "sigma_px", "fx_%", "fy_%", "cx_px", "cy_px",
            "certified", "projective_s", "total_s")
@@ -39,17 +40,7 @@ SCENE = Path(__file__).resolve().parents[1] / "sample_scenes" / "corner"
 
 def corrupted(model: pycolmap.Reconstruction, fraction: float, seed: int) -> tuple[pycolmap.Reconstruction, int]:
     """A copy of ``model`` with ``fraction`` of its observations at random pixels, re-adjusted (K fixed)."""
-    model = pycolmap.Reconstruction(model)
-    rng = np.random.default_rng(seed)
-    observations = [(i, k) for i, image in model.images.items() for k, p in enumerate(image.points2D) if p.has_point3D()]
-    chosen = rng.choice(len(observations), int(round(fraction * len(observations))), replace=False)
-    for c in chosen:
-        image_id, k = observations[c]
-        camera = model.camera(model.image(image_id).camera_id)
-        model.image(image_id).points2D[k].xy = rng.uniform([0.0, 0.0], [camera.width, camera.height])
-    if len(chosen):
-        pycolmap.bundle_adjustment(model, bundle_adjustment_options(refine_intrinsics=False))
-    return model, len(chosen)
+    return with_random_pixel_outliers(model, fraction, np.random.default_rng(seed))
 
 
 def run(model: pycolmap.Reconstruction, K_true: np.ndarray, fraction: float, seed: int) -> dict:

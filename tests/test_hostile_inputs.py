@@ -25,23 +25,8 @@ from hypothesis import strategies as st
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.robot_log import read_robot_log, read_timestamps
 from colmap_autocal.io.model import read_model
-from colmap_autocal_cli.main import main
 
 HEADER = "image_name,tx,ty,tz,qw,qx,qy,qz\n"
-
-
-def run_cli(capsys, *argv: str) -> tuple[int, str]:
-    code = main([str(a) for a in argv])
-    return code, capsys.readouterr().err
-
-
-def assert_one_line_error(code: int, err: str, *fragments: str) -> None:
-    assert code == 2, err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
 
 
 def _synthetic(num_frames: int = 6) -> pycolmap.Reconstruction:
@@ -70,7 +55,7 @@ def _copy(good_model: Path, tmp_path: Path, name: str = "model") -> Path:
 # ---------------------------------------------------------------- 1. binary headers and structure
 
 
-def test_a_forged_points_count_fails_fast_and_small_in_a_child_process(good_model, tmp_path):
+def test_a_forged_points_count_fails_fast_and_small_in_a_child_process(good_model, tmp_path, one_line_error):
     model = _copy(good_model, tmp_path)
     data = (model / "points3D.bin").read_bytes()
     (model / "points3D.bin").write_bytes(struct.pack("<Q", 2**62) + data[8:])
@@ -93,7 +78,7 @@ def test_a_forged_points_count_fails_fast_and_small_in_a_child_process(good_mode
     )
     child = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     code, peak_kb = child.stdout.split()
-    assert_one_line_error(
+    one_line_error(
         int(code), child.stderr, "points3D.bin", f"header says {2**62} points but the file holds at most"
     )
     assert float(timing.read_text()) < 2.0
@@ -101,46 +86,46 @@ def test_a_forged_points_count_fails_fast_and_small_in_a_child_process(good_mode
 
 
 @pytest.mark.parametrize("name", ["cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"])
-def test_empty_and_truncated_binary_files_are_named(good_model, tmp_path, capsys, name):
+def test_empty_and_truncated_binary_files_are_named(good_model, tmp_path, name, cli, one_line_error):
     model = _copy(good_model, tmp_path)
     data = (model / name).read_bytes()
     (model / name).write_bytes(b"")
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, f"{name}: cannot read a COLMAP model file: the file is empty")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, f"{name}: cannot read a COLMAP model file: the file is empty")
     (model / name).write_bytes(data[: len(data) // 2])
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, f"{name}: cannot read a COLMAP model file")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, f"{name}: cannot read a COLMAP model file")
     assert any(word in err for word in ("truncated", "holds at most", "bytes remain")), err
 
 
-def test_a_nested_count_and_an_unterminated_name_are_refused(good_model, tmp_path, capsys):
+def test_a_nested_count_and_an_unterminated_name_are_refused(good_model, tmp_path, cli, one_line_error):
     model = _copy(good_model, tmp_path)
     data = bytearray((model / "images.bin").read_bytes())
     name_end = data.index(b"\0", 8 + 64)
     data[name_end + 1 : name_end + 9] = struct.pack("<Q", 2**60)  # the first image's number of points2D
     (model / "images.bin").write_bytes(bytes(data))
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "images.bin", f"image 1 of 6 (id 1) says {2**60} points2D but only")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "images.bin", f"image 1 of 6 (id 1) says {2**60} points2D but only")
     # One image, cut inside its name: pycolmap's name loop would spin forever at the end of the file.
     (model / "images.bin").write_bytes(struct.pack("<Q", 1) + bytes(data[8:name_end]))
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "images.bin", "runs to the end of the file")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "images.bin", "runs to the end of the file")
 
 
-def test_trailing_bytes_and_an_unknown_camera_model(good_model, tmp_path, capsys):
+def test_trailing_bytes_and_an_unknown_camera_model(good_model, tmp_path, cli, one_line_error):
     model = _copy(good_model, tmp_path)
     (model / "points3D.bin").write_bytes((model / "points3D.bin").read_bytes() + b"junk")
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "points3D.bin", "4 bytes follow its 40 points")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "points3D.bin", "4 bytes follow its 40 points")
     model = _copy(good_model, tmp_path, "model2")
     data = bytearray((model / "cameras.bin").read_bytes())
     data[12:16] = struct.pack("<i", 99)
     (model / "cameras.bin").write_bytes(bytes(data))
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "cameras.bin", "camera 1 has the unknown camera model id 99")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "cameras.bin", "camera 1 has the unknown camera model id 99")
 
 
-def test_a_bad_text_model_names_its_file(tmp_path, capsys):
+def test_a_bad_text_model_names_its_file(tmp_path, cli, one_line_error):
     model = tmp_path / "text"
     model.mkdir()
     _synthetic().write_text(str(model))
@@ -148,8 +133,8 @@ def test_a_bad_text_model_names_its_file(tmp_path, capsys):
     first = next(k for k, line in enumerate(lines) if not line.startswith("#"))
     lines[first] = lines[first].replace(" ", " x", 1)
     (model / "images.txt").write_text("\n".join(lines) + "\n")
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "images.txt: cannot read a COLMAP model here")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "images.txt: cannot read a COLMAP model here")
 
 
 # ---------------------------------------------------------------- 2. cameras
@@ -166,54 +151,55 @@ def test_a_bad_text_model_names_its_file(tmp_path, capsys):
     ],
 )
 @pytest.mark.parametrize("text", [False, True])
-def test_a_camera_without_a_usable_focal_length(tmp_path, capsys, focal, message, text):
+def test_a_camera_without_a_usable_focal_length(tmp_path, focal, message, text, cli, one_line_error):
     reconstruction = _synthetic()
     reconstruction.cameras[1].params = [focal, 300.0, 160.0, 120.0]
     model = tmp_path / "model"
     model.mkdir()
     (reconstruction.write_text if text else reconstruction.write_binary)(str(model))
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
     name = "cameras.txt" if text else "cameras.bin"
     if text and not np.isfinite(focal):  # pycolmap's text reader refuses "nan"/"inf" itself, naming no camera
-        assert_one_line_error(code, err, name, "cannot read a COLMAP model")
+        one_line_error(code, err, name, "cannot read a COLMAP model")
     else:
-        assert_one_line_error(code, err, name, "camera 1", message)
+        one_line_error(code, err, name, "camera 1", message)
 
 
 @pytest.mark.parametrize("size", [(0, 0), (-320, 240)])
-def test_a_camera_without_a_usable_image_size(tmp_path, capsys, size):
+def test_a_camera_without_a_usable_image_size(tmp_path, size, cli, one_line_error):
     model = tmp_path / "model"
     model.mkdir()
     _synthetic().write_text(str(model))
     text = (model / "cameras.txt").read_text().replace("PINHOLE 320 240", f"PINHOLE {size[0]} {size[1]}")
     (model / "cameras.txt").write_text(text)
-    code, err = run_cli(capsys, "upgrade", model, tmp_path / "out")
-    assert_one_line_error(code, err, "cameras.txt")
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, "cameras.txt")
     assert "camera 1: image size" in err or "cannot read a COLMAP model" in err, err
 
 
 # ---------------------------------------------------------------- 3. robot logs
 
 
-def _handeye(capsys, model: Path, log: Path, *extra: str) -> tuple[int, str]:
-    return run_cli(capsys, "handeye", model, log, "--max-seconds", "1", *extra)
+def _handeye(cli, model: Path, log: Path, *extra: str) -> tuple[int, str]:
+    code, _, err = cli("handeye", model, log, "--max-seconds", "1", *extra)
+    return code, err
 
 
 def _rows(n: int = 6, t: str = "0.1,0.2,{k}", q: str = "1,0,0,0") -> str:
     return "".join(f"image{k}.png,{t.format(k=k)},{q}\n" for k in range(n))
 
 
-def test_unreadable_logs(good_model, tmp_path, capsys, monkeypatch):
+def test_unreadable_logs(good_model, tmp_path, monkeypatch, cli, one_line_error):
     folder = tmp_path / "log.csv"
     folder.mkdir()
-    code, err = _handeye(capsys, good_model, folder)
-    assert_one_line_error(code, err, "log.csv: is a folder, not a robot log")
+    code, err = _handeye(cli, good_model, folder)
+    one_line_error(code, err, "log.csv: is a folder, not a robot log")
     fifo = tmp_path / "fifo.csv"
     import os
 
     os.mkfifo(fifo)
-    code, err = _handeye(capsys, good_model, fifo)
-    assert_one_line_error(code, err, "fifo.csv: not a regular file")
+    code, err = _handeye(cli, good_model, fifo)
+    one_line_error(code, err, "fifo.csv: not a regular file")
     log = tmp_path / "locked.csv"
     log.write_text(HEADER + _rows())
     real_open = Path.open
@@ -224,34 +210,34 @@ def test_unreadable_logs(good_model, tmp_path, capsys, monkeypatch):
         return real_open(self, *args, **kwargs)
 
     monkeypatch.setattr(Path, "open", locked)
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "locked.csv: cannot read (Permission denied)")
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "locked.csv: cannot read (Permission denied)")
 
 
-def test_a_binary_timestamps_file(good_model, tmp_path, capsys):
+def test_a_binary_timestamps_file(good_model, tmp_path, cli, one_line_error):
     tum = tmp_path / "traj.tum"
     tum.write_text("100.0 0 0 0 0 0 0 1\n")
     stamps = tmp_path / "stamps.csv"
     stamps.write_bytes(b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR")
-    code, err = _handeye(capsys, good_model, tum, "--timestamps", str(stamps))
-    assert_one_line_error(code, err, "stamps.csv: not UTF-8 text (byte 0x89 at offset 0)")
+    code, err = _handeye(cli, good_model, tum, "--timestamps", str(stamps))
+    one_line_error(code, err, "stamps.csv: not UTF-8 text (byte 0x89 at offset 0)")
     stamps.write_bytes(b"a.png,1.0\n\x00\x00\x00")
     with pytest.raises(AutocalError, match="NUL character at offset 10"):
         read_timestamps(stamps)
 
 
-def test_deep_and_duplicated_json(good_model, tmp_path, capsys):
+def test_deep_and_duplicated_json(good_model, tmp_path, cli, one_line_error):
     log = tmp_path / "log.json"
     log.write_text("[" * 100_000 + "]" * 100_000)
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "log.json", "nested too deeply")
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "log.json", "nested too deeply")
     eye = np.eye(4).tolist()
     log.write_text('{"a.png": %s, "b.png": %s, "a.png": %s}' % (json.dumps(eye), json.dumps(eye), json.dumps(eye)))
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "log.json", "the key 'a.png' appears twice")
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "log.json", "the key 'a.png' appears twice")
 
 
-def test_encodings(good_model, tmp_path, capsys):
+def test_encodings(good_model, tmp_path, cli, one_line_error):
     body = HEADER + _rows()
     log = tmp_path / "log.csv"
     log.write_bytes(b"\xef\xbb\xbf" + body.encode())
@@ -259,32 +245,32 @@ def test_encodings(good_model, tmp_path, capsys):
     log.write_bytes(body.encode("utf-16"))
     assert len(read_robot_log(log)) == 6
     log.write_bytes((HEADER + "caf\u00e9.png,0,0,0,1,0,0,0\n").encode("latin-1"))
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "log.csv: not UTF-8 text (byte 0xe9 at offset 35)")
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "log.csv: not UTF-8 text (byte 0xe9 at offset 35)")
 
 
 @pytest.mark.parametrize(
     "t, message",
     [("1e300,0,0", "is beyond 1e+09 robot units"), ("inf,0,0", "non-finite"), ("0,nan,0", "non-finite")],
 )
-def test_absurd_translations(good_model, tmp_path, capsys, t, message):
+def test_absurd_translations(good_model, tmp_path, t, message, cli, one_line_error):
     log = tmp_path / "log.csv"
     log.write_text(HEADER + _rows(t=t))
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "log.csv: line 2", message)
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "log.csv: line 2", message)
     matrix = np.eye(4)
     matrix[0, 3] = 1e300
     json_log = tmp_path / "log.json"
     json_log.write_text(json.dumps({"a.png": matrix.tolist()}))
-    code, err = _handeye(capsys, good_model, json_log)
-    assert_one_line_error(code, err, "log.json: entry 'a.png'", "beyond 1e+09")
+    code, err = _handeye(cli, good_model, json_log)
+    one_line_error(code, err, "log.json: entry 'a.png'", "beyond 1e+09")
 
 
-def test_quaternions_far_from_unit_and_scalar_last(good_model, tmp_path, capsys, caplog):
+def test_quaternions_far_from_unit_and_scalar_last(good_model, tmp_path, caplog, cli, one_line_error):
     log = tmp_path / "log.csv"
     log.write_text(HEADER + _rows(q="2,0,0,0"))
-    code, err = _handeye(capsys, good_model, log)
-    assert_one_line_error(code, err, "log.csv: line 2: quaternion norm is 2")
+    code, err = _handeye(cli, good_model, log)
+    one_line_error(code, err, "log.csv: line 2: quaternion norm is 2")
     # Scalar-last rows under a scalar-first header: the last column is never negative, qw is.
     rng = np.random.default_rng(0)
     q = rng.normal(size=(10, 4))
@@ -323,9 +309,9 @@ def _rotation_xyzw(q: np.ndarray) -> np.ndarray:
         (["--skew-max", "-1"], ["--skew-max"]),
     ],
 )
-def test_impossible_bounds_fail_before_reading_the_model(tmp_path, capsys, argv, fragments):
-    code, err = run_cli(capsys, "upgrade", tmp_path / "no_model_needed", tmp_path / "out", *argv)
-    assert_one_line_error(code, err, *fragments)
+def test_impossible_bounds_fail_before_reading_the_model(tmp_path, argv, fragments, cli, one_line_error):
+    code, _, err = cli("upgrade", tmp_path / "no_model_needed", tmp_path / "out", *argv)
+    one_line_error(code, err, *fragments)
 
 
 def test_principal_point_ranges_outside_the_image():

@@ -8,14 +8,14 @@ adjustment with the intrinsics held fixed, as COLMAP would have fitted them.
 from __future__ import annotations
 
 import numpy as np
-import pycolmap
 import pytest
 
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective.bundle import inlier_threshold, robust_sigma
 from colmap_autocal.projective.reconstruction import OUTLIER_ALPHA, consistent_subset, projective_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report
-from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjustment_options, upgrade_observations
+from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
+from colmap_autocal.testing.outliers import with_random_pixel_outliers
 from colmap_autocal.testing.synthetic import wrong_intrinsics_model
 
 # The metric stage's incumbent comes in its first nodes; the test stops it on time (as
@@ -26,15 +26,8 @@ FAST = dict(affine_max_seconds=10.0, metric_max_seconds=5.0)
 def with_outliers(fraction: float, seed: int = 1, views: int = 20):
     """(COLMAP model with ``fraction`` of its observations moved to random pixels, true scene, count)."""
     model, scene = wrong_intrinsics_model(views, 0.1, seed=seed)
-    rng = np.random.default_rng(seed + 100)
-    observations = [(i, k) for i, image in model.images.items() for k, p in enumerate(image.points2D) if p.has_point3D()]
-    chosen = rng.choice(len(observations), int(round(fraction * len(observations))), replace=False)
-    for c in chosen:
-        image_id, k = observations[c]
-        camera = model.camera(model.image(image_id).camera_id)
-        model.image(image_id).points2D[k].xy = rng.uniform([0.0, 0.0], [camera.width, camera.height])
-    pycolmap.bundle_adjustment(model, bundle_adjustment_options(refine_intrinsics=False))
-    return model, scene, len(chosen)
+    corrupted, injected = with_random_pixel_outliers(model, fraction, np.random.default_rng(seed + 100))
+    return corrupted, scene, injected
 
 
 @pytest.mark.parametrize("fraction", [0.05, 0.10, 0.20])

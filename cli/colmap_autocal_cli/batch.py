@@ -8,13 +8,10 @@ import os
 import sys
 from pathlib import Path
 
-from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
 from colmap_autocal.pipeline.batch import SUMMARY_CSV, SUMMARY_HTML, BatchOptions, SceneRow, run_batch, summary_text
 from colmap_autocal.pipeline.scene import SceneOptions
 from colmap_autocal_cli.progress import new_bar
-from colmap_autocal_cli.run import native_stderr_silenced
-from colmap_autocal_cli.upgrade import add_search_arguments, options_from_args
+from colmap_autocal_cli.run import add_scene_arguments, native_stderr_silenced, scene_upgrade_options
 
 DESCRIPTION = "run `run` on many scene folders at once, on a Dask cluster (local by default)"
 
@@ -52,19 +49,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                         help=f"folder of {SUMMARY_CSV} and {SUMMARY_HTML} (default: the current folder)")
     # The scene options of `run` that apply to every scene alike: each scene's own robot log is
     # SCENE/robot_poses.csv, and every task runs one hand-eye process.
-    add_search_arguments(parser)
-    parser.add_argument("--no-bundle-adjust", action="store_true",
-                        help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
-    parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                        help="COLMAP matcher when COLMAP runs (default exhaustive)")
-    parser.add_argument("--refine-distortion", action="store_true",
-                        help="bundle adjustment also refines radial and tangential distortion")
-    parser.add_argument("--single-camera", action="store_true",
-                        help="treat a model's several COLMAP cameras as one physical camera")
-    parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
-    parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
-                        help=f"stop each hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
-    parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
+    add_scene_arguments(parser)
     parser.set_defaults(func=batch_command, text=False)
 
 
@@ -87,10 +72,7 @@ class SceneBar:
 
 
 def scene_options(args: argparse.Namespace) -> SceneOptions:
-    if args.refine_distortion and args.no_bundle_adjust:
-        raise AutocalError("--refine-distortion needs bundle adjustment (drop --no-bundle-adjust)")
-    args.bundle_adjust = not args.no_bundle_adjust
-    return SceneOptions(upgrade=options_from_args(args), matcher=args.matcher, seed=args.seed,
+    return SceneOptions(upgrade=scene_upgrade_options(args), matcher=args.matcher, seed=args.seed,
                         skip_missing_poses=args.skip_missing, handeye_workers=1,
                         handeye_max_seconds=args.handeye_max_seconds)
 

@@ -28,6 +28,7 @@ from colmap_autocal.pipeline.scene import (
     run_scene,
     scene_paths,
 )
+from colmap_autocal.stratified.upgrade import UpgradeOptions
 from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import (
@@ -140,20 +141,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("scene", help="scene folder with images/ (optionally sparse/0 or database.db, robot_poses.csv)")
-    add_search_arguments(parser)
-    parser.add_argument("--no-bundle-adjust", action="store_true",
-                        help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
-    parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
-                        help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
-    parser.add_argument("--refine-distortion", action="store_true",
-                        help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
-    parser.add_argument("--single-camera", action="store_true",
-                        help="treat the model's several COLMAP cameras as one physical camera")
-    parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
+    add_scene_arguments(parser)
     parser.add_argument("--handeye-workers", type=int, metavar="N", help="processes of the hand-eye search (default: all CPUs)")
-    parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
-                        help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
-    parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
     parser.add_argument("--robot-log", metavar="PATH",
                         help="robot log in any format (CSV, TUM, JSON/YAML, samples, ROS bag) instead of SCENE/robot_poses.csv")
     parser.add_argument("--image-topic", metavar="TOPIC",
@@ -166,14 +155,36 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run_command, text=False)
 
 
-def scene_options(args: argparse.Namespace) -> SceneOptions:
+def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of a scene run that :func:`scene_upgrade_options` and the scene options read (run, batch)."""
+    add_search_arguments(parser)
+    parser.add_argument("--no-bundle-adjust", action="store_true",
+                        help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
+    parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
+                        help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
+    parser.add_argument("--refine-distortion", action="store_true",
+                        help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
+    parser.add_argument("--single-camera", action="store_true",
+                        help="treat the model's several COLMAP cameras as one physical camera")
+    parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
+    parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
+                        help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
+    parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
+
+
+def scene_upgrade_options(args: argparse.Namespace) -> UpgradeOptions:
+    """The upgrade options of a scene run: bundle adjustment on unless --no-bundle-adjust."""
     if args.refine_distortion and args.no_bundle_adjust:
         raise AutocalError("--refine-distortion needs bundle adjustment (drop --no-bundle-adjust)")
+    args.bundle_adjust = not args.no_bundle_adjust
+    return options_from_args(args)
+
+
+def scene_options(args: argparse.Namespace) -> SceneOptions:
     if args.handeye_workers is not None and args.handeye_workers < 1:
         raise AutocalError(f"--handeye-workers must be at least 1, got {args.handeye_workers}")
-    args.bundle_adjust = not args.no_bundle_adjust
     return SceneOptions(
-        upgrade=options_from_args(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
+        upgrade=scene_upgrade_options(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
         handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds, largest=args.largest,
         robot_log=RobotLogOptions(
             path=Path(args.robot_log) if args.robot_log else None, timestamps=Path(args.timestamps) if args.timestamps else None,

@@ -224,7 +224,7 @@ def refined_report(refined: RefinedResult) -> dict:
 
 
 def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
-    """The JSON report of the DESIGN contract (cam_from_gripper, residual_linf_rad, nodes, seconds, certified) and more.
+    """The JSON report of the contract in docs/design.md 3.3 (cam_from_gripper, residual_linf_rad, nodes, seconds, certified) and more.
 
     The contract keys describe the certified L-inf solution; ``refined`` (when the
     result has one) the least-squares refinement.

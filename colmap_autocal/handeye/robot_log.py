@@ -1,4 +1,4 @@
-"""Robot logs: gripper poses base_from_gripper by image name (the DESIGN contract and common formats).
+"""Robot logs: gripper poses base_from_gripper by image name (the contract of docs/design.md 3.4 and common formats).
 
 Formats, chosen by the file's extension:
 

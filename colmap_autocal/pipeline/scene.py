@@ -1,7 +1,7 @@
 """A scene folder end to end: images (and optionally a model, a database, a robot log) in,
 a calibrated metric model and reports out.  One entry point, :func:`run_scene`.
 
-The scene-folder contract (DESIGN.md)::
+The scene-folder contract (docs/design.md, 3.4)::
 
     SCENE/images/            required; readable images (searched recursively, as COLMAP does)
     SCENE/sparse/0/          optional COLMAP model (intrinsics unknown or wrong): upgraded as it is
@@ -11,7 +11,7 @@ The scene-folder contract (DESIGN.md)::
     SCENE/autocal/           everything this module writes, and nothing anywhere else:
         colmap/              COLMAP's work files (features, matches, mapper models) when it ran
         sparse/              the metric COLMAP model (binary)
-        report.json          upgrade report (DESIGN contract keys at the top) + scene and hand-eye
+        report.json          upgrade report (the contract keys of docs/design.md at the top) + scene and hand-eye
         report.html          self-contained report (html_report.py)
         points.ply           metric points, coloured
         cameras.ply          camera frustums

@@ -1,6 +1,6 @@
 """JSON reports of an upgrade, and atomic writing of JSON files.
 
-The report follows the contract of DESIGN.md: ``K`` (3x3, pixels), ``plane_at_infinity``
+The report follows the contract of docs/design.md (3.3): ``K`` (3x3, pixels), ``plane_at_infinity``
 (4 numbers, input frame), ``affine`` and ``metric`` each with ``lower_bound``,
 ``upper_bound``, ``nodes``, ``seconds``, ``certified``; ``seconds`` for the whole run.
 Everything else is added beside those keys.  Non-finite numbers (an upper bound before
