@@ -26,6 +26,7 @@ from scipy.optimize import linprog
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.projective.bundle import orthonormal_complement
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction
+from colmap_autocal.projective.signs import majority_signs, projective_depths
 
 logger = logging.getLogger(__name__)
 
@@ -83,40 +84,20 @@ def signed_centres(cameras: np.ndarray) -> np.ndarray:
     return minors * np.array([-1.0, 1.0, -1.0, 1.0])
 
 
-def projective_depths(reconstruction: ProjectiveReconstruction) -> np.ndarray:
-    """(k,) w_ij = (P_i X_j)_3 of every observation (x = (u, v, 1))."""
-    P = reconstruction.cameras[reconstruction.obs_image]
-    return np.einsum("kj,kj->k", P[:, 2, :], reconstruction.points[reconstruction.obs_point])
-
-
 def depth_signs(reconstruction: ProjectiveReconstruction) -> tuple[np.ndarray, np.ndarray]:
     """Signs s (m,), t (n,) with s_i t_j w_ij > 0 for every observation, s_0 = +1.
 
-    Propagated through the visibility graph by majority vote (so a single wrong
-    depth cannot flip a whole component); any depth left negative means the
-    reconstruction is not the image of a scene in front of its cameras.
+    By majority vote through the visibility graph (:func:`majority_signs`); any depth
+    left negative means the reconstruction is not the image of a scene in front of its
+    cameras.
     """
-    w = np.sign(projective_depths(reconstruction))
     image, point = reconstruction.obs_image, reconstruction.obs_point
-    m, n = reconstruction.num_images, reconstruction.num_points
-    s, t = np.zeros(m), np.zeros(n)
-    s[0] = 1.0
-    while True:
-        known = s[image] != 0
-        votes = np.zeros(n)
-        np.add.at(votes, point[known], s[image[known]] * w[known])
-        new_t = (t == 0) & (votes != 0)
-        t[new_t] = np.sign(votes[new_t])
-        known = t[point] != 0
-        votes = np.zeros(m)
-        np.add.at(votes, image[known], t[point[known]] * w[known])
-        new_s = (s == 0) & (votes != 0)
-        s[new_s] = np.sign(votes[new_s])
-        if not (new_t.any() or new_s.any()):
-            break
+    w = projective_depths(reconstruction.cameras, reconstruction.points, image, point)
+    s, t = majority_signs(w, image, point, reconstruction.num_images, reconstruction.num_points)
     if np.any(s == 0) or np.any(t == 0):
         raise AutocalError(
-            f"{int(np.sum(s == 0))} image(s) and {int(np.sum(t == 0))} point(s) are not connected to the first image"
+            f"{int(np.sum(s == 0))} image(s) and {int(np.sum(t == 0))} point(s) are not connected to the first image "
+            "by depths of one sign"
         )
     wrong = s[image] * t[point] * w <= 0
     if np.any(wrong):

@@ -9,12 +9,15 @@ projective analogue of Hartley's normalization (H&Z 4.4.4, :func:`whitening`).
 
 Outliers (:func:`robust_fit`).  The least-squares BA runs first; when its residuals hold
 no outlier by a test on a Weibull tail fitted to them (real keypoints' tails are heavier
-than the Gaussian, :func:`colmap_autocal.projective.bundle.tail_threshold`), it is the
-result (clean data: exactly the plain BA).  Otherwise Cauchy's loss (scale from the robust
-sigma) is minimized from the same start in two passes, observations failing a
-chi-square 2-dof test at family-wise level OUTLIER_ALPHA are rejected, tracks left with
-fewer than 2 views and images with fewer than 6 observations (an 11-dof camera) are
-dropped, and the least-squares BA is re-run on what is left.  Everything is counted in
+than the Gaussian, :func:`colmap_autocal.projective.bundle.tail_threshold`) and that tail
+is one of keypoint noise (its threshold inside the image's diagonal), it is the result
+(clean data: exactly the plain BA).  Otherwise Cauchy's loss (scale from the robust
+sigma) is minimized from the same start in two passes, and observations failing a
+chi-square 2-dof test at family-wise level OUTLIER_ALPHA, or whose projective depth has
+the sign of a point behind its camera (against its track's majority,
+:mod:`colmap_autocal.projective.signs`), are rejected, tracks left with fewer than 2
+views and images with fewer than 6 observations (an 11-dof camera) are dropped, and the
+least-squares BA is re-run on what is left.  Everything is counted in
 :class:`OutlierRejection`.
 """
 
@@ -40,6 +43,7 @@ from colmap_autocal.projective.bundle import (
 )
 from colmap_autocal.projective.multiview import whitening
 from colmap_autocal.projective.normalization import image_normalization
+from colmap_autocal.projective.signs import projective_depths, wrong_side
 
 logger = logging.getLogger(__name__)
 
@@ -229,6 +233,16 @@ def _reindexed(index: np.ndarray, kept: np.ndarray, count: int) -> np.ndarray:
     return new[index]
 
 
+def _kept_indices(
+    observations: Observations, images: np.ndarray, points: np.ndarray, kept: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(image, point) indices (k',) of the ``kept`` observations, renumbered into the kept images and points."""
+    return (
+        _reindexed(observations.obs_image[kept], images, observations.num_images),
+        _reindexed(observations.obs_point[kept], points, observations.num_points),
+    )
+
+
 def restrict_observations(observations: Observations, rejection: OutlierRejection | None) -> Observations:
     """The input's tracks without what ``rejection`` dropped, images and points renumbered."""
     if rejection is None or rejection.num_dropped_observations == 0:
@@ -293,9 +307,12 @@ def robust_fit(
     # Whether outliers are there at all: against the heavy tail of real keypoints, so a clean
     # COLMAP model keeps every observation.  The rejection below stays Gaussian (it drops some
     # of that tail): a tail fitted to contaminated residuals let outliers through on corner at
-    # 10-20 % (points left with depths of both signs).
+    # 10-20 % (points left with depths of both signs).  A tail whose threshold exceeds the
+    # image's diagonal describes no keypoint noise but a fit that explains nothing: with 20 %
+    # outliers on corner, least squares drifts to a robust sigma of 36 px and its tail to 1,100 px.
     tail = tail_threshold(norms, k, OUTLIER_ALPHA, FLOAT32_ROUNDING * float(np.max(observations.image_sizes)))
-    if np.all(norms <= max(threshold, tail)):
+    diagonal = float(np.min(np.linalg.norm(observations.image_sizes, axis=1)))
+    if tail < diagonal and np.all(norms <= max(threshold, tail)):
         everything = OutlierRejection(k, 0, 0, 0, 0, sigma, threshold, np.arange(m), np.arange(n), every)
         return least_squares, everything
 
@@ -326,16 +343,21 @@ def robust_fit(
                 observations.source,
             )
         refit = projective_bundle_adjustment(
-            cameras[images], points[kept_points],
-            _reindexed(obs_image[kept], images, m), _reindexed(obs_point[kept], kept_points, n), xy[kept],
+            cameras[images], points[kept_points], *_kept_indices(observations, images, kept_points, kept), xy[kept],
             max_iterations=max_iterations,
         )
         iterations += refit.iterations
         cameras[images], points[kept_points] = refit.cameras, refit.points
         norms, sigma, threshold = _pixel_noise(cameras, points, observations, xy, kept)
-        if np.all(norms <= threshold):
+        # Reprojection cannot tell a point behind a camera from one in front: an outlier the
+        # fit explains from behind is found by its depth sign against its track's majority.
+        kept_image, kept_point = _kept_indices(observations, images, kept_points, kept)
+        depths = projective_depths(refit.cameras, refit.points, kept_image, kept_point)
+        behind = wrong_side(depths, kept_image, kept_point, len(images), len(kept_points))
+        rejected = (norms > threshold) | behind
+        if not rejected.any():
             break
-        inliers[kept[norms > threshold]] = False
+        inliers[kept[rejected]] = False
     rejection = OutlierRejection(
         num_observations=k,
         num_outliers=int(np.sum(~inliers)),
