@@ -12,9 +12,9 @@ from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective import bundle
 from colmap_autocal.projective.bundle import (
     camera_centre,
-    choose_anchors,
     orthonormal_complement,
     projective_bundle_adjustment,
+    realign_gauge,
     reprojection_residuals,
     rms,
 )
@@ -152,8 +152,27 @@ def test_gauge_helpers():
     P = rng.normal(size=(3, 4))
     np.testing.assert_allclose(P @ camera_centre(P), 0.0, atol=1e-14)
     points = rng.normal(size=(30, 4))
-    anchors = choose_anchors(points)
-    assert len(set(anchors.tolist())) == 4
-    assert abs(np.linalg.det(points[anchors] / np.linalg.norm(points[anchors], axis=1, keepdims=True))) > 1e-3
-    with pytest.raises(AutocalError):
-        choose_anchors(points[:3])
+    with pytest.raises(AutocalError, match="at least 4 points"):
+        projective_bundle_adjustment(np.stack([P, P + 0.1]), points[:3], np.array([0, 1]), np.array([0, 0]),
+                                     np.zeros((2, 2)))
+
+
+def test_realign_gauge_undoes_a_gauge_motion():
+    """The gauge H = I + c0 h^T keeps camera 0 and every reprojection; realigning finds the start's frame again."""
+    scene = random_scene(6, 0.0, seed=2)
+    o = scene.observations
+    P = scene.projective_cameras / np.linalg.norm(scene.projective_cameras, axis=(1, 2), keepdims=True)
+    X = scene.projective_points / np.linalg.norm(scene.projective_points, axis=1, keepdims=True)
+    c0 = camera_centre(P[0])
+    H = np.eye(4) + np.outer(c0, [0.05, -0.08, 0.03, 0.1])
+    moved_P = P @ np.linalg.inv(H)
+    moved_P[0] = P[0]
+    moved_X = X @ H.T
+    moved_X /= np.linalg.norm(moved_X, axis=1, keepdims=True)
+    before = reprojection_residuals(P, X, o.obs_image, o.obs_point, scene.observations_normalized)
+    moved = reprojection_residuals(moved_P, moved_X, o.obs_image, o.obs_point, scene.observations_normalized)
+    np.testing.assert_allclose(moved, before, atol=1e-12)  # a gauge motion indeed
+    cameras, points = realign_gauge(moved_P, moved_X, X, c0)
+    np.testing.assert_allclose(points, X, atol=1e-12)
+    np.testing.assert_array_equal(cameras[0], P[0])
+    np.testing.assert_allclose(cameras, P, atol=1e-12)  # positive rescalings: no sign flips

@@ -28,13 +28,21 @@ accepted step.
 
 Gauge. The projective ambiguity has 15 dof. Camera 0 is held fixed (11 dof). What
 is left is H = I + c0 h^T (c0 the centre of camera 0, h in R^4): it keeps P_0 and
-slides every point along its ray through c0, X -> X + c0 (h^T X). Four "anchor"
-points, chosen well spread (QR with column pivoting on the points), lose the chart
-direction of c0: each fixes h^T X_a = 0, and four independent X_a fix h. This is a
-minimal gauge fixing, so the optimum's reprojection error is that of the free
-problem, the normal equations are regular (no rank deficiency left to the
-solver), and the result stays in the input's frame (no gauge drift), which is
-what lets the caller map planes back to the input model.
+slides every point along its ray through c0, X -> X + c0 (h^T X). These 4 directions
+are left free: the cost does not change along them, and its gradient has no component
+there. The damped normal equations get a small "gauge damping" instead, a penalty on
+each point's step along its ray through c0 (GAUGE_DAMPING of the point block's mean
+diagonal), which makes them regular and, like any damping, leaves the optimum as it is.
+Why not a minimal gauge (four "anchor" points that lose the c0 direction, as before):
+the reconstruction is then tied to its frame through four points only, the directions
+near the gauge are stiffened by their residuals alone, and Levenberg-Marquardt crawls
+along them (the gauge's action on the sphere charts is curved). Measured on the orbit
+of bench/bench_scale.py (200 images, tracks of 3-8): 28 iterations with anchors, 15
+free, to the same cost (0.0602142855). After the last step, the frame is moved back by
+the one gauge transformation H = I + c0 h^T that brings the points closest (least
+squares over the unit points) to the start (:func:`realign_gauge`). It changes no
+reprojection, and the result stays in the input's frame (no gauge drift), which is what
+lets the caller map planes back to the input model.
 """
 
 from __future__ import annotations
@@ -53,7 +61,13 @@ from colmap_autocal.errors import AutocalError
 
 logger = logging.getLogger(__name__)
 
-NUM_ANCHORS = 4
+# A projective frame (15 dof) is fixed by 5 points; fewer than 4 cannot fix the 4 gauge
+# directions of :func:`realign_gauge`.
+MIN_POINTS = 4
+# Weight of the gauge damping relative to a point block's mean diagonal: enough to keep
+# the reduced camera system regular (its gauge eigenvalues ~1e-6 of the rest), too small to
+# slow the points' real motion along their rays through c0 (1e-2 did, 1e-4 a little).
+GAUGE_DAMPING = 1e-6
 CAMERA_DOF = 11
 POINT_DOF = 3
 # Unknowns of the reduced camera system up to which it is factored dense (Cholesky, about
@@ -97,26 +111,32 @@ def camera_centre(P: np.ndarray) -> np.ndarray:
     return np.linalg.svd(P)[2][-1]
 
 
-def choose_anchors(points: np.ndarray, count: int = NUM_ANCHORS) -> np.ndarray:
-    """Indices of ``count`` well spread points: the pivots of a QR of the unit points."""
-    if len(points) < count:
-        raise AutocalError(f"projective bundle adjustment needs at least {count} points, the model has {len(points)}")
-    unit = points / np.linalg.norm(points, axis=1, keepdims=True)
-    _, _, pivots = scipy.linalg.qr(unit.T, mode="economic", pivoting=True)
-    return np.sort(pivots[:count])
+def realign_gauge(
+    cameras: np.ndarray, points: np.ndarray, start_points: np.ndarray, centre0: np.ndarray, rounds: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """The reconstruction moved by the gauge H = I + c0 h^T that brings its points closest to the start.
 
-
-def _point_bases(points: np.ndarray, anchors: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """(n, 4, 3) chart bases; for anchors the last column is the dropped c0 direction."""
-    bases = orthonormal_complement(points)
-    for a in anchors:
-        along = bases[a].T @ centre  # c0 in the tangent coordinates of X_a
-        norm = np.linalg.norm(along)
-        if norm < 1e-12:
-            raise AutocalError("an anchor point of the projective bundle adjustment coincides with camera 1's centre")
-        rest = orthonormal_complement((along / norm)[None])[0]  # (3, 2)
-        bases[a] = bases[a] @ np.hstack([rest, (along / norm)[:, None]])
-    return bases
+    ``cameras`` (m, 3, 4) with cameras[0] c0 = 0, ``points`` and ``start_points`` (n, 4)
+    unit, ``centre0`` (4,) unit.  H keeps camera 0 exactly and changes no reprojection:
+    P_i -> P_i H^-1, X -> H X (rescaled to unit norm, by positive factors while
+    1 + h^T c0 > 0).  h minimizes sum_j ||X_j(h) - X_j^start||^2, X_j(h) the unit H X_j,
+    by Gauss-Newton from h = 0 (dX_j/dh = (I - X_j X_j^T) c0 X_j^T); the problem is
+    nearly linear, ``rounds`` steps reach rounding.
+    """
+    for _ in range(rounds):
+        tangent = centre0[None, :] - points * (points @ centre0)[:, None]  # (n, 4): (I - X X^T) c0
+        weight = np.einsum("ni,ni->n", tangent, tangent)
+        normal = np.einsum("n,ni,nj->ij", weight, points, points)
+        rhs = np.einsum("ni,n->i", points, np.einsum("ni,ni->n", tangent, start_points - points))
+        h = np.linalg.lstsq(normal, rhs, rcond=None)[0]
+        if not 1.0 + h @ centre0 > 0.0:  # a gauge that would flip depths: keep the frame
+            break
+        H = np.eye(4) + np.outer(centre0, h)
+        points = points @ H.T
+        points /= np.linalg.norm(points, axis=1, keepdims=True)
+        moved = cameras[1:] @ np.linalg.inv(H)
+        cameras = np.concatenate([cameras[:1], moved / np.linalg.norm(moved, axis=(1, 2), keepdims=True)])
+    return cameras, points
 
 
 def reprojection_residuals(
@@ -289,10 +309,10 @@ class _Linearization:
     camera's Jacobian blocks are one GEMM with its chart basis.
     """
 
-    def __init__(self, cameras, points, anchor_mask, centre0, obs_image, obs_point, obs_xy, rows):
+    def __init__(self, cameras, points, obs_image, obs_point, obs_xy, rows):
         m = len(cameras)
         self.cam_bases = orthonormal_complement(cameras.reshape(m, 12))
-        self.pt_bases = _point_bases(points, np.flatnonzero(anchor_mask), centre0)
+        self.pt_bases = orthonormal_complement(points)
         P = cameras[obs_image]
         X = points[obs_point]
         y = (P @ X[:, :, None])[:, :, 0]
@@ -308,7 +328,6 @@ class _Linearization:
             s, e = rows[c], rows[c + 1]
             self.J_cam[s:e] = (dr_dP[s:e].reshape(-1, 12) @ self.cam_bases[c]).reshape(e - s, 2, CAMERA_DOF)
         self.J_pt = (D @ P) @ self.pt_bases[obs_point]
-        self.J_pt[anchor_mask[obs_point], :, POINT_DOF - 1] = 0.0  # the anchors' c0 direction
 
 
 # The reduced camera systems are a few hundred unknowns: one BLAS thread solves them
@@ -343,9 +362,9 @@ def projective_bundle_adjustment(
     cameras = cameras / np.linalg.norm(cameras, axis=(1, 2), keepdims=True)
     points = points / np.linalg.norm(points, axis=1, keepdims=True)
     m, n = len(cameras), len(points)
-    anchors = choose_anchors(points)
-    anchor_mask = np.zeros(n, bool)
-    anchor_mask[anchors] = True
+    if n < MIN_POINTS:
+        raise AutocalError(f"projective bundle adjustment needs at least {MIN_POINTS} points, the model has {n}")
+    start_points = points
     centre0 = camera_centre(cameras[0])
     # Observations sorted once by (camera, point): camera c's are rows[c]:rows[c+1], the free
     # ones (cameras 1..) a contiguous tail, in the order of the camera x point BSR blocks.
@@ -360,7 +379,7 @@ def projective_bundle_adjustment(
     layout = _BlockLayout.of(obs_image[free] - 1, free_point, m - 1, n)
 
     def linearize(cameras: np.ndarray, points: np.ndarray) -> _Linearization:
-        return _Linearization(cameras, points, anchor_mask, centre0, obs_image, obs_point, obs_xy, rows)
+        return _Linearization(cameras, points, obs_image, obs_point, obs_xy, rows)
 
     lin = linearize(cameras, points)
     if not np.all(np.isfinite(lin.residuals)):
@@ -380,10 +399,12 @@ def projective_bundle_adjustment(
         g_cam = g_cam.ravel()
         V = _sum_by(Jp_t @ Jp, by_point, n)
         g_pt = _sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
-        V[anchor_mask, POINT_DOF - 1, POINT_DOF - 1] = 1.0  # the fixed direction: a regular, zero-gradient slot
         W_blocks = Jc[free].transpose(0, 2, 1) @ Jp[free]
         U_diag = np.maximum(np.einsum("mii->mi", U), 1e-12 * max(1.0, float(np.max(U, initial=0.0))))
         V_diag = np.maximum(np.einsum("nii->ni", V), 1e-12)
+        # The gauge damping: each point's step along its ray through c0, u = B^T c0 in its chart.
+        ray = np.einsum("nij,i->nj", lin.pt_bases, centre0)
+        gauge_weight = GAUGE_DAMPING * np.sum(V_diag, axis=1) / POINT_DOF
         if not np.isfinite(g_cam).all() or not np.isfinite(g_pt).all():
             raise AutocalError("the projective bundle adjustment diverged (non-finite gradient)")
         if max(np.max(np.abs(g_cam), initial=0.0), np.max(np.abs(g_pt))) == 0.0:
@@ -392,6 +413,7 @@ def projective_bundle_adjustment(
 
         # Solve [[U, W], [W^T, V]] + damping * diag = -g with the points eliminated.
         Vd = V + damping * np.einsum("ni,ij->nij", V_diag, np.eye(POINT_DOF))
+        Vd += gauge_weight[:, None, None] * ray[:, :, None] * ray[:, None, :]
         V_inv = np.linalg.inv(Vd)
         Y = layout.camera_by_point(W_blocks @ V_inv[free_point])
         W_t = layout.point_by_camera(W_blocks.transpose(0, 2, 1))
@@ -405,7 +427,6 @@ def projective_bundle_adjustment(
             growth *= 2.0
             continue
         d_pt = (V_inv @ (-g_pt - W_t @ d_cam).reshape(n, POINT_DOF, 1))[:, :, 0]
-        d_pt[anchor_mask, POINT_DOF - 1] = 0.0
         step = np.concatenate([d_cam, d_pt.ravel()])
 
         new_cameras = cameras.copy()
@@ -418,7 +439,7 @@ def projective_bundle_adjustment(
         new_cost = _cost(new_residuals, robust_scale) if np.all(np.isfinite(new_residuals)) else np.inf
         gradient = np.concatenate([g_cam, g_pt])
         damped = damping * np.concatenate([U_diag.ravel(), V_diag.ravel()]) * step
-        predicted = 0.5 * float(step @ (damped - gradient))
+        predicted = 0.5 * float(step @ (damped - gradient) + gauge_weight @ np.einsum("nj,nj->n", ray, d_pt) ** 2)
         if new_cost < cost and predicted > 0:
             rho = (cost - new_cost) / predicted
             damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
@@ -439,6 +460,7 @@ def projective_bundle_adjustment(
                 message = "step below xtol"
                 break
 
+    cameras, points = realign_gauge(cameras, points, start_points, centre0)
     seconds = time.perf_counter() - start
     result = BundleResult(
         cameras=cameras,
