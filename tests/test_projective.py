@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
@@ -176,3 +177,28 @@ def test_realign_gauge_undoes_a_gauge_motion():
     np.testing.assert_allclose(points, X, atol=1e-12)
     np.testing.assert_array_equal(cameras[0], P[0])
     np.testing.assert_allclose(cameras, P, atol=1e-12)  # positive rescalings: no sign flips
+
+
+def test_camera_pair_blocks_form_the_schur_complement(monkeypatch):
+    """U - sum_j W_j V_j^-1 W_j^T from the pair blocks equals the dense product, both triangles."""
+    monkeypatch.setattr(bundle, "PAIR_CHUNK", 7)  # several gather chunks, cut at block boundaries
+    rng = np.random.default_rng(3)
+    num_cameras, num_points = 7, 40
+    tracks = [np.sort(rng.choice(num_cameras, size=rng.integers(2, 6), replace=False)) for _ in range(num_points)]
+    camera = np.concatenate(tracks)
+    point = np.repeat(np.arange(num_points), [len(t) for t in tracks])
+    order = np.lexsort((point, camera))
+    camera, point = camera[order], point[order]
+    W_t = rng.normal(size=(len(camera), 3, 11))
+    A = rng.normal(size=(num_points, 3, 3))
+    V_inv = A @ A.transpose(0, 2, 1) + np.eye(3)
+    U = rng.normal(size=(num_cameras, 11, 11))
+    U = U @ U.transpose(0, 2, 1)
+    pairs = bundle._CameraPairs.of(camera, point, num_cameras, num_points)
+    S = pairs.reduced_matrix(U, pairs.products(V_inv[point] @ W_t, W_t)).toarray()
+    W = np.zeros((11 * num_cameras, 3 * num_points))
+    for k, (c, j) in enumerate(zip(camera, point)):
+        W[11 * c : 11 * c + 11, 3 * j : 3 * j + 3] = W_t[k].T
+    V_inv_dense = scipy.linalg.block_diag(*V_inv)
+    expected = scipy.linalg.block_diag(*U) - W @ V_inv_dense @ W.T
+    np.testing.assert_allclose(S, expected, atol=1e-10 * np.abs(expected).max())

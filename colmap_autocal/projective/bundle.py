@@ -230,6 +230,15 @@ def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray, np.ndarr
     return out
 
 
+def _sum_rows(blocks: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(len(rows) - 1, ...) sums of the contiguous segments rows[c]:rows[c+1] of ``blocks``, raveled."""
+    out = np.zeros((len(rows) - 1,) + blocks.shape[1:])
+    present = np.diff(rows) > 0
+    if present.any():
+        out[present] = np.add.reduceat(blocks, rows[:-1][present], axis=0)
+    return out.ravel()
+
+
 def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per camera c of the camera-sorted observations rows[c]:rows[c+1]: (J^T J, J^T r), one GEMM each."""
     m = len(rows) - 1
@@ -240,52 +249,88 @@ def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.nda
     return U, g
 
 
-@dataclass(frozen=True)
-class _BlockLayout:
-    """Where the (camera, point) blocks of the free observations (k',) go in block-sparse (BSR) matrices.
+# Observation pairs per chunk of the Schur complement's products: bounds the gathered
+# (pairs, 3, 11) copies to about 2 x 26 MB whatever the model's size.
+PAIR_CHUNK = 100_000
 
-    The Schur complement Y W^T is a product of two BSR matrices, 11x3 blocks by 3x11
-    blocks, done block by block in compiled code: its cost is sum over points of the
-    track length squared, never the dense (11 m) x (3 n) size.
+
+@dataclass(frozen=True)
+class _CameraPairs:
+    """The camera-pair blocks of the reduced camera system and the observation pairs that fill them.
+
+    S = U - sum_j W_j V_j^-1 W_j^T (Triggs et al. 2000, Sect. 6.1): point j adds
+    Y_aj W_bj^T (Y = W V^-1, 11x3 blocks) to block (a, b) for every pair of cameras a, b
+    of its track.  Only the upper triangle a <= b is formed (S is symmetric); the pairs
+    are sorted by block, so that block (a, b) is one GEMM over the stacked 3x11 blocks of
+    its common points, (11 x 3c) @ (3c x 11): the cost is sum over points of the track
+    length squared / 2, at BLAS speed, never the dense (11 m) x (3 n) size.  Built once
+    per BA: the structure does not change.
     """
 
-    by_camera: np.ndarray  # (k',) order of the observations by (camera, point)
-    camera_rows: np.ndarray  # (m' + 1,) BSR row pointers of the camera x point matrix
-    by_point: np.ndarray  # (k',) order by (point, camera)
-    point_rows: np.ndarray  # (n + 1,) BSR row pointers of the point x camera matrix
-    point_cols: np.ndarray  # (k',) point of each block, by_camera order
-    camera_cols: np.ndarray  # (k',) camera of each block, by_point order
+    first: np.ndarray  # (q,) free observation of camera a of each pair (a <= b), by block
+    second: np.ndarray  # (q,) free observation of camera b
+    starts: np.ndarray  # (nb + 1,) pairs of block t at starts[t]:starts[t+1]
+    block_row: np.ndarray  # (nb,) camera a of each upper block
+    block_col: np.ndarray  # (nb,) camera b
+    chunks: np.ndarray  # block indices at which the gathers are cut (about PAIR_CHUNK pairs each)
+    full_order: np.ndarray  # (2 nb - m',) upper blocks then mirrored strict ones, into BSR order
+    full_indices: np.ndarray  # BSR column block of each block of the full matrix
+    full_indptr: np.ndarray  # (m' + 1,) BSR row pointers
     num_cameras: int
-    num_points: int
 
     @staticmethod
-    def of(camera: np.ndarray, point: np.ndarray, num_cameras: int, num_points: int) -> _BlockLayout:
-        by_camera, by_point = np.lexsort((point, camera)), np.lexsort((camera, point))
-        return _BlockLayout(
-            by_camera=by_camera,
-            camera_rows=np.searchsorted(camera[by_camera], np.arange(num_cameras + 1)),
-            by_point=by_point,
-            point_rows=np.searchsorted(point[by_point], np.arange(num_points + 1)),
-            point_cols=point[by_camera],
-            camera_cols=camera[by_point],
+    def of(camera: np.ndarray, point: np.ndarray, num_cameras: int, num_points: int) -> _CameraPairs:
+        """From the free observations' cameras (k',) and points (k',), sorted by (camera, point)."""
+        by_point = np.lexsort((camera, point))
+        starts = np.searchsorted(point[by_point], np.arange(num_points + 1))
+        lengths = np.diff(starts)
+        first, second = [], []
+        for i in range(int(lengths.max(initial=0))):
+            for j in range(i, int(lengths.max(initial=0))):
+                long_enough = starts[:-1][lengths > j]
+                first.append(by_point[long_enough + i])
+                second.append(by_point[long_enough + j])
+        first = np.concatenate(first) if first else np.zeros(0, np.int64)
+        second = np.concatenate(second) if second else np.zeros(0, np.int64)
+        block = camera[first] * num_cameras + camera[second]
+        order = np.argsort(block, kind="stable")
+        first, second, block = first[order], second[order], block[order]
+        heads = np.flatnonzero(np.r_[True, block[1:] != block[:-1]]) if len(block) else np.zeros(0, np.int64)
+        rows, cols = block[heads] // num_cameras, block[heads] % num_cameras
+        strict = np.flatnonzero(rows != cols)
+        full_rows, full_cols = np.r_[rows, cols[strict]], np.r_[cols, rows[strict]]
+        full_order = np.lexsort((full_cols, full_rows))
+        pair_starts = np.r_[heads, len(first)]
+        cuts = np.searchsorted(pair_starts, np.arange(0, len(first), PAIR_CHUNK), side="right") - 1
+        return _CameraPairs(
+            first=first, second=second, starts=pair_starts, block_row=rows, block_col=cols,
+            chunks=np.unique(np.r_[cuts, len(heads)]),
+            full_order=full_order, full_indices=full_cols[full_order],
+            full_indptr=np.searchsorted(full_rows[full_order], np.arange(num_cameras + 1)),
             num_cameras=num_cameras,
-            num_points=num_points,
         )
 
-    def camera_by_point(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
-        """(11 m', 3 n) BSR matrix of the per-observation (k', 11, 3) blocks."""
-        shape = (CAMERA_DOF * self.num_cameras, POINT_DOF * self.num_points)
-        return scipy.sparse.bsr_matrix((blocks[self.by_camera], self.point_cols, self.camera_rows), shape=shape)
+    def products(self, Y_t: np.ndarray, W_t: np.ndarray) -> np.ndarray:
+        """(nb, 11, 11) sum over common points of Y_aj W_bj^T per upper block; Y^T, W^T (k', 3, 11) contiguous."""
+        blocks = np.empty((len(self.block_row), CAMERA_DOF, CAMERA_DOF))
+        for c0, c1 in zip(self.chunks[:-1], self.chunks[1:]):
+            s0, s1 = self.starts[c0], self.starts[c1]
+            A = Y_t[self.first[s0:s1]].reshape(-1, CAMERA_DOF)  # (3 pairs, 11)
+            B = W_t[self.second[s0:s1]].reshape(-1, CAMERA_DOF)
+            offsets = POINT_DOF * (self.starts[c0 : c1 + 1] - s0)
+            for t in range(c1 - c0):
+                e0, e1 = offsets[t], offsets[t + 1]
+                np.dot(A[e0:e1].T, B[e0:e1], out=blocks[c0 + t])
+        return blocks
 
-    def point_by_camera(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
-        """(3 n, 11 m') BSR matrix of the per-observation (k', 3, 11) blocks."""
-        shape = (POINT_DOF * self.num_points, CAMERA_DOF * self.num_cameras)
-        return scipy.sparse.bsr_matrix((blocks[self.by_point], self.camera_cols, self.point_rows), shape=shape)
-
-    def block_diagonal(self, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
-        """(11 m', 11 m') BSR matrix of the (m', 11, 11) diagonal blocks."""
-        m = self.num_cameras
-        return scipy.sparse.bsr_matrix((blocks, np.arange(m), np.arange(m + 1)), shape=(CAMERA_DOF * m,) * 2)
+    def reduced_matrix(self, U: np.ndarray, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
+        """(11 m', 11 m') BSR matrix U - (the upper blocks, mirrored below the diagonal); U (m', 11, 11)."""
+        S = -blocks
+        diagonal = self.block_row == self.block_col
+        S[diagonal] += U[self.block_row[diagonal]]
+        full = np.concatenate([S, S[~diagonal].transpose(0, 2, 1)])[self.full_order]
+        shape = (CAMERA_DOF * self.num_cameras,) * 2
+        return scipy.sparse.bsr_matrix((full, self.full_indices, self.full_indptr), shape=shape)
 
 
 def _solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
@@ -376,7 +421,10 @@ def projective_bundle_adjustment(
     by_point = _group(obs_point, n)
     free = slice(rows[1], None)
     free_point = obs_point[free]
-    layout = _BlockLayout.of(obs_image[free] - 1, free_point, m - 1, n)
+    free_rows = rows[1:] - rows[1]  # camera c + 1's free observations at free_rows[c]:free_rows[c + 1]
+    free_camera = obs_image[free] - 1
+    free_by_point = _group(free_point, n)
+    pairs = _CameraPairs.of(free_camera, free_point, m - 1, n)
 
     def linearize(cameras: np.ndarray, points: np.ndarray) -> _Linearization:
         return _Linearization(cameras, points, obs_image, obs_point, obs_xy, rows)
@@ -399,7 +447,7 @@ def projective_bundle_adjustment(
         g_cam = g_cam.ravel()
         V = _sum_by(Jp_t @ Jp, by_point, n)
         g_pt = _sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
-        W_blocks = Jc[free].transpose(0, 2, 1) @ Jp[free]
+        W_t = Jp_t[free] @ Jc[free]  # (k', 3, 11) blocks W^T, contiguous for the pair products' gathers
         U_diag = np.maximum(np.einsum("mii->mi", U), 1e-12 * max(1.0, float(np.max(U, initial=0.0))))
         V_diag = np.maximum(np.einsum("nii->ni", V), 1e-12)
         # The gauge damping: each point's step along its ray through c0, u = B^T c0 in its chart.
@@ -415,18 +463,18 @@ def projective_bundle_adjustment(
         Vd = V + damping * np.einsum("ni,ij->nij", V_diag, np.eye(POINT_DOF))
         Vd += gauge_weight[:, None, None] * ray[:, :, None] * ray[:, None, :]
         V_inv = np.linalg.inv(Vd)
-        Y = layout.camera_by_point(W_blocks @ V_inv[free_point])
-        W_t = layout.point_by_camera(W_blocks.transpose(0, 2, 1))
+        Y_t = V_inv[free_point] @ W_t  # (k', 3, 11) blocks (W V^-1)^T
         Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
-        S = layout.block_diagonal(Ud) - Y @ W_t
-        rhs = -g_cam + Y @ g_pt
+        S = pairs.reduced_matrix(Ud, pairs.products(Y_t, W_t))
+        rhs = -g_cam + _sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt.reshape(n, POINT_DOF)[free_point]), free_rows)
         try:
             d_cam = _solve_reduced(S, rhs)
         except np.linalg.LinAlgError:
             damping *= growth
             growth *= 2.0
             continue
-        d_pt = (V_inv @ (-g_pt - W_t @ d_cam).reshape(n, POINT_DOF, 1))[:, :, 0]
+        W_t_d = np.einsum("kij,kj->ki", W_t, d_cam.reshape(m - 1, CAMERA_DOF)[free_camera])
+        d_pt = (V_inv @ (-g_pt.reshape(n, POINT_DOF) - _sum_by(W_t_d, free_by_point, n))[:, :, None])[:, :, 0]
         step = np.concatenate([d_cam, d_pt.ravel()])
 
         new_cameras = cameras.copy()
