@@ -76,6 +76,12 @@ INTRINSIC_PARAMETERS = {"PINHOLE": 4, "OPENCV": 8}
 # A hand-eye residual this small is zero to rounding: 1e-6 rad (0.2 arc seconds) is far below
 # any bearing's accuracy (a pixel at f = 5000 px is 2e-4 rad) and above the LPs' 1e-9 tolerance.
 HANDEYE_RESIDUAL_FLOOR_RAD = 1e-6
+# Relative cost change at which the fit test's own bundle adjustment of a copy stops (Ceres'
+# function_tolerance; pycolmap's default 0 runs on to its gradient tolerance).  The test needs
+# RSS_metric to far better than its resolution: a flag needs an excess of a quarter of the RSS
+# (MATERIAL_MISFIT^2), significance about 1e-3 of it with 10^4-10^5 residuals.  Measured on the
+# 100-image orbit of bench/bench_scale.py: the RMS moved by 3e-7 relative, the adjustment took 17 % less.
+FIT_BA_FUNCTION_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -134,7 +140,10 @@ def metric_least_squares(result: UpgradeResult) -> tuple[float, int, str]:
     bundle = result.bundle_adjustment
     if bundle is None:
         copy = pycolmap.Reconstruction(result.reconstruction)
-        bundle = bundle_adjust_model(copy, refine_distortion=False)
+        # Only the RSS is needed: no covariance (it cost as much as the adjustment at 100 images).
+        bundle = bundle_adjust_model(
+            copy, refine_distortion=False, covariance=False, function_tolerance=FIT_BA_FUNCTION_TOLERANCE
+        )
         label = "after bundle adjustment of a copy"
     else:
         label = "after bundle adjustment"

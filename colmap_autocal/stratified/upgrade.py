@@ -240,11 +240,20 @@ def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool =
     return options
 
 
-def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> BundleAdjustment:
+def bundle_adjust_model(
+    reconstruction: pycolmap.Reconstruction,
+    refine_distortion: bool,
+    *,
+    covariance: bool = True,
+    function_tolerance: float = 0.0,
+) -> BundleAdjustment:
     """pycolmap bundle adjustment refining poses, points, focal lengths and principal point.
 
     With ``refine_distortion`` the camera becomes OPENCV (k1, k2, p1, p2 from zero) and
-    those are refined too.  Modifies ``reconstruction`` in place.
+    those are refined too.  Modifies ``reconstruction`` in place.  ``covariance=False``
+    skips the intrinsics' 1-sigma (K_std NaN: about as costly as the adjustment itself);
+    ``function_tolerance`` is Ceres' (relative cost change to stop at; pycolmap's 0 runs on
+    to its gradient tolerance).
     """
     start = time.perf_counter()
     rms_before = model_reprojection_rms(reconstruction)
@@ -255,7 +264,9 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
             fx, fy, cx, cy = (float(v) for v in camera.params)
             camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
             camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
-    pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
+    options = bundle_adjustment_options(True, refine_distortion)
+    options.ceres.solver_options.function_tolerance = function_tolerance
+    pycolmap.bundle_adjustment(reconstruction, options)
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
     result = BundleAdjustment(
@@ -265,7 +276,7 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
         K_after=camera.calibration_matrix(),
         distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
         camera_model=camera.model_name,
-        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id],
+        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id] if covariance else np.full(4, np.nan),
         seconds=time.perf_counter() - start,
     )
     logger.info(
