@@ -7,9 +7,12 @@ that scene written with a wrong K (focal 0.6x, principal point at the centre + 4
 bundle-adjusted by pycolmap with the intrinsics held fixed (as COLMAP would have fitted it).
 
 In the same run, for each m: pycolmap.bundle_adjustment of a copy of the model (intrinsics
-refined, the reference) and the whole upgrade (:func:`upgrade_observations`), with its
-stage times and the peak resident memory above the run's baseline within each stage (RSS
-sampled every 5 ms by a thread).  Ratios are ours / pycolmap's.
+refined, the reference) and the whole upgrade as `colmap-autocal upgrade` runs it
+(:func:`upgrade_observations`, then the result checks :func:`upgrade_checks`, whose fit test
+bundle-adjusts a copy of the metric model), with its stage times and the peak resident
+memory above the run's baseline within each stage (RSS sampled every 5 ms by a thread).
+``projective_it`` counts the projective BA's Levenberg-Marquardt iterations.  Ratios are
+ours / pycolmap's.
 
     python bench/bench_scale.py                         # 50, 100, 200, 400 images
     python bench/bench_scale.py --views 50 100 --points-per-view 80
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
+from colmap_autocal.checks import upgrade_checks
 from colmap_autocal.io.model import Observations, build_reconstruction, observations_from_reconstruction
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjustment_options, upgrade_observations
 
@@ -35,7 +39,6 @@ F_TRUE, F_WRONG, PP_OFFSET = 1000.0, 600.0, 40.0
 ORBIT_RADIUS, SCENE_RADIUS = 10.0, 3.0
 TRACK_LENGTHS = (3, 8)
 NOISE_PX = 0.5
-STAGES = ("projective", "chirality", "affine", "metric", "metric_model")
 
 
 def _rss_bytes() -> int:
@@ -140,17 +143,21 @@ def run(num_views: int, points_per_view: int, seed: int) -> dict:
     with rss_trace() as trace:
         t0 = time.perf_counter()
         result = upgrade_observations(observations, UpgradeOptions())
+        t_checks = time.perf_counter()
+        flags = upgrade_checks(result)
         t1 = time.perf_counter()
     clock = t0
-    for stage in STAGES:
-        seconds = result.stage_seconds.get(stage, 0.0)
+    for stage, seconds in result.stage_seconds.items():  # in the order they ran, whatever the pipeline holds
         row[f"{stage}_s"] = seconds
         row[f"{stage}_MB"] = (trace.peak_between(clock, clock + seconds) - base) / 1e6
         clock += seconds
+    row["projective_it"] = result.projective.ba_iterations
+    row["checks_s"], row["checks_MB"] = t1 - t_checks, (trace.peak_between(t_checks, t1) - base) / 1e6
     row["ours_s"], row["ours_MB"] = t1 - t0, (trace.peak_between(t0, t1) - base) / 1e6
     row["ratio_s"] = row["ours_s"] / row["colmap_s"]
     row["fx_%"] = 100.0 * (result.K_certified[0, 0] / F_TRUE - 1.0)
     row["certified"] = f"{'y' if result.affine.certified else 'n'}/{'y' if result.metric.certified else 'n'}"
+    row["flags"] = ",".join(flag.code for flag in flags) or "-"
     return row
 
 
