@@ -20,7 +20,8 @@ figures); no flag means nothing was found, not that the result is true.
     bundled sample scene: 0.2371 px against 0.2367 px, p = 1e-4): lens and pixel-
     convention imperfections that the 11-dof cameras absorb, not a wrong K.  RSS_metric must be the metric least-squares fit, so it
     is taken after bundle adjustment; when none ran, a copy of the model is
-    bundle-adjusted here (the algebraic optimum of (24) is not a least-squares fit:
+    bundle-adjusted here, for its RSS only (no covariance, FIT_BA_FUNCTION_TOLERANCE)
+    (the algebraic optimum of (24) is not a least-squares fit:
     its RMS is several times the noise even on clean data).  A flag means that no
     metric model near the certified K explains the tracks: a wrong plane at infinity,
     a bundle adjustment caught in a local minimum from a bad K, or intrinsics that
