@@ -179,9 +179,8 @@ def test_realign_gauge_undoes_a_gauge_motion():
     np.testing.assert_allclose(cameras, P, atol=1e-12)  # positive rescalings: no sign flips
 
 
-def test_camera_pair_blocks_form_the_schur_complement(monkeypatch):
+def test_camera_pair_blocks_form_the_schur_complement():
     """U - sum_j W_j V_j^-1 W_j^T from the pair blocks equals the dense product, both triangles."""
-    monkeypatch.setattr(bundle, "PAIR_CHUNK", 7)  # several gather chunks, cut at block boundaries
     rng = np.random.default_rng(3)
     num_cameras, num_points = 7, 40
     tracks = [np.sort(rng.choice(num_cameras, size=rng.integers(2, 6), replace=False)) for _ in range(num_points)]

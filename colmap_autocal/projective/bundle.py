@@ -249,11 +249,6 @@ def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.nda
     return U, g
 
 
-# Observation pairs per chunk of the Schur complement's products: bounds the gathered
-# (pairs, 3, 11) copies to about 2 x 26 MB whatever the model's size.
-PAIR_CHUNK = 100_000
-
-
 @dataclass(frozen=True)
 class _CameraPairs:
     """The camera-pair blocks of the reduced camera system and the observation pairs that fill them.
@@ -272,7 +267,6 @@ class _CameraPairs:
     starts: np.ndarray  # (nb + 1,) pairs of block t at starts[t]:starts[t+1]
     block_row: np.ndarray  # (nb,) camera a of each upper block
     block_col: np.ndarray  # (nb,) camera b
-    chunks: np.ndarray  # block indices at which the gathers are cut (about PAIR_CHUNK pairs each)
     full_order: np.ndarray  # (2 nb - m',) upper blocks then mirrored strict ones, into BSR order
     full_indices: np.ndarray  # BSR column block of each block of the full matrix
     full_indptr: np.ndarray  # (m' + 1,) BSR row pointers
@@ -300,11 +294,8 @@ class _CameraPairs:
         strict = np.flatnonzero(rows != cols)
         full_rows, full_cols = np.r_[rows, cols[strict]], np.r_[cols, rows[strict]]
         full_order = np.lexsort((full_cols, full_rows))
-        pair_starts = np.r_[heads, len(first)]
-        cuts = np.searchsorted(pair_starts, np.arange(0, len(first), PAIR_CHUNK), side="right") - 1
         return _CameraPairs(
-            first=first, second=second, starts=pair_starts, block_row=rows, block_col=cols,
-            chunks=np.unique(np.r_[cuts, len(heads)]),
+            first=first, second=second, starts=np.r_[heads, len(first)], block_row=rows, block_col=cols,
             full_order=full_order, full_indices=full_cols[full_order],
             full_indptr=np.searchsorted(full_rows[full_order], np.arange(num_cameras + 1)),
             num_cameras=num_cameras,
@@ -313,14 +304,11 @@ class _CameraPairs:
     def products(self, Y_t: np.ndarray, W_t: np.ndarray) -> np.ndarray:
         """(nb, 11, 11) sum over common points of Y_aj W_bj^T per upper block; Y^T, W^T (k', 3, 11) contiguous."""
         blocks = np.empty((len(self.block_row), CAMERA_DOF, CAMERA_DOF))
-        for c0, c1 in zip(self.chunks[:-1], self.chunks[1:]):
-            s0, s1 = self.starts[c0], self.starts[c1]
-            A = Y_t[self.first[s0:s1]].reshape(-1, CAMERA_DOF)  # (3 pairs, 11)
-            B = W_t[self.second[s0:s1]].reshape(-1, CAMERA_DOF)
-            offsets = POINT_DOF * (self.starts[c0 : c1 + 1] - s0)
-            for t in range(c1 - c0):
-                e0, e1 = offsets[t], offsets[t + 1]
-                np.dot(A[e0:e1].T, B[e0:e1], out=blocks[c0 + t])
+        # Gathered block by block: the copies stay in cache (a chunked gather of 10^5 pairs
+        # at once was slower, bound by memory traffic), and no (pairs, 3, 11) copy is held.
+        for t, (s0, s1) in enumerate(zip(self.starts[:-1], self.starts[1:])):
+            A = Y_t[self.first[s0:s1]].reshape(-1, CAMERA_DOF)  # (3 c, 11)
+            np.dot(A.T, W_t[self.second[s0:s1]].reshape(-1, CAMERA_DOF), out=blocks[t])
         return blocks
 
     def reduced_matrix(self, U: np.ndarray, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
