@@ -10,7 +10,7 @@ import scipy.linalg
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
-from colmap_autocal.projective import bundle
+from colmap_autocal.projective import schur
 from colmap_autocal.projective.bundle import (
     camera_centre,
     orthonormal_complement,
@@ -137,7 +137,7 @@ def test_bundle_from_perturbed_projective_truth(monkeypatch):
                                        scene.observations_normalized)
     assert rms(residuals) == pytest.approx(result.rms)
     # The sparse factorization of the reduced system (large models) gives the same optimum as the dense one.
-    monkeypatch.setattr(bundle, "DENSE_SOLVE_LIMIT", 0)
+    monkeypatch.setattr(schur, "DENSE_SOLVE_LIMIT", 0)
     sparse = projective_bundle_adjustment(P_start, X_start, o.obs_image, o.obs_point, scene.observations_normalized)
     assert sparse.rms == pytest.approx(result.rms, rel=1e-9)
     np.testing.assert_allclose(sparse.points, result.points, atol=1e-9)
@@ -193,7 +193,7 @@ def test_camera_pair_blocks_form_the_schur_complement():
     V_inv = A @ A.transpose(0, 2, 1) + np.eye(3)
     U = rng.normal(size=(num_cameras, 11, 11))
     U = U @ U.transpose(0, 2, 1)
-    pairs = bundle._CameraPairs.of(camera, point, num_cameras, num_points)
+    pairs = schur.CameraPairs.of(camera, point, num_cameras, num_points)
     S = pairs.reduced_matrix(U, pairs.products(V_inv[point] @ W_t, W_t)).toarray()
     W = np.zeros((11 * num_cameras, 3 * num_points))
     for k, (c, j) in enumerate(zip(camera, point)):

@@ -10,7 +10,7 @@ lsmr and jac_sparsity, x_scale="jac") reaches the same optimum but crawls near
 it: from a 40 px start (same charts and gauge, random scenes at 0.1% noise) it
 needed 39 evaluations for 10 views and had not stopped after 100 for 40 views,
 about 3x the time of this solver, which stops after 7-8 iterations.
-The reduced camera system is (11 (m-1))^2: block-sparse, factored dense while small.
+The reduced camera system (11 (m-1))^2 is formed and solved in :mod:`colmap_autocal.projective.schur`.
 
 Robust loss. With ``robust_scale`` c the cost is Cauchy's, sum_k c^2/2 log(1 + ||r_k||^2 / c^2),
 minimized by iteratively reweighted least squares inside the same LM: every
@@ -52,12 +52,10 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
-import scipy.sparse
-import scipy.sparse.linalg
 from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.projective.schur import CAMERA_DOF, POINT_DOF, CameraPairs, solve_reduced
 
 logger = logging.getLogger(__name__)
 
@@ -68,13 +66,6 @@ MIN_POINTS = 4
 # the reduced camera system regular (its gauge eigenvalues ~1e-6 of the rest), too small to
 # slow the points' real motion along their rays through c0 (1e-2 did, 1e-4 a little).
 GAUGE_DAMPING = 1e-6
-CAMERA_DOF = 11
-POINT_DOF = 3
-# Unknowns of the reduced camera system up to which it is factored dense (Cholesky, about
-# 0.1 s at 1000 on one core); above, it is sparse for a COLMAP model (each image shares
-# points with a few neighbours) and SuperLU's fill-reducing factorization is far cheaper
-# (4400 unknowns of a 400-image orbit: 4.5 s dense, under 1 s sparse).
-DENSE_SOLVE_LIMIT = 1_000
 # Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
 # (Holland & Welsch 1977).
 CAUCHY_EFFICIENCY_SCALE = 2.3849
@@ -249,92 +240,6 @@ def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.nda
     return U, g
 
 
-@dataclass(frozen=True)
-class _CameraPairs:
-    """The camera-pair blocks of the reduced camera system and the observation pairs that fill them.
-
-    S = U - sum_j W_j V_j^-1 W_j^T (Triggs et al. 2000, Sect. 6.1): point j adds
-    Y_aj W_bj^T (Y = W V^-1, 11x3 blocks) to block (a, b) for every pair of cameras a, b
-    of its track.  Only the upper triangle a <= b is formed (S is symmetric); the pairs
-    are sorted by block, so that block (a, b) is one GEMM over the stacked 3x11 blocks of
-    its common points, (11 x 3c) @ (3c x 11): the cost is sum over points of the track
-    length squared / 2, at BLAS speed, never the dense (11 m) x (3 n) size.  Built once
-    per BA: the structure does not change.
-    """
-
-    first: np.ndarray  # (q,) free observation of camera a of each pair (a <= b), by block
-    second: np.ndarray  # (q,) free observation of camera b
-    starts: np.ndarray  # (nb + 1,) pairs of block t at starts[t]:starts[t+1]
-    block_row: np.ndarray  # (nb,) camera a of each upper block
-    block_col: np.ndarray  # (nb,) camera b
-    full_order: np.ndarray  # (2 nb - m',) upper blocks then mirrored strict ones, into BSR order
-    full_indices: np.ndarray  # BSR column block of each block of the full matrix
-    full_indptr: np.ndarray  # (m' + 1,) BSR row pointers
-    num_cameras: int
-
-    @staticmethod
-    def of(camera: np.ndarray, point: np.ndarray, num_cameras: int, num_points: int) -> _CameraPairs:
-        """From the free observations' cameras (k',) and points (k',), sorted by (camera, point)."""
-        by_point = np.lexsort((camera, point))
-        starts = np.searchsorted(point[by_point], np.arange(num_points + 1))
-        lengths = np.diff(starts)
-        first, second = [], []
-        for i in range(int(lengths.max(initial=0))):
-            for j in range(i, int(lengths.max(initial=0))):
-                long_enough = starts[:-1][lengths > j]
-                first.append(by_point[long_enough + i])
-                second.append(by_point[long_enough + j])
-        first = np.concatenate(first) if first else np.zeros(0, np.int64)
-        second = np.concatenate(second) if second else np.zeros(0, np.int64)
-        block = camera[first] * num_cameras + camera[second]
-        order = np.argsort(block, kind="stable")
-        first, second, block = first[order], second[order], block[order]
-        heads = np.flatnonzero(np.r_[True, block[1:] != block[:-1]]) if len(block) else np.zeros(0, np.int64)
-        rows, cols = block[heads] // num_cameras, block[heads] % num_cameras
-        strict = np.flatnonzero(rows != cols)
-        full_rows, full_cols = np.r_[rows, cols[strict]], np.r_[cols, rows[strict]]
-        full_order = np.lexsort((full_cols, full_rows))
-        return _CameraPairs(
-            first=first, second=second, starts=np.r_[heads, len(first)], block_row=rows, block_col=cols,
-            full_order=full_order, full_indices=full_cols[full_order],
-            full_indptr=np.searchsorted(full_rows[full_order], np.arange(num_cameras + 1)),
-            num_cameras=num_cameras,
-        )
-
-    def products(self, Y_t: np.ndarray, W_t: np.ndarray) -> np.ndarray:
-        """(nb, 11, 11) sum over common points of Y_aj W_bj^T per upper block; Y^T, W^T (k', 3, 11) contiguous."""
-        blocks = np.empty((len(self.block_row), CAMERA_DOF, CAMERA_DOF))
-        # Gathered block by block: the copies stay in cache (a chunked gather of 10^5 pairs
-        # at once was slower, bound by memory traffic), and no (pairs, 3, 11) copy is held.
-        for t, (s0, s1) in enumerate(zip(self.starts[:-1], self.starts[1:])):
-            A = Y_t[self.first[s0:s1]].reshape(-1, CAMERA_DOF)  # (3 c, 11)
-            np.dot(A.T, W_t[self.second[s0:s1]].reshape(-1, CAMERA_DOF), out=blocks[t])
-        return blocks
-
-    def reduced_matrix(self, U: np.ndarray, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
-        """(11 m', 11 m') BSR matrix U - (the upper blocks, mirrored below the diagonal); U (m', 11, 11)."""
-        S = -blocks
-        diagonal = self.block_row == self.block_col
-        S[diagonal] += U[self.block_row[diagonal]]
-        full = np.concatenate([S, S[~diagonal].transpose(0, 2, 1)])[self.full_order]
-        shape = (CAMERA_DOF * self.num_cameras,) * 2
-        return scipy.sparse.bsr_matrix((full, self.full_indices, self.full_indptr), shape=shape)
-
-
-def _solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
-    """S^-1 rhs for the (symmetric positive definite) reduced camera system; LinAlgError if singular."""
-    if S.shape[0] == 0:
-        return np.zeros(0)
-    if S.shape[0] <= DENSE_SOLVE_LIMIT:
-        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(S.toarray()), rhs)
-    try:
-        # Minimum degree on S's (symmetric) pattern: little fill for banded or clustered views.
-        factor = scipy.sparse.linalg.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A")
-    except RuntimeError as error:  # SuperLU: "Factor is exactly singular"
-        raise np.linalg.LinAlgError(str(error)) from error
-    return factor.solve(rhs)
-
-
 class _Linearization:
     """Residuals and Jacobian blocks at the centre of the current charts.
 
@@ -412,7 +317,7 @@ def projective_bundle_adjustment(
     free_rows = rows[1:] - rows[1]  # camera c + 1's free observations at free_rows[c]:free_rows[c + 1]
     free_camera = obs_image[free] - 1
     free_by_point = _group(free_point, n)
-    pairs = _CameraPairs.of(free_camera, free_point, m - 1, n)
+    pairs = CameraPairs.of(free_camera, free_point, m - 1, n)
 
     def linearize(cameras: np.ndarray, points: np.ndarray) -> _Linearization:
         return _Linearization(cameras, points, obs_image, obs_point, obs_xy, rows)
@@ -456,7 +361,7 @@ def projective_bundle_adjustment(
         S = pairs.reduced_matrix(Ud, pairs.products(Y_t, W_t))
         rhs = -g_cam + _sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt.reshape(n, POINT_DOF)[free_point]), free_rows)
         try:
-            d_cam = _solve_reduced(S, rhs)
+            d_cam = solve_reduced(S, rhs)
         except np.linalg.LinAlgError:
             damping *= growth
             growth *= 2.0
