@@ -305,7 +305,7 @@ def projective_bundle_adjustment(
     start_points = points
     centre0 = camera_centre(cameras[0])
     # Observations sorted once by (camera, point): camera c's are rows[c]:rows[c+1], the free
-    # ones (cameras 1..) a contiguous tail, in the order of the camera x point BSR blocks.
+    # ones (cameras 1..) a contiguous tail (the rows of W and of the reduced camera system).
     sort = np.lexsort((obs_point, obs_image))
     obs_image, obs_point, obs_xy = obs_image[sort], obs_point[sort], obs_xy[sort]
     if robust_scale is not None and np.ndim(robust_scale) > 0:
