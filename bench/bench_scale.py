@@ -11,6 +11,8 @@ refined, the reference) and the whole upgrade as `colmap-autocal upgrade` runs i
 (:func:`upgrade_observations`, then the result checks :func:`upgrade_checks`, whose fit test
 bundle-adjusts a copy of the metric model), with its stage times and the peak resident
 memory above the run's baseline within each stage (RSS sampled every 5 ms by a thread).
+Beside wall-clock seconds, the process's CPU seconds (all threads: pycolmap's Ceres uses
+every core), the steadier figure on a shared machine.
 ``projective_it`` counts the projective BA's Levenberg-Marquardt iterations.  Ratios are
 ours / pycolmap's.
 
@@ -135,17 +137,18 @@ def run(num_views: int, points_per_view: int, seed: int) -> dict:
     base = _rss_bytes()
     reference = pycolmap.Reconstruction(model)
     with rss_trace() as trace:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         pycolmap.bundle_adjustment(reference, bundle_adjustment_options(refine_intrinsics=True))
-        t1 = time.perf_counter()
+        t1, cpu1 = time.perf_counter(), time.process_time()
     row["colmap_s"], row["colmap_MB"] = t1 - t0, (trace.peak_between(t0, t1) - base) / 1e6
+    row["colmap_cpu_s"] = cpu1 - cpu0
     base = _rss_bytes()
     with rss_trace() as trace:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         result = upgrade_observations(observations, UpgradeOptions())
         t_checks = time.perf_counter()
         flags = upgrade_checks(result)
-        t1 = time.perf_counter()
+        t1, cpu1 = time.perf_counter(), time.process_time()
     clock = t0
     for stage, seconds in result.stage_seconds.items():  # in the order they ran, whatever the pipeline holds
         row[f"{stage}_s"] = seconds
@@ -155,6 +158,8 @@ def run(num_views: int, points_per_view: int, seed: int) -> dict:
     row["checks_s"], row["checks_MB"] = t1 - t_checks, (trace.peak_between(t_checks, t1) - base) / 1e6
     row["ours_s"], row["ours_MB"] = t1 - t0, (trace.peak_between(t0, t1) - base) / 1e6
     row["ratio_s"] = row["ours_s"] / row["colmap_s"]
+    row["ours_cpu_s"] = cpu1 - cpu0
+    row["ratio_cpu"] = row["ours_cpu_s"] / row["colmap_cpu_s"]
     row["fx_%"] = 100.0 * (result.K_certified[0, 0] / F_TRUE - 1.0)
     row["certified"] = f"{'y' if result.affine.certified else 'n'}/{'y' if result.metric.certified else 'n'}"
     row["flags"] = ",".join(flag.code for flag in flags) or "-"
