@@ -6,15 +6,16 @@ import dataclasses
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction
-from colmap_autocal.projective import bundle
+from colmap_autocal.projective import schur
 from colmap_autocal.projective.bundle import (
     camera_centre,
-    choose_anchors,
     orthonormal_complement,
     projective_bundle_adjustment,
+    realign_gauge,
     reprojection_residuals,
     rms,
 )
@@ -136,7 +137,7 @@ def test_bundle_from_perturbed_projective_truth(monkeypatch):
                                        scene.observations_normalized)
     assert rms(residuals) == pytest.approx(result.rms)
     # The sparse factorization of the reduced system (large models) gives the same optimum as the dense one.
-    monkeypatch.setattr(bundle, "DENSE_SOLVE_LIMIT", 0)
+    monkeypatch.setattr(schur, "DENSE_SOLVE_LIMIT", 0)
     sparse = projective_bundle_adjustment(P_start, X_start, o.obs_image, o.obs_point, scene.observations_normalized)
     assert sparse.rms == pytest.approx(result.rms, rel=1e-9)
     np.testing.assert_allclose(sparse.points, result.points, atol=1e-9)
@@ -152,8 +153,51 @@ def test_gauge_helpers():
     P = rng.normal(size=(3, 4))
     np.testing.assert_allclose(P @ camera_centre(P), 0.0, atol=1e-14)
     points = rng.normal(size=(30, 4))
-    anchors = choose_anchors(points)
-    assert len(set(anchors.tolist())) == 4
-    assert abs(np.linalg.det(points[anchors] / np.linalg.norm(points[anchors], axis=1, keepdims=True))) > 1e-3
-    with pytest.raises(AutocalError):
-        choose_anchors(points[:3])
+    with pytest.raises(AutocalError, match="at least 4 points"):
+        projective_bundle_adjustment(np.stack([P, P + 0.1]), points[:3], np.array([0, 1]), np.array([0, 0]),
+                                     np.zeros((2, 2)))
+
+
+def test_realign_gauge_undoes_a_gauge_motion():
+    """The gauge H = I + c0 h^T keeps camera 0 and every reprojection; realigning finds the start's frame again."""
+    scene = random_scene(6, 0.0, seed=2)
+    o = scene.observations
+    P = scene.projective_cameras / np.linalg.norm(scene.projective_cameras, axis=(1, 2), keepdims=True)
+    X = scene.projective_points / np.linalg.norm(scene.projective_points, axis=1, keepdims=True)
+    c0 = camera_centre(P[0])
+    H = np.eye(4) + np.outer(c0, [0.05, -0.08, 0.03, 0.1])
+    moved_P = P @ np.linalg.inv(H)
+    moved_P[0] = P[0]
+    moved_X = X @ H.T
+    moved_X /= np.linalg.norm(moved_X, axis=1, keepdims=True)
+    before = reprojection_residuals(P, X, o.obs_image, o.obs_point, scene.observations_normalized)
+    moved = reprojection_residuals(moved_P, moved_X, o.obs_image, o.obs_point, scene.observations_normalized)
+    np.testing.assert_allclose(moved, before, atol=1e-12)  # a gauge motion indeed
+    cameras, points = realign_gauge(moved_P, moved_X, X, c0)
+    np.testing.assert_allclose(points, X, atol=1e-12)
+    np.testing.assert_array_equal(cameras[0], P[0])
+    np.testing.assert_allclose(cameras, P, atol=1e-12)  # positive rescalings: no sign flips
+
+
+def test_camera_pair_blocks_form_the_schur_complement():
+    """U - sum_j W_j V_j^-1 W_j^T from the pair blocks equals the dense product, both triangles."""
+    rng = np.random.default_rng(3)
+    num_cameras, num_points = 7, 40
+    tracks = [np.sort(rng.choice(num_cameras, size=rng.integers(2, 6), replace=False)) for _ in range(num_points)]
+    camera = np.concatenate(tracks)
+    point = np.repeat(np.arange(num_points), [len(t) for t in tracks])
+    order = np.lexsort((point, camera))
+    camera, point = camera[order], point[order]
+    W_t = rng.normal(size=(len(camera), 3, 11))
+    A = rng.normal(size=(num_points, 3, 3))
+    V_inv = A @ A.transpose(0, 2, 1) + np.eye(3)
+    U = rng.normal(size=(num_cameras, 11, 11))
+    U = U @ U.transpose(0, 2, 1)
+    pairs = schur.CameraPairs.of(camera, point, num_cameras, num_points)
+    S = pairs.reduced_matrix(U, pairs.products(V_inv[point] @ W_t, W_t)).toarray()
+    W = np.zeros((11 * num_cameras, 3 * num_points))
+    for k, (c, j) in enumerate(zip(camera, point)):
+        W[11 * c : 11 * c + 11, 3 * j : 3 * j + 3] = W_t[k].T
+    V_inv_dense = scipy.linalg.block_diag(*V_inv)
+    expected = scipy.linalg.block_diag(*U) - W @ V_inv_dense @ W.T
+    np.testing.assert_allclose(S, expected, atol=1e-10 * np.abs(expected).max())
