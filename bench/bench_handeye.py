@@ -3,6 +3,7 @@
     python bench/bench_handeye.py ball    [--fov-levels 0 3 7] [--noise-levels 0 5e-4 1e-3] [--trials 1]
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
     python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py]
+    python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
 error of the paper (mean distance between the scene points mapped into the gripper
@@ -263,6 +264,54 @@ def timing(args) -> None:
         print(f"  sigma {sigma}: " + " | ".join(f"{cell:>27}" for cell in cells))
 
 
+def _motion_errors(scene, data) -> tuple[float, float]:
+    """Largest rotation (deg) and translation (mm) error of the log's motions B_i against the true ones."""
+    true_g = np.array([np.linalg.inv(np.vstack([c, [0, 0, 0, 1]])) @ scene.cam_from_gripper for c in scene.true_cam_from_world])
+    deg, mm = [], []
+    for (p, q), r_b, t_b in zip(data.pairs, data.rotation_b, data.t_b):
+        b_true = np.linalg.solve(true_g[p], true_g[q])
+        deg.append(rotation_error_deg(b_true, np.vstack([np.column_stack([r_b, t_b]), [0, 0, 0, 1]])))
+        mm.append(float(np.linalg.norm(b_true[:3, 3] - t_b)))
+    return max(deg), max(mm)
+
+
+def eyeinhand(args) -> None:
+    """The planar-target eye-in-hand capture of issue 10, exact robot log and with robot pose errors, through
+    calibrate_hand_eye as a user runs it (all OpenCV methods, the search with its lower bound, the refinement)."""
+    from colmap_autocal.handeye.calibrate import calibrate_hand_eye
+    from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
+
+    print(f"eye-in-hand: 9x6 grid, 640x480, f 600, grid over a third of the image, 0.3 px; {args.workers} worker(s), "
+          f"sigma_min {args.sigma_min}, max {args.max_seconds} s; load average {os.getloadavg()[0]:.2f}")
+    print("targets: certified, lower bound >= 0.5 residual, < 60 s; refined X within 0.1 deg / 2 mm (exact log), "
+          "0.2 deg / 3 mm (robot errors 0.5 deg / 5 mm)")
+    for label, err_deg, err_mm in (("exact log", 0.0, 0.0), ("robot errors", 0.5, 5.0)):
+        for trial in range(args.trials):
+            scene = eye_in_hand_scene(10, robot_error_deg=err_deg, robot_error_mm=err_mm, seed=trial)
+            data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
+                                      scene.obs_point, scene.obs_xy)
+            tracks = tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+            wall = time.perf_counter()
+            result = calibrate_hand_eye(data, baselines=True, sigma_min=args.sigma_min, workers=args.workers,
+                                        max_seconds=args.max_seconds, tracks=tracks)
+            wall = time.perf_counter() - wall
+            motion_deg, motion_mm = _motion_errors(scene, data)
+            print(f"{label}, seed {trial}: {data.num_motions} motions, {data.num_correspondences} correspondences, "
+                  f"motions off by up to {motion_deg:.3f} deg / {motion_mm:.2f} mm; {wall:.1f} s in all, "
+                  f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+            print(f"  search: {result.seconds:.1f} s, {result.nodes} cubes, certified {result.certified} "
+                  f"({result.stopped_by}), residual {result.residual_linf_rad:.5g}, lower bound "
+                  f"{result.lower_bound_rad:.5g} ({result.lower_bound_rad / result.residual_linf_rad:.0%})")
+            rows = [("certified L-inf X", result.cam_from_gripper)]
+            if result.refined is not None:
+                rows.append((f"refined ({result.refined.residual}, from {result.refined.started_from})",
+                             result.refined.cam_from_gripper))
+            rows += [(f"OpenCV {b.method}", b.cam_from_gripper) for b in result.baselines]
+            for name, x in rows:
+                print(f"  {name:40} {rotation_error_deg(x, scene.cam_from_gripper):8.4f} deg "
+                      f"{np.linalg.norm(x[:3, 3] - scene.cam_from_gripper[:3, 3]):8.3f} mm")
+
+
 def _cpu_seconds() -> float:
     """User + system CPU time of this process and of its finished worker processes."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -285,7 +334,7 @@ def _load_search_copy(path: str):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", choices=("ball", "planar", "timing"))
+    parser.add_argument("task", choices=("ball", "planar", "timing", "eyeinhand"))
     parser.add_argument("--fov-levels", type=int, nargs="+", default=list(range(FOV_LEVELS)))
     parser.add_argument("--noise-levels", type=float, nargs="+", default=list(PAPER_NOISE))
     parser.add_argument("--trials", type=int, default=1)
@@ -300,7 +349,7 @@ def main() -> None:
     parser.add_argument("--deformation", type=float, default=GRID_DEFORMATION,
                         help="planar: bend of the believed grid, relative to its side (paper: 5%%)")
     args = parser.parse_args()
-    {"ball": ball, "planar": planar, "timing": timing}[args.task](args)
+    {"ball": ball, "planar": planar, "timing": timing, "eyeinhand": eyeinhand}[args.task](args)
 
 
 if __name__ == "__main__":

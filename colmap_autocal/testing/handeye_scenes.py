@@ -182,3 +182,118 @@ def planar_scene(
     deformed = grid * [1.0, 1.005, 1.0]
     deformed[:, 2] += deformation * side * np.sin(u) * np.cos(w)
     return scene, deformed
+
+
+# -- the eye-in-hand capture of a robot user (issue 10): a flat calibration grid, a 640x480 camera --------
+
+EYE_IN_HAND_SIZE = (640, 480)
+EYE_IN_HAND_GRID = (9, 6)  # inner corners of the usual chessboard
+EYE_IN_HAND_SQUARE = 25.0  # mm
+EYE_IN_HAND_TILT_DEG = 35.0  # largest angle of the viewing direction from the grid's normal
+
+
+def _pose_error(rng: np.random.Generator, max_deg: float, max_mm: float) -> np.ndarray:
+    """A 4x4 rigid error of a random axis and direction, angle uniform in [0, max_deg], offset in [0, max_mm]."""
+    axis = rng.normal(size=3)
+    angle = np.radians(rng.uniform(0, max_deg))
+    direction = rng.normal(size=3)
+    return transform_from(Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix(),
+                          rng.uniform(0, max_mm) * direction / np.linalg.norm(direction))
+
+
+def _grid_in_view(cam_from_world: np.ndarray, K: np.ndarray, grid: np.ndarray, size: tuple[int, int]) -> bool:
+    cam = grid @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    xy = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
+    return bool(np.all(cam[:, 2] > 0) and np.all((xy > 10) & (xy < np.array(size) - 10)))
+
+
+def eye_in_hand_scene(
+    n_poses: int = 10,
+    *,
+    focal: float = 600.0,
+    pixel_noise: float = 0.3,
+    fill: float = 1 / 3,
+    rotation_range_deg: tuple[float, float] = (10.0, 40.0),
+    robot_error_deg: float = 0.0,
+    robot_error_mm: float = 0.0,
+    x_translation: float = 100.0,
+    seed: int = 0,
+) -> SyntheticHandEye:
+    """A planar-target eye-in-hand capture as a robot user makes one (issue 10), in mm.
+
+    A flat 9 x 6 grid of 25 mm squares (z = 0) seen by a 640 x 480 camera of focal
+    ``focal`` from a distance at which the grid's image covers ``fill`` of the image
+    area when seen head-on; viewing directions up to EYE_IN_HAND_TILT_DEG from the
+    normal, any roll, the grid centre jittered in the image.  Poses are drawn until each
+    one turns by ``rotation_range_deg`` from the previous one.  Pixels get Gaussian
+    noise of ``pixel_noise`` per coordinate; the model's poses are those PnP
+    (OpenCV, iterative) finds from the noisy corners, moved by a random similarity of
+    scale 1/137, as an SfM model of unknown scale would be.  The robot log
+    (``base_from_gripper``) is exact unless ``robot_error_deg`` / ``robot_error_mm``:
+    then each pose is off by a random rigid error of up to half of each, so that each
+    motion is off by up to about robot_error_deg and robot_error_mm (a real arm's
+    kinematic errors; the bench prints the errors the motions actually have).
+    """
+    import cv2  # the lab's PnP, as a calibration-target user gets board poses
+
+    rng = np.random.default_rng(seed)
+    width, height = EYE_IN_HAND_SIZE
+    K = np.array([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])
+    cols, rows = EYE_IN_HAND_GRID
+    gx, gy = np.meshgrid((np.arange(cols) - (cols - 1) / 2) * EYE_IN_HAND_SQUARE,
+                         (np.arange(rows) - (rows - 1) / 2) * EYE_IN_HAND_SQUARE)
+    grid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    extent = np.array([(cols - 1), (rows - 1)]) * EYE_IN_HAND_SQUARE
+    # Head-on, the grid's image is focal * extent / distance: its area is fill * width * height.
+    distance = focal * np.sqrt(extent.prod() / (fill * width * height))
+    poses: list[np.ndarray] = []
+    for _ in range(100_000):
+        if len(poses) == n_poses:
+            break
+        tilt = np.radians(rng.uniform(0, EYE_IN_HAND_TILT_DEG))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        center = distance * rng.uniform(0.85, 1.15) * np.array(
+            [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt)])
+        target = np.append(rng.uniform(-0.3, 0.3, size=2) * extent, 0.0)
+        pose = look_at(center, target, _up_unless_vertical, rng.uniform(0, 2 * np.pi))
+        if not _grid_in_view(pose, K, grid, EYE_IN_HAND_SIZE):
+            continue
+        if poses:
+            turn = np.degrees(np.arccos(np.clip((np.trace(pose[:, :3] @ poses[-1][:, :3].T) - 1) / 2, -1, 1)))
+            if not rotation_range_deg[0] <= turn <= rotation_range_deg[1]:
+                continue
+        poses.append(pose)
+    else:
+        raise ValueError("no eye-in-hand capture with these options")
+    true_poses = np.array(poses)
+    x_true = random_transform(rng, x_translation)
+    obs_xy, pnp = [], []
+    for pose in true_poses:
+        cam = grid @ pose[:, :3].T + pose[:, 3]
+        xy = cam[:, :2] / cam[:, 2:] @ K[:2, :2].T + K[:2, 2] + rng.normal(scale=pixel_noise, size=(len(grid), 2))
+        obs_xy.append(xy)
+        ok, rvec, tvec = cv2.solvePnP(grid, xy, K, None, flags=cv2.SOLVEPNP_ITERATIVE)
+        pnp.append(np.column_stack([cv2.Rodrigues(rvec)[0], tvec.ravel()]))
+    base_from_gripper = np.array([np.linalg.inv(np.vstack([c, [0, 0, 0, 1]])) @ x_true for c in true_poses])
+    if robot_error_deg > 0 or robot_error_mm > 0:
+        base_from_gripper = np.array([g @ _pose_error(rng, robot_error_deg / 2, robot_error_mm / 2) for g in base_from_gripper])
+    model_scale = 1 / 137.0
+    similarity = random_transform(rng, 1.0)
+    q_rot, q_t = similarity[:3, :3], similarity[:3, 3]
+    # model_from_world p = s Q p + q, so cam_from_model = [R Q^T | s t - R Q^T q].
+    model_poses = np.array([np.column_stack([c[:, :3] @ q_rot.T, model_scale * c[:, 3] - c[:, :3] @ q_rot.T @ q_t])
+                            for c in pnp])
+    n = len(true_poses)
+    return SyntheticHandEye(
+        base_from_gripper=base_from_gripper,
+        cam_from_world=model_poses,
+        K=np.repeat(K[None], n, axis=0),
+        image_size=EYE_IN_HAND_SIZE,
+        obs_pose=np.repeat(np.arange(n), len(grid)),
+        obs_point=np.tile(np.arange(len(grid)), n),
+        obs_xy=np.concatenate(obs_xy),
+        points_model=model_scale * grid @ q_rot.T + q_t,
+        cam_from_gripper=x_true,
+        true_cam_from_world=true_poses,
+        names=tuple(f"{k:06d}.png" for k in range(n)),
+    )
