@@ -302,9 +302,24 @@ def eyeinhand(args) -> None:
             print(f"  search: {result.seconds:.1f} s, {result.nodes} cubes, certified {result.certified} "
                   f"({result.stopped_by}), residual {result.residual_linf_rad:.5g}, lower bound "
                   f"{result.lower_bound_rad:.5g} ({result.lower_bound_rad / result.residual_linf_rad:.0%})")
+            motion = result.motion_certificate
+            if motion is not None:
+                print(f"  motion certificate (rotation L-inf): {motion.rotation.seconds:.2f} s, certified "
+                      f"{motion.certified}, residual {motion.rotation.residual_rad:.5g}, lower bound "
+                      f"{motion.rotation.lower_bound_rad:.5g} "
+                      f"({motion.rotation.lower_bound_rad / max(motion.rotation.residual_rad, 1e-300):.0%}), "
+                      f"scale {motion.model_scale:.5g} (true 137)")
+            if result.robot_check is not None:
+                c = result.robot_check
+                print(f"  robot check: consistent {c.consistent}, F {c.statistic:.3g}, p {c.p_value:.3g}, bearing RMS tied "
+                      f"{c.rms_tied_rad:.3g} vs model {c.rms_free_rad:.3g} rad")
             rows = [("certified L-inf X", result.cam_from_gripper)]
+            if motion is not None:
+                rows.append(("motion certificate X", motion.cam_from_gripper))
+            if result.refined_tied is not None:
+                rows.append(("bundle tied to the robot (replaced)", result.refined_tied.cam_from_gripper))
             if result.refined is not None:
-                rows.append((f"refined ({result.refined.residual}, from {result.refined.started_from})",
+                rows.append((f"RECOMMENDED ({result.refined.residual}, from {result.refined.started_from})",
                              result.refined.cam_from_gripper))
             rows += [(f"OpenCV {b.method}", b.cam_from_gripper) for b in result.baselines]
             for name, x in rows:

@@ -21,10 +21,23 @@ import numpy as np
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
+from colmap_autocal.handeye.motion_certificate import MotionCertificate, certify_motions
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
+from colmap_autocal.handeye.pose_refine import (
+    RobotConsistency,
+    bundle_with_robot_errors,
+    pose_refine_hand_eye,
+    robot_consistency,
+)
 from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
 from colmap_autocal.handeye.robot_log import RobotLog
-from colmap_autocal.handeye.search import SIGMA_MIN, HandEyeResult, check_search_options, solve_branch_and_bound
+from colmap_autocal.handeye.search import (
+    SIGMA_MIN,
+    HandEyeResult,
+    certificate_tolerance,
+    check_search_options,
+    solve_branch_and_bound,
+)
 from colmap_autocal.io.model import Observations
 
 logger = logging.getLogger(__name__)
@@ -108,7 +121,10 @@ def handeye_data_from_model(
 class CalibrationResult(HandEyeResult):
     """The search's result (certified L-inf X) and its least-squares refinement."""
 
-    refined: RefinedResult | None = None  # None when refinement was not asked for
+    refined: RefinedResult | None = None  # the recommended X; None when refinement was not asked for
+    motion_certificate: MotionCertificate | None = None  # the motions' L-inf certificate (motion_certificate.py)
+    robot_check: RobotConsistency | None = None  # are the robot's poses as accurate as the tracks? (pose_refine.py)
+    refined_tied: RefinedResult | None = None  # the bundle tied to the robot, when the robot check replaced it
 
 
 def refine_from_starts(
@@ -186,12 +202,19 @@ def calibrate_hand_eye(
         logger.warning("no classical starting point (%s); the search starts from eps = pi/2", error)
     usable = [b for b in classical if b.chirality_ok and math.isfinite(b.residual_linf_rad)]
     initial = min(usable, key=lambda b: b.residual_linf_rad).cam_from_gripper if usable else None
+    motion = None
+    try:
+        motion = certify_motions(data, certificate_tolerance, max_seconds=max_seconds)
+    except AutocalError as error:
+        logger.warning("no certificate of the motions (%s)", error)
     result = solve_branch_and_bound(
         data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=max_seconds, max_nodes=max_nodes
     )
-    refined = None
+    refined = tied = check = None
     if refine:
         starts = [("search", result.cam_from_gripper)] + [(f"opencv {b.method}", b.cam_from_gripper) for b in usable]
+        if motion is not None:
+            starts.append(("motion certificate", motion.cam_from_gripper))
         tracks = tracks if tracks is not None else getattr(data, "tracks", None)
         found = refine_from_starts(data, starts, tracks, refine_intrinsics=refine_intrinsics)
         if found is None:
@@ -199,9 +222,61 @@ def calibrate_hand_eye(
         else:
             refined, origin = found
             logger.info("refined from the %s solution", origin)
+            if refined.residual == "bundle" and motion is not None:
+                refined, tied, check = _robot_errors_checked(data, tracks, refined, motion)
     fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
     fields["baselines"] = classical if baselines else ()
-    return CalibrationResult(**fields, refined=refined)
+    return CalibrationResult(**fields, refined=refined, motion_certificate=motion, robot_check=check, refined_tied=tied)
+
+
+def _robot_errors_checked(
+    data: HandEyeData, tracks: Tracks, bundle: RefinedResult, motion: MotionCertificate
+) -> tuple[RefinedResult, RefinedResult | None, RobotConsistency]:
+    """(recommended, the tied bundle it replaced or None, the robot check) after the bundle tied to the robot.
+
+    When the tracks fit significantly worse with the cameras tied to the robot than with the
+    model's own cameras (pose_refine.robot_consistency), the robot's poses have errors the tied
+    bundle must absorb; the bundle that corrects each robot pose (maximum likelihood under both
+    noises, its robot noise started from the absolute-pose fit) is then recommended instead.
+    """
+    check = robot_consistency(data, tracks, bundle.cam_from_gripper)
+    if check.consistent:
+        return bundle, None, check
+    logger.warning("the tracks fit worse with the cameras tied to the robot (bearing RMS %.3g rad) than with the "
+                   "model's cameras (%.3g rad; F %.3g): the robot's poses have errors; refining them too",
+                   check.rms_tied_rad, check.rms_free_rad, check.statistic)
+    poses = pose_refine_hand_eye(data, motion.cam_from_gripper, motion.model_scale)
+    ml, _, _ = bundle_with_robot_errors(data, tracks, bundle.cam_from_gripper, check.rms_free_rad,
+                                        math.radians(poses.rotation_noise_deg), poses.translation_noise)
+    if not ml.chirality_ok:
+        logger.warning("the bundle with robot pose errors breaks chirality; the bundle tied to the robot is reported")
+        return bundle, None, check
+    return dataclasses.replace(ml, started_from=bundle.started_from), bundle, check
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0))))
+
+
+def motion_certificate_report(motion: MotionCertificate) -> dict:
+    """The ``motion_certificate`` entry: the second certified objective, with its own bounds and scope."""
+    r = motion.rotation
+    return {
+        "objective": "rotation_linf: max over the motions of angle(R_A R_X, R_X R_B), R_A the model's camera motions, "
+        "R_B the robot's; then t_X and the model scale minimizing max |(R_A - I) t_X + s t_A - R_X t_B| for that R_X",
+        "cam_from_gripper": np.round(motion.cam_from_gripper, 12).tolist(),
+        "residual_rad": r.residual_rad,
+        "lower_bound_rad": r.lower_bound_rad,
+        "gap_rad": r.gap_rad,
+        "gap_tolerance_rad": r.tolerance_rad,
+        "certified": r.certified,
+        "cubes": r.cubes,
+        "seconds": r.seconds,
+        "translation_residual": motion.translation_residual,
+        "model_scale": motion.model_scale,
+        "scope": "the rotation over all of SO(3); the translation and scale are the exact optimum for that rotation "
+        "(stratified, not a joint optimum); not the paper's Problem 1, whose certificate is the top-level one",
+    }
 
 
 def refined_report(refined: RefinedResult) -> dict:
@@ -219,8 +294,27 @@ def refined_report(refined: RefinedResult) -> dict:
         "intrinsics_fx_fy_cx_cy": None if refined.intrinsics is None else np.round(refined.intrinsics, 6).tolist(),
         "certified": False,
         "note": "least-squares refinement of the certified L-inf solution: the recommended estimate under "
-        "Gaussian noise; no global-optimality certificate (that belongs to the top-level cam_from_gripper)",
+        "Gaussian noise; no global-optimality certificate (that belongs to the top-level cam_from_gripper)"
+        + ("; it also corrects each robot pose, as the robot check found errors in them (robot_check)"
+           if refined.residual == "bundle_robot_errors" else ""),
     }
+
+
+def robot_check_report(result: CalibrationResult) -> dict:
+    """The ``robot_check`` entry: the F-test of the robot's poses and, when it failed, how far the objectives disagree."""
+    c = result.robot_check
+    out = {"consistent": c.consistent, "statistic": c.statistic, "p_value": c.p_value,
+           "bearing_rms_tied_rad": c.rms_tied_rad, "bearing_rms_model_rad": c.rms_free_rad}
+    if result.refined_tied is not None and result.refined is not None:
+        tied, recommended = result.refined_tied.cam_from_gripper, result.refined.cam_from_gripper
+        out["tied_bundle"] = refined_report(result.refined_tied)
+        out["objectives_disagree"] = {
+            "rotation_deg": _angle_deg(tied, recommended),
+            "translation": float(np.linalg.norm(tied[:3, 3] - recommended[:3, 3])),
+            "note": "the bundle with the cameras tied to the robot (robot poses exact) and the one correcting the robot "
+            "poses give X this far apart; the latter is recommended (refined)",
+        }
+    return out
 
 
 def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
@@ -254,6 +348,10 @@ def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | 
     }
     if result.refined is not None:
         out["refined"] = refined_report(result.refined)
+    if result.motion_certificate is not None:
+        out["motion_certificate"] = motion_certificate_report(result.motion_certificate)
+    if result.robot_check is not None:
+        out["robot_check"] = robot_check_report(result)
     if model is not None:
         out["model"] = str(model)
     if robot_log is not None:

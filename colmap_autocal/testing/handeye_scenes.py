@@ -230,9 +230,10 @@ def eye_in_hand_scene(
     (OpenCV, iterative) finds from the noisy corners, moved by a random similarity of
     scale 1/137, as an SfM model of unknown scale would be.  The robot log
     (``base_from_gripper``) is exact unless ``robot_error_deg`` / ``robot_error_mm``:
-    then each pose is off by a random rigid error of up to half of each, so that each
-    motion is off by up to about robot_error_deg and robot_error_mm (a real arm's
-    kinematic errors; the bench prints the errors the motions actually have).
+    then each pose is off by a random rigid error of up to 1/sqrt(2) of each (two poses'
+    independent errors add in quadrature), so that a motion is off by up to about
+    robot_error_deg and robot_error_mm (a real arm's kinematic errors; the bench prints the
+    errors the motions actually have).
     """
     import cv2  # the lab's PnP, as a calibration-target user gets board poses
 
@@ -276,7 +277,8 @@ def eye_in_hand_scene(
         pnp.append(np.column_stack([cv2.Rodrigues(rvec)[0], tvec.ravel()]))
     base_from_gripper = np.array([np.linalg.inv(np.vstack([c, [0, 0, 0, 1]])) @ x_true for c in true_poses])
     if robot_error_deg > 0 or robot_error_mm > 0:
-        base_from_gripper = np.array([g @ _pose_error(rng, robot_error_deg / 2, robot_error_mm / 2) for g in base_from_gripper])
+        per_pose = (robot_error_deg / np.sqrt(2), robot_error_mm / np.sqrt(2))
+        base_from_gripper = np.array([g @ _pose_error(rng, *per_pose) for g in base_from_gripper])
     model_scale = 1 / 137.0
     similarity = random_transform(rng, 1.0)
     q_rot, q_t = similarity[:3, :3], similarity[:3, 3]

@@ -1,0 +1,54 @@
+"""Robot pose errors (handeye/pose_refine.py): the robot check and the bundle that corrects the robot's poses,
+against the ground truth of the planar eye-in-hand scene."""
+
+import numpy as np
+
+from colmap_autocal.handeye.calibrate import tracks_from_observations
+from colmap_autocal.handeye.geometry import rotation_angle
+from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.pose_refine import bundle_with_robot_errors, pose_refine_hand_eye, robot_consistency
+from colmap_autocal.handeye.refine import bundle_refine_hand_eye
+from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
+
+
+def _scene(n_poses=7, **options):
+    scene = eye_in_hand_scene(n_poses, **options)
+    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose, scene.obs_point,
+                              scene.obs_xy)
+    return scene, data, tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+
+
+def _errors(x, truth):
+    return float(np.degrees(rotation_angle(x[:3, :3].T @ truth[:3, :3]))), float(np.linalg.norm(x[:3, 3] - truth[:3, 3]))
+
+
+def test_robot_check_passes_an_exact_log_and_fails_one_with_pose_errors():
+    for robot_error, consistent in ((0.0, True), (0.5, False)):
+        scene, data, tracks = _scene(robot_error_deg=robot_error, robot_error_mm=10 * robot_error, seed=4)
+        bundle = bundle_refine_hand_eye(data, tracks, scene.cam_from_gripper)
+        check = robot_consistency(data, tracks, bundle.cam_from_gripper)
+        assert check.consistent is consistent
+        assert check.rms_tied_rad >= check.rms_free_rad * (1.0 if robot_error else 0.9)
+
+
+def test_absolute_pose_fit_recovers_exact_data():
+    scene, data, _ = _scene(pixel_noise=0.0, seed=5)
+    fit = pose_refine_hand_eye(data, scene.cam_from_gripper @ np.diag([1, 1, 1, 1.0]), 137.0 * 1.01)
+    rotation, translation = _errors(fit.refined.cam_from_gripper, scene.cam_from_gripper)
+    assert rotation < 1e-6 and translation < 1e-5
+    assert abs(fit.model_scale - 137.0) < 1e-6
+
+
+def test_bundle_correcting_the_robot_poses_beats_the_tied_bundle_on_a_log_with_pose_errors():
+    scene, data, tracks = _scene(robot_error_deg=0.5, robot_error_mm=5.0, seed=2)
+    tied = bundle_refine_hand_eye(data, tracks, scene.cam_from_gripper)
+    check = robot_consistency(data, tracks, tied.cam_from_gripper)
+    corrected, rotation_noise, translation_noise = bundle_with_robot_errors(
+        data, tracks, tied.cam_from_gripper, check.rms_free_rad, np.radians(0.1), 1.0)
+    tied_errors = _errors(tied.cam_from_gripper, scene.cam_from_gripper)
+    corrected_errors = _errors(corrected.cam_from_gripper, scene.cam_from_gripper)
+    assert corrected_errors[0] < tied_errors[0] and corrected_errors[1] < tied_errors[1]
+    # Measured on this seed (7 poses): tied 2.8 deg / 19 mm, corrected 0.57 deg / 10 mm.
+    assert tied_errors[0] > 2.0 and corrected_errors[0] < 1.0 and corrected_errors[1] < 0.7 * tied_errors[1]
+    # The estimated robot noise is of the order of the errors put in (up to 0.35 deg / 3.5 mm per pose).
+    assert 0.01 < np.degrees(rotation_noise) < 0.4 and 0.1 < translation_noise < 4.0
