@@ -3,7 +3,7 @@ against the ground truth of the planar eye-in-hand scene."""
 
 import numpy as np
 
-from colmap_autocal.handeye.calibrate import tracks_from_observations
+from colmap_autocal.handeye.calibrate import calibrate_hand_eye, report, tracks_from_observations
 from colmap_autocal.handeye.geometry import rotation_angle
 from colmap_autocal.handeye.motions import build_handeye_data
 from colmap_autocal.handeye.pose_refine import bundle_with_robot_errors, pose_refine_hand_eye, robot_consistency
@@ -52,3 +52,21 @@ def test_bundle_correcting_the_robot_poses_beats_the_tied_bundle_on_a_log_with_p
     assert tied_errors[0] > 2.0 and corrected_errors[0] < 1.0 and corrected_errors[1] < 0.7 * tied_errors[1]
     # The estimated robot noise is of the order of the errors put in (up to 0.35 deg / 3.5 mm per pose).
     assert 0.01 < np.degrees(rotation_noise) < 0.4 and 0.1 < translation_noise < 4.0
+
+
+def test_calibration_reports_the_motion_certificate_and_the_robot_check():
+    """A log with pose errors through calibrate_hand_eye (search cut short by max_nodes): the report names the second
+    certificate's objective with its bounds, and the robot check that replaced the tied bundle."""
+    scene, data, tracks = _scene(robot_error_deg=0.5, robot_error_mm=5.0, seed=2)
+    result = calibrate_hand_eye(data, workers=1, max_nodes=50, tracks=tracks)
+    out = report(result, data)
+    motion = out["motion_certificate"]
+    assert motion["certified"] and motion["lower_bound_rad"] >= 0.99 * motion["residual_rad"]
+    assert motion["objective"].startswith("rotation_linf")
+    assert not out["certified"]  # the paper's search was cut short: its certificate stands on its own
+    assert out["robot_check"]["consistent"] is False
+    assert out["refined"]["residual"] == "bundle_robot_errors"
+    assert out["robot_check"]["objectives_disagree"]["rotation_deg"] > 0.5
+    recommended = _errors(result.refined.cam_from_gripper, scene.cam_from_gripper)
+    tied = _errors(result.refined_tied.cam_from_gripper, scene.cam_from_gripper)
+    assert recommended[0] < tied[0] and recommended[1] < tied[1]

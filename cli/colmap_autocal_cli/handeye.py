@@ -86,6 +86,24 @@ def _matrix(m: np.ndarray) -> str:
     return "\n".join("    " + " ".join(f"{x:12.6f}" for x in row) for row in m)
 
 
+def certificate_lines(result) -> list[str]:
+    """The motions' certificate (another objective than the paper's) and the robot check, for the console."""
+    lines = []
+    motion = result.motion_certificate
+    if motion is not None:
+        r = motion.rotation
+        lines.append(f"motion certificate (L-inf angle(R_A R_X, R_X R_B) over the model's motions, not the epipolar "
+                     f"objective): residual {r.residual_rad:.6g} rad, lower bound {r.lower_bound_rad:.6g} rad, "
+                     f"{'certified' if r.certified else 'NOT certified'} in {r.seconds:.2f} s; model scale "
+                     f"{motion.model_scale:.6g} robot units per model unit")
+    check = result.robot_check
+    if check is not None and not check.consistent:
+        lines.append(f"robot check: the tracks fit worse tied to the robot (bearing RMS {check.rms_tied_rad:.3g} rad) "
+                     f"than with the model's cameras ({check.rms_free_rad:.3g}; F {check.statistic:.3g}): the robot's "
+                     "poses have errors; the refined X corrects them")
+    return lines
+
+
 def run_command(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise AutocalError(f"--workers must be at least 1, got {args.workers}")
@@ -123,6 +141,8 @@ def run_command(args: argparse.Namespace) -> int:
         f"lower bound {result.lower_bound_rad:.6g} rad; {status}"
     )
     print(f"{result.nodes} cubes, {result.lps} LPs, {result.seconds:.1f} s on {result.workers} worker(s)")
+    for line in certificate_lines(result):
+        print(line)
     if result.refined is not None:
         r = result.refined
         print(f"refined cam_from_gripper ({r.residual} least squares from the {r.started_from} solution; "

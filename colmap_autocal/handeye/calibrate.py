@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines
+from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines, solution_residual
 from colmap_autocal.handeye.motion_certificate import MotionCertificate, certify_motions
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
 from colmap_autocal.handeye.pose_refine import (
@@ -201,12 +201,17 @@ def calibrate_hand_eye(
     except AutocalError as error:
         logger.warning("no classical starting point (%s); the search starts from eps = pi/2", error)
     usable = [b for b in classical if b.chirality_ok and math.isfinite(b.residual_linf_rad)]
-    initial = min(usable, key=lambda b: b.residual_linf_rad).cam_from_gripper if usable else None
+    candidates = [(b.residual_linf_rad, b.cam_from_gripper) for b in usable]
     motion = None
     try:
         motion = certify_motions(data, certificate_tolerance, max_seconds=max_seconds)
     except AutocalError as error:
         logger.warning("no certificate of the motions (%s)", error)
+    else:
+        residual, chiral = solution_residual(data, motion.cam_from_gripper)
+        if chiral and math.isfinite(residual):
+            candidates.append((residual, motion.cam_from_gripper))  # one more start for the search's eps_min
+    initial = min(candidates, key=lambda c: c[0])[1] if candidates else None
     result = solve_branch_and_bound(
         data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=max_seconds, max_nodes=max_nodes
     )

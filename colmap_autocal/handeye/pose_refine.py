@@ -43,6 +43,10 @@ VARIANCE_ROUNDS = 4  # re-weightings of the two variance components (rotation, t
 # Level of the robot-consistency test: one exact robot log in a thousand is taken for an inaccurate one
 # (the level of the upgrade's fit test, checks.py FIT_TEST_LEVEL).
 ROBOT_TEST_LEVEL = 1e-3
+# And the misfit must matter: an excess RMS of half the noise (the tied RMS 12 % above the free one), the
+# upgrade fit check's MATERIAL_MISFIT.  With 10^4 observations the F-test alone flags the few-percent
+# differences of residual conventions (pixels in the model's BA, bearings here) that move X by nothing.
+MATERIAL_MISFIT = 0.5
 
 
 def _log(rotations: np.ndarray) -> np.ndarray:
@@ -149,7 +153,7 @@ class RobotConsistency:
     p_value: float
     rms_tied_rad: float  # bearing RMS with cam_k = X gripper_k_from_base
     rms_free_rad: float  # bearing RMS with the model's cameras
-    consistent: bool  # p_value >= ROBOT_TEST_LEVEL: the robot's poses are as good as the tracks can tell
+    consistent: bool  # p_value >= ROBOT_TEST_LEVEL or a misfit below MATERIAL_MISFIT: the robot's poses are fine
 
 
 def _track_rss(rotations: np.ndarray, centers: np.ndarray, tracks: Tracks) -> tuple[float, int, int]:
@@ -172,7 +176,8 @@ def robot_consistency(data: HandEyeData, tracks: Tracks, cam_from_gripper: np.nd
     Free: the model's N cameras (6N - 7 pose parameters beyond the similarity gauge); tied: cam_k =
     X gripper_k_from_base (6 parameters); the points are triangulated for each (3 per point in both,
     so they cancel from the difference).  RSS_tied is at ``cam_from_gripper`` (the bundle's X):
-    the nested test of the upgrade's fit check (checks.py), at ROBOT_TEST_LEVEL.
+    the nested test of the upgrade's fit check (checks.py), at ROBOT_TEST_LEVEL, and, as there, only a
+    material misfit (RSS_tied >= (1 + MATERIAL_MISFIT^2) RSS_free) counts.
     """
     free_rot = np.asarray(data.cam_from_world, float)[:, :, :3]
     free_centers = -np.einsum("kji,kj->ki", free_rot, np.asarray(data.cam_from_world, float)[:, :, 3])
@@ -186,13 +191,18 @@ def robot_consistency(data: HandEyeData, tracks: Tracks, cam_from_gripper: np.nd
     dof_difference, dof_free = max(6 * n - 13, 1), max(count - (6 * n - 7) - 3 * points, 1)
     statistic = max(rss_tied - rss_free, 0.0) / dof_difference / max(rss_free / dof_free, 1e-300)
     p_value = float(scipy.stats.f.sf(statistic, dof_difference, dof_free))
+    material = rss_tied - rss_free >= MATERIAL_MISFIT**2 * rss_free
     result = RobotConsistency(statistic, p_value, math.sqrt(rss_tied / count), math.sqrt(rss_free / count),
-                              p_value >= ROBOT_TEST_LEVEL)
+                              p_value >= ROBOT_TEST_LEVEL or not material)
     logger.info("robot consistency: bearing RMS %.3g rad tied to the robot, %.3g with the model's cameras, F %.3g, p %.3g",
                 result.rms_tied_rad, result.rms_free_rad, statistic, p_value)
     return result
 
 
+# Points of the bundle with robot errors, a seeded random subset beyond: it runs only when the robot's errors
+# dominate the cameras' (robot check), and 300 points fix each camera far better than a robot pose error
+# (the dense Jacobian of 1,500 points and 14 poses would take gigabytes).
+MAX_POINTS = 300
 EM_ROUNDS = 3  # re-estimations of the robot's pose noise in :func:`bundle_with_robot_errors` (it settles in 2-3)
 
 
@@ -206,9 +216,10 @@ def bundle_with_robot_errors(
     Cameras cam_k_from_base = X (G_k Exp(e_k))^-1, unknowns X, the points (base frame) and the
     corrections e_k (rotation vector, translation in the gripper frame) of each robot pose;
     residuals the bearing errors / ``bearing_noise`` and e_k / (rotation, translation noise).
-    The robot's noise is re-estimated EM_ROUNDS times (sigma^2 = (|e|^2 + trace Cov e) / 3N per
-    component, the EM update of a variance component).  Central-difference Jacobian by column groups
-    (points and pose corrections touch disjoint rows: 15 pairs of evaluations), Levenberg-Marquardt.
+    At most MAX_POINTS tracks (seeded random subset).  The robot's noise is re-estimated EM_ROUNDS
+    times (sigma^2 = (|e|^2 + trace Cov e) / 3N per component, the EM update of a variance component).
+    Central-difference Jacobian by column groups (points and pose corrections touch disjoint rows:
+    15 pairs of evaluations), Levenberg-Marquardt.
     Returns (X, rotation noise in rad, translation noise in robot units).
     """
     start = time.perf_counter()
@@ -224,6 +235,11 @@ def bundle_with_robot_errors(
     seen = counts[point] >= 2
     pose, bearing = pose_all[seen], bearing_all[seen]
     _, point = np.unique(point[seen], return_inverse=True)
+    if point.max() + 1 > MAX_POINTS:
+        chosen = np.random.default_rng(0).choice(point.max() + 1, size=MAX_POINTS, replace=False)
+        keep = np.isin(point, chosen)
+        pose, bearing = pose[keep], bearing[keep]
+        _, point = np.unique(point[keep], return_inverse=True)
     n_points, n_poses = int(point.max()) + 1, len(g)
     points, _ = triangulate_rays(centers[pose], np.einsum("kji,kj->ki", rot[pose], bearing), point, n_points)
     basis = tangent_bases(bearing)
