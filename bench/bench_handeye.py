@@ -3,7 +3,7 @@
     python bench/bench_handeye.py ball    [--fov-levels 0 3 7] [--noise-levels 0 5e-4 1e-3] [--trials 1]
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
     python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py]
-    python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1]
+    python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1] [--poses 10]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
 error of the paper (mean distance between the scene points mapped into the gripper
@@ -24,6 +24,13 @@ without ground truth would pick; "calib" is the paper's calibration error (mm). 
 search's sigma_min only sets how close the certified residual is to the optimum
 before the final local L-inf descent; --sigma-min 0.0125 is about 50 times faster
 than 5e-4 and gave the same solution on the scenes checked.
+
+eyeinhand is the capture of issue 10 (testing/handeye_scenes.eye_in_hand_scene): a flat 9x6
+grid filling a third of a 640x480 image (f 600, ~34 degrees across the grid), PnP model poses,
+0.3 px, once with an exact robot log and once with robot pose errors (motions off by up to
+~0.5 degree / 5 mm), through calibrate_hand_eye as a user runs it: the paper's search with its
+lower bound, the motions' certificate (another objective, with its own bounds), the robot check,
+the recommended X and each OpenCV method (with the tool's own scale), errors against the truth.
 
 EPnP: OpenCV's EPnP alone is unusable on the planar grid (rotations 15-25 degrees
 off: its control points degenerate on a plane, the paper's EPnP has a planar case
@@ -245,6 +252,14 @@ def timing(args) -> None:
         print(f"{label:40}" + "".join(f"{cell(*run):>22}" for run in runs.values()))
     print("* LP times: CPU time of the solving thread since this change (HiGHS's getRunTime, wall clock, in copies "
           "of the former bnb.py before it: inflated on a loaded machine); the ratio divides all CPU by the search's HiGHS time")
+    from colmap_autocal.handeye.motion_certificate import certify_motions
+    from colmap_autocal.handeye.search import certificate_tolerance
+
+    motion = certify_motions(data, certificate_tolerance)
+    print(f"motion certificate (another objective: L-inf angle(R_A R_X, R_X R_B)): {motion.rotation.seconds:.2f} s, "
+          f"certified {motion.certified}, residual {motion.rotation.residual_rad:.6g}, lower bound "
+          f"{motion.rotation.lower_bound_rad:.6g}; its X {rotation_error_deg(motion.cam_from_gripper, scene.cam_from_gripper):.4f}"
+          f" deg / {np.linalg.norm(motion.cam_from_gripper[:3, 3] - true_t):.3f} units off")
     print(f"paper: 85 s on 8 threads in C++; target < 60 s on 2 cores; true X's residual "
           f"{solution_residual(data, scene.cam_from_gripper)[0]:.6g} rad")
     if "before" in runs:
@@ -281,13 +296,14 @@ def eyeinhand(args) -> None:
     from colmap_autocal.handeye.calibrate import calibrate_hand_eye
     from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
 
-    print(f"eye-in-hand: 9x6 grid, 640x480, f 600, grid over a third of the image, 0.3 px; {args.workers} worker(s), "
+    print(f"eye-in-hand: {args.poses} poses, 9x6 grid, 640x480, f 600, grid over a third of the image, 0.3 px; "
+          f"{args.workers} worker(s), "
           f"sigma_min {args.sigma_min}, max {args.max_seconds} s; load average {os.getloadavg()[0]:.2f}")
     print("targets: certified, lower bound >= 0.5 residual, < 60 s; refined X within 0.1 deg / 2 mm (exact log), "
           "0.2 deg / 3 mm (robot errors 0.5 deg / 5 mm)")
     for label, err_deg, err_mm in (("exact log", 0.0, 0.0), ("robot errors", 0.5, 5.0)):
         for trial in range(args.trials):
-            scene = eye_in_hand_scene(10, robot_error_deg=err_deg, robot_error_mm=err_mm, seed=trial)
+            scene = eye_in_hand_scene(args.poses, robot_error_deg=err_deg, robot_error_mm=err_mm, seed=trial)
             data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
                                       scene.obs_point, scene.obs_xy)
             tracks = tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
@@ -353,6 +369,7 @@ def main() -> None:
     parser.add_argument("--fov-levels", type=int, nargs="+", default=list(range(FOV_LEVELS)))
     parser.add_argument("--noise-levels", type=float, nargs="+", default=list(PAPER_NOISE))
     parser.add_argument("--trials", type=int, default=1)
+    parser.add_argument("--poses", type=int, default=10, help="eyeinhand: poses of the capture (issue 10: 8-15)")
     parser.add_argument("--sigma-min", type=float, default=5e-4)
     parser.add_argument("--root-half-side", type=float, default=0.1)
     parser.add_argument("--full-domain", action="store_true")

@@ -29,7 +29,7 @@ from colmap_autocal.pipeline.scene import (
     scene_paths,
 )
 from colmap_autocal.stratified.upgrade import UpgradeOptions
-from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
+from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics, certificate_lines
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import (
     EPILOG,
@@ -227,6 +227,7 @@ def summary(result: SceneResult) -> str:
             lines.append(f"  hand-eye refined ({refined.residual} least squares, recommended, not certified): "
                          f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}), 1-sigma "
                          f"{refined.rotation_std_deg:.2g} deg / {refined.translation_std:.2g} robot units")
+        lines.extend(f"  {line}" for line in certificate_lines(he))
     for message in upgrade.warnings:
         lines.append(f"  warning: {message}")
     for sub in report["submodels"][1:]:

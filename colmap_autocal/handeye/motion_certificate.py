@@ -51,7 +51,8 @@ from colmap_autocal.handeye.motions import HandEyeData
 
 logger = logging.getLogger(__name__)
 
-MAX_CUBES = 2_000_000  # memory guard of one level (about 200 MB of work arrays); the search stops uncertified beyond
+MAX_CUBES = 1_000_000  # cubes of one level; the search stops uncertified beyond (measured: at most a few thousand)
+CHUNK = 20_000  # cubes per vectorized evaluation: (CHUNK, n, 3, 3) work arrays, 29 MB for 20 motions
 MAX_LEVELS = 40  # half-side pi / 2^40 ~ 3e-12 rad: below the rounding of the rotation residuals
 
 
@@ -127,7 +128,8 @@ def certify_rotation(
     certified = False
     for level in range(1, MAX_LEVELS + 1):
         rotations = _rotations(centers)
-        values = rotation_residuals(rotations, rotation_a, rotation_b)
+        values = np.concatenate([rotation_residuals(rotations[k:k + CHUNK], rotation_a, rotation_b)
+                                 for k in range(0, len(rotations), CHUNK)])
         f = values.max(axis=1)
         bounds = np.max(values - cube_decrease(theta_a, sigma)[None], axis=1)
         cubes += len(centers)
