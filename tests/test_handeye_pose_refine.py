@@ -70,3 +70,18 @@ def test_calibration_reports_the_motion_certificate_and_the_robot_check():
     recommended = _errors(result.refined.cam_from_gripper, scene.cam_from_gripper)
     tied = _errors(result.refined_tied.cam_from_gripper, scene.cam_from_gripper)
     assert recommended[0] < tied[0] and recommended[1] < tied[1]
+
+
+def test_eye_in_hand_scene_is_the_capture_of_the_issue():
+    """All corners inside the 640x480 image, consecutive poses 10-40 degrees apart, robot pose errors of the stated
+    size (each pose up to 1/sqrt(2) of the motion budget)."""
+    scene = eye_in_hand_scene(12, robot_error_deg=0.5, robot_error_mm=5.0, seed=6)
+    assert scene.obs_xy.min() > 0 and np.all(scene.obs_xy.max(axis=0) < [640, 480])
+    rotations = scene.true_cam_from_world[:, :, :3]
+    turns = np.degrees(rotation_angle(np.einsum("kij,klj->kil", rotations[1:], rotations[:-1])))
+    assert np.all((turns >= 10) & (turns <= 40))
+    true_g = np.array([np.linalg.inv(np.vstack([c, [0, 0, 0, 1]])) @ scene.cam_from_gripper for c in scene.true_cam_from_world])
+    errors = [np.linalg.solve(scene.base_from_gripper[k], true_g[k]) for k in range(12)]  # per pose, gripper frame
+    pose_deg = np.degrees(rotation_angle(np.array([e[:3, :3] for e in errors])))
+    pose_mm = np.linalg.norm([e[:3, 3] for e in errors], axis=1)
+    assert 0 < pose_deg.max() <= 0.5 / np.sqrt(2) + 1e-9 and 0 < pose_mm.max() <= 5.0 / np.sqrt(2) + 1e-9
