@@ -7,6 +7,13 @@ certificate belongs to it) and, in ``refined``, the least-squares refinement of
 model's tracks with the cameras tied to the robot when the tracks are known, else
 a two-view Sampson least squares over the motions), which is the more accurate
 estimate under Gaussian noise and the one to use for the robot (no certificate).
+
+Beside them: ``motion_certificate``, a second certified objective for model inputs
+(motion_certificate.py: the L-inf rotation residual of A_i X = X B_i over the model's
+camera motions, then t_X and the scale for that rotation), whose X is one more start; and
+``robot_check`` (pose_refine.py): when the tracks fit materially and significantly worse
+with the cameras tied to the robot than with the model's, ``refined`` is the bundle that
+also corrects each robot pose, and ``refined_tied`` keeps the tied one.
 """
 
 from __future__ import annotations
@@ -183,8 +190,9 @@ def calibrate_hand_eye(
     """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method,
     and (``refine``) its least-squares refinement in ``refined``.
 
-    The OpenCV methods always run (they give the initial eps_min); ``baselines``
-    keeps their results in the returned result.  ``tracks`` (default: those of a
+    The OpenCV methods and the motions' certificate always run (the best chiral one by
+    epipolar residual gives the initial eps_min); ``baselines`` keeps the OpenCV results
+    in the returned result.  ``tracks`` (default: those of a
     :class:`ModelHandEyeData`) enable the bundle refinement; ``refine_intrinsics``
     frees fx, fy, cx, cy in it (worth it when the model's K is doubtful, e.g. from
     self-calibration; it costs accuracy when K is right, most with narrow fields of view).
@@ -277,6 +285,7 @@ def motion_certificate_report(motion: MotionCertificate) -> dict:
         "certified": r.certified,
         "cubes": r.cubes,
         "seconds": r.seconds,
+        "rotation_radius_rad": r.radius_rad,  # every R_X with a residual <= residual_rad lies within this angle
         "translation_residual": motion.translation_residual,
         "model_scale": motion.model_scale,
         "scope": "the rotation over all of SO(3); the translation and scale are the exact optimum for that rotation "

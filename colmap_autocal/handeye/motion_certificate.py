@@ -142,8 +142,9 @@ def certify_rotation(
         if best_value - lower <= tolerance_of(best_value):
             certified = True
             break
-        if (max_seconds is not None and time.perf_counter() - start > max_seconds) or 8 * keep.sum() > MAX_CUBES:
-            break
+        out_of_time = max_seconds is not None and time.perf_counter() - start > max_seconds
+        if out_of_time or level == MAX_LEVELS or 8 * keep.sum() > MAX_CUBES:
+            break  # before subdividing: the radius below is of this level's cubes
         centers, sigma = subdivide(centers[keep], sigma), sigma / 2
     survivors = centers[keep] if len(centers) else centers
     distances = rotation_angle(np.einsum("ji,kjl->kil", best_rotation, _rotations(survivors))) if len(survivors) else np.zeros(0)
