@@ -52,7 +52,7 @@ def random_box(rng, centre, lower, upper, size):
 @pytest.mark.parametrize("m, seed", [(5, 0), (10, 1), (3, 2)])
 def test_noise_free_gives_K_certified(m, seed):
     rng = np.random.default_rng(seed)
-    result = metric_upgrade(homographies(rng, m), IMAGE)
+    result = metric_upgrade(homographies(rng, m), IMAGE, camera_model="free")
     assert result.certified and result.stop_reason == "gap"
     assert result.lower_bound <= result.upper_bound + 1e-12
     np.testing.assert_allclose(result.K, K_TRUE, rtol=1e-5, atol=1e-5 * 1000)
@@ -62,7 +62,7 @@ def test_noise_free_gives_K_certified(m, seed):
 def test_noisy_is_certified_and_beats_the_truth():
     rng = np.random.default_rng(4)
     H = homographies(rng, 6, noise=1e-3)
-    result = metric_upgrade(H, IMAGE)
+    result = metric_upgrade(H, IMAGE, camera_model="free")
     assert result.certified
     assert result.gap <= 1e-5
     Kn = normalize_intrinsics(K_TRUE, IMAGE)
@@ -141,13 +141,13 @@ def test_rotations_about_one_axis_are_rejected():
     axis = axis / np.linalg.norm(axis)
     rotations = [Rotation.from_rotvec(angle * axis).as_matrix() for angle in (0.0, 0.3, -0.5, 0.8, 1.1)]
     with pytest.raises(AutocalError, match="do not fix the calibration"):
-        metric_upgrade(homographies(rng, 5, rotations=rotations), IMAGE)
+        metric_upgrade(homographies(rng, 5, rotations=rotations), IMAGE, camera_model="free")
 
 
 def test_pure_translation_is_rejected():
     H = np.array([s * np.eye(3) for s in (1.0, 2.0, 0.5, 1.5)])
     with pytest.raises(AutocalError, match="do not fix the calibration"):
-        metric_upgrade(H, IMAGE)
+        metric_upgrade(H, IMAGE, camera_model="free")
 
 
 def test_nearly_critical_motion_under_noise_is_rejected():
@@ -155,7 +155,7 @@ def test_nearly_critical_motion_under_noise_is_rejected():
     axis = np.array([0.0, 1.0, 0.0])
     rotations = [Rotation.from_rotvec(angle * axis).as_matrix() for angle in (0.0, 0.3, -0.5, 0.8, 1.1, 0.6)]
     with pytest.raises(AutocalError, match="calibration"):
-        metric_upgrade(homographies(rng, 6, noise=1e-3, rotations=rotations), IMAGE, max_nodes=300)
+        metric_upgrade(homographies(rng, 6, noise=1e-3, rotations=rotations), IMAGE, max_nodes=300, camera_model="free")
 
 
 @pytest.mark.parametrize(
@@ -169,7 +169,7 @@ def test_bad_homographies_raise(H):
 
 def test_node_limit_is_not_certified():
     H = homographies(np.random.default_rng(11), 5, noise=1e-2)
-    result = metric_upgrade(H, IMAGE, max_nodes=3, refine=False, tighten=False)
+    result = metric_upgrade(H, IMAGE, max_nodes=3, refine=False, tighten=False, camera_model="free")
     assert not result.certified
     assert result.stop_reason == "node_limit"
     assert result.gap > 1e-5
@@ -182,7 +182,7 @@ def test_estimate_on_the_bounds_is_reported():
     below (24) at every sampled K of the ranges."""
     H = homographies(np.random.default_rng(12), 5)
     bounds = IntrinsicsBounds(fx=(600, 900), fy=(600, 900))
-    result = metric_upgrade(H, IMAGE, bounds, max_nodes=300)
+    result = metric_upgrade(H, IMAGE, bounds, max_nodes=300, camera_model="free")
     K = result.K
     assert 600 * (1 - 1e-9) <= K[0, 0] <= 900 * (1 + 1e-9) and 600 * (1 - 1e-9) <= K[1, 1] <= 900 * (1 + 1e-9)
     assert abs(K[0, 1] / K[0, 0]) <= 0.01 * (1 + 1e-9)
@@ -224,7 +224,7 @@ def test_from_synthetic_scene():
     p = pi[:3] / pi[3]
     P = scene.projective_cameras
     H_inf = P[:, :, :3] - P[:, :, 3:4] * p[None, None, :]
-    result = metric_upgrade(H_inf, scene.image_size)
+    result = metric_upgrade(H_inf, scene.image_size, camera_model="free")
     assert result.certified
     np.testing.assert_allclose(result.K, K, rtol=1e-5, atol=1e-5 * 1000)
 
@@ -253,7 +253,7 @@ def test_known_principal_point_and_zero_skew():
     K = np.array([[1000.0, 0.0, 512.0], [0.0, 1020.0, 384.0], [0.0, 0.0, 1.0]])
     H = homographies(np.random.default_rng(15), 5, K=K, noise=1e-3)
     bounds = IntrinsicsBounds(cx=(512, 512), cy=(384, 384), skew=(0, 0))
-    result = metric_upgrade(H, IMAGE, bounds)
+    result = metric_upgrade(H, IMAGE, bounds, camera_model="free")
     assert result.certified
     assert result.K[0, 2] == pytest.approx(512) and result.K[1, 2] == pytest.approx(384)
     assert result.K[0, 1] == pytest.approx(0, abs=1e-9)

@@ -24,6 +24,16 @@ cap on (24) the same program gives the bound tightening of
   error cannot make them invalid.
 * Both bounding problems are built once; a node only updates the constraint data.
 
+Square pixels and zero skew (``square=True``, the default camera model of the metric
+stage): omega = [[t + u^2, uv, u], [uv, t + v^2, v], [u, v, 1]] with t = f^2, three
+unknowns.  The search is over a box of (t, u, v); relaxation (28) keeps its variables
+(w on the w box the (t, u, v) box maps to, v_i, lambda_i) and gains t, U2 ~ u^2 and
+V2 ~ v^2 with the model's equalities w11 = t + U2, w22 = t + V2, the McCormick rows
+(A.4) of w12 = w13 w23 on the (u, v) box, and the convex envelopes of the squares
+(U2 >= w13^2, a rotated second-order cone, and the secant above it).  Every DIAC of
+the model in the box lifts to a feasible point, so the bound is valid for the model;
+as the box shrinks the envelopes become exact and the gap closes.
+
 :func:`colmap_autocal.testing.reference_solvers.diac_relaxation_reference` states (26)
 and (28) plainly, for the tests.
 """
@@ -74,9 +84,12 @@ _INFEASIBLE = (clarabel.SolverStatus.PrimalInfeasible,)
 class DiacRelaxation:
     """Relaxation (28) and the bound SDPs (26) for fixed (normalized) H, built once."""
 
-    def __init__(self, H: np.ndarray, min_eigenvalue: float, lifted_equality: bool = True) -> None:
+    def __init__(
+        self, H: np.ndarray, min_eigenvalue: float, lifted_equality: bool = True, square: bool = False
+    ) -> None:
         self.H = np.asarray(H, dtype=float)
         self.lifted_equality = lifted_equality
+        self.square = square
         self.eps = float(min_eigenvalue)
         self.m = len(self.H)
         h = self.H[:, 2, :]
@@ -161,9 +174,11 @@ class DiacRelaxation:
         return 1.0 / (quad_max * (1.0 + _BOUND_MARGIN)), 1.0 / quad_min, seconds
 
     # --- relaxation (28): variables w (5), then per view v_i (5) and lambda_i -----------
+    # (square model: then t, U2, V2)
     def _build_relaxation(self) -> None:
         m = self.m
-        n = 5 + 6 * m
+        self.t_index = 5 + 6 * m  # t = f^2 of the square model (unused otherwise)
+        n = 5 + 6 * m + (3 if self.square else 0)
         E = _symmetric_basis()
         # residual_i = omega - H V_i H^T = M_i x + vec(E33)
         M = np.zeros((9 * m, n))
@@ -211,9 +226,10 @@ class DiacRelaxation:
                     eq_cols.append(5 + 6 * i + k)
                     eq_vals.append(self.c[i, k] if k < 5 else self.c0[i])
         n_eq = m if self.lifted_equality else 0
-        all_rows = np.concatenate([rows, mc_rows.ravel(), psd_rows, eq_rows]).astype(int)
-        all_cols = np.concatenate([cols, mc_cols.ravel(), psd_cols, eq_cols]).astype(int)
-        self._n_rows = psd_base + 6 + n_eq
+        sq_rows, sq_cols = _square_pattern(psd_base + 6 + n_eq, self.t_index) if self.square else ([], [])
+        all_rows = np.concatenate([rows, mc_rows.ravel(), psd_rows, eq_rows, sq_rows]).astype(int)
+        all_cols = np.concatenate([cols, mc_cols.ravel(), psd_cols, eq_cols, sq_cols]).astype(int)
+        self._n_rows = psd_base + 6 + n_eq + (SQUARE_ROWS if self.square else 0)
         self._relax_A = FixedPattern(all_rows, all_cols, (self._n_rows, n))
         self._const_vals = np.array(const_vals)
         self._psd_vals = np.array(psd_vals + eq_vals)
@@ -221,9 +237,14 @@ class DiacRelaxation:
         self._relax_cones = [clarabel.NonnegativeConeT(psd_base), clarabel.PSDTriangleConeT(3)]
         if n_eq:
             self._relax_cones.append(clarabel.ZeroConeT(n_eq))
+        if self.square:
+            self._relax_cones += [
+                clarabel.NonnegativeConeT(8), clarabel.ZeroConeT(2),
+                clarabel.SecondOrderConeT(3), clarabel.SecondOrderConeT(3),
+            ]
         self.n = n
 
-    def _relaxation_data(self, lower, upper, L, U) -> tuple[np.ndarray, np.ndarray]:
+    def _relaxation_data(self, lower, upper, L, U, model_box=None) -> tuple[np.ndarray, np.ndarray]:
         l, u = lower[None, :], upper[None, :]
         Lc, Uc = L[:, None], U[:, None]
         one = np.ones((self.m, 5))
@@ -242,11 +263,21 @@ class DiacRelaxation:
         values = np.concatenate([self._const_vals, coefficients.ravel(), self._psd_vals])
         lam_b = np.stack([U, -L], axis=1).ravel()
         b = np.concatenate([upper, -lower, lam_b, rhs.ravel(), self._psd_b])
+        if self.square:
+            if model_box is None:
+                raise ValueError("the square model's relaxation needs the (t, u, v) box")
+            sq_values, sq_b = _square_data(*model_box)
+            values, b = np.concatenate([values, sq_values]), np.concatenate([b, sq_b])
         return values, b
 
-    def relaxation(self, lower, upper, L, U) -> tuple[float, np.ndarray | None, float]:
-        """(lower bound, w of the minimizer, solver seconds) of relaxation (28) on the box."""
-        values, b = self._relaxation_data(lower, upper, L, U)
+    def _point(self, x) -> np.ndarray:
+        """w (5) of a solution, then t for the square model."""
+        x = np.asarray(x)
+        return np.append(x[:5], x[self.t_index]) if self.square else x[:5].copy()
+
+    def relaxation(self, lower, upper, L, U, model_box=None) -> tuple[float, np.ndarray | None, float]:
+        """(lower bound, w of the minimizer (and its t, square model), solver seconds) of relaxation (28)."""
+        values, b = self._relaxation_data(lower, upper, L, U, model_box)
         if self._relaxation_solver is None:
             A = self._relax_A.matrix(self._relax_A.data(values))
             self._relaxation_solver = clarabel.DefaultSolver(self._P, self._q, A, b, self._relax_cones, _settings())
@@ -260,32 +291,41 @@ class DiacRelaxation:
         if solution.status not in SOLVED:
             raise SolverFailure(f"relaxation (28): {solution.status}")
         value = min(solution.obj_val, solution.obj_val_dual) + self._constant
-        return max(value, 0.0), np.asarray(solution.x[:5]), seconds
+        return max(value, 0.0), self._point(solution.x), seconds
 
-    def tighten(self, lower: np.ndarray, upper: np.ndarray, value_bound: float) -> tuple[np.ndarray, np.ndarray, float]:
+    def tighten(
+        self, lower: np.ndarray, upper: np.ndarray, value_bound: float, model_box=None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """Shrink the box to the points whose objective (24) can be <= ``value_bound``.
 
         Optimality-based bound tightening: min and max of each w_k over relaxation (28)
         with the extra constraint ||residual|| <= sqrt(value_bound) (a second-order
         cone).  Every omega of the box with (24) <= value_bound lifts to a feasible point
         of it, so the global optimum stays inside.  A solve that does not succeed leaves
-        its side of the box as it was.  Returns (lower, upper, solver seconds).
+        its side of the box as it was.  Returns (lower, upper, solver seconds): of the w
+        box, or for the square model of ``model_box``, the (t, u, v) box.
         """
         L, U, seconds = self.lambda_bounds(lower, upper)
+        # the variables tightened: w's five entries, or the square model's (t, w13, w23)
+        if model_box is None:
+            variables, box_lower, box_upper = list(range(5)), lower, upper
+        else:
+            variables, (box_lower, box_upper) = [self.t_index, 2, 4], model_box
+        box_lower, box_upper = np.asarray(box_lower, dtype=float), np.asarray(box_upper, dtype=float)
         if L is None:
-            return lower, upper, seconds
-        values, b = self._relaxation_data(lower, upper, L, U)
+            return box_lower, box_upper, seconds
+        values, b = self._relaxation_data(lower, upper, L, U, model_box)
         relaxation_A = self._relax_A.matrix(self._relax_A.data(values))
         A = sp.vstack([relaxation_A, sp.csc_matrix((1, self.n)), sp.csc_matrix(-self._M)]).tocsc()
         b = np.concatenate([b, [math.sqrt(value_bound)], self._c_res])
         cones = self._relax_cones + [clarabel.SecondOrderConeT(1 + len(self._c_res))]
         P = sp.csc_matrix((self.n, self.n))
-        new_lower, new_upper = lower.copy(), upper.copy()
+        new_lower, new_upper = box_lower.copy(), box_upper.copy()
         solver = None
-        for k in range(5):
+        for k, variable in enumerate(variables):
             for sense in (1.0, -1.0):
                 q = np.zeros(self.n)
-                q[k] = sense
+                q[variable] = sense
                 if solver is None:
                     solver = clarabel.DefaultSolver(P, q, A, b, cones, _settings())
                 else:
@@ -298,20 +338,71 @@ class DiacRelaxation:
                 # the smaller of the primal and dual objectives bounds the minimum from
                 # below up to solver tolerance (1e-8), which the margin covers
                 value = sense * min(solution.obj_val, solution.obj_val_dual)
-                margin = 1e-7 * (upper[k] - lower[k]) + 1e-7 * (1.0 + abs(value))
+                margin = 1e-7 * (box_upper[k] - box_lower[k]) + 1e-7 * (1.0 + abs(value))
                 if sense > 0:
-                    new_lower[k] = min(max(lower[k], value - margin), upper[k])
+                    new_lower[k] = min(max(box_lower[k], value - margin), box_upper[k])
                 else:
-                    new_upper[k] = max(min(upper[k], value + margin), new_lower[k])
+                    new_upper[k] = max(min(box_upper[k], value + margin), new_lower[k])
         return new_lower, new_upper, seconds
 
-    def lower_bound(self, lower: np.ndarray, upper: np.ndarray) -> tuple[float, np.ndarray | None, float]:
-        """Bound SDPs (26) then relaxation (28): (lower bound, w, solver seconds)."""
+    def lower_bound(
+        self, lower: np.ndarray, upper: np.ndarray, model_box=None
+    ) -> tuple[float, np.ndarray | None, float]:
+        """Bound SDPs (26) then relaxation (28): (lower bound, w (and t, square model), solver seconds).
+
+        ``lower``, ``upper``: the w box; ``model_box``: the square model's (t, u, v)
+        box (lower, upper), whose DIACs the w box must hold.
+        """
         L, U, t_lambda = self.lambda_bounds(lower, upper)
         if L is None:
             return math.inf, None, t_lambda
-        value, w, t_relax = self.relaxation(lower, upper, L, U)
+        value, w, t_relax = self.relaxation(lower, upper, L, U, model_box)
         return value, w, t_lambda + t_relax
+
+
+# The square model's rows after those of (28): 8 inequalities, 2 equalities, two 3-cones.
+SQUARE_ROWS = 16
+
+
+def _square_pattern(row0: int, t: int) -> tuple[list[int], list[int]]:
+    """(rows, cols) of the square model's constraints, in the order :func:`_square_data` gives values.
+
+    Columns: w = 0..4 (w11, w12, w13, w22, w23), t, U2 = t + 1, V2 = t + 2.
+    """
+    U2, V2 = t + 1, t + 2
+    entries = [
+        # McCormick (A.4) of w12 = w13 w23, four rows over (w12, w13, w23)
+        *[(row0 + r, c) for r in range(4) for c in (1, 2, 4)],
+        (row0 + 4, U2), (row0 + 4, 2),  # secant: U2 <= (ul + uu) w13 - ul uu
+        (row0 + 5, V2), (row0 + 5, 4),
+        (row0 + 6, t), (row0 + 7, t),  # tl <= t <= tu
+        (row0 + 8, 0), (row0 + 8, t), (row0 + 8, U2),  # w11 - t - U2 = 0
+        (row0 + 9, 3), (row0 + 9, t), (row0 + 9, V2),  # w22 - t - V2 = 0
+        # U2 >= w13^2: ((U2 + 1) / 2, (U2 - 1) / 2, w13) in the second-order cone
+        (row0 + 10, U2), (row0 + 11, U2), (row0 + 12, 2),
+        (row0 + 13, V2), (row0 + 14, V2), (row0 + 15, 4),
+    ]
+    return [r for r, _ in entries], [c for _, c in entries]
+
+
+def _square_data(box_lower: np.ndarray, box_upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A values, b) of the square model's rows for the (t, u, v) box (Clarabel: b - A x in the cones)."""
+    (tl, ul, vl), (tu, uu, vu) = (np.asarray(x, dtype=float) for x in (box_lower, box_upper))
+    values = [
+        -1.0, vl, ul,  # w12 >= ul v + vl u - ul vl
+        -1.0, vu, uu,  # w12 >= uu v + vu u - uu vu
+        1.0, -vl, -uu,  # w12 <= uu v + vl u - uu vl
+        1.0, -vu, -ul,  # w12 <= ul v + vu u - ul vu
+        1.0, -(ul + uu),
+        1.0, -(vl + vu),
+        1.0, -1.0,
+        1.0, -1.0, -1.0,
+        1.0, -1.0, -1.0,
+        -0.5, -0.5, -1.0,
+        -0.5, -0.5, -1.0,
+    ]
+    b = [ul * vl, uu * vu, -uu * vl, -ul * vu, -ul * uu, -vl * vu, tu, -tl, 0.0, 0.0, 0.5, -0.5, 0.0, 0.5, -0.5, 0.0]
+    return np.array(values), np.array(b)
 
 
 class SolverFailure(RuntimeError):

@@ -385,3 +385,41 @@ def pixel_intrinsics(K_normalized: np.ndarray, image_size: tuple[float, float]) 
     """K_pix = T^-1 K_n, scaled so K_33 = 1."""
     K = np.linalg.solve(image_normalization(*_image_size(image_size)), np.asarray(K_normalized, dtype=float))
     return K / K[2, 2]
+
+
+# The square-pixel model (fx = fy = f, zero skew): three unknowns x = (f, u, v), normalized.
+def square_parameter_box(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """Box [lower, upper] on x = (f, u, v) of K_n = [[f, 0, u], [0, f, v], [0, 0, 1]] inside the ranges.
+
+    f lies in both the fx and the fy range; AutocalError when they do not overlap or
+    the skew range excludes zero (no square-pixel camera satisfies the ranges).
+    """
+    r = normalized_ranges(bounds, image_size)
+    f = (max(r["a"][0], r["b"][0]), min(r["a"][1], r["b"][1]))
+    if f[0] > f[1]:
+        raise _refuse("fx", "the fx and fy ranges do not overlap: no camera with square pixels (--camera-model free)")
+    if not r["s"][0] <= 0.0 <= r["s"][1]:
+        raise _refuse("skew", "the skew range excludes zero: no camera with square pixels (--camera-model free)")
+    return np.array([f[0], r["u"][0], r["v"][0]]), np.array([f[1], r["u"][1], r["v"][1]])
+
+
+def square_parameters(x: np.ndarray) -> np.ndarray:
+    """p = (a, b, u, v, s) = (f, f, u, v, 0) of x = (f, u, v)."""
+    f, u, v = (float(y) for y in x)
+    return np.array([f, f, u, v, 0.0])
+
+
+def square_model_box(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (t, u, v) box, t = f^2, of an (f, u, v) box with f > 0: what the square relaxation takes."""
+    return (np.array([lower[0] ** 2, lower[1], lower[2]]), np.array([upper[0] ** 2, upper[1], upper[2]]))
+
+
+def square_diac_box(lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Box on (w11, w12, w13, w22, w23) of the DIACs [[f^2 + u^2, uv, u], [uv, f^2 + v^2, v], [u, v, 1]] of an (f, u, v) box.
+
+    Interval arithmetic; each entry is a sum of terms in distinct parameters, so the box is exact.
+    """
+    f, u, v = ((float(lo), float(hi)) for lo, hi in zip(lower, upper))
+    t = _square(f)
+    entries = (_add(t, _square(u)), _mul(u, v), u, _add(t, _square(v)), v)
+    return np.array([e[0] for e in entries]), np.array([e[1] for e in entries])

@@ -32,6 +32,14 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   into the ranges, so the returned K always satisfies them and ``certified`` holds for
   the K box given (``MetricResult.scope``); when it improves the incumbent it is
   refined by bounded least squares over the intrinsics (optional, ``refine``).
+
+Camera models (``camera_model``).  "square" (the default): square pixels and zero skew,
+omega = [[f^2 + u^2, uv, u], [uv, f^2 + v^2, v], [u, v, 1]], three unknowns; the branch
+and bound is over the (f, u, v) box of the ranges, and relaxation (28) gains the
+model's lifted terms with their McCormick and second-order-cone envelopes
+(:mod:`colmap_autocal.stratified.diac_relaxation`), so the certificate is for (24)
+over the square-pixel K of the ranges.  "free": the paper's five DIAC entries (fx, fy,
+cx, cy and skew), as described above.
 """
 
 from __future__ import annotations
@@ -61,6 +69,10 @@ from colmap_autocal.stratified.intrinsics import (
     parameter_box,
     parameters_from_diac,
     pixel_intrinsics,
+    square_diac_box,
+    square_model_box,
+    square_parameter_box,
+    square_parameters,
 )
 
 logger = logging.getLogger(__name__)
@@ -77,6 +89,7 @@ MAX_FOCAL_UNCERTAINTY = 0.1
 # search, 0.75 and 0.9 leave 2 nodes; 0.75 needs fewer rounds).
 MAX_TIGHTENING_ROUNDS = 30
 TIGHTENING_STALL = 0.75
+CAMERA_MODELS = ("square", "free")  # square pixels and zero skew; the paper's general K
 
 
 @dataclass(frozen=True)
@@ -98,6 +111,7 @@ class MetricResult:
     sdp_seconds: float = 0.0  # Clarabel time in those SDPs (part of solver_seconds)
     message: str = ""  # empty, or why the result deserves a second look
     scope: str = ""  # the region the certificate holds for: the intrinsics ranges, resolved
+    camera_model: str = "free"  # "square" (fx = fy, no skew) or "free": the K the certificate ranges over
 
     @property
     def gap(self) -> float:
@@ -130,39 +144,47 @@ def diac_objective(omega: np.ndarray, H: np.ndarray) -> float:
     return float(np.sum(diac_residuals(omega, H) ** 2))
 
 
-def _refine(p0: np.ndarray, H: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def _refine(
+    p0: np.ndarray, H: np.ndarray, lower: np.ndarray, upper: np.ndarray, square: bool = False
+) -> np.ndarray:
     """Local minimum of (24) from the intrinsics p0 = (a, b, u, v, s) within their ranges (no certificate role).
 
     Over the intrinsics rather than the DIAC entries, so that the result is a K of the
     ranges by construction (every such omega is positive definite: h3^T omega h3 > 0).
+    ``square``: over x = (f, u, v) (p0 = (f, f, u, v, 0)), ``lower``, ``upper`` then
+    being the (f, u, v) box.
     """
-    x = np.clip(p0, lower, upper)
+    x = np.clip(p0[[0, 2, 3]] if square else p0, lower, upper)
+    full = square_parameters if square else (lambda y: y)
     free = upper > lower  # parameters the bounds fix (e.g. a known principal point) stay put
 
     def residuals(z):
-        p = x.copy()
-        p[free] = z
-        return diac_residuals(diac_matrix(diac_from_parameters(p)), H).ravel()
+        y = x.copy()
+        y[free] = z
+        return diac_residuals(diac_matrix(diac_from_parameters(full(y))), H).ravel()
 
-    if not np.any(free):
-        return x
-    result = scipy.optimize.least_squares(
-        residuals, x[free], bounds=(lower[free], upper[free]), method="trf",
-        xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200,
-    )
-    x[free] = result.x
-    return x
+    if np.any(free):
+        result = scipy.optimize.least_squares(
+            residuals, x[free], bounds=(lower[free], upper[free]), method="trf",
+            xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200,
+        )
+        x[free] = result.x
+    return full(x)
 
 
-def _calibration_uncertainty(w: np.ndarray, H: np.ndarray, free: np.ndarray) -> tuple[float, float]:
+def _calibration_uncertainty(
+    w: np.ndarray, H: np.ndarray, free: np.ndarray, to_diac: Callable[[np.ndarray], np.ndarray] = lambda x: x
+) -> tuple[float, float]:
     """(singular-value ratio of d residuals / d w, first-order relative std of fx, fy).
 
-    Only the ``free`` entries count (those the bounds fix need no support from the
-    data).  The residual noise level is estimated from the optimum of (24); only the 8
-    entries per view other than the (3, 3) one (identically zero) count as observations.
+    ``w``: the model's parameters, ``to_diac`` their DIAC entries (the identity for the
+    free model's w; (f, u, v) -> omega for the square one).  Only the ``free`` entries
+    count (those the bounds fix need no support from the data).  The residual noise
+    level is estimated from the optimum of (24); only the 8 entries per view other than
+    the (3, 3) one (identically zero) count as observations.
     """
     def residuals(x):
-        return diac_residuals(diac_matrix(x), H).ravel()
+        return diac_residuals(diac_matrix(to_diac(x)), H).ravel()
 
     steps = [d for d in np.diag(1e-6 * np.maximum(1.0, np.abs(w)))[free]]
     if not steps:
@@ -176,7 +198,7 @@ def _calibration_uncertainty(w: np.ndarray, H: np.ndarray, free: np.ndarray) -> 
     r = residuals(w)
     covariance = float(r @ r) / dof * np.linalg.inv(J.T @ J)
     def focals(x):
-        K = intrinsics_from_diac(diac_matrix(x))
+        K = intrinsics_from_diac(diac_matrix(to_diac(x)))
         return np.array([K[0, 0], K[1, 1]])
 
     gradients = np.stack([(focals(w + d) - focals(w - d)) / (2 * d.max()) for d in steps], axis=1)  # (2, free)
@@ -184,9 +206,13 @@ def _calibration_uncertainty(w: np.ndarray, H: np.ndarray, free: np.ndarray) -> 
     return ratio, float(np.max(np.sqrt(np.maximum(variances, 0.0)) / focals(w)))
 
 
-def certificate_scope(bounds: IntrinsicsBounds, image_size: tuple[float, float]) -> str:
+def certificate_scope(bounds: IntrinsicsBounds, image_size: tuple[float, float], camera_model: str = "free") -> str:
     """What the certificate covers: (24) over the K of the resolved ranges (pixels; skew as a fraction of fx)."""
     b = bounds.resolved(image_size)
+    if camera_model == "square":
+        f = (max(b.fx[0], b.fy[0]), min(b.fx[1], b.fy[1]))
+        ranges = ", ".join(f"{name} [{lo:.6g}, {hi:.6g}]" for name, (lo, hi) in (("f", f), ("cx", b.cx), ("cy", b.cy)))
+        return f"objective (24) over every square-pixel K (fx = fy = f, zero skew) with {ranges} (pixels)"
     ranges = ", ".join(f"{name} [{lo:.6g}, {hi:.6g}]" for name, (lo, hi) in
                        (("fx", b.fx), ("fy", b.fy), ("cx", b.cx), ("cy", b.cy), ("skew", b.skew)))
     return f"objective (24) over every K with {ranges} (pixels; skew as a fraction of fx)"
@@ -203,6 +229,7 @@ def metric_upgrade(
     refine: bool = True,
     tighten: bool = True,
     lifted_equality: bool = True,
+    camera_model: str = "square",
     progress: Callable[[Progress], None] | None = None,
 ) -> MetricResult:
     """Globally optimal DIAC (24) over the K of ``bounds``, by branch and bound over their DIAC box.
@@ -226,41 +253,73 @@ def metric_upgrade(
     ``refine``: local refinement of the incumbent; ``tighten``: root bound tightening;
     ``lifted_equality=False``: the paper's relaxation (28) exactly (see the module
     docstring); the last three are for comparisons, the defaults are the fast path.
+    ``camera_model``: "square" (fx = fy, zero skew; the search is over (f, u, v)) or
+    "free" (the five DIAC entries); see the module docstring.
     """
     start = time.perf_counter()
+    if camera_model not in CAMERA_MODELS:
+        raise AutocalError(f"metric upgrade: camera model {camera_model!r} is not one of {', '.join(CAMERA_MODELS)}")
+    square = camera_model == "square"
     H = normalize_homographies(H_inf)
-    lower, upper = diac_box(bounds, image_size)
     p_lower, p_upper = parameter_box(bounds, image_size)
+    # the search box: (f, u, v) for the square model, the DIAC box of the K box for the free one
+    lower, upper = square_parameter_box(bounds, image_size) if square else diac_box(bounds, image_size)
+    x_lower, x_upper = (lower, upper) if square else (p_lower, p_upper)  # the box _refine works in
     eps = diac_min_eigenvalue(bounds, image_size)  # omega >= eps I holds for every K of the ranges
-    relaxation = DiacRelaxation(H, eps, lifted_equality=lifted_equality)
+    relaxation = DiacRelaxation(H, eps, lifted_equality=lifted_equality, square=square)
     best: list = [math.inf, None]  # incumbent value and point, across tightening and search
 
-    def bound(box_lower: np.ndarray, box_upper: np.ndarray) -> NodeBound:
+    def boxes(box_lower: np.ndarray, box_upper: np.ndarray):
+        """(w box, square model's (t, u, v) box or None, search box), or None when no K of the ranges is in it."""
+        if square:
+            return (*square_diac_box(box_lower, box_upper), square_model_box(box_lower, box_upper), box_lower, box_upper)
         contracted = contract_diac_box(box_lower, box_upper, p_lower, p_upper)
-        if contracted is None:  # no K of the ranges has its DIAC in this box
+        return None if contracted is None else (*contracted, None, *contracted)
+
+    def parameters(x: np.ndarray) -> np.ndarray | None:
+        """The intrinsics (a, b, u, v, s) in the ranges nearest a relaxation's point (w, and t when square)."""
+        if not square:
+            return nearest_parameters(x, p_lower, p_upper)
+        f = math.sqrt(max(x[5], 0.0))  # t = f^2; u = w13, v = w23
+        return square_parameters(np.clip([f, x[2], x[4]], lower, upper))
+
+    def bound(box_lower: np.ndarray, box_upper: np.ndarray) -> NodeBound:
+        node = boxes(box_lower, box_upper)
+        if node is None:  # no K of the ranges has its DIAC in this box
             return NodeBound(lower_bound=math.inf)
-        box_lower, box_upper = contracted
+        w_lower, w_upper, model_box, box_lower, box_upper = node
         try:
-            value, w, seconds = relaxation.lower_bound(box_lower, box_upper)
+            value, x, seconds = relaxation.lower_bound(w_lower, w_upper, model_box)
         except SolverFailure as failure:
             logger.warning("metric upgrade: %s on box %s..%s; box kept open", failure, box_lower, box_upper)
             return NodeBound(lower_bound=math.nan, box_lower=box_lower, box_upper=box_upper)
-        p = None if w is None else nearest_parameters(w, p_lower, p_upper)
+        p = None if x is None else parameters(x)
         if p is None:
             return NodeBound(lower_bound=value, solver_seconds=seconds, box_lower=box_lower, box_upper=box_upper)
         point_value = diac_objective(diac_matrix(diac_from_parameters(p)), H)
         if refine and point_value < best[0]:
-            refined = _refine(p, H, p_lower, p_upper)
+            refined = _refine(p, H, x_lower, x_upper, square)
             refined_value = diac_objective(diac_matrix(diac_from_parameters(refined)), H)
             if refined_value < point_value:
                 p, point_value = refined, refined_value
-        point = diac_from_parameters(p)  # the DIAC of a K inside the ranges: an honest upper bound
+        # a K inside the ranges, as a point of the search box: an honest upper bound
+        point = p[[0, 2, 3]] if square else diac_from_parameters(p)
         if point_value < best[0]:
             best[0], best[1] = point_value, point
         return NodeBound(
             lower_bound=value, point=point, value=point_value, solver_seconds=seconds,
             box_lower=box_lower, box_upper=box_upper,
         )
+
+    def tightened(box_lower: np.ndarray, box_upper: np.ndarray, cap: float):
+        """One round of root bound tightening, the result contracted to the ranges (never empty but for rounding)."""
+        w_lower, w_upper, model_box, _, _ = boxes(box_lower, box_upper)
+        new_lower, new_upper, seconds = relaxation.tighten(w_lower, w_upper, cap, model_box)
+        if square:  # (t, u, v) -> (f, u, v)
+            new_lower[0], new_upper[0] = math.sqrt(max(new_lower[0], 0.0)), math.sqrt(max(new_upper[0], 0.0))
+            return np.clip(new_lower, box_lower, box_upper), np.clip(new_upper, box_lower, box_upper), seconds
+        contracted = contract_diac_box(new_lower, new_upper, p_lower, p_upper)
+        return (*(contracted if contracted is not None else (new_lower, new_upper)), seconds)
 
     box_lower, box_upper = lower, upper
     tightening_seconds, rounds, root_nodes = 0.0, 0, 0
@@ -271,12 +330,8 @@ def metric_upgrade(
         # Bound tightening at the root: each round shrinks the box to where (24) can
         # still be within epsilon of the incumbent; rounds stop once they stall.
         while root.lower_bound < math.inf and best[1] is not None and rounds < MAX_TIGHTENING_ROUNDS:
-            new_lower, new_upper, seconds = relaxation.tighten(box_lower, box_upper, best[0] + epsilon)
+            new_lower, new_upper, seconds = tightened(box_lower, box_upper, best[0] + epsilon)
             tightening_seconds += seconds
-            # The incumbent's K lies in the tightened box, so the contraction is never empty but for rounding.
-            contracted = contract_diac_box(new_lower, new_upper, p_lower, p_upper)
-            if contracted is not None:
-                new_lower, new_upper = contracted
             rounds += 1
             shrink = (new_upper - new_lower) / np.maximum(box_upper - box_lower, 1e-300)
             box_lower, box_upper = new_lower, new_upper
@@ -305,8 +360,11 @@ def metric_upgrade(
     # The conditioning diagnostics need the residual at a local minimum, not at an
     # incumbent a node limit may have left far from one.  Every incumbent is the DIAC of
     # a K of the ranges, so its parameters only need re-clipping against rounding.
-    p_search = np.clip(parameters_from_diac(search.x), p_lower, p_upper)
-    p_local = _refine(p_search, H, p_lower, p_upper)
+    if square:
+        p_search = square_parameters(np.clip(search.x, lower, upper))
+    else:
+        p_search = np.clip(parameters_from_diac(search.x), p_lower, p_upper)
+    p_local = _refine(p_search, H, x_lower, x_upper, square)
     local = diac_from_parameters(p_local)
     local_value = diac_objective(diac_matrix(local), H)
     p_best, upper_bound = p_search, diac_objective(diac_matrix(diac_from_parameters(p_search)), H)
@@ -316,7 +374,12 @@ def metric_upgrade(
     omega = K_normalized @ K_normalized.T
     K = pixel_intrinsics(K_normalized, image_size)
 
-    ratio, focal_uncertainty = _calibration_uncertainty(local, H, upper > lower)
+    if square:
+        ratio, focal_uncertainty = _calibration_uncertainty(
+            p_local[[0, 2, 3]], H, upper > lower, lambda x: diac_from_parameters(square_parameters(x))
+        )
+    else:
+        ratio, focal_uncertainty = _calibration_uncertainty(local, H, upper > lower)
     if ratio <= RANK_TOLERANCE:
         raise AutocalError(
             "metric upgrade: the views do not fix the calibration (the infinite homographies leave a "
@@ -359,5 +422,6 @@ def metric_upgrade(
         sdp_solves=relaxation.sdp_solves,
         sdp_seconds=relaxation.sdp_seconds,
         message=message,
-        scope=certificate_scope(bounds, image_size),
+        scope=certificate_scope(bounds, image_size, camera_model),
+        camera_model=camera_model,
     )
