@@ -72,7 +72,7 @@ NUMERICAL_RMS_PIXELS = 1e-6
 PROJECTIVE_GAUGE = 15
 METRIC_GAUGE = 7
 # Intrinsic parameters of the camera models the metric model is written in.
-INTRINSIC_PARAMETERS = {"PINHOLE": 4, "OPENCV": 8}
+INTRINSIC_PARAMETERS = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8}
 # A hand-eye residual this small is zero to rounding: 1e-6 rad (0.2 arc seconds) is far below
 # any bearing's accuracy (a pixel at f = 5000 px is 2e-4 rad) and above the LPs' 1e-9 tolerance.
 HANDEYE_RESIDUAL_FLOOR_RAD = 1e-6

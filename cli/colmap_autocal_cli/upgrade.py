@@ -14,6 +14,7 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
+from colmap_autocal.stratified.camera_model import CAMERA_MODELS
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
@@ -79,6 +80,11 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
         help="principal point ranges, pixels",
     )
     parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
+    parser.add_argument(
+        "--camera-model", choices=CAMERA_MODELS, default="auto",
+        help="auto (default): square pixels and zero skew, the aspect ratio freed in the bundle adjustment when a "
+        "likelihood-ratio test demands it; square: never freed; free: fx, fy, cx, cy and skew (the paper's K)",
+    )
     parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
     parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
 
@@ -128,6 +134,7 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
         refine_distortion=args.refine_distortion,
         single_camera=args.single_camera,
         text=args.text,
+        camera_model=args.camera_model,
         **limits,
     )
 

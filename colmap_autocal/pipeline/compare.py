@@ -34,7 +34,8 @@ from colmap_autocal.pipeline.colmap import Intrinsics
 from colmap_autocal.pipeline.scene import SceneProgress, claimed_scene, read_database_observations, scene_paths
 from colmap_autocal.reporting.json_report import jsonable, write_json_atomic
 from colmap_autocal.reprojection import model_reprojection_errors
-from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
+from colmap_autocal.stratified.camera_model import final_bundle_adjustment
+from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 
 logger = logging.getLogger(__name__)
 
@@ -158,7 +159,7 @@ def compare_database(
     if upgrade is not None:
         certified_seconds = base_seconds + time.perf_counter() - start
         certified_error = float(np.mean(model_reprojection_errors(upgrade.reconstruction)))
-        bundle = bundle_adjust_model(upgrade.reconstruction, options.refine_distortion)
+        adjusted, bundle = final_bundle_adjustment(upgrade.reconstruction, options.refine_distortion, options.camera_model)
         seconds = base_seconds + time.perf_counter() - start
         Kc, Kb = upgrade.K_certified, bundle.K_after
         registered, total = upgrade.num_images, num_images or upgrade.num_images
@@ -170,7 +171,7 @@ def compare_database(
         # PINHOLE keeps no skew: the written camera's is zero by construction.
         rows.append(MethodRow(
             "colmap_autocal", Intrinsics(fx=Kb[0, 0], fy=Kb[1, 1], cx=Kb[0, 2], cy=Kb[1, 2], skew=0.0),
-            float(np.mean(model_reprojection_errors(upgrade.reconstruction))), seconds, registered, total,
+            float(np.mean(model_reprojection_errors(adjusted))), seconds, registered, total,
             certified=upgrade.certified, note="" if upgrade.certified else "a stage stopped on a limit",
         ))
     return Comparison(scene=scene, rows=tuple(rows), truth=truth, image_size=_image_size(upgrade, incremental),

@@ -180,6 +180,7 @@ def upgrade_report(result) -> dict:
             "K_after": jsonable(bundle.K_after),
             "K_std_pixels": jsonable(bundle.K_std),
             "camera_model": bundle.camera_model,
+            "aspect_test": None if bundle.aspect_test is None else jsonable(bundle.aspect_test),
             "distortion": list(bundle.distortion),
             "seconds": float(bundle.seconds),
         },

@@ -17,7 +17,7 @@ from colmap_autocal.reprojection import model_reprojection_rms
 
 logger = logging.getLogger(__name__)
 
-NUM_INTRINSICS = 4  # fx, fy, cx, cy: the first four parameters of PINHOLE and OPENCV
+NUM_INTRINSICS = 4  # fx, fy, cx, cy: the figures reported, whatever the camera model
 
 
 def covariance_options(refine_distortion: bool) -> pycolmap.BundleAdjustmentOptions:
@@ -50,9 +50,11 @@ def intrinsics_std(reconstruction: pycolmap.Reconstruction, refine_distortion: b
     for camera_id, camera in reconstruction.cameras.items():
         # the lookup is by the address of the camera's parameter block, as the adjuster holds it
         block = covariance.get_other_params_cov(camera.params)
-        if block is None or block.shape[0] < NUM_INTRINSICS:
+        # fx, fy, cx, cy among the model's parameters (SIMPLE_PINHOLE and RADIAL: one focal for both)
+        focal, principal = list(camera.focal_length_idxs()), list(camera.principal_point_idxs())
+        if block is None or block.shape[0] < len(camera.params) or not focal or len(principal) != 2:
             logger.warning("no covariance for camera %d's intrinsics", camera_id)
             stds[camera_id] = unknown
             continue
-        stds[camera_id] = sigma * np.sqrt(np.diag(block)[:NUM_INTRINSICS])
+        stds[camera_id] = sigma * np.sqrt(np.diag(block)[[focal[0], focal[-1], *principal]])
     return stds

@@ -49,6 +49,9 @@ from colmap_autocal.projective.reconstruction import (
 )
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
+from colmap_autocal.stratified.camera_model import CAMERA_MODELS, BundleAdjustment, final_bundle_adjustment
+from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
+from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
 from colmap_autocal.stratified.groups import (
     GroupCalibration,
     calibrate_groups,
@@ -68,7 +71,6 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
-from colmap_autocal.stratified.uncertainty import intrinsics_std
 
 logger = logging.getLogger(__name__)
 
@@ -77,10 +79,6 @@ logger = logging.getLogger(__name__)
 StageProgress = Callable[[str, Progress | None], None]
 StageResult = TypeVar("StageResult", AffineResult, MetricResult)
 
-# Camera model the distortion is refined in: fx, fy, cx, cy, k1, k2, p1, p2.
-DISTORTION_MODEL = "OPENCV"
-
-
 @dataclass(frozen=True)
 class UpgradeOptions:
     """Everything the user can choose about an upgrade; the paper's values by default.
@@ -88,7 +86,11 @@ class UpgradeOptions:
     ``max_nodes`` and ``max_seconds`` are per stage.  ``chirality_points`` selects
     the points whose chiral inequalities bound the plane at infinity ("all", None for
     the camera centres only, an int k for the k best-tracked points; see
-    :func:`colmap_autocal.projective.chirality.select_points`).
+    :func:`colmap_autocal.projective.chirality.select_points`).  ``camera_model``:
+    "auto" (square pixels and zero skew in the metric stage and the bundle adjustment,
+    the aspect ratio freed in the latter when a likelihood-ratio test demands it,
+    :mod:`colmap_autocal.stratified.camera_model`), "square" (never freed) or "free"
+    (the paper's general K in the metric stage, fx and fy in the bundle adjustment).
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -106,8 +108,11 @@ class UpgradeOptions:
     align_to_input: bool = True
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
     text: bool = False  # write the model as text instead of binary
+    camera_model: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.camera_model not in CAMERA_MODELS:
+            raise AutocalError(f"camera_model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
         if self.refine_distortion and not self.bundle_adjust:
             raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
         for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
@@ -117,20 +122,6 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class BundleAdjustment:
-    """pycolmap bundle adjustment of the metric model (intrinsics refined)."""
-
-    rms_before: float  # pixels
-    rms_after: float  # pixels
-    K_before: np.ndarray  # (3, 3)
-    K_after: np.ndarray  # (3, 3)
-    distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
-    camera_model: str
-    seconds: float
-    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,49 +221,9 @@ def _chirality_frames(reconstruction: ProjectiveReconstruction, options: Upgrade
     return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
 
 
-def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool = False) -> pycolmap.BundleAdjustmentOptions:
-    """pycolmap options refining poses and points, the focal lengths and principal point with
-    ``refine_intrinsics``, the distortion with ``refine_distortion``; no summary printed."""
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = refine_intrinsics
-    options.refine_extra_params = refine_distortion
-    options.print_summary = False
-    return options
-
-
-def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> BundleAdjustment:
-    """pycolmap bundle adjustment refining poses, points, focal lengths and principal point.
-
-    With ``refine_distortion`` the camera becomes OPENCV (k1, k2, p1, p2 from zero) and
-    those are refined too.  Modifies ``reconstruction`` in place.
-    """
-    start = time.perf_counter()
-    rms_before = model_reprojection_rms(reconstruction)
-    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
-    K_before = reconstruction.camera(camera_id).calibration_matrix()
-    if refine_distortion:
-        for camera in reconstruction.cameras.values():
-            fx, fy, cx, cy = (float(v) for v in camera.params)
-            camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
-            camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
-    pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
-    camera = reconstruction.camera(camera_id)
-    params = np.asarray(camera.params, float)
-    result = BundleAdjustment(
-        rms_before=rms_before,
-        rms_after=model_reprojection_rms(reconstruction),
-        K_before=K_before,
-        K_after=camera.calibration_matrix(),
-        distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
-        camera_model=camera.model_name,
-        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id],
-        seconds=time.perf_counter() - start,
-    )
-    logger.info(
-        "bundle adjustment: reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
-        result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
-    )
-    return result
+def metric_camera_model(camera_model: str) -> str:
+    """The metric stage's model for the option: the free K for "free", square pixels for "auto" and "square"."""
+    return "free" if camera_model == "free" else "square"
 
 
 def upgrade_observations(
@@ -326,6 +277,7 @@ def upgrade_observations(
     calibrations = calibrate_groups(H_inf, groups, observations.K, lambda H_group, size: _searched(
         "metric", metric_upgrade, progress, H_group, size, options.bounds, epsilon=options.metric_epsilon,
         max_nodes=options.metric_max_nodes, max_seconds=options.metric_max_seconds,
+        camera_model=metric_camera_model(options.camera_model),
     ))
     metric = next(c.metric for c in calibrations if c.metric is not None)
     stage_seconds["metric"] = sum(c.metric.seconds for c in calibrations if c.metric is not None)
@@ -372,7 +324,7 @@ def upgrade_observations(
 
     bundle = None
     if options.bundle_adjust:
-        bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
+        reconstruction, bundle = final_bundle_adjustment(reconstruction, options.refine_distortion, options.camera_model)
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
 

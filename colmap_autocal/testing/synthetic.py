@@ -32,7 +32,7 @@ import pycolmap
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.reprojection import model_reprojection_rms
-from colmap_autocal.stratified.upgrade import bundle_adjustment_options
+from colmap_autocal.stratified.camera_model import bundle_adjustment_options, pycolmap_model, set_camera_model
 from colmap_autocal.testing.render import look_at
 
 logger = logging.getLogger(__name__)
@@ -390,6 +390,7 @@ def wrong_intrinsics_model(
     image_size: tuple[int, int] = (1024, 768),
     principal_point_true: tuple[float, float] | None = None,
     num_points: int = 100,
+    fy_true: float | None = None,
 ) -> tuple[pycolmap.Reconstruction, SyntheticScene]:
     """A user's uncalibrated COLMAP model: true geometry, wrong fixed intrinsics, then BA.
 
@@ -397,11 +398,13 @@ def wrong_intrinsics_model(
     ``principal_point_true``, default the image centre) is written with one wrong
     PINHOLE camera (focal ``f_wrong``, principal point moved by
     ``principal_point_offset`` px along both axes) and bundle-adjusted by pycolmap
-    with all intrinsics held fixed. Returns (wrong model, true scene).
+    with all intrinsics held fixed. ``fy_true`` (default ``f_true``) makes the true
+    pixels non-square. Returns (wrong model, true scene).
     """
     width, height = image_size
     cx, cy = (0.5 * width, 0.5 * height) if principal_point_true is None else principal_point_true
-    K_true = np.array([[f_true, 0.0, cx], [0.0, f_true, cy], [0.0, 0.0, 1.0]])
+    fy = f_true if fy_true is None else fy_true
+    K_true = np.array([[f_true, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     scene = random_scene(num_views, noise_percent, seed, num_points=num_points, image_size=image_size, K=K_true)
 
     model = pycolmap.Reconstruction(scene.reconstruction)
@@ -416,14 +419,19 @@ def wrong_intrinsics_model(
     return model, scene
 
 
-def maximum_likelihood_intrinsics(reconstruction: pycolmap.Reconstruction) -> tuple[np.ndarray, float]:
+def maximum_likelihood_intrinsics(
+    reconstruction: pycolmap.Reconstruction, camera_model: str = "free"
+) -> tuple[np.ndarray, float]:
     """(K, reprojection RMS px) of the maximum-likelihood model: BA of a copy, f and principal point free.
+
+    ``camera_model`` "free": fx and fy (PINHOLE); "square": one focal (SIMPLE_PINHOLE).
 
     Started from a scene's TRUE reconstruction this is the floor the data allow.  Solver
     tolerances far below pycolmap's defaults, so this is the minimum itself, not where
     a default stopping rule happens to stop.
     """
     reconstruction = pycolmap.Reconstruction(reconstruction)
+    set_camera_model(reconstruction, pycolmap_model(camera_model, refine_distortion=False))
     options = bundle_adjustment_options(refine_intrinsics=True)
     solver = options.ceres.solver_options
     solver.gradient_tolerance = solver.function_tolerance = solver.parameter_tolerance = 1e-14

@@ -1,0 +1,193 @@
+"""The final bundle adjustment and its camera model: square pixels unless the data demand an aspect ratio.
+
+Real cameras have square pixels and no skew, and on 10-20 views freeing fx and fy at
+once trades focal accuracy for principal point accuracy; so the final bundle adjustment
+fits one focal length (pycolmap SIMPLE_PINHOLE, or RADIAL with distortion) by default.
+With ``camera_model="auto"`` it then refits the same tracks from that optimum with fx
+and fy apart (PINHOLE; OPENCV with distortion, which also frees the tangential terms
+p1, p2) and keeps the free fit only when a likelihood-ratio test says the data demand
+it: with Gaussian pixel noise of unknown variance, the nested least-squares fits give
+
+    2 ln Lambda = N ln(RSS_square / RSS_free)  ~  chi^2(k)
+
+under the square model, N the number of residual coordinates and k the parameters the
+free model adds (1 per camera, 3 with distortion).  The free fit is kept when
+p < ``TEST_LEVEL``.  The test is local (both fits are local optima of bundle
+adjustment), like the bundle adjustment itself: no certificate is claimed for it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pycolmap
+import scipy.stats
+
+from colmap_autocal.reprojection import model_reprojection_rms, model_residuals
+from colmap_autocal.stratified.uncertainty import intrinsics_std
+
+logger = logging.getLogger(__name__)
+
+CAMERA_MODELS = ("auto", "square", "free")  # the user's choice (--camera-model)
+TEST_LEVEL = 0.01  # significance level at which the aspect ratio is freed
+# pycolmap camera model of each fit, without and with distortion
+SQUARE_MODELS = {False: "SIMPLE_PINHOLE", True: "RADIAL"}
+FREE_MODELS = {False: "PINHOLE", True: "OPENCV"}
+PARAMETER_COUNT = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8}
+
+
+@dataclass(frozen=True)
+class AspectTest:
+    """The likelihood-ratio test between the square and the free bundle adjustment (module docstring)."""
+
+    statistic: float  # 2 ln Lambda = N ln(RSS_square / RSS_free)
+    dof: int  # parameters the free model adds
+    p_value: float  # P(chi^2(dof) >= statistic)
+    level: float  # the free model is kept when p_value < level
+    rss_square: float  # pixels^2
+    rss_free: float
+    num_residuals: int  # N, residual coordinates
+    K_square: np.ndarray  # (3, 3) the square fit's K (first camera)
+    K_free: np.ndarray  # (3, 3) the free fit's K (first camera)
+    chosen: str  # "square" or "free"
+
+
+@dataclass(frozen=True)
+class BundleAdjustment:
+    """pycolmap bundle adjustment of the metric model (intrinsics refined), its figures."""
+
+    rms_before: float  # pixels
+    rms_after: float  # pixels
+    K_before: np.ndarray  # (3, 3)
+    K_after: np.ndarray  # (3, 3)
+    distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
+    camera_model: str
+    seconds: float
+    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
+    aspect_test: AspectTest | None = None  # camera_model "auto": square against free fit
+
+
+def pycolmap_model(camera_model: str, refine_distortion: bool) -> str:
+    """The pycolmap camera model of the fit: "square" or "free" (``auto`` fits both)."""
+    return (SQUARE_MODELS if camera_model == "square" else FREE_MODELS)[refine_distortion]
+
+
+def set_camera_model(reconstruction: pycolmap.Reconstruction, model_name: str) -> None:
+    """Give every camera ``model_name``, keeping its K (square: the mean focal) and its radial terms.
+
+    Modifies ``reconstruction`` in place.  Distortion terms the new model has and the
+    old one lacked start at zero.
+    """
+    for camera in reconstruction.cameras.values():
+        K = camera.calibration_matrix()
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        params = np.asarray(camera.params, float)
+        radial = {"RADIAL": params[3:5], "OPENCV": params[4:6]}.get(camera.model_name, np.zeros(2))
+        f = 0.5 * (fx + fy)
+        camera.model = getattr(pycolmap.CameraModelId, model_name)
+        camera.params = {
+            "SIMPLE_PINHOLE": [f, cx, cy],
+            "RADIAL": [f, cx, cy, *radial],
+            "PINHOLE": [fx, fy, cx, cy],
+            "OPENCV": [fx, fy, cx, cy, *radial, 0.0, 0.0],
+        }[model_name]
+
+
+def residual_sum_of_squares(residuals: np.ndarray) -> tuple[float, int]:
+    """(RSS in pixels^2, number of residual coordinates) of (k, 2) reprojection residuals."""
+    residuals = np.asarray(residuals, float)
+    return float(np.sum(residuals**2)), int(residuals.size)
+
+
+def likelihood_ratio(rss_square: float, rss_free: float, num_residuals: int, dof: int) -> tuple[float, float]:
+    """(2 ln Lambda, p-value) of the nested least-squares fits (module docstring); 0, 1 when nothing is gained."""
+    if not (rss_free > 0.0 and rss_square > rss_free and num_residuals > 0 and dof > 0):
+        return 0.0, 1.0
+    statistic = num_residuals * math.log(rss_square / rss_free)
+    return statistic, float(scipy.stats.chi2.sf(statistic, dof))
+
+
+def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool = False) -> pycolmap.BundleAdjustmentOptions:
+    """pycolmap options refining poses and points, the focal lengths and principal point with
+    ``refine_intrinsics``, the distortion with ``refine_distortion``; no summary printed."""
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = options.refine_principal_point = refine_intrinsics
+    options.refine_extra_params = refine_distortion
+    options.print_summary = False
+    return options
+
+
+def bundle_adjust_model(
+    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, camera_model: str = "free"
+) -> BundleAdjustment:
+    """pycolmap bundle adjustment refining poses, points, focal length(s) and principal point.
+
+    ``camera_model`` "square": one focal length (SIMPLE_PINHOLE, RADIAL with
+    ``refine_distortion``); "free": fx and fy (PINHOLE, OPENCV with k1, k2, p1, p2).
+    Distortion terms start from zero.  Modifies ``reconstruction`` in place.
+    """
+    start = time.perf_counter()
+    rms_before = model_reprojection_rms(reconstruction)
+    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
+    K_before = reconstruction.camera(camera_id).calibration_matrix()
+    set_camera_model(reconstruction, pycolmap_model(camera_model, refine_distortion))
+    pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
+    camera = reconstruction.camera(camera_id)
+    params = np.asarray(camera.params, float)
+    first_extra = 3 if camera_model == "square" else 4
+    result = BundleAdjustment(
+        rms_before=rms_before,
+        rms_after=model_reprojection_rms(reconstruction),
+        K_before=K_before,
+        K_after=camera.calibration_matrix(),
+        distortion=tuple(float(v) for v in params[first_extra:]) if refine_distortion else (),
+        camera_model=camera.model_name,
+        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id],
+        seconds=time.perf_counter() - start,
+    )
+    logger.info(
+        "bundle adjustment (%s): reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
+        result.camera_model, result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
+    )
+    return result
+
+
+def final_bundle_adjustment(
+    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, camera_model: str
+) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
+    """The final bundle adjustment in ``camera_model`` ("auto", "square", "free"): (model, its figures).
+
+    "auto" fits the square model in place, then the free one on a copy started from it,
+    and returns the free fit only when the likelihood-ratio test of
+    :mod:`colmap_autocal.stratified.camera_model` rejects square pixels at TEST_LEVEL;
+    the figures then carry the test (``aspect_test``).
+    """
+    if camera_model != "auto":
+        return reconstruction, bundle_adjust_model(reconstruction, refine_distortion, camera_model)
+    start = time.perf_counter()
+    square = bundle_adjust_model(reconstruction, refine_distortion, "square")
+    free_model = pycolmap.Reconstruction(reconstruction)
+    free = bundle_adjust_model(free_model, refine_distortion, "free")
+    rss_square, num_residuals = residual_sum_of_squares(model_residuals(reconstruction))
+    rss_free, _ = residual_sum_of_squares(model_residuals(free_model))
+    dof = len(reconstruction.cameras) * (PARAMETER_COUNT[free.camera_model] - PARAMETER_COUNT[square.camera_model])
+    statistic, p_value = likelihood_ratio(rss_square, rss_free, num_residuals, dof)
+    chosen = "free" if p_value < TEST_LEVEL else "square"
+    test = AspectTest(
+        statistic=statistic, dof=dof, p_value=p_value, level=TEST_LEVEL, rss_square=rss_square, rss_free=rss_free,
+        num_residuals=num_residuals, K_square=square.K_after, K_free=free.K_after, chosen=chosen,
+    )
+    logger.info(
+        "aspect ratio test: 2 ln Lambda = %.4g on %d dof, p = %.3g: %s (fx/fy of the free fit %.5f)",
+        statistic, dof, p_value, "freed" if chosen == "free" else "square pixels kept",
+        free.K_after[0, 0] / free.K_after[1, 1],
+    )
+    model, bundle = (free_model, free) if chosen == "free" else (reconstruction, square)
+    return model, replace(
+        bundle, rms_before=square.rms_before, K_before=square.K_before, aspect_test=test,
+        seconds=time.perf_counter() - start,
+    )
