@@ -6,7 +6,7 @@ import scipy.stats
 
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report
-from colmap_autocal.stratified.camera_model import likelihood_ratio
+from colmap_autocal.stratified.camera_model import nested_f_test
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.synthetic import maximum_likelihood_intrinsics, wrong_intrinsics_model
 
@@ -14,29 +14,29 @@ VIEWS, POINTS = 10, 250
 FAST = dict(affine_max_seconds=10.0, metric_max_seconds=5.0, bundle_adjust=True)
 
 
-def test_likelihood_ratio_of_nested_fits_has_its_null_distribution():
-    """Linear least squares with Gaussian noise, the nested model true: 2 ln Lambda is chi^2(1), so about 1 % of
-    draws fall below p = 0.01; a real extra effect gives p far below it."""
-    rng = np.random.default_rng(0)
-    n = 400
+def _nested_fits(rng, n, effect):
+    """RSS of y = a + b x (+ effect * z) + noise fitted without and with z, and the big model's residual dof."""
     A = np.column_stack([np.ones(n), rng.standard_normal(n)])
-    extra = rng.standard_normal(n)
+    z = rng.standard_normal(n)
+    y = A @ [1.0, 2.0] + effect * z + rng.standard_normal(n)
+    B = np.column_stack([A, z])
+    rss = [np.sum((y - M @ np.linalg.lstsq(M, y, rcond=None)[0]) ** 2) for M in (A, B)]
+    return rss[0], rss[1], n - B.shape[1]
+
+
+def test_nested_f_test_has_its_null_distribution():
+    """Linear least squares with Gaussian noise, the nested model true: p is uniform, so about 1 % of draws fall
+    below 0.01; a real extra effect gives p far below it; a fit that gains nothing gives (0, 1)."""
+    rng = np.random.default_rng(0)
     p_null = []
-    for _ in range(2000):
-        y = A @ [1.0, 2.0] + rng.standard_normal(n)
-        rss_small = np.sum((y - A @ np.linalg.lstsq(A, y, rcond=None)[0]) ** 2)
-        B = np.column_stack([A, extra])
-        rss_big = np.sum((y - B @ np.linalg.lstsq(B, y, rcond=None)[0]) ** 2)
-        p_null.append(likelihood_ratio(rss_small, rss_big, n, 1)[1])
-    rejected = np.mean(np.array(p_null) < 0.01)
-    assert 0.004 < rejected < 0.02, rejected
+    for _ in range(3000):
+        rss_small, rss_big, dof_residual = _nested_fits(rng, 60, 0.0)
+        p_null.append(nested_f_test(rss_small, rss_big, 1, dof_residual)[1])
+    assert 0.005 < np.mean(np.array(p_null) < 0.01) < 0.017
     assert scipy.stats.kstest(p_null, "uniform").pvalue > 1e-3
-    y = A @ [1.0, 2.0] + 0.3 * extra + rng.standard_normal(n)
-    rss_small = np.sum((y - A @ np.linalg.lstsq(A, y, rcond=None)[0]) ** 2)
-    B = np.column_stack([A, extra])
-    rss_big = np.sum((y - B @ np.linalg.lstsq(B, y, rcond=None)[0]) ** 2)
-    assert likelihood_ratio(rss_small, rss_big, n, 1)[1] < 1e-6
-    assert likelihood_ratio(100.0, 100.0, n, 1) == (0.0, 1.0)
+    rss_small, rss_big, dof_residual = _nested_fits(rng, 400, 0.5)
+    assert nested_f_test(rss_small, rss_big, 1, dof_residual)[1] < 1e-6
+    assert nested_f_test(100.0, 100.0, 1, 50) == (0.0, 1.0)
 
 
 def _errors(K, K_true):
@@ -46,13 +46,13 @@ def _errors(K, K_true):
 
 def test_square_truth_keeps_square_pixels_and_is_no_less_accurate():
     """f = 1000 px both axes, noise 0.512 px: "auto" keeps one focal (SIMPLE_PINHOLE), its K is the square
-    model's maximum-likelihood K, and over two scenes its focal error is no larger than the free model's
-    (the mean of fx's and fy's) and its principal point error no larger but for 5 % of scatter (both models
-    fix it equally well here: 0.643 against 0.641 px on three scenes of 12 views).  At the 1 % level a square
-    truth is freed in 1 % of scenes by design: seed 1 of this protocol is such a false alarm (2 ln Lambda 7.6,
-    p = 0.0057, fx/fy of the free fit 1.0005), so seeds 0 and 2 (p = 0.77 and 0.51) are the ones tested."""
+    model's maximum-likelihood K, within 3 of its own 1-sigma of the truth, and over two scenes its focal error
+    is no larger than the free model's (the mean of fx's and fy's).  Seeds 0 and 1, the first two: F-test
+    p = 0.79 and 0.011 (the chi^2 form N ln(RSS ratio), with the variance biased low by the points' parameters,
+    would give 0.0057 for seed 1 and free it).  The principal point is as well fixed by either model on such
+    scenes (per scene either can be nearer); bench/bench_camera_model.py measures it over many."""
     square_errors, free_errors = [], []
-    for seed in (0, 2):
+    for seed in range(2):
         model, scene = wrong_intrinsics_model(VIEWS, 0.1, seed=seed, num_points=POINTS, principal_point_true=(530, 400))
         observations = observations_from_reconstruction(model)
         auto = upgrade_observations(observations, UpgradeOptions(**FAST))
@@ -64,12 +64,13 @@ def test_square_truth_keeps_square_pixels_and_is_no_less_accurate():
         assert free.bundle_adjustment.camera_model == "PINHOLE" and free.bundle_adjustment.aspect_test is None
         K_ml, _ = maximum_likelihood_intrinsics(scene.reconstruction, "square")
         assert np.max(np.abs(auto.K - K_ml)) < 0.05  # pixels: the local fit reached the square ML
+        std = auto.bundle_adjustment.K_std  # fx, fy, cx, cy; one focal: fx's and fy's are equal
+        assert std[0] == std[1] and np.all(std > 0)
+        assert np.all(np.abs(auto.K[[0, 1, 0, 1], [0, 1, 2, 2]] - scene.K[[0, 1, 0, 1], [0, 1, 2, 2]]) < 3 * std)
         e_auto, e_free = _errors(auto.K, scene.K), _errors(free.K, scene.K)
-        square_errors.append([e_auto[0], e_auto[2]])
-        free_errors.append([(e_free[0] + e_free[1]) / 2, e_free[2]])
-        assert e_auto[0] < 2e-3 and e_auto[2] < 5.0
-    square_mean, free_mean = np.mean(square_errors, axis=0), np.mean(free_errors, axis=0)
-    assert square_mean[0] <= free_mean[0] and square_mean[1] <= 1.05 * free_mean[1], (square_mean, free_mean)
+        square_errors.append(e_auto[0])
+        free_errors.append((e_free[0] + e_free[1]) / 2)
+    assert np.mean(square_errors) <= np.mean(free_errors), (square_errors, free_errors)
 
 
 def test_non_square_truth_frees_the_aspect_ratio_and_recovers_both_focals():

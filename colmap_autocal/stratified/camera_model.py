@@ -5,13 +5,19 @@ once trades focal accuracy for principal point accuracy; so the final bundle adj
 fits one focal length (pycolmap SIMPLE_PINHOLE, or RADIAL with distortion) by default.
 With ``camera_model="auto"`` it then refits the same tracks from that optimum with fx
 and fy apart (PINHOLE; OPENCV with distortion, which also frees the tangential terms
-p1, p2) and keeps the free fit only when a likelihood-ratio test says the data demand
-it: with Gaussian pixel noise of unknown variance, the nested least-squares fits give
+p1, p2) and keeps the free fit only when the data demand it.  The test is the F form of
+the likelihood-ratio test of nested least-squares fits under Gaussian pixel noise of
+unknown variance:
 
-    2 ln Lambda = N ln(RSS_square / RSS_free)  ~  chi^2(k)
+    F = ((RSS_square - RSS_free) / k) / (RSS_free / (N - p))  ~  F(k, N - p)
 
-under the square model, N the number of residual coordinates and k the parameters the
-free model adds (1 per camera, 3 with distortion).  The free fit is kept when
+under the square model, N the number of residual coordinates, k the parameters the free
+model adds (1 per camera, 3 with distortion) and p the free fit's parameters (3 per
+point, 6 per image, the intrinsics, less the 7 of the similarity gauge).  The plain
+likelihood ratio N ln(RSS_square / RSS_free) ~ chi^2(k) divides by the maximum-likelihood
+variance RSS / N, which a bundle adjustment biases low by (N - p) / N (Neyman-Scott: the
+points are parameters that grow with the data; 0.6 on real tracks, which would inflate
+the statistic by 1.6); the F form uses the unbiased variance.  The free fit is kept when
 p < ``TEST_LEVEL``.  The test is local (both fits are local optima of bundle
 adjustment), like the bundle adjustment itself: no certificate is claimed for it.
 """
@@ -19,7 +25,6 @@ adjustment), like the bundle adjustment itself: no certificate is claimed for it
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, replace
 
@@ -42,11 +47,12 @@ PARAMETER_COUNT = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8}
 
 @dataclass(frozen=True)
 class AspectTest:
-    """The likelihood-ratio test between the square and the free bundle adjustment (module docstring)."""
+    """The F-test between the square and the free bundle adjustment (module docstring)."""
 
-    statistic: float  # 2 ln Lambda = N ln(RSS_square / RSS_free)
-    dof: int  # parameters the free model adds
-    p_value: float  # P(chi^2(dof) >= statistic)
+    statistic: float  # F = ((RSS_square - RSS_free) / dof) / (RSS_free / dof_residual)
+    dof: int  # k, parameters the free model adds
+    dof_residual: int  # N - p of the free fit
+    p_value: float  # P(F(dof, dof_residual) >= statistic)
     level: float  # the free model is kept when p_value < level
     rss_square: float  # pixels^2
     rss_free: float
@@ -103,12 +109,19 @@ def residual_sum_of_squares(residuals: np.ndarray) -> tuple[float, int]:
     return float(np.sum(residuals**2)), int(residuals.size)
 
 
-def likelihood_ratio(rss_square: float, rss_free: float, num_residuals: int, dof: int) -> tuple[float, float]:
-    """(2 ln Lambda, p-value) of the nested least-squares fits (module docstring); 0, 1 when nothing is gained."""
-    if not (rss_free > 0.0 and rss_square > rss_free and num_residuals > 0 and dof > 0):
+def free_fit_parameters(reconstruction: pycolmap.Reconstruction) -> int:
+    """p of a bundle adjustment of ``reconstruction``: 3 per point, 6 per registered image, every camera's
+    parameters, less the 7 of the similarity gauge."""
+    intrinsics = sum(PARAMETER_COUNT[camera.model_name] for camera in reconstruction.cameras.values())
+    return 3 * reconstruction.num_points3D() + 6 * reconstruction.num_reg_images() + intrinsics - 7
+
+
+def nested_f_test(rss_square: float, rss_free: float, dof: int, dof_residual: int) -> tuple[float, float]:
+    """(F, p-value) of nested least-squares fits (module docstring); (0, 1) when the free fit gains nothing."""
+    if not (rss_free > 0.0 and rss_square > rss_free and dof > 0 and dof_residual > 0):
         return 0.0, 1.0
-    statistic = num_residuals * math.log(rss_square / rss_free)
-    return statistic, float(scipy.stats.chi2.sf(statistic, dof))
+    statistic = (rss_square - rss_free) / dof / (rss_free / dof_residual)
+    return statistic, float(scipy.stats.f.sf(statistic, dof, dof_residual))
 
 
 def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool = False) -> pycolmap.BundleAdjustmentOptions:
@@ -162,7 +175,7 @@ def final_bundle_adjustment(
     """The final bundle adjustment in ``camera_model`` ("auto", "square", "free"): (model, its figures).
 
     "auto" fits the square model in place, then the free one on a copy started from it,
-    and returns the free fit only when the likelihood-ratio test of
+    and returns the free fit only when the F-test of
     :mod:`colmap_autocal.stratified.camera_model` rejects square pixels at TEST_LEVEL;
     the figures then carry the test (``aspect_test``).
     """
@@ -175,15 +188,17 @@ def final_bundle_adjustment(
     rss_square, num_residuals = residual_sum_of_squares(model_residuals(reconstruction))
     rss_free, _ = residual_sum_of_squares(model_residuals(free_model))
     dof = len(reconstruction.cameras) * (PARAMETER_COUNT[free.camera_model] - PARAMETER_COUNT[square.camera_model])
-    statistic, p_value = likelihood_ratio(rss_square, rss_free, num_residuals, dof)
+    dof_residual = num_residuals - free_fit_parameters(free_model)
+    statistic, p_value = nested_f_test(rss_square, rss_free, dof, dof_residual)
     chosen = "free" if p_value < TEST_LEVEL else "square"
     test = AspectTest(
-        statistic=statistic, dof=dof, p_value=p_value, level=TEST_LEVEL, rss_square=rss_square, rss_free=rss_free,
-        num_residuals=num_residuals, K_square=square.K_after, K_free=free.K_after, chosen=chosen,
+        statistic=statistic, dof=dof, dof_residual=dof_residual, p_value=p_value, level=TEST_LEVEL,
+        rss_square=rss_square, rss_free=rss_free, num_residuals=num_residuals, K_square=square.K_after,
+        K_free=free.K_after, chosen=chosen,
     )
     logger.info(
-        "aspect ratio test: 2 ln Lambda = %.4g on %d dof, p = %.3g: %s (fx/fy of the free fit %.5f)",
-        statistic, dof, p_value, "freed" if chosen == "free" else "square pixels kept",
+        "aspect ratio test: F = %.4g on (%d, %d) dof, p = %.3g: %s (fx/fy of the free fit %.5f)",
+        statistic, dof, dof_residual, p_value, "freed" if chosen == "free" else "square pixels kept",
         free.K_after[0, 0] / free.K_after[1, 1],
     )
     model, bundle = (free_model, free) if chosen == "free" else (reconstruction, square)
