@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from test_metric import IMAGE, homographies
 
 from colmap_autocal.errors import AutocalError
@@ -131,3 +132,30 @@ def test_square_pure_translation_is_rejected():
     H = np.array([s * np.eye(3) for s in (1.0, 2.0, 0.5, 1.5)])
     with pytest.raises(AutocalError, match="do not fix the calibration"):
         metric_upgrade(H, IMAGE)
+
+
+def _one_axis(rng, axis, noise=0.0):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    rotations = [Rotation.from_rotvec(angle * axis).as_matrix() for angle in (0.0, 0.3, -0.5, 0.8, 1.1, 0.6)]
+    return homographies(rng, 6, K=K_SQUARE, noise=noise, rotations=rotations)
+
+
+def test_rotations_about_a_vertical_axis_fix_a_square_pixel_K():
+    """The castle's motion (every rotation axis within 5 degrees of the camera's tilted y axis): critical for the
+    free K (the family K (I + mu a a^T) K^T changes fy and cy), not for square pixels, where it would change the
+    aspect ratio."""
+    axis = (0.013, 0.984, -0.18)
+    with pytest.raises(AutocalError, match="fix the calibration"):
+        metric_upgrade(_one_axis(np.random.default_rng(30), axis), IMAGE, camera_model="free")
+    result = metric_upgrade(_one_axis(np.random.default_rng(30), axis), IMAGE)
+    assert result.certified
+    np.testing.assert_allclose(result.K, K_SQUARE, rtol=1e-6, atol=1e-6 * 1000)
+    noisy = metric_upgrade(_one_axis(np.random.default_rng(31), axis, noise=1e-3), IMAGE)
+    assert noisy.certified and abs(noisy.K[0, 0] / 1000 - 1) < 0.01
+    assert np.hypot(*(noisy.K[:2, 2] - K_SQUARE[:2, 2])) < 10.0
+
+
+def test_rotations_about_the_optical_axis_stay_critical_for_square_pixels():
+    """K (I + mu e3 e3^T) K^T is the DIAC of a square-pixel K with f / sqrt(1 + mu): the focal stays free."""
+    with pytest.raises(AutocalError, match="fix the calibration"):
+        metric_upgrade(_one_axis(np.random.default_rng(32), (0.0, 0.0, 1.0)), IMAGE)
