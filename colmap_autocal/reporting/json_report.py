@@ -146,6 +146,7 @@ def upgrade_report(result) -> dict:
     metric["focal_uncertainty"] = _number(result.metric.focal_uncertainty)
     metric["message"] = result.metric.message
     metric["scope"] = result.metric.scope
+    metric["camera_model"] = result.metric.camera_model
     bundle = result.bundle_adjustment
     report = {
         "K": jsonable(result.K),
