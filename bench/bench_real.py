@@ -108,8 +108,9 @@ def main() -> None:
     for label, K, kind in rows:
         print(f"  {label:<40} {errors(K, truth)}  [{kind} target {within(K, truth, TARGETS[kind])}]")
     decision = "aspect ratio freed" if test["chosen"] == "free" else "square pixels kept"
-    print(f"aspect ratio test: 2 ln Lambda = {test['statistic']:.4g} on {test['dof']} dof over {test['num_residuals']} "
-          f"residuals (RSS {test['rss_square']:.2f} -> {test['rss_free']:.2f} px^2), p = {test['p_value']:.3g}: {decision}")
+    print(f"aspect ratio test: F = {test['statistic']:.4g} on ({test['dof']}, {test['dof_residual']}) dof, "
+          f"{test['num_residuals']} residuals (RSS {test['rss_square']:.2f} -> {test['rss_free']:.2f} px^2), "
+          f"p = {test['p_value']:.3g}: {decision}")
     affine, metric = report["affine"], report["metric"]
     root = affine["history"][0] if affine["history"] else [math.nan] * 4
     print(f"affine stage: root lower bound {root[1]:.3g} (upper {root[2]:.3g}), {affine['nodes']} nodes, "

@@ -111,7 +111,7 @@ class MetricResult:
     sdp_seconds: float = 0.0  # Clarabel time in those SDPs (part of solver_seconds)
     message: str = ""  # empty, or why the result deserves a second look
     scope: str = ""  # the region the certificate holds for: the intrinsics ranges, resolved
-    camera_model: str = "free"  # "square" (fx = fy, no skew) or "free": the K the certificate ranges over
+    camera_model: str = "square"  # "square" (fx = fy, no skew) or "free": the K the certificate ranges over
 
     @property
     def gap(self) -> float:
