@@ -140,6 +140,8 @@ def upgrade_report(result) -> dict:
     affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
     affine["frames_searched"] = len(result.affine.frame_searches)
     affine["view_scaling"] = result.affine.view_scaling
+    affine["view_reference"] = jsonable(result.affine.view_reference)
+    affine["passes"] = result.affine.passes
     metric = _stage(result.metric, options.metric_epsilon)
     metric["K_normalized"] = jsonable(result.metric.K_normalized)
     metric["omega"] = jsonable(result.metric.omega)

@@ -132,6 +132,8 @@ class AffineResult:
     history: tuple[Progress, ...] = field(default=())
     frame_searches: tuple[FrameSearch, ...] = field(default=())
     view_scaling: str = "determinant"  # the weighting of the views in (13), see affine_upgrade
+    view_reference: np.ndarray | None = None  # (3,) the p at which "determinant" scaled the views
+    passes: int = 1  # searches run, each reweighted at the previous one's plane (stratified.upgrade)
 
     @property
     def gap(self) -> float:
@@ -362,6 +364,7 @@ def affine_upgrade(
     progress: Callable[[Progress], None] | None = None,
     view_scaling: str = "determinant",
     pairs: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
 ) -> AffineResult:
     """The globally optimal plane at infinity of (13) over the chirality regions ``frames``.
 
@@ -381,7 +384,8 @@ def affine_upgrade(
     ``pairs`` (M, 2): the pairs of views (r, j) of one camera whose modulus constraints
     make (13) when the model holds several cameras
     (:func:`colmap_autocal.stratified.modulus.pair_modulus_coefficients`); None: every
-    view with the first, the paper's (13).
+    view with the first, the paper's (13).  ``reference`` (3,): the p at which
+    "determinant" scales the views instead of the first frame's :func:`reference_plane`.
     """
     start = time.perf_counter()
     if not frames:
@@ -392,8 +396,10 @@ def affine_upgrade(
         coefficients = modulus_coefficients(reconstruction.cameras)
     else:
         coefficients = pair_modulus_coefficients(reconstruction.cameras, pairs)
+    view_reference = None
     if view_scaling == "determinant":
-        coefficients = scale_views(coefficients, reference_plane(frames[0])[:3])
+        view_reference = reference_plane(frames[0])[:3] if reference is None else np.asarray(reference, dtype=float)
+        coefficients = scale_views(coefficients, view_reference)
     problems = [FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon) for frame in frames]
     # Search the frame with the best local optimum first, and hand the incumbent on:
     # a later frame then only has to prove that it holds nothing below it.
@@ -468,4 +474,5 @@ def affine_upgrade(
         history=best.result.history,
         frame_searches=tuple(searches),
         view_scaling=view_scaling,
+        view_reference=view_reference,
     )

@@ -78,6 +78,11 @@ logger = logging.getLogger(__name__)
 # then None once when the stage is over.
 StageProgress = Callable[[str, Progress | None], None]
 StageResult = TypeVar("StageResult", AffineResult, MetricResult)
+# Reweighting of the affine stage (_affine_stage): at most this many searches, stopping
+# when the plane moves by less than this (relative).  On the castle photos the second
+# pass moves the plane by 0.015, the third by 8e-5, which moves K by less than 0.1 px.
+REWEIGHT_PASSES = 4
+REWEIGHT_TOLERANCE = 1e-4
 
 @dataclass(frozen=True)
 class UpgradeOptions:
@@ -109,6 +114,7 @@ class UpgradeOptions:
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
     text: bool = False  # write the model as text instead of binary
     camera_model: str = "auto"
+    affine_reweight: bool = True  # scale the views at the found plane and search again (_affine_stage)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -221,6 +227,38 @@ def _chirality_frames(reconstruction: ProjectiveReconstruction, options: Upgrade
     return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
 
 
+def _affine_stage(
+    projective: ProjectiveReconstruction, frames, options: UpgradeOptions, pairs: np.ndarray | None,
+    progress: StageProgress | None,
+) -> AffineResult:
+    """The affine stage, reweighted: each pass scales the views at the previous pass's plane.
+
+    The determinant weighting (docs/design.md 5.3) is exact at the true plane and fixed
+    before the search at a proxy, the chirality region's Chebyshev centre; with
+    ``options.affine_reweight`` the search runs again with the weights at the plane it
+    found, until the plane moves by less than REWEIGHT_TOLERANCE (a fixed point, where
+    the weights are the returned plane's own) or after REWEIGHT_PASSES searches.  Each
+    pass is certified for its own weights; the result is the last pass's, its seconds
+    and nodes those of every pass, ``view_reference`` its weights' plane.
+    """
+    def search(reference):
+        return _searched(
+            "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
+            refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
+            pairs=pairs, reference=reference,
+        )
+
+    affine = search(None)
+    seconds, nodes, passes = affine.seconds, affine.nodes, 1
+    while options.affine_reweight and affine.certified and passes < REWEIGHT_PASSES:
+        p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
+        if np.linalg.norm(p - affine.view_reference) <= REWEIGHT_TOLERANCE * max(1.0, np.linalg.norm(p)):
+            break
+        affine = search(p)
+        seconds, nodes, passes = seconds + affine.seconds, nodes + affine.nodes, passes + 1
+    return replace(affine, seconds=seconds, nodes=nodes, passes=passes)
+
+
 def metric_camera_model(camera_model: str) -> str:
     """The metric stage's model for the option: the free K for "free", square pixels for "auto" and "square"."""
     return "free" if camera_model == "free" else "square"
@@ -263,11 +301,7 @@ def upgrade_observations(
     frames = _chirality_frames(projective, options)
     stage_seconds["chirality"] = time.perf_counter() - clock
 
-    affine = _searched(
-        "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
-        refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
-        pairs=modulus_pairs(groups),
-    )
+    affine = _affine_stage(projective, frames, options, modulus_pairs(groups), progress)
     stage_seconds["affine"] = affine.seconds
     if not affine.certified:  # affine_upgrade has logged it already
         warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
