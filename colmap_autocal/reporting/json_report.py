@@ -140,12 +140,15 @@ def upgrade_report(result) -> dict:
     affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
     affine["frames_searched"] = len(result.affine.frame_searches)
     affine["view_scaling"] = result.affine.view_scaling
+    affine["view_reference"] = jsonable(result.affine.view_reference)
+    affine["passes"] = result.affine.passes
     metric = _stage(result.metric, options.metric_epsilon)
     metric["K_normalized"] = jsonable(result.metric.K_normalized)
     metric["omega"] = jsonable(result.metric.omega)
     metric["focal_uncertainty"] = _number(result.metric.focal_uncertainty)
     metric["message"] = result.metric.message
     metric["scope"] = result.metric.scope
+    metric["camera_model"] = result.metric.camera_model
     bundle = result.bundle_adjustment
     report = {
         "K": jsonable(result.K),
@@ -180,6 +183,7 @@ def upgrade_report(result) -> dict:
             "K_after": jsonable(bundle.K_after),
             "K_std_pixels": jsonable(bundle.K_std),
             "camera_model": bundle.camera_model,
+            "aspect_test": None if bundle.aspect_test is None else jsonable(bundle.aspect_test),
             "distortion": list(bundle.distortion),
             "seconds": float(bundle.seconds),
         },

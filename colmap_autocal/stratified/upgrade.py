@@ -49,6 +49,9 @@ from colmap_autocal.projective.reconstruction import (
 )
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
+from colmap_autocal.stratified.camera_model import CAMERA_MODELS, BundleAdjustment, final_bundle_adjustment
+from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
+from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
 from colmap_autocal.stratified.groups import (
     GroupCalibration,
     calibrate_groups,
@@ -68,7 +71,6 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
-from colmap_autocal.stratified.uncertainty import intrinsics_std
 
 logger = logging.getLogger(__name__)
 
@@ -76,10 +78,11 @@ logger = logging.getLogger(__name__)
 # then None once when the stage is over.
 StageProgress = Callable[[str, Progress | None], None]
 StageResult = TypeVar("StageResult", AffineResult, MetricResult)
-
-# Camera model the distortion is refined in: fx, fy, cx, cy, k1, k2, p1, p2.
-DISTORTION_MODEL = "OPENCV"
-
+# Reweighting of the affine stage (_affine_stage): at most this many searches, stopping
+# when the plane moves by less than this (relative).  On the castle photos the second
+# pass moves the plane by 0.015, the third by 8e-5, which moves K by less than 0.1 px.
+REWEIGHT_PASSES = 4
+REWEIGHT_TOLERANCE = 1e-4
 
 @dataclass(frozen=True)
 class UpgradeOptions:
@@ -88,7 +91,11 @@ class UpgradeOptions:
     ``max_nodes`` and ``max_seconds`` are per stage.  ``chirality_points`` selects
     the points whose chiral inequalities bound the plane at infinity ("all", None for
     the camera centres only, an int k for the k best-tracked points; see
-    :func:`colmap_autocal.projective.chirality.select_points`).
+    :func:`colmap_autocal.projective.chirality.select_points`).  ``camera_model``:
+    "auto" (square pixels and zero skew in the metric stage and the bundle adjustment,
+    the aspect ratio freed in the latter when a likelihood-ratio test demands it,
+    :mod:`colmap_autocal.stratified.camera_model`), "square" (never freed) or "free"
+    (the paper's general K in the metric stage, fx and fy in the bundle adjustment).
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -106,8 +113,12 @@ class UpgradeOptions:
     align_to_input: bool = True
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
     text: bool = False  # write the model as text instead of binary
+    camera_model: str = "auto"
+    affine_reweight: bool = True  # scale the views at the found plane and search again (_affine_stage)
 
     def __post_init__(self) -> None:
+        if self.camera_model not in CAMERA_MODELS:
+            raise AutocalError(f"camera_model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
         if self.refine_distortion and not self.bundle_adjust:
             raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
         for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
@@ -117,20 +128,6 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class BundleAdjustment:
-    """pycolmap bundle adjustment of the metric model (intrinsics refined)."""
-
-    rms_before: float  # pixels
-    rms_after: float  # pixels
-    K_before: np.ndarray  # (3, 3)
-    K_after: np.ndarray  # (3, 3)
-    distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
-    camera_model: str
-    seconds: float
-    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,60 +227,41 @@ def _chirality_frames(reconstruction: ProjectiveReconstruction, options: Upgrade
     return quasi_affine_frames(reconstruction, point_subset=options.chirality_points, delta=delta)
 
 
-def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool = False) -> pycolmap.BundleAdjustmentOptions:
-    """pycolmap options refining poses and points, the focal lengths and principal point with
-    ``refine_intrinsics``, the distortion with ``refine_distortion``; no summary printed."""
-    options = pycolmap.BundleAdjustmentOptions()
-    options.refine_focal_length = options.refine_principal_point = refine_intrinsics
-    options.refine_extra_params = refine_distortion
-    options.print_summary = False
-    return options
+def _affine_stage(
+    projective: ProjectiveReconstruction, frames, options: UpgradeOptions, pairs: np.ndarray | None,
+    progress: StageProgress | None,
+) -> AffineResult:
+    """The affine stage, reweighted: each pass scales the views at the previous pass's plane.
 
-
-def bundle_adjust_model(
-    reconstruction: pycolmap.Reconstruction,
-    refine_distortion: bool,
-    *,
-    covariance: bool = True,
-    function_tolerance: float = 0.0,
-) -> BundleAdjustment:
-    """pycolmap bundle adjustment refining poses, points, focal lengths and principal point.
-
-    With ``refine_distortion`` the camera becomes OPENCV (k1, k2, p1, p2 from zero) and
-    those are refined too.  Modifies ``reconstruction`` in place.  ``covariance=False``
-    skips the intrinsics' 1-sigma (K_std NaN: about as costly as the adjustment itself);
-    ``function_tolerance`` is Ceres' (relative cost change to stop at; pycolmap's 0 runs on
-    to its gradient tolerance).
+    The determinant weighting (docs/design.md 5.3) is exact at the true plane and fixed
+    before the search at a proxy, the chirality region's Chebyshev centre; with
+    ``options.affine_reweight`` the search runs again with the weights at the plane it
+    found, until the plane moves by less than REWEIGHT_TOLERANCE (a fixed point, where
+    the weights are the returned plane's own) or after REWEIGHT_PASSES searches.  Each
+    pass is certified for its own weights; the result is the last pass's, its seconds
+    and nodes those of every pass, ``view_reference`` its weights' plane.
     """
-    start = time.perf_counter()
-    rms_before = model_reprojection_rms(reconstruction)
-    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
-    K_before = reconstruction.camera(camera_id).calibration_matrix()
-    if refine_distortion:
-        for camera in reconstruction.cameras.values():
-            fx, fy, cx, cy = (float(v) for v in camera.params)
-            camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
-            camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
-    options = bundle_adjustment_options(True, refine_distortion)
-    options.ceres.solver_options.function_tolerance = function_tolerance
-    pycolmap.bundle_adjustment(reconstruction, options)
-    camera = reconstruction.camera(camera_id)
-    params = np.asarray(camera.params, float)
-    result = BundleAdjustment(
-        rms_before=rms_before,
-        rms_after=model_reprojection_rms(reconstruction),
-        K_before=K_before,
-        K_after=camera.calibration_matrix(),
-        distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
-        camera_model=camera.model_name,
-        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id] if covariance else np.full(4, np.nan),
-        seconds=time.perf_counter() - start,
-    )
-    logger.info(
-        "bundle adjustment: reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
-        result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
-    )
-    return result
+    def search(reference):
+        return _searched(
+            "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
+            refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
+            pairs=pairs, reference=reference,
+        )
+
+    affine = search(None)
+    seconds, nodes, passes = affine.seconds, affine.nodes, 1
+    while options.affine_reweight and affine.certified and passes < REWEIGHT_PASSES:
+        p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
+        if np.linalg.norm(p - affine.view_reference) <= REWEIGHT_TOLERANCE * max(1.0, np.linalg.norm(p)):
+            break
+        affine = search(p)
+        seconds, nodes, passes = seconds + affine.seconds, nodes + affine.nodes, passes + 1
+    return replace(affine, seconds=seconds, nodes=nodes, passes=passes)
+
+
+def metric_camera_model(camera_model: str) -> str:
+    """The metric stage's model for the option: the free K for "free", square pixels for "auto" and "square"."""
+    return "free" if camera_model == "free" else "square"
 
 
 def upgrade_observations(
@@ -323,11 +301,7 @@ def upgrade_observations(
     frames = _chirality_frames(projective, options)
     stage_seconds["chirality"] = time.perf_counter() - clock
 
-    affine = _searched(
-        "affine", affine_upgrade, progress, projective, frames, epsilon=options.affine_epsilon,
-        refine=options.affine_refine, max_nodes=options.affine_max_nodes, max_seconds=options.affine_max_seconds,
-        pairs=modulus_pairs(groups),
-    )
+    affine = _affine_stage(projective, frames, options, modulus_pairs(groups), progress)
     stage_seconds["affine"] = affine.seconds
     if not affine.certified:  # affine_upgrade has logged it already
         warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
@@ -337,6 +311,7 @@ def upgrade_observations(
     calibrations = calibrate_groups(H_inf, groups, observations.K, lambda H_group, size: _searched(
         "metric", metric_upgrade, progress, H_group, size, options.bounds, epsilon=options.metric_epsilon,
         max_nodes=options.metric_max_nodes, max_seconds=options.metric_max_seconds,
+        camera_model=metric_camera_model(options.camera_model),
     ))
     metric = next(c.metric for c in calibrations if c.metric is not None)
     stage_seconds["metric"] = sum(c.metric.seconds for c in calibrations if c.metric is not None)
@@ -383,7 +358,7 @@ def upgrade_observations(
 
     bundle = None
     if options.bundle_adjust:
-        bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
+        reconstruction, bundle = final_bundle_adjustment(reconstruction, options.refine_distortion, options.camera_model)
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
 
