@@ -33,6 +33,7 @@ from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import (
     EPILOG,
+    add_camera_arguments,
     add_search_arguments,
     add_undistort_arguments,
     failed_checks,
@@ -164,8 +165,7 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
                         help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
     parser.add_argument("--refine-distortion", action="store_true",
                         help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
-    parser.add_argument("--single-camera", action="store_true",
-                        help="treat the model's several COLMAP cameras as one physical camera")
+    add_camera_arguments(parser)
     parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
     parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
                         help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")

@@ -14,6 +14,7 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
+from colmap_autocal.stratified.groups import GROUP_BY
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
@@ -59,15 +60,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--refine-distortion", action="store_true",
         help="with --bundle-adjust: also refine radial and tangential distortion (OPENCV camera)",
     )
-    parser.add_argument(
-        "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
-    )
+    add_camera_arguments(parser)
     parser.add_argument("--text", action="store_true", help="write the model as text files instead of binary")
     parser.add_argument(
         "--largest", action="store_true", help="a folder of sub-models: upgrade only the one with the most images"
     )
     add_undistort_arguments(parser)
-    parser.add_argument("--image-path", metavar="DIR", help="the model's images (for --undistort-to)")
+    parser.add_argument("--image-path", metavar="DIR", help="the model's images (for --undistort-to, --group-by exif)")
     parser.set_defaults(func=run_command)
 
 
@@ -81,6 +80,18 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
     parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
     parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+
+
+def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
+    """--single-camera and --group-by: which images are one physical camera (shared by upgrade and run)."""
+    parser.add_argument(
+        "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
+    )
+    parser.add_argument(
+        "--group-by", choices=GROUP_BY, default="camera",
+        help="what the images of one physical camera share: its COLMAP camera id (default), the image's folder, "
+        "its size, or its EXIF make, model and focal length (reads the images); one K per group",
+    )
 
 
 def add_undistort_arguments(parser: argparse.ArgumentParser) -> None:
@@ -127,6 +138,8 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
         bundle_adjust=args.bundle_adjust,
         refine_distortion=args.refine_distortion,
         single_camera=args.single_camera,
+        group_by=getattr(args, "group_by", "camera"),  # compare has no --group-by
+        image_path=Path(args.image_path) if getattr(args, "image_path", None) else None,
         text=args.text,
         **limits,
     )
@@ -147,6 +160,27 @@ def _stage_line(name: str, stage, epsilon: float) -> str:
     )
 
 
+def _group_note(group) -> str:
+    """', folder left' for a group formed by --group-by other than camera; '' otherwise."""
+    return f", {group.key}" if group.group_by not in ("camera", "single") else ""
+
+
+def _std_line(result: UpgradeResult) -> list[str]:
+    """The 1-sigma of every camera's bundle-adjusted fx, fy, cx, cy (none without bundle adjustment)."""
+    bundle = result.bundle_adjustment
+    if bundle is None:
+        return []
+    lines = []
+    for camera in bundle.cameras:
+        label = f"camera {camera.camera_id} " if len(bundle.cameras) > 1 else ""
+        fx, fy, cx, cy = camera.K_std
+        lines.append(
+            f"  1-sigma {label}(bundle adjustment covariance, noise {bundle.sigma_pixels:.3g} px): fx {fx:.3f}  "
+            f"fy {fy:.3f}  cx {cx:.3f}  cy {cy:.3f}"
+        )
+    return lines
+
+
 def summary(result: UpgradeResult) -> str:
     K = result.K
     lines = [
@@ -158,10 +192,12 @@ def summary(result: UpgradeResult) -> str:
         lines[1] = f"  {len(result.cameras)} cameras, K of each (pixels; skew dropped: COLMAP cameras have none):"
         for calibration, K in zip(result.cameras, result.K_written):
             status = "certified" if calibration.certified else calibration.message or "NOT certified"
+            group = calibration.group
             lines.append(
-                f"    camera {calibration.group.camera_id} ({len(calibration.group.views)} images): fx {K[0, 0]:.3f}  "
+                f"    camera {group.camera_id} ({len(group.views)} images{_group_note(group)}): fx {K[0, 0]:.3f}  "
                 f"fy {K[1, 1]:.3f}  cx {K[0, 2]:.3f}  cy {K[1, 2]:.3f}  [{status}]"
             )
+    lines += _std_line(result)
     bundle = result.bundle_adjustment
     if bundle is not None:
         Kc = result.K_certified
@@ -193,6 +229,8 @@ def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     options = options_from_args(args)
+    if options.group_by == "exif" and options.image_path is None:
+        raise AutocalError("--group-by exif needs the model's images: --image-path DIR")
     check_output_path(args.input, args.output)
     if args.report is not None:
         check_report_path(args.report, args.input, args.output)

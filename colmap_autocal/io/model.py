@@ -232,9 +232,11 @@ def build_reconstruction(
     return reconstruction
 
 
+# Written beside COLMAP's files: each camera's K with its 1-sigma and certificate (reporting/json_report.py).
+MODEL_METADATA_FILE = "autocal_cameras.json"
 MODEL_FILES = frozenset(
     f"{stem}.{ext}" for stem in ("cameras", "images", "points3D", "rigs", "frames") for ext in ("bin", "txt")
-)
+) | {MODEL_METADATA_FILE}
 
 
 def _check_output(output_dir: Path, source: Path | None) -> None:
@@ -270,8 +272,11 @@ def write_reconstruction(
     *,
     source: str | Path | None = None,
     text: bool = False,
+    extra_files: dict[str, str] | None = None,
 ) -> pycolmap.Reconstruction:
     """Write any pycolmap model to ``output_dir`` atomically (e.g. after bundle adjustment).
+
+    ``extra_files`` (name -> text, names of MODEL_FILES) are written with it, in the same swap.
 
     The model is written into a temporary sibling folder and renamed into place,
     so a reader never sees half a model. An existing output folder is replaced
@@ -287,6 +292,8 @@ def write_reconstruction(
             reconstruction.write_text(str(staging))
         else:
             reconstruction.write_binary(str(staging))
+        for name, content in (extra_files or {}).items():
+            (staging / name).write_text(content)
 
     replace_folder(output_dir, fill)
     logger.info(

@@ -58,7 +58,7 @@ from colmap_autocal.io.ply import export_ply, model_arrays
 from colmap_autocal.pipeline import colmap as sfm
 from colmap_autocal.projective.incremental import observations_from_database
 from colmap_autocal.reporting.html_report import ReportData, write_report
-from colmap_autocal.reporting.json_report import jsonable, upgrade_report, write_json_atomic
+from colmap_autocal.reporting.json_report import jsonable, model_files, upgrade_report, write_json_atomic
 from colmap_autocal.reprojection import model_reprojection_errors
 from colmap_autocal.stratified.submodels import SubmodelResult, sibling_submodels, submodel_entry, upgrade_folders
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, upgrade_observations
@@ -274,11 +274,15 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         match_log_to_model(log, observations.image_names, skip_unknown=options.skip_missing_poses)
 
     progress.step("stratified upgrade", 0, 1)
-    upgrade = upgrade_observations(observations, options.upgrade, progress.search)
+    upgrade_options = options.upgrade if options.upgrade.image_path else replace(options.upgrade, image_path=paths["images"])
+    upgrade = upgrade_observations(observations, upgrade_options, progress.search)
     progress.step("stratified upgrade", 1, 1)
     stage_seconds["upgrade"] = upgrade.seconds
     upgrade = replace(upgrade, input_path=input_path, output_path=paths["sparse"])
-    write_reconstruction(upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text)
+    write_reconstruction(
+        upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text,
+        extra_files=model_files(upgrade),
+    )
 
     errors_before = _projective_errors(upgrade) if source == "database.db" else _model_errors(input_path)
     errors_after = model_reprojection_errors(upgrade.reconstruction)

@@ -84,16 +84,38 @@ def _k_entries(K) -> list[float | None]:
     return [K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]
 
 
+def _with_std(value, std) -> str:
+    """'value &plusmn; std' (2 decimals), or the value alone when the std is unknown."""
+    return _num(value, 2) + ("" if std is None else f" &plusmn; {_num(std, 2)}")
+
+
+def _bounds_text(bounds: dict | None) -> str:
+    return ", ".join(f"{html.escape(str(k))} &isin; [{float(v[0]):.4g}, {float(v[1]):.4g}]"
+                     for k, v in (bounds or {}).items() if isinstance(v, (list, tuple)) and len(v) == 2)
+
+
 def cameras_and_submodels(report: dict) -> str:
-    """Tables of the physical cameras (when several) and of the sub-models (when several); '' otherwise."""
+    """Tables of the physical cameras (when several: each K with its 1-sigma, certificate and search region)
+    and of the sub-models (when several); '' otherwise."""
     parts = []
     cameras = report.get("cameras") or []
     if len(cameras) > 1:
-        rows = [[_num(c["camera_id"]), _num(c["num_images"])] + [_num(v, 2) for v in _k_entries(c["K"])[:4]]
-                + [_badge(bool(c["certified"])), html.escape(c.get("message") or "")] for c in cameras]
-        parts.append("<h3>Cameras (one K each, one plane at infinity)</h3>" + _table(
-            ["camera", "images", "f<sub>x</sub>", "f<sub>y</sub>", "c<sub>x</sub>", "c<sub>y</sub>", "certificate",
-             "message"], rows, "numbers"))
+        rows = []
+        for c in cameras:
+            std = c.get("K_std_pixels") or [None] * 4
+            certified_K = _k_entries(c.get("K_certified"))
+            rows.append(
+                [_num(c["camera_id"]), html.escape(c.get("group_key") or ""), _num(c["num_images"])]
+                + [_with_std(v, e) for v, e in zip(_k_entries(c["K"])[:4], std)]
+                + [", ".join(_num(v, 2) for v in certified_K[:4]), _badge(bool(c["certified"])),
+                   _bounds_text(c.get("intrinsics_bounds_pixels")), html.escape(c.get("message") or "")]
+            )
+        parts.append(
+            "<h3>Cameras (one K each, one plane at infinity)</h3><p>Written K (pixels) &plusmn; 1-sigma of the final "
+            "bundle adjustment's covariance; the metric stage's certified f<sub>x</sub>, f<sub>y</sub>, "
+            "c<sub>x</sub>, c<sub>y</sub>; the search region its certificate holds for.</p>"
+            + _table(["camera", "images of", "images", "f<sub>x</sub>", "f<sub>y</sub>", "c<sub>x</sub>",
+                      "c<sub>y</sub>", "certified K", "certificate", "search region", "message"], rows, "numbers"))
     submodels = report.get("submodels") or []
     if len(submodels) > 1:
         rows = [[html.escape(s["name"]), _num(s["registered_images"]), _badge(bool(s["certified"])),
@@ -105,16 +127,25 @@ def cameras_and_submodels(report: dict) -> str:
 
 def intrinsics_section(report: dict) -> str:
     bundle = report.get("bundle_adjustment")
-    columns = [("input model (COLMAP's guess)", report.get("input_K")),
-               ("certified optimum (metric stage)", report.get("K_certified"))]
-    if bundle is not None:
-        columns.append(("after bundle adjustment (written)", bundle.get("K_after")))
+    cameras = report.get("cameras") or []
+    if len(cameras) > 1:  # each camera's K and 1-sigma are in the cameras table
+        k_table = ""
     else:
-        columns.append(("written model", report.get("K")))
-    names = ["f<sub>x</sub>", "f<sub>y</sub>", "c<sub>x</sub>", "c<sub>y</sub>", "skew"]
-    values = [_k_entries(K) for _, K in columns]
-    rows = [[names[i]] + [_num(v[i], 2) for v in values] for i in range(5)]
-    k_table = _table(["pixels"] + [html.escape(c) for c, _ in columns], rows, "numbers")
+        columns = [("input model (COLMAP's guess)", report.get("input_K")),
+                   ("certified optimum (metric stage)", report.get("K_certified"))]
+        if bundle is not None:
+            columns.append(("after bundle adjustment (written)", bundle.get("K_after")))
+        else:
+            columns.append(("written model", report.get("K")))
+        names = ["f<sub>x</sub>", "f<sub>y</sub>", "c<sub>x</sub>", "c<sub>y</sub>", "skew"]
+        values = [_k_entries(K) for _, K in columns]
+        std = (bundle or {}).get("K_std_pixels")
+        rows = [[names[i]] + [_num(v[i], 2) for v in values] for i in range(5)]
+        header = ["pixels"] + [html.escape(c) for c, _ in columns]
+        if std is not None:
+            header.append("1-sigma (bundle adjustment)")
+            rows = [row + [_num(std[i], 2) if i < 4 else "&ndash;"] for i, row in enumerate(rows)]
+        k_table = _table(header, rows, "numbers")
     stage_rows = []
     for stage in ("affine", "metric"):
         s = report.get(stage) or {}
@@ -125,9 +156,8 @@ def intrinsics_section(report: dict) -> str:
         ])
     certificate = _table(["stage", "certificate", "lower bound", "upper bound", "gap", "tolerance", "nodes",
                           "seconds", "stopped by"], stage_rows, "numbers")
-    bounds = report.get("intrinsics_bounds_pixels") or {}
-    bounds_text = ", ".join(f"{html.escape(str(k))} &isin; [{float(v[0]):.4g}, {float(v[1]):.4g}]"
-                            for k, v in bounds.items() if isinstance(v, (list, tuple)) and len(v) == 2)
+    bounds_text = _bounds_text(report.get("intrinsics_bounds_pixels")) or (
+        "per camera, in the cameras table" if len(cameras) > 1 else "")
     plane = report.get("plane_at_infinity")
     plane_text = "" if plane is None else ", ".join(_num(v, 6) for v in plane)
     verdict = _badge(bool(report.get("certified")))

@@ -22,6 +22,7 @@ import numpy as np
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.io.files import write_text_atomic
+from colmap_autocal.io.model import MODEL_METADATA_FILE
 
 # Convergence histories longer than this are thinned (first and last kept) for the report.
 MAX_HISTORY_POINTS = 500
@@ -111,26 +112,56 @@ def _outliers(result) -> dict | None:
     }
 
 
-def _cameras(result) -> list[dict]:
-    """One entry per physical camera (stratified/groups.py): its written K, the metric stage's and certificate."""
+def _camera_adjustments(result) -> dict:
+    """camera_id -> the bundle adjustment's CameraAdjustment ({} when it did not run)."""
+    bundle = result.bundle_adjustment
+    return {} if bundle is None else {c.camera_id: c for c in bundle.cameras}
+
+
+def camera_entries(result) -> list[dict]:
+    """One entry per physical camera (stratified/groups.py): what it is, its written K with the 1-sigma of the
+    final bundle adjustment, the metric stage's K and certificate, and the search region it holds for."""
     entries = []
+    adjustments = _camera_adjustments(result)
     for calibration, K_written in zip(result.cameras, result.K_written):
-        metric = calibration.metric
+        group, metric = calibration.group, calibration.metric
+        adjusted = adjustments.get(group.camera_id)
         entries.append({
-            "camera_id": calibration.group.camera_id,
-            "input_camera_ids": list(calibration.group.input_camera_ids),
-            "num_images": len(calibration.group.views),
-            "image_size": list(calibration.group.image_size),
+            "camera_id": group.camera_id,
+            "input_camera_ids": list(group.input_camera_ids),
+            "group_by": group.group_by,
+            "group_key": group.key,
+            "num_images": len(group.views),
+            "image_size": list(group.image_size),
             "K": jsonable(K_written),
+            "K_std_pixels": None if adjusted is None else jsonable(adjusted.K_std),
             "K_certified": None if metric is None else jsonable(metric.K),
             "certified": calibration.certified,
             "metric": None if metric is None else {
                 "lower_bound": _number(metric.lower_bound), "upper_bound": _number(metric.upper_bound),
                 "nodes": int(metric.nodes), "stop_reason": metric.stop_reason, "message": metric.message,
+                "scope": metric.scope,
             },
+            "bundle_adjustment": None if adjusted is None else {
+                "K_before": jsonable(adjusted.K_before), "K_after": jsonable(adjusted.K_after),
+                "K_std_pixels": jsonable(adjusted.K_std),
+            },
+            "intrinsics_bounds_pixels": jsonable(result.options.bounds.resolved(group.image_size)),
             "message": calibration.message,
         })
     return entries
+
+
+def model_metadata(result) -> dict:
+    """What the written model folder carries beside its COLMAP files (MODEL_METADATA_FILE): each camera's
+    K, 1-sigma and certificate, so the intrinsics' uncertainty travels with the model."""
+    return {
+        "description": "colmap-autocal: per COLMAP camera, K (pixels), the 1-sigma of fx, fy, cx, cy from the final "
+        "bundle adjustment's covariance (null without one), the metric stage's certified K and its certificate",
+        "certified": bool(result.certified),
+        "cameras": camera_entries(result),
+        "versions": versions(),
+    }
 
 
 def upgrade_report(result) -> dict:
@@ -147,6 +178,8 @@ def upgrade_report(result) -> dict:
     metric["message"] = result.metric.message
     metric["scope"] = result.metric.scope
     bundle = result.bundle_adjustment
+    # The one-camera fields describe the first view's camera: given only when it is the model's only camera.
+    one_camera = len(result.cameras) <= 1
     report = {
         "K": jsonable(result.K),
         "plane_at_infinity": jsonable(result.plane_at_infinity),
@@ -156,11 +189,11 @@ def upgrade_report(result) -> dict:
         "metric": metric,
         "seconds": float(result.seconds),
         "certified": bool(result.certified),
-        "K_certified": jsonable(result.K_certified),
-        "cameras": _cameras(result),
-        "skew": float(result.skew),
-        "skew_fraction": float(result.skew / result.K_certified[0, 0]),
-        "image_size": list(result.image_size),
+        "K_certified": jsonable(result.K_certified) if one_camera else None,
+        "cameras": camera_entries(result),
+        "skew": float(result.skew) if one_camera else None,
+        "skew_fraction": float(result.skew / result.K_certified[0, 0]) if one_camera else None,
+        "image_size": list(result.image_size) if one_camera else None,
         "num_images": int(result.num_images),
         "num_points": int(result.num_points),
         "num_observations": int(result.num_observations),
@@ -176,9 +209,12 @@ def upgrade_report(result) -> dict:
         else {
             "rms_before": _number(bundle.rms_before),
             "rms_after": _number(bundle.rms_after),
-            "K_before": jsonable(bundle.K_before),
-            "K_after": jsonable(bundle.K_after),
-            "K_std_pixels": jsonable(bundle.K_std),
+            "K_before": jsonable(bundle.K_before) if one_camera else None,
+            "K_after": jsonable(bundle.K_after) if one_camera else None,
+            "K_std_pixels": jsonable(bundle.K_std) if one_camera else None,
+            "sigma_pixels": _number(bundle.sigma_pixels),
+            "num_residuals": int(bundle.num_residuals),
+            "num_parameters": int(bundle.num_parameters),
             "camera_model": bundle.camera_model,
             "distortion": list(bundle.distortion),
             "seconds": float(bundle.seconds),
@@ -188,15 +224,23 @@ def upgrade_report(result) -> dict:
         "input": None if result.input_path is None else str(result.input_path),
         "output": None if result.output_path is None else str(result.output_path),
         "options": jsonable(options),
-        "intrinsics_bounds_pixels": jsonable(options.bounds.resolved(result.image_size)),
+        "intrinsics_bounds_pixels": jsonable(options.bounds.resolved(result.image_size)) if one_camera else None,
         "versions": versions(),
     }
     return report
 
 
-def write_json_atomic(path: str | Path, data: Any) -> None:
-    """Write ``data`` as strict JSON (NaN and inf as null) to ``path`` atomically."""
+def json_text(data: Any) -> str:
+    """``data`` as strict JSON (NaN and inf as null), matrices and history rows one per line."""
     text = json.dumps(jsonable(data), indent=2, allow_nan=False)
-    # Matrices and history rows one per line: the file stays short and readable.
-    text = _NUMBER_LIST.sub(lambda match: "[" + re.sub(r"\s*,\s*", ", ", match.group(1)) + "]", text) + "\n"
-    write_text_atomic(path, text)
+    return _NUMBER_LIST.sub(lambda match: "[" + re.sub(r"\s*,\s*", ", ", match.group(1)) + "]", text) + "\n"
+
+
+def write_json_atomic(path: str | Path, data: Any) -> None:
+    """Write ``data`` as strict JSON (:func:`json_text`) to ``path`` atomically."""
+    write_text_atomic(path, json_text(data))
+
+
+def model_files(result) -> dict[str, str]:
+    """The files a written metric model carries beside COLMAP's (io/model.py MODEL_METADATA_FILE)."""
+    return {MODEL_METADATA_FILE: json_text(model_metadata(result))}

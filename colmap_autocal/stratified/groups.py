@@ -13,21 +13,26 @@ conjugate to a rotation only when K_j = K_1.  So:
   calibrated, transferred from another group through its reference r:
   omega_1 ~ H_r^-1 omega_g H_r^-T (H_r maps the first view's image to r's).
 
-Groups are COLMAP camera ids: two ids are two cameras even when their parameters are
-equal (COLMAP writes one starting guess for every folder of one image size), unless
-the user says they are one (``single_camera``).  A group too small or whose motion
-does not fix its K keeps its input K, with a message.
+Groups are COLMAP camera ids by default: two ids are two cameras even when their
+parameters are equal (COLMAP writes one starting guess for every folder of one image
+size), unless the user says they are one (``single_camera``).  When the ids are wrong
+(COLMAP's default of one camera per image, or one camera for several folders) the
+images can be grouped instead by their folder (the image name's directory part), their
+size, or their EXIF camera (make, model, focal length and size; :mod:`colmap_autocal.io.exif`).
+A group too small or whose motion does not fix its K keeps its input K, with a message.
 """
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
 from typing import Callable
 
 import numpy as np
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.exif import exif_camera_keys
 from colmap_autocal.io.model import Observations
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.stratified.metric import MetricResult
@@ -37,16 +42,21 @@ logger = logging.getLogger(__name__)
 
 # Views of one camera its DIAC search needs: two relative rotations about different axes.
 MIN_GROUP_VIEWS = 3
+# What images of one physical camera share (``group_by``): the COLMAP camera id, the image name's folder,
+# the image size, or the EXIF camera (make, model, focal length) and size.
+GROUP_BY = ("camera", "folder", "size", "exif")
 
 
 @dataclass(frozen=True, eq=False)
 class CameraGroup:
     """The images of one physical camera."""
 
-    camera_id: int  # the COLMAP camera id written for it (its first input id)
-    input_camera_ids: tuple[int, ...]  # the input ids it stands for (several only with single_camera)
+    camera_id: int  # the COLMAP camera id written for it (see group_camera_ids)
+    input_camera_ids: tuple[int, ...]  # the input ids its images had
     views: np.ndarray  # (m_g,) image indices, ascending; views[0] is the group's reference r_g
     image_size: tuple[int, int]  # width, height
+    group_by: str = "camera"  # one of GROUP_BY ("single" for single_camera)
+    key: str = ""  # what its images share: "camera 3", "folder left", "size 1024x768", "exif Canon EOS 5D f=50mm 1024x768"
 
 
 @dataclass(frozen=True, eq=False)
@@ -64,25 +74,61 @@ class GroupCalibration:
         return self.metric is not None and self.metric.certified
 
 
-def camera_groups(observations: Observations, single_camera: bool) -> tuple[CameraGroup, ...]:
-    """Images grouped by COLMAP camera id (one group with ``single_camera``), the first view's group first.
+def image_keys(
+    observations: Observations, group_by: str, image_path: str | Path | None = None
+) -> tuple[str, ...]:
+    """(m,) what each image shares with the others of its physical camera, by ``group_by`` (GROUP_BY)."""
+    sizes = [f"{int(w)}x{int(h)}" for w, h in np.asarray(observations.image_sizes)]
+    if group_by == "camera":
+        return tuple(f"camera {int(c)}" for c in observations.camera_ids)
+    if group_by == "folder":
+        return tuple(f"folder {PurePosixPath(name).parent}" for name in observations.image_names)
+    if group_by == "size":
+        return tuple(f"size {size}" for size in sizes)
+    if group_by == "exif":
+        if image_path is None:
+            raise AutocalError("grouping by EXIF needs the images: image_path (CLI: --image-path)", observations.source)
+        exif = exif_camera_keys(image_path, observations.image_names)
+        return tuple(f"exif {camera} {size}" for camera, size in zip(exif, sizes))
+    raise AutocalError(f"group_by must be one of {', '.join(GROUP_BY)}, got {group_by!r}")
+
+
+def group_camera_ids(input_ids: list[tuple[int, ...]]) -> list[int]:
+    """The COLMAP camera id written for each group (``input_ids``: each group's input ids, ascending).
+
+    Each group's first input id when no input id is shared by two groups (grouping by
+    camera, or merging whole cameras), so the ids stay the user's; else 1..G in order.
+    """
+    flat = [c for ids in input_ids for c in ids]
+    return [ids[0] for ids in input_ids] if len(flat) == len(set(flat)) else list(range(1, len(input_ids) + 1))
+
+
+def camera_groups(
+    observations: Observations, single_camera: bool, group_by: str = "camera", image_path: str | Path | None = None
+) -> tuple[CameraGroup, ...]:
+    """Images grouped by ``group_by`` (:func:`image_keys`; one group with ``single_camera``), the first view's first.
 
     AutocalError when one group's images differ in size.
     """
     ids = np.asarray(observations.camera_ids)
-    labels = np.zeros(len(ids), np.int64) if single_camera else np.unique(ids, return_inverse=True)[1]
+    keys = ("all images",) * len(ids) if single_camera else image_keys(observations, group_by, image_path)
+    labels = np.unique(np.array(keys, dtype=object), return_inverse=True)[1].reshape(-1)
+    order = sorted(set(labels.tolist()), key=lambda g: int(np.flatnonzero(labels == g)[0]))
+    views_of = [np.flatnonzero(labels == label) for label in order]
+    input_ids = [tuple(sorted(set(int(c) for c in ids[views]))) for views in views_of]
     groups = []
-    for label in sorted(set(labels.tolist()), key=lambda g: int(np.flatnonzero(labels == g)[0])):
-        views = np.flatnonzero(labels == label)
+    for views, inputs, camera_id in zip(views_of, input_ids, group_camera_ids(input_ids)):
         sizes = np.unique(np.asarray(observations.image_sizes)[views], axis=0)
-        input_ids = tuple(sorted(set(int(c) for c in ids[views])))
         if len(sizes) != 1:
             raise AutocalError(
-                f"camera(s) {list(input_ids)} are taken for one physical camera but their images have different "
-                f"sizes {sizes.tolist()}",
+                f"the images of {keys[views[0]]} (COLMAP camera(s) {list(inputs)}) are taken for one physical camera "
+                f"but have different sizes {sizes.tolist()}",
                 observations.source,
             )
-        groups.append(CameraGroup(int(ids[views[0]]), input_ids, views, (int(sizes[0][0]), int(sizes[0][1]))))
+        groups.append(CameraGroup(
+            camera_id, inputs, views, (int(sizes[0][0]), int(sizes[0][1])),
+            "single" if single_camera else group_by, keys[views[0]],
+        ))
     return tuple(groups)
 
 

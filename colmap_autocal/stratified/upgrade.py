@@ -47,9 +47,11 @@ from colmap_autocal.projective.reconstruction import (
     projective_reconstruction,
     restrict_observations,
 )
+from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.groups import (
+    GROUP_BY,
     GroupCalibration,
     calibrate_groups,
     camera_groups,
@@ -68,7 +70,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
-from colmap_autocal.stratified.uncertainty import intrinsics_std
+from colmap_autocal.stratified.uncertainty import intrinsics_uncertainty
 
 logger = logging.getLogger(__name__)
 
@@ -88,7 +90,9 @@ class UpgradeOptions:
     ``max_nodes`` and ``max_seconds`` are per stage.  ``chirality_points`` selects
     the points whose chiral inequalities bound the plane at infinity ("all", None for
     the camera centres only, an int k for the k best-tracked points; see
-    :func:`colmap_autocal.projective.chirality.select_points`).
+    :func:`colmap_autocal.projective.chirality.select_points`).  ``group_by`` says what
+    the images of one physical camera share (:data:`colmap_autocal.stratified.groups.GROUP_BY`;
+    ``single_camera`` makes them all one); ``image_path`` is where the images are, for "exif".
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -102,6 +106,8 @@ class UpgradeOptions:
     bundle_adjust: bool = False
     refine_distortion: bool = False
     single_camera: bool = False
+    group_by: str = "camera"
+    image_path: Path | None = None
     chirality_points: None | str | int = "all"
     align_to_input: bool = True
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
@@ -110,6 +116,13 @@ class UpgradeOptions:
     def __post_init__(self) -> None:
         if self.refine_distortion and not self.bundle_adjust:
             raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
+        if self.group_by not in GROUP_BY:
+            raise AutocalError(f"group_by must be one of {', '.join(GROUP_BY)}, got {self.group_by!r}")
+        if self.single_camera and self.group_by != "camera":
+            raise AutocalError(
+                f"single_camera makes all images one camera; it cannot be combined with group_by={self.group_by!r} "
+                "(CLI: --single-camera or --group-by, not both)"
+            )
         for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
             value = getattr(self, name)
             if not value > 0:
@@ -120,8 +133,23 @@ class UpgradeOptions:
 
 
 @dataclass(frozen=True)
+class CameraAdjustment:
+    """One camera's intrinsics before and after the bundle adjustment, with their 1-sigma."""
+
+    camera_id: int
+    K_before: np.ndarray  # (3, 3)
+    K_after: np.ndarray  # (3, 3)
+    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
+
+
+@dataclass(frozen=True)
 class BundleAdjustment:
-    """pycolmap bundle adjustment of the metric model (intrinsics refined)."""
+    """pycolmap bundle adjustment of the metric model (intrinsics refined).
+
+    ``K_before``, ``K_after`` and ``K_std`` are the first view's camera's; ``cameras``
+    has every camera's.  ``sigma_pixels`` is the residual noise estimate the 1-sigma are
+    scaled by (degrees-of-freedom corrected, :mod:`colmap_autocal.stratified.uncertainty`).
+    """
 
     rms_before: float  # pixels
     rms_after: float  # pixels
@@ -131,6 +159,10 @@ class BundleAdjustment:
     camera_model: str
     seconds: float
     K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
+    cameras: tuple[CameraAdjustment, ...] = ()
+    sigma_pixels: float = float("nan")
+    num_residuals: int = 0
+    num_parameters: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,37 +272,52 @@ def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool =
     return options
 
 
-def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> BundleAdjustment:
-    """pycolmap bundle adjustment refining poses, points, focal lengths and principal point.
+def bundle_adjust_model(
+    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, first_camera_id: int | None = None
+) -> BundleAdjustment:
+    """pycolmap bundle adjustment refining poses, points, focal lengths and principal points.
 
-    With ``refine_distortion`` the camera becomes OPENCV (k1, k2, p1, p2 from zero) and
-    those are refined too.  Modifies ``reconstruction`` in place.
+    With ``refine_distortion`` the cameras become OPENCV (k1, k2, p1, p2 from zero) and
+    those are refined too.  Every camera is refined and gets its 1-sigma; the top-level
+    figures are ``first_camera_id``'s (default: the smallest id).  Modifies
+    ``reconstruction`` in place.
     """
     start = time.perf_counter()
     rms_before = model_reprojection_rms(reconstruction)
-    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
-    K_before = reconstruction.camera(camera_id).calibration_matrix()
+    camera_id = min(reconstruction.cameras.keys()) if first_camera_id is None else first_camera_id
+    K_before = {cid: camera.calibration_matrix() for cid, camera in reconstruction.cameras.items()}
     if refine_distortion:
         for camera in reconstruction.cameras.values():
             fx, fy, cx, cy = (float(v) for v in camera.params)
             camera.model = getattr(pycolmap.CameraModelId, DISTORTION_MODEL)
             camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
-    pycolmap.bundle_adjustment(reconstruction, bundle_adjustment_options(True, refine_distortion))
+    ba_options = bundle_adjustment_options(True, refine_distortion)
+    pycolmap.bundle_adjustment(reconstruction, ba_options)
+    uncertainty = intrinsics_uncertainty(reconstruction, ba_options)
+    cameras = tuple(
+        CameraAdjustment(cid, K_before[cid], reconstruction.camera(cid).calibration_matrix(), uncertainty.std[cid])
+        for cid in sorted(reconstruction.cameras)
+    )
+    first = next(c for c in cameras if c.camera_id == camera_id)
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
     result = BundleAdjustment(
         rms_before=rms_before,
         rms_after=model_reprojection_rms(reconstruction),
-        K_before=K_before,
-        K_after=camera.calibration_matrix(),
+        K_before=first.K_before,
+        K_after=first.K_after,
         distortion=tuple(float(v) for v in params[4:]) if refine_distortion else (),
         camera_model=camera.model_name,
-        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id],
+        K_std=first.K_std,
         seconds=time.perf_counter() - start,
+        cameras=cameras,
+        sigma_pixels=uncertainty.sigma,
+        num_residuals=uncertainty.num_residuals,
+        num_parameters=uncertainty.num_parameters,
     )
     logger.info(
         "bundle adjustment: reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
-        result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
+        result.rms_before, result.rms_after, first.K_before[0, 0], result.K_after[0, 0],
     )
     return result
 
@@ -290,7 +337,7 @@ def upgrade_observations(
     start = time.perf_counter()
     warnings: list[str] = []
     stage_seconds: dict[str, float] = {}
-    for group in camera_groups(observations, options.single_camera):
+    for group in camera_groups(observations, options.single_camera, options.group_by, options.image_path):
         options.bounds.resolved(group.image_size)  # impossible ranges for an image fail here, before any numerics
 
     clock = time.perf_counter()
@@ -305,7 +352,7 @@ def upgrade_observations(
             f"{rejection.num_points_dropped} points and {rejection.num_images_dropped} images"
         )
     observations = restrict_observations(observations, rejection)  # the tracks every later stage uses
-    groups = camera_groups(observations, options.single_camera)
+    groups = camera_groups(observations, options.single_camera, options.group_by, options.image_path)
     image_size = groups[0].image_size
 
     clock = time.perf_counter()
@@ -372,7 +419,7 @@ def upgrade_observations(
 
     bundle = None
     if options.bundle_adjust:
-        bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
+        bundle = bundle_adjust_model(reconstruction, options.refine_distortion, groups[0].camera_id)
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
 
@@ -437,5 +484,7 @@ def upgrade_model(
     check_output_path(input_path, output_dir)
     observations = read_input(input_path, single_camera=options.single_camera)
     result = upgrade_observations(observations, options, progress)
-    write_reconstruction(result.reconstruction, output_dir, source=observations.source, text=options.text)
+    write_reconstruction(
+        result.reconstruction, output_dir, source=observations.source, text=options.text, extra_files=model_files(result)
+    )
     return replace(result, seconds=time.perf_counter() - start, output_path=Path(output_dir))
