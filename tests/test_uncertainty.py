@@ -14,6 +14,7 @@ import pycolmap
 import pytest
 
 from colmap_autocal.io.model import observations_from_reconstruction
+from colmap_autocal.reporting.html_report import cameras_and_submodels
 from colmap_autocal.reporting.json_report import upgrade_report
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
 from colmap_autocal.testing.multi_camera import multi_camera_model
@@ -138,6 +139,9 @@ def test_the_report_gives_every_cameras_std():
         np.testing.assert_allclose(entry["bundle_adjustment"]["K_std_pixels"], camera.K_std)
         np.testing.assert_allclose(entry["K"], camera.K_after)
         assert np.all(np.abs(_intrinsics(camera.K_after) - _intrinsics(K_true)) < 5 * camera.K_std)
+    page = cameras_and_submodels(report)  # the HTML report's cameras table: each K with its 1-sigma
+    for camera in result.bundle_adjustment.cameras:
+        assert f"{camera.K_after[0, 0]:.2f} &plusmn; {camera.K_std[0]:.2f}" in page
     # several cameras: the one-camera fields at the top level would describe only the first
     assert report["bundle_adjustment"]["K_std_pixels"] is None and report["image_size"] is None
     assert report["bundle_adjustment"]["sigma_pixels"] == pytest.approx(result.bundle_adjustment.sigma_pixels)
