@@ -351,7 +351,8 @@ def colmap_incremental(
     options = pycolmap.IncrementalPipelineOptions()
     options.ba_refine_focal_length = True
     options.ba_refine_principal_point = False
-    options.min_model_size = MIN_REGISTERED_IMAGES
+    if hasattr(options, "min_model_size"):  # pycolmap >= 4.2; 4.1's global mapper has no such option
+        options.min_model_size = MIN_REGISTERED_IMAGES
     options.random_seed = seed
     options.extract_colors = image_dir is not None
     progress = progress or (lambda stage, done, total: None)
@@ -408,7 +409,8 @@ def colmap_global(
     progress("global mapping", 0, 1)
     options = pycolmap.GlobalPipelineOptions()
     options.random_seed = seed
-    options.min_model_size = MIN_REGISTERED_IMAGES
+    if hasattr(options, "min_model_size"):  # pycolmap >= 4.2; 4.1's global mapper has no such option
+        options.min_model_size = MIN_REGISTERED_IMAGES
     models = pycolmap.global_mapping(
         local_database, output_dir if image_dir is None else Path(image_dir), output_dir / "sparse", options
     )
