@@ -10,6 +10,9 @@ import colmap_autocal
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.testing.handeye_scenes import ball_scene
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 TRUE_PARAMS = [520.0, 520.0, 338.0, 228.0]  # fx, fy, cx, cy of a 640 x 480 camera, 18 px / 12 px off centre
 
 

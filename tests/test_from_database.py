@@ -151,6 +151,7 @@ def test_two_view_and_resection_geometry():
     np.testing.assert_allclose(y[:, :2] / y[:, 2:], x[2], atol=1e-9)
 
 
+@pytest.mark.pycolmap_api
 def test_bad_databases_give_one_line_errors(tmp_path):
     with pytest.raises(AutocalError, match="no such database file") as error:
         read_input(tmp_path / "missing.db")
@@ -249,6 +250,7 @@ def test_unverified_and_small_pairs_are_ignored(tmp_path):
     assert kept == {(1, 3), (1, 4), (2, 3), (2, 4)}
 
 
+@pytest.mark.pycolmap_api
 def test_database_verified_by_colmap(tmp_path):
     # pycolmap's own synthetic database, matches verified by COLMAP (CALIBRATED/UNCALIBRATED configs,
     # rigs and frames, COLMAP's pair order).
@@ -360,6 +362,7 @@ def test_committed_pages_in_the_wal_file_are_read_by_the_projective_sfm(wal_data
     assert {p.name: _digest(p) for p in path.parent.iterdir()} == before
 
 
+@pytest.mark.pycolmap_api
 def test_committed_pages_in_the_wal_file_reach_the_mapper(wal_database, tmp_path):
     scene, path = wal_database
     result = colmap_incremental(path, tmp_path / "incremental")

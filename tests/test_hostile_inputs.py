@@ -85,6 +85,7 @@ def test_a_forged_points_count_fails_fast_and_small_in_a_child_process(good_mode
     assert int(peak_kb) < 500 * 1024
 
 
+@pytest.mark.pycolmap_api
 @pytest.mark.parametrize("name", ["cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"])
 def test_empty_and_truncated_binary_files_are_named(good_model, tmp_path, name, cli, one_line_error):
     model = _copy(good_model, tmp_path)
@@ -125,6 +126,7 @@ def test_trailing_bytes_and_an_unknown_camera_model(good_model, tmp_path, cli, o
     one_line_error(code, err, "cameras.bin", "camera 1 has the unknown camera model id 99")
 
 
+@pytest.mark.pycolmap_api
 def test_a_bad_text_model_names_its_file(tmp_path, cli, one_line_error):
     model = tmp_path / "text"
     model.mkdir()
@@ -352,6 +354,7 @@ def _mutated(data: bytes, kind: str, where: float, bit: int, value: int) -> byte
     return bytes(out)
 
 
+@pytest.mark.pycolmap_api
 @settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(changes=st.lists(mutations(), min_size=1, max_size=3))
 def test_fuzzed_binary_models_read_or_fail_cleanly(good_model, tmp_path, changes):

@@ -26,6 +26,9 @@ from colmap_autocal.testing.multi_camera import multi_camera_model
 from colmap_autocal.testing.synthetic import random_scene
 from colmap_autocal_cli.main import main
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 SIZE = (1024, 768)
 K_A = np.array([[950.0, 0.0, 512.0], [0.0, 950.0, 384.0], [0.0, 0.0, 1.0]])
 K_B = np.array([[1400.0, 0.0, 562.0], [0.0, 1400.0, 434.0], [0.0, 0.0, 1.0]])  # principal point 50 px away

@@ -10,6 +10,9 @@ from colmap_autocal.io.model import read_model, write_metric_model
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.testing import synthetic
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 ARRAY_FIELDS = (
     "image_ids",
     "camera_ids",

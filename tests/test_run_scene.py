@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import pytest
 
 from colmap_autocal.pipeline.colmap import Intrinsics
 from colmap_autocal.testing.datasets import synthesize_colmap_dataset
@@ -25,6 +26,7 @@ def folders(scene: Path) -> set[str]:
 # ---------------------------------------------------------------- the end-to-end run (slow)
 
 
+@pytest.mark.pycolmap_api
 def test_run_from_images_recovers_the_true_K_and_writes_only_autocal(tmp_path, cli, snapshot, samples):
     scene = tmp_path / "corner"
     shutil.copytree(samples / "corner" / "images", scene / "images")
@@ -121,6 +123,7 @@ def test_refine_distortion_without_bundle_adjustment_is_refused(tmp_path, cli, o
     one_line_error(code, err, "--refine-distortion")
 
 
+@pytest.mark.pycolmap_api
 def test_run_on_a_scene_database_recovers_K_and_leaves_the_database_as_it_was(tmp_path, cli, snapshot, noise_images):
     """SCENE/database.db (seeded pycolmap synthetic matches, principal point 100 px off centre): K to 1%."""
     pycolmap.logging.minloglevel = 2

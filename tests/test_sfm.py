@@ -24,6 +24,9 @@ from colmap_autocal.pipeline.colmap import (
 from colmap_autocal.reprojection import model_reprojection_errors as reprojection_errors
 from colmap_autocal.testing.datasets import SYNTHETIC_CASES, synthesize_case, synthesize_colmap_dataset
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_scenes"
 
 

@@ -14,6 +14,9 @@ from colmap_autocal.stratified.upgrade import UpgradeOptions
 from colmap_autocal.testing.synthetic import wrong_intrinsics_model
 from colmap_autocal_cli.main import main
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 F_TRUE = {"0": 900.0, "1": 1200.0}
 OPTIONS = UpgradeOptions(metric_max_seconds=5.0, bundle_adjust=True)
 

@@ -16,6 +16,9 @@ from colmap_autocal.stratified.upgrade import bundle_adjustment_options
 from colmap_autocal.testing.sample_models import sample_scene_model
 from colmap_autocal_cli.main import main
 
+# .ci/run runs these again at the lowest supported pycolmap
+pytestmark = pytest.mark.pycolmap_api
+
 CORNER = Path(__file__).resolve().parents[1] / "sample_scenes" / "corner"
 IMAGES = CORNER / "images"
 

@@ -119,6 +119,7 @@ WRONG_MODEL_VIEWS, WRONG_MODEL_POINTS = 20, 1000
 WRONG_MODEL_SEEDS = (0, 1, 2)
 
 
+@pytest.mark.pycolmap_api
 @pytest.mark.parametrize("seed", WRONG_MODEL_SEEDS)
 def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximum_likelihood(seed):
     """True f = 1000 px, model written with f = 600 px and the principal point 80 px off.
@@ -152,6 +153,7 @@ def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximu
     assert report["bundle_adjustment"]["K_after"] == K_ba.tolist()
 
 
+@pytest.mark.pycolmap_api
 def test_refine_distortion_uses_a_distortion_camera_model(noise_free):
     observations, scene, _ = noise_free
     result = upgrade_observations(observations, UpgradeOptions(bundle_adjust=True, refine_distortion=True))
@@ -219,6 +221,7 @@ def _tree_digest(folder) -> dict:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
 
 
+@pytest.mark.pycolmap_api
 def test_upgrade_model_reads_and_writes_folders_and_never_touches_the_input(tmp_path, noise_free):
     model, scene = wrong_intrinsics_model(10, 0.0, seed=3, principal_point_true=(540.0, 370.0))
     source = tmp_path / "sparse"
