@@ -139,3 +139,25 @@ def test_run_and_batch_pass_group_by():
     parser.set_defaults(text=False)
     assert scene_upgrade_options(parser.parse_args(["--group-by", "folder"])).group_by == "folder"
     assert scene_upgrade_options(parser.parse_args([])).group_by == "camera"
+
+
+def test_run_groups_a_scene_by_folder_and_exif_without_exif_is_one_line(tmp_path, cli, one_line_error):
+    from conftest import write_noise_images
+
+    model = multi_camera_model([K_A, K_B], 8, 0.15, seed=7, K_start=K_START, image_size=SIZES[0], written_cameras="one")
+    scene = tmp_path / "scene"
+    (scene / "sparse" / "0").mkdir(parents=True)
+    model.write_binary(str(scene / "sparse" / "0"))
+    write_noise_images(scene / "images", [image.name for image in model.images.values()], size=SIZES[0])
+    code, _, err = cli("run", scene, "--group-by", "exif")
+    one_line_error(code, err, "cam1/image000.png", "no EXIF Make, Model, FocalLength")
+    code, out, err = cli("run", scene, "--group-by", "folder", "--max-seconds", "10")
+    assert code == 0, err
+    assert "camera 1 (folder cam1, 8 images)" in out and "1-sigma camera 2" in out
+    report = json.loads((scene / "autocal" / "report.json").read_text())
+    assert [c["group_key"] for c in report["cameras"]] == ["folder cam1", "folder cam2"]
+    assert_both_recovered([np.array(c["K"]) for c in report["cameras"]], [c["certified"] for c in report["cameras"]])
+    written = pycolmap.Reconstruction(str(scene / "autocal" / "sparse"))
+    assert len(written.cameras) == 2
+    metadata = json.loads((scene / "autocal" / "sparse" / MODEL_METADATA_FILE).read_text())
+    assert metadata["cameras"] == report["cameras"]

@@ -38,6 +38,7 @@ from colmap_autocal_cli.upgrade import (
     add_undistort_arguments,
     failed_checks,
     options_from_args,
+    std_lines,
     undistorted_line,
 )
 
@@ -204,9 +205,16 @@ def summary(result: SceneResult) -> str:
              f"  {upgrade.num_images} images, {upgrade.num_points} points, {upgrade.num_observations} observations"]
     if report.get("input_K") is not None:
         lines.append(_k_line("K of the input model (COLMAP):", report["input_K"]))
-    lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
-    if upgrade.bundle_adjustment is not None:
-        lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    if len(upgrade.cameras) > 1:
+        for calibration, K in zip(upgrade.cameras, upgrade.K_written):
+            group = calibration.group
+            status = "certified" if calibration.certified else calibration.message or "NOT certified"
+            lines.append(_k_line(f"camera {group.camera_id} ({group.key}, {len(group.views)} images):", K) + f"  [{status}]")
+    else:
+        lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
+        if upgrade.bundle_adjustment is not None:
+            lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    lines += std_lines(upgrade)
     for stage in ("affine", "metric"):
         s = getattr(upgrade, stage)
         status = "certified" if s.certified else f"NOT certified ({s.stop_reason})"

@@ -165,7 +165,7 @@ def _group_note(group) -> str:
     return f", {group.key}" if group.group_by not in ("camera", "single") else ""
 
 
-def _std_line(result: UpgradeResult) -> list[str]:
+def std_lines(result: UpgradeResult) -> list[str]:
     """The 1-sigma of every camera's bundle-adjusted fx, fy, cx, cy (none without bundle adjustment)."""
     bundle = result.bundle_adjustment
     if bundle is None:
@@ -197,7 +197,7 @@ def summary(result: UpgradeResult) -> str:
                 f"    camera {group.camera_id} ({len(group.views)} images{_group_note(group)}): fx {K[0, 0]:.3f}  "
                 f"fy {K[1, 1]:.3f}  cx {K[0, 2]:.3f}  cy {K[1, 2]:.3f}  [{status}]"
             )
-    lines += _std_line(result)
+    lines += std_lines(result)
     bundle = result.bundle_adjustment
     if bundle is not None:
         Kc = result.K_certified
