@@ -10,12 +10,19 @@ noise, where the true K is known.
 from __future__ import annotations
 
 import numpy as np
+import pycolmap
 import pytest
 
 from colmap_autocal.io.model import observations_from_reconstruction
-from colmap_autocal.reporting.html_report import cameras_and_submodels
+from colmap_autocal.reporting.html_report import cameras_and_submodels, intrinsics_section
 from colmap_autocal.reporting.json_report import upgrade_report
-from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjust_model, upgrade_observations
+from colmap_autocal.stratified.uncertainty import camera_std, refined_indices
+from colmap_autocal.stratified.upgrade import (
+    UpgradeOptions,
+    bundle_adjust_model,
+    bundle_adjustment_options,
+    upgrade_observations,
+)
 from colmap_autocal.testing.first_order import first_order_std
 from colmap_autocal.testing.multi_camera import multi_camera_model
 
@@ -86,3 +93,24 @@ def test_the_report_gives_every_cameras_std():
     # several cameras: the one-camera fields at the top level would describe only the first
     assert report["bundle_adjustment"]["K_std_pixels"] is None and report["image_size"] is None
     assert report["bundle_adjustment"]["sigma_pixels"] == pytest.approx(result.bundle_adjustment.sigma_pixels)
+
+
+def test_camera_std_maps_any_camera_models_refined_block_to_fx_fy_cx_cy():
+    simple = pycolmap.Camera(model="SIMPLE_PINHOLE", width=640, height=480, params=[500.0, 320.0, 240.0])
+    assert refined_indices(simple, bundle_adjustment_options(True)) == [0, 1, 2]
+    np.testing.assert_allclose(camera_std(simple, np.diag([4.0, 9.0, 16.0]), [0, 1, 2]), [2.0, 2.0, 3.0, 4.0])
+    pinhole = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500.0, 500.0, 320.0, 240.0])
+    fixed_focal = bundle_adjustment_options(True)
+    fixed_focal.refine_focal_length = False
+    assert refined_indices(pinhole, fixed_focal) == [2, 3]
+    np.testing.assert_allclose(camera_std(pinhole, np.diag([9.0, 16.0]), [2, 3]), [0.0, 0.0, 3.0, 4.0])  # held fixed
+
+
+def test_the_html_report_gives_one_cameras_std_beside_its_K():
+    K = [[520.0, 0.0, 338.0], [0.0, 521.0, 228.0], [0.0, 0.0, 1.0]]
+    report = {"K": K, "K_certified": K, "cameras": [{"camera_id": 1}],
+              "bundle_adjustment": {"K_after": K, "K_std_pixels": [1.25, 1.5, 2.75, 3.5]}}
+    page = intrinsics_section(report)
+    assert "1-sigma (bundle adjustment)" in page
+    for value in ("1.25", "1.50", "2.75", "3.50"):
+        assert f"<td>{value}</td>" in page
