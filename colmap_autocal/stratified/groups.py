@@ -74,6 +74,17 @@ class GroupCalibration:
         return self.metric is not None and self.metric.certified
 
 
+def check_grouping(single_camera: bool, group_by: str) -> None:
+    """AutocalError for a ``group_by`` not in GROUP_BY, or one given with ``single_camera``."""
+    if group_by not in GROUP_BY:
+        raise AutocalError(f"group_by must be one of {', '.join(GROUP_BY)}, got {group_by!r}")
+    if single_camera and group_by != "camera":
+        raise AutocalError(
+            f"single_camera makes all images one camera; it cannot be combined with group_by={group_by!r} "
+            "(CLI: --single-camera or --group-by, not both)"
+        )
+
+
 def image_keys(
     observations: Observations, group_by: str, image_path: str | Path | None = None
 ) -> tuple[str, ...]:

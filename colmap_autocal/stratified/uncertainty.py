@@ -41,6 +41,16 @@ class IntrinsicsUncertainty:
     num_parameters: int  # free parameters net of the gauge
 
 
+@dataclass(frozen=True)
+class CameraAdjustment:
+    """One camera's intrinsics before and after the bundle adjustment, with their 1-sigma."""
+
+    camera_id: int
+    K_before: np.ndarray  # (3, 3)
+    K_after: np.ndarray  # (3, 3)
+    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
+
+
 def refined_indices(camera: pycolmap.Camera, options: pycolmap.BundleAdjustmentOptions) -> list[int]:
     """Indices into ``camera.params`` that the bundle adjustment refines, ascending (the covariance block's order)."""
     indices = []
@@ -116,3 +126,16 @@ def intrinsics_uncertainty(
             continue
         stds[camera_id] = sigma * camera_std(camera, block, refined)
     return IntrinsicsUncertainty(stds, sigma, num_residuals, num_parameters)
+
+
+def camera_adjustments(
+    reconstruction: pycolmap.Reconstruction, K_before: dict[int, np.ndarray], options: pycolmap.BundleAdjustmentOptions
+) -> tuple[tuple[CameraAdjustment, ...], IntrinsicsUncertainty]:
+    """Every camera's K before (``K_before``, camera_id -> (3, 3)) and after a bundle adjustment with
+    ``options`` that ``reconstruction`` is the optimum of, with its 1-sigma, by camera id."""
+    uncertainty = intrinsics_uncertainty(reconstruction, options)
+    cameras = tuple(
+        CameraAdjustment(cid, K_before[cid], reconstruction.camera(cid).calibration_matrix(), uncertainty.std[cid])
+        for cid in sorted(reconstruction.cameras)
+    )
+    return cameras, uncertainty

@@ -51,11 +51,11 @@ from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.groups import (
-    GROUP_BY,
     GroupCalibration,
     calibrate_groups,
     camera_groups,
     camera_label,
+    check_grouping,
     first_view_calibration,
     group_metric_poses,
     group_warnings,
@@ -70,7 +70,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
-from colmap_autocal.stratified.uncertainty import intrinsics_uncertainty
+from colmap_autocal.stratified.uncertainty import CameraAdjustment, camera_adjustments
 
 logger = logging.getLogger(__name__)
 
@@ -116,13 +116,7 @@ class UpgradeOptions:
     def __post_init__(self) -> None:
         if self.refine_distortion and not self.bundle_adjust:
             raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
-        if self.group_by not in GROUP_BY:
-            raise AutocalError(f"group_by must be one of {', '.join(GROUP_BY)}, got {self.group_by!r}")
-        if self.single_camera and self.group_by != "camera":
-            raise AutocalError(
-                f"single_camera makes all images one camera; it cannot be combined with group_by={self.group_by!r} "
-                "(CLI: --single-camera or --group-by, not both)"
-            )
+        check_grouping(self.single_camera, self.group_by)
         for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
             value = getattr(self, name)
             if not value > 0:
@@ -130,16 +124,6 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
-
-
-@dataclass(frozen=True)
-class CameraAdjustment:
-    """One camera's intrinsics before and after the bundle adjustment, with their 1-sigma."""
-
-    camera_id: int
-    K_before: np.ndarray  # (3, 3)
-    K_after: np.ndarray  # (3, 3)
-    K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
 
 
 @dataclass(frozen=True)
@@ -293,11 +277,7 @@ def bundle_adjust_model(
             camera.params = [fx, fy, cx, cy, 0.0, 0.0, 0.0, 0.0]
     ba_options = bundle_adjustment_options(True, refine_distortion)
     pycolmap.bundle_adjustment(reconstruction, ba_options)
-    uncertainty = intrinsics_uncertainty(reconstruction, ba_options)
-    cameras = tuple(
-        CameraAdjustment(cid, K_before[cid], reconstruction.camera(cid).calibration_matrix(), uncertainty.std[cid])
-        for cid in sorted(reconstruction.cameras)
-    )
+    cameras, uncertainty = camera_adjustments(reconstruction, K_before, ba_options)
     first = next(c for c in cameras if c.camera_id == camera_id)
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
