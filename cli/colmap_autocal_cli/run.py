@@ -33,10 +33,12 @@ from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics, cert
 from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import (
     EPILOG,
+    add_camera_arguments,
     add_search_arguments,
     add_undistort_arguments,
     failed_checks,
     options_from_args,
+    std_lines,
     undistorted_line,
 )
 
@@ -164,8 +166,7 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
                         help="COLMAP matcher when COLMAP runs (default exhaustive; sequential for video)")
     parser.add_argument("--refine-distortion", action="store_true",
                         help="bundle adjustment also refines radial and tangential distortion (OPENCV camera)")
-    parser.add_argument("--single-camera", action="store_true",
-                        help="treat the model's several COLMAP cameras as one physical camera")
+    add_camera_arguments(parser)
     parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
     parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
                         help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
@@ -204,9 +205,16 @@ def summary(result: SceneResult) -> str:
              f"  {upgrade.num_images} images, {upgrade.num_points} points, {upgrade.num_observations} observations"]
     if report.get("input_K") is not None:
         lines.append(_k_line("K of the input model (COLMAP):", report["input_K"]))
-    lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
-    if upgrade.bundle_adjustment is not None:
-        lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    if len(upgrade.cameras) > 1:
+        for calibration, K in zip(upgrade.cameras, upgrade.K_written):
+            group = calibration.group
+            status = "certified" if calibration.certified else calibration.message or "NOT certified"
+            lines.append(_k_line(f"camera {group.camera_id} ({group.key}, {len(group.views)} images):", K) + f"  [{status}]")
+    else:
+        lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
+        if upgrade.bundle_adjustment is not None:
+            lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    lines += std_lines(upgrade)
     for stage in ("affine", "metric"):
         s = getattr(upgrade, stage)
         status = "certified" if s.certified else f"NOT certified ({s.stop_reason})"

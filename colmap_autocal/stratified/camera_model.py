@@ -33,7 +33,7 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.reprojection import model_reprojection_rms, model_residuals
-from colmap_autocal.stratified.uncertainty import intrinsics_std
+from colmap_autocal.stratified.uncertainty import CameraAdjustment, camera_adjustments
 
 logger = logging.getLogger(__name__)
 
@@ -64,7 +64,11 @@ class AspectTest:
 
 @dataclass(frozen=True)
 class BundleAdjustment:
-    """pycolmap bundle adjustment of the metric model (intrinsics refined), its figures."""
+    """pycolmap bundle adjustment of the metric model (intrinsics refined), its figures.
+
+    ``K_before``, ``K_after`` and ``K_std`` are the first view's camera's; ``cameras``
+    has every camera's (:mod:`colmap_autocal.stratified.uncertainty`).
+    """
 
     rms_before: float  # pixels
     rms_after: float  # pixels
@@ -75,6 +79,10 @@ class BundleAdjustment:
     seconds: float
     K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
     aspect_test: AspectTest | None = None  # camera_model "auto": square against free fit
+    cameras: tuple[CameraAdjustment, ...] = ()  # every camera's K before, after and 1-sigma
+    sigma_pixels: float = float("nan")  # the residual noise the 1-sigma are scaled by (dof corrected)
+    num_residuals: int = 0
+    num_parameters: int = 0
 
 
 def pycolmap_model(camera_model: str, refine_distortion: bool) -> str:
@@ -139,22 +147,25 @@ def bundle_adjust_model(
     refine_distortion: bool,
     camera_model: str = "free",
     *,
+    first_camera_id: int | None = None,
     covariance: bool = True,
     function_tolerance: float = 0.0,
 ) -> BundleAdjustment:
-    """pycolmap bundle adjustment refining poses, points, focal length(s) and principal point.
+    """pycolmap bundle adjustment refining poses, points, focal length(s) and principal points.
 
     ``camera_model`` "square": one focal length (SIMPLE_PINHOLE, RADIAL with
     ``refine_distortion``); "free": fx and fy (PINHOLE, OPENCV with k1, k2, p1, p2).
-    Distortion terms start from zero.  Modifies ``reconstruction`` in place.
-    ``covariance=False`` skips the intrinsics' 1-sigma (K_std NaN: about as costly as the
-    adjustment itself); ``function_tolerance`` is Ceres' (relative cost change to stop at;
-    pycolmap's 0 runs on to its gradient tolerance).
+    Distortion terms start from zero.  Every camera is refined and, with ``covariance``,
+    gets its 1-sigma (:mod:`colmap_autocal.stratified.uncertainty`; about as costly as
+    the adjustment itself, NaN without); the top-level figures are ``first_camera_id``'s
+    (default: the smallest id).  ``function_tolerance`` is Ceres' (relative cost change to
+    stop at; pycolmap's 0 runs on to its gradient tolerance).  Modifies ``reconstruction``
+    in place.
     """
     start = time.perf_counter()
     rms_before = model_reprojection_rms(reconstruction)
-    camera_id = min(reconstruction.cameras.keys())  # the figures are the first camera's; every camera is refined
-    K_before = reconstruction.camera(camera_id).calibration_matrix()
+    camera_id = min(reconstruction.cameras.keys()) if first_camera_id is None else first_camera_id
+    K_before = {cid: camera.calibration_matrix() for cid, camera in reconstruction.cameras.items()}
     set_camera_model(reconstruction, pycolmap_model(camera_model, refine_distortion))
     options = bundle_adjustment_options(True, refine_distortion)
     options.ceres.solver_options.function_tolerance = function_tolerance
@@ -162,39 +173,63 @@ def bundle_adjust_model(
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
     first_extra = 3 if camera_model == "square" else 4
+    unknown = np.full(4, np.nan)
     result = BundleAdjustment(
         rms_before=rms_before,
         rms_after=model_reprojection_rms(reconstruction),
-        K_before=K_before,
+        K_before=K_before[camera_id],
         K_after=camera.calibration_matrix(),
         distortion=tuple(float(v) for v in params[first_extra:]) if refine_distortion else (),
         camera_model=camera.model_name,
-        K_std=intrinsics_std(reconstruction, refine_distortion)[camera_id] if covariance else np.full(4, np.nan),
+        K_std=unknown,
         seconds=time.perf_counter() - start,
+        cameras=tuple(
+            CameraAdjustment(cid, K_before[cid], reconstruction.camera(cid).calibration_matrix(), unknown)
+            for cid in sorted(reconstruction.cameras)
+        ),
     )
+    if covariance:
+        result = with_uncertainty(reconstruction, result, refine_distortion, camera_id)
     logger.info(
         "bundle adjustment (%s): reprojection RMS %.4f px -> %.4f px, fx %.2f -> %.2f",
-        result.camera_model, result.rms_before, result.rms_after, K_before[0, 0], result.K_after[0, 0],
+        result.camera_model, result.rms_before, result.rms_after, result.K_before[0, 0], result.K_after[0, 0],
     )
     return result
 
 
+def with_uncertainty(
+    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment, refine_distortion: bool, camera_id: int
+) -> BundleAdjustment:
+    """``bundle`` with every camera's 1-sigma at ``reconstruction``, the optimum it describes."""
+    K_before = {c.camera_id: c.K_before for c in bundle.cameras}
+    cameras, uncertainty = camera_adjustments(reconstruction, K_before, bundle_adjustment_options(True, refine_distortion))
+    first = next(c for c in cameras if c.camera_id == camera_id)
+    return replace(
+        bundle, K_std=first.K_std, cameras=cameras, sigma_pixels=uncertainty.sigma,
+        num_residuals=uncertainty.num_residuals, num_parameters=uncertainty.num_parameters,
+    )
+
+
 def final_bundle_adjustment(
-    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, camera_model: str
+    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, camera_model: str, first_camera_id: int | None = None
 ) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
     """The final bundle adjustment in ``camera_model`` ("auto", "square", "free"): (model, its figures).
 
     "auto" fits the square model in place, then the free one on a copy started from it,
     and returns the free fit only when the F-test of
     :mod:`colmap_autocal.stratified.camera_model` rejects square pixels at TEST_LEVEL;
-    the figures then carry the test (``aspect_test``).
+    the figures then carry the test (``aspect_test``) and the chosen fit's 1-sigma
+    (``first_camera_id`` as in :func:`bundle_adjust_model`).
     """
     if camera_model != "auto":
-        return reconstruction, bundle_adjust_model(reconstruction, refine_distortion, camera_model)
+        return reconstruction, bundle_adjust_model(
+            reconstruction, refine_distortion, camera_model, first_camera_id=first_camera_id
+        )
     start = time.perf_counter()
-    square = bundle_adjust_model(reconstruction, refine_distortion, "square")
+    camera_id = min(reconstruction.cameras.keys()) if first_camera_id is None else first_camera_id
+    square = bundle_adjust_model(reconstruction, refine_distortion, "square", first_camera_id=camera_id, covariance=False)
     free_model = pycolmap.Reconstruction(reconstruction)
-    free = bundle_adjust_model(free_model, refine_distortion, "free")
+    free = bundle_adjust_model(free_model, refine_distortion, "free", first_camera_id=camera_id, covariance=False)
     rss_square, num_residuals = residual_sum_of_squares(model_residuals(reconstruction))
     rss_free, _ = residual_sum_of_squares(model_residuals(free_model))
     dof = len(reconstruction.cameras) * (PARAMETER_COUNT[free.camera_model] - PARAMETER_COUNT[square.camera_model])
@@ -212,7 +247,9 @@ def final_bundle_adjustment(
         free.K_after[0, 0] / free.K_after[1, 1],
     )
     model, bundle = (free_model, free) if chosen == "free" else (reconstruction, square)
-    return model, replace(
-        bundle, rms_before=square.rms_before, K_before=square.K_before, aspect_test=test,
-        seconds=time.perf_counter() - start,
-    )
+    bundle = replace(bundle, rms_before=square.rms_before, K_before=square.K_before, aspect_test=test)
+    if chosen == "free":  # every camera's K before is the square fit's start
+        starts = {c.camera_id: c.K_before for c in square.cameras}
+        bundle = replace(bundle, cameras=tuple(replace(c, K_before=starts[c.camera_id]) for c in bundle.cameras))
+    bundle = with_uncertainty(model, bundle, refine_distortion, camera_id)
+    return model, replace(bundle, seconds=time.perf_counter() - start)

@@ -47,6 +47,7 @@ from colmap_autocal.projective.reconstruction import (
     projective_reconstruction,
     restrict_observations,
 )
+from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.camera_model import CAMERA_MODELS, BundleAdjustment, final_bundle_adjustment
@@ -57,6 +58,7 @@ from colmap_autocal.stratified.groups import (
     calibrate_groups,
     camera_groups,
     camera_label,
+    check_grouping,
     first_view_calibration,
     group_metric_poses,
     group_warnings,
@@ -96,6 +98,9 @@ class UpgradeOptions:
     the aspect ratio freed in the latter when a likelihood-ratio test demands it,
     :mod:`colmap_autocal.stratified.camera_model`), "square" (never freed) or "free"
     (the paper's general K in the metric stage, fx and fy in the bundle adjustment).
+    ``group_by`` says what the images of one physical camera share
+    (:data:`colmap_autocal.stratified.groups.GROUP_BY`; ``single_camera`` makes them all
+    one); ``image_path`` is where the images are, for "exif".
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -109,6 +114,8 @@ class UpgradeOptions:
     bundle_adjust: bool = False
     refine_distortion: bool = False
     single_camera: bool = False
+    group_by: str = "camera"
+    image_path: Path | None = None
     chirality_points: None | str | int = "all"
     align_to_input: bool = True
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
@@ -121,6 +128,7 @@ class UpgradeOptions:
             raise AutocalError(f"camera_model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
         if self.refine_distortion and not self.bundle_adjust:
             raise AutocalError("refine_distortion needs bundle_adjust (CLI: --refine-distortion needs --bundle-adjust)")
+        check_grouping(self.single_camera, self.group_by)
         for name in ("affine_epsilon", "metric_epsilon", "affine_max_seconds", "metric_max_seconds"):
             value = getattr(self, name)
             if not value > 0:
@@ -279,7 +287,7 @@ def upgrade_observations(
     start = time.perf_counter()
     warnings: list[str] = []
     stage_seconds: dict[str, float] = {}
-    for group in camera_groups(observations, options.single_camera):
+    for group in camera_groups(observations, options.single_camera, options.group_by, options.image_path):
         options.bounds.resolved(group.image_size)  # impossible ranges for an image fail here, before any numerics
 
     clock = time.perf_counter()
@@ -294,7 +302,7 @@ def upgrade_observations(
             f"{rejection.num_points_dropped} points and {rejection.num_images_dropped} images"
         )
     observations = restrict_observations(observations, rejection)  # the tracks every later stage uses
-    groups = camera_groups(observations, options.single_camera)
+    groups = camera_groups(observations, options.single_camera, options.group_by, options.image_path)
     image_size = groups[0].image_size
 
     clock = time.perf_counter()
@@ -358,7 +366,9 @@ def upgrade_observations(
 
     bundle = None
     if options.bundle_adjust:
-        reconstruction, bundle = final_bundle_adjustment(reconstruction, options.refine_distortion, options.camera_model)
+        reconstruction, bundle = final_bundle_adjustment(
+            reconstruction, options.refine_distortion, options.camera_model, groups[0].camera_id
+        )
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
 
@@ -423,5 +433,7 @@ def upgrade_model(
     check_output_path(input_path, output_dir)
     observations = read_input(input_path, single_camera=options.single_camera)
     result = upgrade_observations(observations, options, progress)
-    write_reconstruction(result.reconstruction, output_dir, source=observations.source, text=options.text)
+    write_reconstruction(
+        result.reconstruction, output_dir, source=observations.source, text=options.text, extra_files=model_files(result)
+    )
     return replace(result, seconds=time.perf_counter() - start, output_path=Path(output_dir))
