@@ -27,7 +27,8 @@ from colmap_autocal.pipeline.scene import SceneOptions
 from colmap_autocal.stratified.upgrade import UpgradeOptions
 
 TRUTH = {"wide": (300.0, 300.0, 160.0, 120.0), "narrow": (420.0, 410.0, 150.0, 128.0)}
-FAST = SceneOptions(upgrade=UpgradeOptions(bundle_adjust=False))  # the certified K: what the table shows
+# the certified K: what the table shows; "narrow" has fx != fy, so the free K
+FAST = SceneOptions(upgrade=UpgradeOptions(bundle_adjust=False, camera_model="free"))
 START_SECONDS = 60.0  # a loaded 2-core machine starts a Dask process in a few seconds
 
 
@@ -150,7 +151,7 @@ def test_batch_cli_on_a_dask_scheduler_subprocess(tmp_path, scenes, cli, monkeyp
 
         monkeypatch.chdir(tmp_path)  # the default summary folder: the current one
         code, out, err = cli("batch", scenes["wide"], scenes["narrow"], scenes["broken"], "--scheduler", address,
-                             "--no-bundle-adjust")
+                             "--no-bundle-adjust", "--camera-model", "free")
         assert code == 1, err
         assert "1 of 3 scene(s) failed" in err
         assert "no images/ folder" in out and "narrow" in out

@@ -36,7 +36,7 @@ def test_focal_range_far_from_the_truth_returns_a_K_inside_the_ranges():
     assert metric.lower_bound <= metric.upper_bound
     assert not metric.certified and metric.stop_reason == "node_limit"
     assert "fy" in metric.message and "not certified" in metric.message
-    assert "fx [2000, 3000]" in metric.scope and "fy [2000, 3000]" in metric.scope
+    assert "square-pixel" in metric.scope and "f [2000, 3000]" in metric.scope  # the default camera model
 
 
 def _data(scene, shuffle=False):

@@ -124,8 +124,9 @@ def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximu
     """True f = 1000 px, model written with f = 600 px and the principal point 80 px off.
 
     Noise 0.1 % of the image coordinates (0.512 px).  Before bundle adjustment: f within
-    0.5 %, principal point within 5 px.  After it: the maximum-likelihood solution (same
-    reprojection RMS, K within 0.01 px, 1/27 of the ML error's mean) and so f within 0.1 %.
+    0.5 %, principal point within 5 px.  After it: the maximum-likelihood solution of the
+    camera model the F-test chose (same reprojection RMS, K within 0.01 px, 1/27 of the ML
+    error's mean) and so f within 0.1 %.
     """
     model, scene = wrong_intrinsics_model(WRONG_MODEL_VIEWS, 0.1, seed=seed, num_points=WRONG_MODEL_POINTS)
     observations = observations_from_reconstruction(model)
@@ -136,8 +137,8 @@ def test_wrong_intrinsics_model_with_noise_then_bundle_adjustment_reaches_maximu
     assert np.hypot(K[0, 2] - K_true[0, 2], K[1, 2] - K_true[1, 2]) < 5.0
     assert result.affine.certified  # the affine stage closes within its budget
 
-    K_ml, rms_ml = maximum_likelihood_intrinsics(scene.reconstruction)
     bundle = result.bundle_adjustment
+    K_ml, rms_ml = maximum_likelihood_intrinsics(scene.reconstruction, bundle.aspect_test.chosen)
     K_ba = result.K
     assert bundle.rms_after == pytest.approx(rms_ml, rel=1e-9)
     assert np.max(np.abs(K_ba - K_ml)) < 0.01  # pixels
@@ -156,8 +157,8 @@ def test_refine_distortion_uses_a_distortion_camera_model(noise_free):
     observations, scene, _ = noise_free
     result = upgrade_observations(observations, UpgradeOptions(bundle_adjust=True, refine_distortion=True))
     (camera,) = result.reconstruction.cameras.values()
-    assert camera.model_name == "OPENCV"
-    assert result.bundle_adjustment.camera_model == "OPENCV"
+    assert camera.model_name == "OPENCV"  # the output contract, whatever the fit
+    assert result.bundle_adjustment.camera_model == "RADIAL"  # noise-free square pixels: the F-test keeps them
     assert np.max(np.abs(result.bundle_adjustment.distortion)) < 1e-6
     assert np.max(np.abs(result.K - scene.K)) / scene.K[0, 0] < 1e-5
     with pytest.raises(AutocalError, match="bundle_adjust"):
@@ -198,7 +199,18 @@ def _pure_translation_observations(seed: int) -> Observations:
 
 def test_pure_translation_is_refused_with_a_clear_error():
     with pytest.raises(AutocalError, match="calibration"):
-        upgrade_observations(_pure_translation_observations(0), UpgradeOptions(**FAST))
+        upgrade_observations(_pure_translation_observations(0), UpgradeOptions(camera_model="free", **FAST))
+
+
+def test_pure_translation_with_square_pixels_is_flagged_at_the_range_edge():
+    """Square pixels: the first-order focal uncertainty at the optimum (8 %) stays under the 10 % limit, because
+    the optimum sits on the lower focal bound (the noise-level residuals of (24) shrink with f), not at a point the
+    data fix; the K on the edge is reported in the message and flagged by the result check (exit 3)."""
+    from colmap_autocal.checks import upgrade_checks
+
+    result = upgrade_observations(_pure_translation_observations(0), UpgradeOptions(**FAST))
+    assert "edge of its range" in result.metric.message
+    assert any(flag.code == "bounds" for flag in upgrade_checks(result))
 
 
 def test_orient_in_front_undoes_the_point_reflection():

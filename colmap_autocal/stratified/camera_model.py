@@ -177,10 +177,14 @@ def final_bundle_adjustment(
     "auto" fits the square model in place, then the free one on a copy started from it,
     and returns the free fit only when the F-test of
     :mod:`colmap_autocal.stratified.camera_model` rejects square pixels at TEST_LEVEL;
-    the figures then carry the test (``aspect_test``).
+    the figures then carry the test (``aspect_test``).  Whatever the fit, the returned
+    model's cameras are PINHOLE (OPENCV with distortion; fx = fy after a square fit), the
+    cameras of the output contract (docs/design.md 3.1).
     """
     if camera_model != "auto":
-        return reconstruction, bundle_adjust_model(reconstruction, refine_distortion, camera_model)
+        bundle = bundle_adjust_model(reconstruction, refine_distortion, camera_model)
+        set_camera_model(reconstruction, FREE_MODELS[refine_distortion])
+        return reconstruction, bundle
     start = time.perf_counter()
     square = bundle_adjust_model(reconstruction, refine_distortion, "square")
     free_model = pycolmap.Reconstruction(reconstruction)
@@ -202,6 +206,7 @@ def final_bundle_adjustment(
         free.K_after[0, 0] / free.K_after[1, 1],
     )
     model, bundle = (free_model, free) if chosen == "free" else (reconstruction, square)
+    set_camera_model(model, FREE_MODELS[refine_distortion])
     return model, replace(
         bundle, rms_before=square.rms_before, K_before=square.K_before, aspect_test=test,
         seconds=time.perf_counter() - start,

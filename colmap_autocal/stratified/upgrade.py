@@ -114,7 +114,7 @@ class UpgradeOptions:
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
     text: bool = False  # write the model as text instead of binary
     camera_model: str = "auto"
-    affine_reweight: bool = True  # scale the views at the found plane and search again (_affine_stage)
+    affine_reweight: bool = False  # scale the views at the found plane and search again (_affine_stage)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
