@@ -201,7 +201,8 @@ def scaling_study(args) -> None:
                 def errors(plane):
                     p = plane[:3] / plane[3]
                     H = infinite_homographies(reconstruction.cameras, p)
-                    K = metric_upgrade(H, scene.image_size, IntrinsicsBounds(), max_seconds=args.max_seconds).K_normalized
+                    K = metric_upgrade(H, scene.image_size, IntrinsicsBounds(), max_seconds=args.max_seconds,
+                                     camera_model="free").K_normalized
                     return delta_f(K, scene.K_normalized), delta_uv(K, scene.K_normalized), delta_s(K, scene.K_normalized)
 
                 for scaling in VIEW_SCALINGS:

@@ -92,7 +92,7 @@ def growth(views: list[int], trials: int, noise: float) -> None:
         rows = []
         for trial in range(trials):
             rng = np.random.default_rng(1000 * m + trial)
-            rows.append(metric_upgrade(homographies(rng, m, noise), IMAGE))
+            rows.append(metric_upgrade(homographies(rng, m, noise), IMAGE, camera_model="free"))
         solves = [2 * r.nodes + 10 * r.tightening_rounds for r in rows]  # upper estimate: SDP skipped at most nodes
         print(
             f"{m:>4} {median([r.nodes for r in rows]):>6.0f} {PAPER_OMEGA_ITERATIONS.get(m, float('nan')):>6.1f} "
@@ -117,7 +117,7 @@ def variants(m: int, trials: int, noise: float, node_limit: int) -> None:
         rows = []
         for trial in range(trials):
             rng = np.random.default_rng(2000 + trial)
-            rows.append(metric_upgrade(homographies(rng, m, noise), IMAGE, max_nodes=node_limit, **kwargs))
+            rows.append(metric_upgrade(homographies(rng, m, noise), IMAGE, max_nodes=node_limit, camera_model="free", **kwargs))
         print(f"{label:<44} {median([r.nodes for r in rows]):>6.0f} {median([r.tightening_rounds for r in rows]):>6.0f} "
               f"{sum(r.certified for r in rows):>4}/{len(rows):<4} {median([r.seconds for r in rows]):>7.3f} "
               f"{median([1e3 * r.seconds / r.nodes for r in rows]):>8.2f} "
@@ -138,7 +138,7 @@ def linear_vs_global(noises: list[float], trials: int, model: str) -> None:
             linear = linear_diac(H, IMAGE)
             projected += linear.psd_projected
             try:
-                result = metric_upgrade(H, IMAGE)
+                result = metric_upgrade(H, IMAGE, camera_model="free")
             except AutocalError:
                 rejected += 1
                 continue
@@ -192,7 +192,7 @@ def ml_reached(trials: int, pipeline_points: list[int], noise: float, m: int = 2
           "'reached' = seeds where BA reached the ML minimum (|K-K_ml| < 0.01 px, |drms| < 1e-6 px)")
     print(f"{'n':>5} | {'cert df max':>11} {'cert pp max':>11} {'cert ok':>7} | {'BA df max':>9} {'ML df max':>9} "
           f"{'BA ok':>5} | {'|K-K_ml| max':>12} {'drms max':>9} | {'reached':>7}")
-    options = UpgradeOptions(bundle_adjust=True, affine_max_seconds=10.0, metric_max_seconds=1.5)
+    options = UpgradeOptions(bundle_adjust=True, affine_max_seconds=10.0, metric_max_seconds=1.5, camera_model="free")
     for n in pipeline_points:
         cert, ours, ml, gaps, drms = [], [], [], [], []
         for seed in range(trials):

@@ -220,7 +220,8 @@ def table1(
                     p_true = true_plane(result)
                     H_true = infinite_homographies(result.projective.cameras, p_true[:3] / p_true[3])
                     K_true_plane = metric_upgrade(H_true, scene.image_size, options.bounds, epsilon=options.metric_epsilon,
-                                                  max_seconds=options.metric_max_seconds).K_normalized
+                                                  max_seconds=options.metric_max_seconds,
+                                                  camera_model="free").K_normalized
                     df_true_plane = delta_f(K_true_plane, scene.K_normalized)
                 rows.append(
                     {
@@ -326,7 +327,7 @@ def diac_estimates(
         raise AutocalError("linear DIAC: singular K after the PSD projection")
     if metric is None:
         metric = metric_upgrade(H_inf, result.image_size, options.bounds, epsilon=options.metric_epsilon,
-                                max_seconds=options.metric_max_seconds)
+                                max_seconds=options.metric_max_seconds, camera_model="free")
     lower, upper = diac_box(options.bounds, result.image_size)
     w = diac_vector(linear.omega)
     outside = bool(np.any(w < lower) or np.any(w > upper))
@@ -474,7 +475,9 @@ def main() -> None:
     if not (args.table1 or args.table2 or args.fig7):
         args.table1 = args.table2 = args.fig7 = True
     sigmas = args.sigmas if args.sigmas is not None else [0.0, 0.1, 0.2, 0.5, 1.0]
-    options = UpgradeOptions(bundle_adjust=False, affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds)
+    # Tables 1-2 report skew and aspect errors: the paper's general K
+    options = UpgradeOptions(bundle_adjust=False, affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds,
+                             camera_model="free")
     start = time.perf_counter()
     references = list(NOISE_REFERENCES) if args.noise_reference == "all" else [args.noise_reference]
     for reference in references:

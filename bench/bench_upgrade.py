@@ -84,6 +84,7 @@ def main() -> None:
         affine_max_seconds=args.max_seconds,
         metric_max_seconds=args.max_seconds,
         bundle_adjust=args.bundle_adjust,
+        camera_model="free",  # compared with the free model's maximum-likelihood K
     )
     print(
         f"upgrade benchmark: noise {args.noise} %, {args.seeds} seeds, focal range {args.focal_factors} x side, "

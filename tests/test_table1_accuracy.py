@@ -35,7 +35,7 @@ def trials():
     rows = []
     for seed in range(TRIALS):
         scene = random_scene(VIEWS, SIGMA, seed=seed, noise_reference="rms")
-        result = upgrade_observations(scene.observations, UpgradeOptions(bundle_adjust=False))
+        result = upgrade_observations(scene.observations, UpgradeOptions(bundle_adjust=False, camera_model="free"))  # Table 1
         K = normalized_intrinsics(result.K_certified, scene.image_size)
         ml = bundle_adjust_model(pycolmap.Reconstruction(scene.reconstruction), refine_distortion=False)
         K_ml = normalized_intrinsics(ml.K_after, scene.image_size)
