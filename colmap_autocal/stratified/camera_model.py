@@ -219,12 +219,14 @@ def final_bundle_adjustment(
     and returns the free fit only when the F-test of
     :mod:`colmap_autocal.stratified.camera_model` rejects square pixels at TEST_LEVEL;
     the figures then carry the test (``aspect_test``) and the chosen fit's 1-sigma
-    (``first_camera_id`` as in :func:`bundle_adjust_model`).
+    (``first_camera_id`` as in :func:`bundle_adjust_model`).  Whatever the fit, the
+    returned model's cameras are PINHOLE (OPENCV with distortion; fx = fy after a square
+    fit), the cameras of the output contract (docs/design.md 3.1).
     """
     if camera_model != "auto":
-        return reconstruction, bundle_adjust_model(
-            reconstruction, refine_distortion, camera_model, first_camera_id=first_camera_id
-        )
+        bundle = bundle_adjust_model(reconstruction, refine_distortion, camera_model, first_camera_id=first_camera_id)
+        set_camera_model(reconstruction, FREE_MODELS[refine_distortion])
+        return reconstruction, bundle
     start = time.perf_counter()
     camera_id = min(reconstruction.cameras.keys()) if first_camera_id is None else first_camera_id
     square = bundle_adjust_model(reconstruction, refine_distortion, "square", first_camera_id=camera_id, covariance=False)
@@ -251,5 +253,6 @@ def final_bundle_adjustment(
     if chosen == "free":  # every camera's K before is the square fit's start
         starts = {c.camera_id: c.K_before for c in square.cameras}
         bundle = replace(bundle, cameras=tuple(replace(c, K_before=starts[c.camera_id]) for c in bundle.cameras))
-    bundle = with_uncertainty(model, bundle, refine_distortion, camera_id)
+    bundle = with_uncertainty(model, bundle, refine_distortion, camera_id)  # in the fitted parameterization
+    set_camera_model(model, FREE_MODELS[refine_distortion])
     return model, replace(bundle, seconds=time.perf_counter() - start)
