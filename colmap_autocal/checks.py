@@ -27,12 +27,26 @@ figures); no flag means nothing was found, not that the result is true.
     vary between images.  A critical motion is not caught here: there a whole family
     of metric models fits equally well, which is what the next check is for.
 
-``bounds`` -- K on or outside the intrinsics ranges (``options.bounds.resolved``).
+``intrinsics`` -- the written K is contradicted by the tracks.  Without bundle adjustment
+    the written K is the certified optimum of (24), an algebraic objective: on few views
+    or few points it can be far from every K the image error allows (measured: 3 views
+    certified fx 202 px where the tracks' least-squares fit gives 492 +- 3 and the
+    truth is 500).  Holding K at the written one and fitting poses and points (a bundle
+    adjustment of a copy, intrinsics fixed) against the fit with fx, fy, cx, cy free
+    are nested least squares again, 4 parameters per camera apart: the same F-test at
+    FIT_TEST_LEVEL and the same MATERIAL_MISFIT as ``fit``.  A flag names the ranges the
+    tracks allow (stratified/ranges.py); ``--bundle-adjust`` writes the fitted K.  When
+    the bundle adjustment ran, the written K is the fitted one and there is nothing to test.
+
+``bounds`` -- the written K on or outside the intrinsics ranges (``options.bounds.resolved``).
     The optimum over a region that lies on the region's edge is decided by the region,
     not by the data (a critical motion pushes it there: an orbit about one axis
-    leaves the focal lengths and principal point free along a family).  Both the
-    certified K and the written one (after bundle adjustment, which is not confined
-    to the ranges) are checked.  The skew is not: its range is a prior that keeps
+    leaves the focal lengths and principal point free along a family).  The written K
+    is checked: the certified one without bundle adjustment, else the adjusted one
+    (which is not confined to the ranges).  A certified K on the edge that the bundle
+    adjustment left is no flag: the metric stage's message says so (a warning), the
+    ranges say how well the tracks fix the written K, and ``fit`` flags an adjustment
+    caught in a worse minimum by the start.  The skew is not: its range is a prior that keeps
     the search near a COLMAP camera (which has none, it is dropped on writing), so
     an estimate on it is expected under noise and changes no written intrinsic.
 
@@ -56,7 +70,8 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.handeye.search import HandEyeResult
-from colmap_autocal.stratified.upgrade import UpgradeResult, bundle_adjust_model
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.stratified.upgrade import UpgradeResult, bundle_adjust_model, bundle_adjustment_options
 
 # Level of the fit test: one clean run in a thousand is flagged by chance.
 FIT_TEST_LEVEL = 1e-3
@@ -105,16 +120,23 @@ def fit_test(
 
     RMS values are per coordinate (pixels), over ``num_observations`` 2D observations.
     """
-    coordinates = 2 * num_observations
     p_projective = 11 * num_images - PROJECTIVE_GAUGE + 3 * num_points
     p_metric = 6 * num_images - METRIC_GAUGE + intrinsic_parameters + 3 * num_points
-    difference, residual_dof = p_projective - p_metric, coordinates - p_projective
+    return nested_test(rms_metric, rms_projective, 2 * num_observations, p_projective - p_metric, p_projective)
+
+
+def nested_test(rms_small: float, rms_large: float, coordinates: int, difference: int, p_large: int) -> FitTest | None:
+    """F-test of a least-squares fit with ``difference`` fewer parameters than one with ``p_large``; None without redundancy.
+
+    RMS values per coordinate over ``coordinates`` residuals (module docstring, ``fit``).
+    """
+    residual_dof = coordinates - p_large
     if difference < 1 or residual_dof < 1:
         return None
-    rss_metric, rss_projective = coordinates * rms_metric**2, coordinates * rms_projective**2
+    rss_small, rss_large = coordinates * rms_small**2, coordinates * rms_large**2
     # Noise-free data: the variance estimate is floored at rounding, so exact fits pass.
-    variance = max(rss_projective / residual_dof, NUMERICAL_RMS_PIXELS**2)
-    excess = max(rss_metric - rss_projective, 0.0)
+    variance = max(rss_large / residual_dof, NUMERICAL_RMS_PIXELS**2)
+    excess = max(rss_small - rss_large, 0.0)
     statistic = excess / difference / variance
     return FitTest(
         statistic=statistic,
@@ -132,6 +154,9 @@ def metric_least_squares(result: UpgradeResult) -> tuple[float, int, str]:
     (the result is left as it is).
     """
     bundle = result.bundle_adjustment
+    if bundle is None and result.least_squares is not None:
+        return result.least_squares.rms_after, INTRINSIC_PARAMETERS.get(result.least_squares.camera_model, 4), \
+            "after bundle adjustment of a copy"
     if bundle is None:
         copy = pycolmap.Reconstruction(result.reconstruction)
         bundle = bundle_adjust_model(copy, refine_distortion=False)
@@ -161,32 +186,57 @@ def fit_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     )),)
 
 
+def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
+    """``intrinsics``: the written (certified) K fits the tracks significantly worse than the fitted K."""
+    if result.bundle_adjustment is not None or result.least_squares is None:
+        return ()  # the written K is the least-squares one
+    held = pycolmap.Reconstruction(result.reconstruction)
+    pycolmap.bundle_adjustment(held, bundle_adjustment_options(refine_intrinsics=False))
+    rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
+    projective = result.projective
+    cameras = len(result.reconstruction.cameras)
+    p_free = 6 * len(projective.cameras) - METRIC_GAUGE + 4 * cameras + 3 * len(projective.points)
+    test = nested_test(rms_held, rms_free, 2 * len(projective.obs_image), 4 * cameras, p_free)
+    if test is None or not (math.isfinite(rms_held) and math.isfinite(rms_free)):
+        return ()
+    if test.p_value >= FIT_TEST_LEVEL or test.misfit_ratio < MATERIAL_MISFIT:
+        return ()
+    allowed = "" if result.ranges is None else "; " + "; ".join(
+        f"{100 * result.ranges.level:.0f} % ranges{'' if cameras == 1 else f' of camera {c.camera_id}'}: {c.text()}"
+        for c in result.ranges.cameras)
+    return (Flag("intrinsics", (
+        f"the tracks contradict the written K ({_intrinsics_text(result.K)}): reprojection RMS {rms_held:.4g} px with "
+        f"it held against {rms_free:.4g} px with fx, fy, cx, cy fitted, F = {test.statistic:.3g} on "
+        f"({test.dof_difference}, {test.dof_residual}) degrees of freedom, p = {test.p_value:.2g}, misfit "
+        f"{test.misfit_ratio:.2g} of the noise{allowed}: the certified optimum of (24) is not what the image error "
+        "says; --bundle-adjust writes the fitted K"
+    )),)
+
+
 def _intrinsics_text(K: np.ndarray) -> str:
     return f"fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {K[0, 2]:.1f} cy {K[1, 2]:.1f}"
 
 
 def bounds_flags(result: UpgradeResult) -> tuple[Flag, ...]:
-    """``bounds``: the certified or the written K on or outside the intrinsics ranges (not the skew)."""
+    """``bounds``: the written K on or outside the intrinsics ranges (not the skew)."""
     bounds = result.options.bounds
     resolved = bounds.resolved(result.image_size)
     ranges = ", ".join(f"{name} [{getattr(resolved, name)[0]:.1f}, {getattr(resolved, name)[1]:.1f}]"
                        for name in ("fx", "fy", "cx", "cy"))
-    flags = []
-    for label, K in (("certified K", result.K_certified), ("written K", result.K)):
-        if label == "written K" and result.bundle_adjustment is None:
-            break  # the written K is the certified one, without its skew
-        names = [name for name in bounds.parameters_at_bounds(K, result.image_size) if name != "skew"]
-        if names:
-            flags.append(Flag("bounds", (
-                f"the {label} ({_intrinsics_text(K)}) has {', '.join(names)} on or outside the intrinsics ranges "
-                f"({ranges}): the search region decides it, not the data (a critical motion, or ranges to widen)"
-            )))
-    return tuple(flags)
+    # Without bundle adjustment the written K is the certified one, without its skew.
+    label, K = ("certified K", result.K_certified) if result.bundle_adjustment is None else ("written K", result.K)
+    names = [name for name in bounds.parameters_at_bounds(K, result.image_size) if name != "skew"]
+    if not names:
+        return ()
+    return (Flag("bounds", (
+        f"the {label} ({_intrinsics_text(K)}) has {', '.join(names)} on or outside the intrinsics ranges "
+        f"({ranges}): the search region decides it, not the data (a critical motion, or ranges to widen)"
+    )),)
 
 
 def upgrade_checks(result: UpgradeResult) -> tuple[Flag, ...]:
     """Every check of an upgrade (module docstring); the caller decides what to do with them."""
-    return bounds_flags(result) + fit_flags(result)
+    return bounds_flags(result) + fit_flags(result) + intrinsics_flags(result)
 
 
 def handeye_checks(result: HandEyeResult) -> tuple[Flag, ...]:

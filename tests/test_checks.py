@@ -72,10 +72,13 @@ def test_one_axis_orbit_is_flagged_with_exit_3_and_the_model_still_written(tmp_p
     assert lines and any("intrinsics ranges" in line for line in lines), err
     assert (tmp_path / "out" / "cameras.bin").is_file()
     data = json.loads(report.read_text())
-    assert [c["code"] for c in data["checks"]] and {c["code"] for c in data["checks"]} <= {"bounds", "fit"}
+    assert [c["code"] for c in data["checks"]] and {c["code"] for c in data["checks"]} <= {"bounds", "fit", "intrinsics"}
     K_out = np.array(data["K"])
     # The flag is right: the estimate is far from the truth the scene was made with.
     assert abs(K_out[1, 1] / F_TRUE - 1) > 0.2 or abs(K_out[0, 0] / F_TRUE - 1) > 0.2
+    # And the ranges say the tracks leave the focal length free (a critical motion).
+    assert data["intrinsics_ranges"]["weak"]
+    assert not (data["intrinsics_ranges"]["cameras"][0]["focal_uncertainty"] or float("inf")) < 1.0
 
 
 def noisy_model(noise_px: float, seed: int) -> tuple[Observations, np.ndarray]:

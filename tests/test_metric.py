@@ -150,12 +150,15 @@ def test_pure_translation_is_rejected():
         metric_upgrade(H, IMAGE)
 
 
-def test_nearly_critical_motion_under_noise_is_rejected():
+def test_nearly_critical_motion_under_noise_is_answered_with_a_message():
+    # The stage no longer decides a weak calibration (the tracks' ranges do, stratified/ranges.py): it
+    # returns its optimum and says that (24) barely fixes the focal length.
     rng = np.random.default_rng(10)
     axis = np.array([0.0, 1.0, 0.0])
     rotations = [Rotation.from_rotvec(angle * axis).as_matrix() for angle in (0.0, 0.3, -0.5, 0.8, 1.1, 0.6)]
-    with pytest.raises(AutocalError, match="calibration"):
-        metric_upgrade(homographies(rng, 6, noise=1e-3, rotations=rotations), IMAGE, max_nodes=300)
+    result = metric_upgrade(homographies(rng, 6, noise=1e-3, rotations=rotations), IMAGE, max_nodes=300)
+    assert result.focal_uncertainty > 0.1
+    assert "barely fixes the focal length" in result.message
 
 
 @pytest.mark.parametrize(

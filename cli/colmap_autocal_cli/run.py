@@ -34,9 +34,11 @@ from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
 from colmap_autocal_cli.upgrade import (
     EPILOG,
     add_search_arguments,
+    add_strict_argument,
     add_undistort_arguments,
     failed_checks,
     options_from_args,
+    ranges_lines,
     undistorted_line,
 )
 
@@ -158,6 +160,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of a scene run that :func:`scene_upgrade_options` and the scene options read (run, batch)."""
     add_search_arguments(parser)
+    add_strict_argument(parser)
     parser.add_argument("--no-bundle-adjust", action="store_true",
                         help="keep the certified K of the metric stage (no pycolmap bundle adjustment)")
     parser.add_argument("--matcher", choices=("exhaustive", "sequential"), default="exhaustive",
@@ -227,6 +230,7 @@ def summary(result: SceneResult) -> str:
             lines.append(f"  hand-eye refined ({refined.residual} least squares, recommended, not certified): "
                          f"t_cam_from_gripper ({t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}), 1-sigma "
                          f"{refined.rotation_std_deg:.2g} deg / {refined.translation_std:.2g} robot units")
+    lines.extend(ranges_lines(upgrade))
     for message in upgrade.warnings:
         lines.append(f"  warning: {message}")
     for sub in report["submodels"][1:]:

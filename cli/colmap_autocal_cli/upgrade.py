@@ -15,6 +15,7 @@ from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, RANGE_LEVEL
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
 from colmap_autocal_cli.progress import GapProgress
@@ -63,6 +64,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--single-camera", action="store_true", help="treat the model's several COLMAP cameras as one physical camera"
     )
     parser.add_argument("--text", action="store_true", help="write the model as text files instead of binary")
+    add_strict_argument(parser)
     parser.add_argument(
         "--largest", action="store_true", help="a folder of sub-models: upgrade only the one with the most images"
     )
@@ -81,6 +83,15 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skew-max", type=float, default=0.01, metavar="S", help="largest |skew| / fx (default 0.01)")
     parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
     parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
+
+
+def add_strict_argument(parser: argparse.ArgumentParser) -> None:
+    """--strict (shared by upgrade and run)."""
+    parser.add_argument(
+        "--strict", action="store_true", help=f"tracks that barely fix the intrinsics (focal range wider than "
+        f"+-{100 * MAX_FOCAL_UNCERTAINTY:g} %% at {100 * RANGE_LEVEL:g} %%) are an error (exit 2, nothing written) "
+        "instead of a warning with the model and the ranges written",
+    )
 
 
 def add_undistort_arguments(parser: argparse.ArgumentParser) -> None:
@@ -128,6 +139,7 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
         refine_distortion=args.refine_distortion,
         single_camera=args.single_camera,
         text=args.text,
+        strict=getattr(args, "strict", False),  # compare has no --strict: it reports, it writes no model
         **limits,
     )
 
@@ -177,11 +189,22 @@ def summary(result: UpgradeResult) -> str:
     if bundle is not None:
         rms += f", after bundle adjustment {bundle.rms_after:.3f} ({bundle.camera_model})"
     lines.append(rms)
+    lines.extend(ranges_lines(result))
     for message in result.warnings:
         lines.append(f"  warning: {message}")
     stages = ", ".join(f"{k} {v:.2f}" for k, v in result.stage_seconds.items())
     lines.append(f"  time: {result.seconds:.2f} s ({stages})")
     return "\n".join(lines)
+
+
+def ranges_lines(result: UpgradeResult) -> list[str]:
+    """The ranges of the intrinsics the tracks allow, one line per camera (stratified/ranges.py)."""
+    ranges = result.ranges
+    if ranges is None:
+        return []
+    several = len(ranges.cameras) > 1
+    return [f"  {100 * ranges.level:.0f} % ranges the tracks allow{f' (camera {c.camera_id})' if several else ''} "
+            f"(pixels): {c.text()}{'  [WEAK]' if c.weak else ''}" for c in ranges.cameras]
 
 
 def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:

@@ -24,6 +24,7 @@ from typing import Sequence
 import numpy as np
 
 from colmap_autocal.io.files import write_text_atomic
+from colmap_autocal.reporting.ranges_report import ranges_section
 from colmap_autocal.reporting.svg_plots import (
     COLOURS,
     bar_plot,
@@ -240,6 +241,7 @@ def render_report(data: ReportData) -> str:
            "</section>" if checks else "")
         + summary
         + intrinsics_section(report)
+        + ranges_section(report)
         + f"<section><h2>Branch and bound convergence</h2><div class='plots'>{convergence}</div></section>"
         + "<section><h2>Reprojection errors</h2><p>Per observation, pixels; errors above the axis are counted "
         f"in the last bin.</p><div class='plots'>{histograms}</div></section>"

@@ -22,6 +22,7 @@ import numpy as np
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.io.files import write_text_atomic
+from colmap_autocal.reporting.ranges_report import ranges_block
 
 # Convergence histories longer than this are thinned (first and last kept) for the report.
 MAX_HISTORY_POINTS = 500
@@ -169,6 +170,7 @@ def upgrade_report(result) -> dict:
             "projective": _number(result.rms_projective),
             "metric": _number(result.rms_metric),
         },
+        "intrinsics_ranges": ranges_block(result.ranges),
         "observations_behind_cameras": int(result.behind_cameras),
         "outliers": _outliers(result),
         "bundle_adjustment": None

@@ -68,9 +68,12 @@ logger = logging.getLogger(__name__)
 # The data fix the calibration only if the Jacobian of (24) in the five DIAC entries has
 # full rank; below this singular-value ratio it is rank deficient to numerical precision.
 RANK_TOLERANCE = 1e-7
-# Above this first-order relative standard deviation of fx or fy the calibration is, in
-# practice, not fixed by the data (a near-critical motion under noise).
-MAX_FOCAL_UNCERTAINTY = 0.1
+# Above this first-order relative standard deviation of fx or fy on (24) the metric stage
+# says so in its message.  It decides nothing: (24) is algebraic, and its first-order
+# figure misjudges the data both ways (measured: 28 % on 3 views whose tracks fix f to
+# 0.7 %, 2.3 % on 15 px noise that leaves f 16 % off); the ranges the tracks allow
+# (stratified/ranges.py, from the bundle adjustment's covariance) decide a weak calibration.
+FOCAL_UNCERTAINTY_NOTE = 0.1
 # Root bound tightening: at most this many rounds, stopping after a round in which every
 # edge of the box kept more than this fraction of its width (measured on noisy 10- and
 # 20-view problems: 0.5 sometimes stops after 2 rounds and leaves ~300 nodes to the
@@ -218,8 +221,9 @@ def metric_upgrade(
     scale per view).  ``epsilon``: absolute gap on (24) at which the result is
     certified (the paper's 1e-5).  Raises AutocalError for bad bounds, singular
     homographies, or data that do not fix the calibration (pure translation, rotations
-    all about one axis, ...: rank-deficient Jacobian of (24) at the optimum, or a
-    first-order focal uncertainty above MAX_FOCAL_UNCERTAINTY).  A node or time limit
+    all about one axis, ...: rank-deficient Jacobian of (24) at the optimum); data that
+    barely fix it (first-order focal uncertainty above FOCAL_UNCERTAINTY_NOTE) give a
+    result with a message, and the upgrade decides from the tracks (stratified/ranges.py).  A node or time limit
     returns ``certified=False`` with the gap reached; ``max_nodes`` counts every box
     bounded, the full box included, so root tightening needs ``max_nodes >= 2``, and
     ``max_seconds`` is checked by the search only (tightening rounds are not cut).
@@ -322,14 +326,13 @@ def metric_upgrade(
             "metric upgrade: the views do not fix the calibration (the infinite homographies leave a "
             "family of DIACs with the same cost: pure translation, or rotations all about one axis?)"
         )
-    if focal_uncertainty > MAX_FOCAL_UNCERTAINTY:
-        raise AutocalError(
-            f"metric upgrade: the views barely fix the calibration (focal length uncertain by about "
-            f"{100 * focal_uncertainty:.0f} %): the motion is close to critical (nearly pure translation, "
-            "or rotations nearly about one axis)"
-        )
 
     messages = []
+    if focal_uncertainty > FOCAL_UNCERTAINTY_NOTE:
+        messages.append(
+            f"objective (24) barely fixes the focal length (first-order uncertainty {100 * focal_uncertainty:.0f} %): "
+            "the motion may be close to critical; the ranges the tracks allow say how far"
+        )
     if not search.certified:
         gap = upper_bound - min(search.lower_bound, upper_bound)
         messages.append(f"not certified: {search.stop_reason} after {search.nodes} nodes, gap {gap:.3g}")

@@ -68,6 +68,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
+from colmap_autocal.stratified.ranges import IntrinsicsRanges, intrinsics_ranges, ranges_warnings
 from colmap_autocal.stratified.uncertainty import intrinsics_std
 
 logger = logging.getLogger(__name__)
@@ -106,6 +107,7 @@ class UpgradeOptions:
     align_to_input: bool = True
     skew_warning_tol: float = 1e-3  # |K_12| / K_11 above which dropping the skew is warned about
     text: bool = False  # write the model as text instead of binary
+    strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
 
     def __post_init__(self) -> None:
         if self.refine_distortion and not self.bundle_adjust:
@@ -173,6 +175,10 @@ class UpgradeResult:
     # ``metric`` above are the first's.  K_written: the written model's K per camera.
     cameras: tuple[GroupCalibration, ...] = ()
     K_written: tuple[np.ndarray, ...] = ()
+    # The metric least-squares fit of the tracks (the written model's bundle adjustment, or
+    # a copy's when none ran) and the ranges of the intrinsics it allows (stratified/ranges.py).
+    least_squares: BundleAdjustment | None = None
+    ranges: IntrinsicsRanges | None = None
 
     @property
     def certified(self) -> bool:
@@ -275,6 +281,21 @@ def bundle_adjust_model(reconstruction: pycolmap.Reconstruction, refine_distorti
     return result
 
 
+def least_squares_ranges(
+    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, refine_distortion: bool,
+) -> tuple[BundleAdjustment, IntrinsicsRanges]:
+    """The metric least-squares fit of the tracks and the ranges of the intrinsics it allows.
+
+    The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
+    started from the written (certified) K; ``reconstruction`` is left as it is then.
+    """
+    if bundle is not None:
+        return bundle, intrinsics_ranges(reconstruction, refine_distortion, "the written model's bundle adjustment")
+    copy = pycolmap.Reconstruction(reconstruction)
+    fit = bundle_adjust_model(copy, refine_distortion=False)
+    return fit, intrinsics_ranges(copy, False, "a bundle adjustment of a copy of the written model, from its K")
+
+
 def upgrade_observations(
     observations: Observations,
     options: UpgradeOptions = UpgradeOptions(),
@@ -375,6 +396,10 @@ def upgrade_observations(
         bundle = bundle_adjust_model(reconstruction, options.refine_distortion)
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
+    clock = time.perf_counter()
+    least_squares, ranges = least_squares_ranges(reconstruction, bundle, options.refine_distortion)
+    stage_seconds["ranges"] = time.perf_counter() - clock
+    warnings.extend(ranges_warnings(ranges, reconstruction, bundle is not None, options.strict, observations.source))
 
     for message in warnings[stage_warnings:]:
         logger.warning("upgrade: %s", message)
@@ -405,6 +430,8 @@ def upgrade_observations(
         outliers=rejection,
         cameras=calibrations,
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
+        least_squares=least_squares,
+        ranges=ranges,
     )
     logger.info(
         "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",

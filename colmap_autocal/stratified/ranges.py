@@ -1,0 +1,175 @@
+"""The ranges of fx, fy, cx, cy that the tracks allow, and whether they fix the calibration.
+
+What the ranges are.  The maximum-likelihood fit of the tracks (pycolmap bundle
+adjustment with the intrinsics free, from the certified K) has, under Gaussian image
+noise, the 4x4 covariance C of (fx, fy, cx, cy) (:func:`intrinsics_std`, pycolmap's
+Schur-complement covariance scaled by the noise).  The 99 % confidence ellipsoid
+{dK : dK^T C^-1 dK <= chi2_4(0.99)} projects on each axis to K_i +- sqrt(chi2_4(0.99) C_ii)
+(3.64 sigma): every K of the ellipsoid lies in the four ranges at once, so they are
+simultaneous 99 % ranges, not one-at-a-time ones.  They are first order (the
+linearisation at the optimum) and hold for the minimum the bundle adjustment reached.
+
+Why not the search's regions.  The alternative the branch and bound offers, the DIACs
+whose objective (24) is within a statistical tolerance of the optimum (bound
+tightening with that cap gives a proven outer box), is a statement about an algebraic
+objective: measured on 13 near-critical or noisy synthetic scenes, it left the true K
+out on 4 (3 views: fx range [106, 449] px for a true 500; 10 points: cx [258, 295] for
+320), because the error of (24) is biased and compounds from the plane at infinity.
+The bundle adjustment's ranges are about the image error the data are made of.
+
+Weak calibration.  When the focal range is wider than +-MAX_FOCAL_UNCERTAINTY of the
+focal length (or the covariance is singular: no finite range), the tracks do not fix
+K; the upgrade writes its best model with these ranges and a warning
+(``UpgradeOptions.strict``: an error instead).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import scipy.stats
+
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.stratified.uncertainty import intrinsics_std
+
+# Confidence of the ranges, jointly for the four intrinsics.
+RANGE_LEVEL = 0.99
+# Half-width of the focal range, relative to the focal length, beyond which the tracks do
+# not fix the calibration in practice (the 10 % of the metric stage's former rule, now on
+# a 99 % range of the image-error fit instead of a 1-sigma figure of (24)).
+MAX_FOCAL_UNCERTAINTY = 0.1
+NAMES = ("fx", "fy", "cx", "cy")
+# Parameters of a metric model net of its similarity gauge, besides the intrinsics: 6 per pose, 3 per point, -7.
+POSE_DOF, POINT_DOF, GAUGE_DOF = 6, 3, 7
+
+
+@dataclass(frozen=True)
+class CameraRanges:
+    """The ranges of one camera: centre (the least-squares K), 1-sigma and [low, high] per intrinsic, pixels."""
+
+    camera_id: int
+    centre: np.ndarray  # (4,) fx, fy, cx, cy of the least-squares fit
+    std: np.ndarray  # (4,) 1-sigma (NaN: the covariance could not be estimated)
+    low: np.ndarray  # (4,) centre - half-width (NaN when unknown)
+    high: np.ndarray  # (4,)
+
+    @property
+    def focal_uncertainty(self) -> float:
+        """Largest half-width of the fx, fy ranges relative to the focal length (inf when unknown)."""
+        half = (self.high[:2] - self.low[:2]) / 2 / np.abs(self.centre[:2])
+        return float(np.max(half)) if np.all(np.isfinite(half)) else math.inf
+
+    @property
+    def weak(self) -> bool:
+        return not self.focal_uncertainty <= MAX_FOCAL_UNCERTAINTY
+
+    def contains(self, K: np.ndarray) -> np.ndarray:
+        """(4,) bool: fx, fy, cx, cy of the 3x3 ``K`` inside their ranges (False where unknown)."""
+        values = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+        return (values >= self.low) & (values <= self.high)
+
+    def text(self) -> str:
+        return ", ".join(f"{name} [{lo:.1f}, {hi:.1f}]" for name, lo, hi in zip(NAMES, self.low, self.high))
+
+
+@dataclass(frozen=True)
+class IntrinsicsRanges:
+    """Ranges per camera of the written model, from the least-squares fit described by ``fit``."""
+
+    cameras: tuple[CameraRanges, ...]
+    level: float
+    fit: str  # which least-squares fit they come from (the written model's, or a copy's)
+
+    @property
+    def weak(self) -> bool:
+        return any(c.weak for c in self.cameras)
+
+    def message(self) -> str:
+        """One line naming each camera whose tracks do not fix K, with its ranges ('' when none)."""
+        parts = []
+        several = len(self.cameras) > 1
+        for c in self.cameras:
+            if not c.weak:
+                continue
+            label = f"camera {c.camera_id}: " if several else ""
+            if math.isfinite(c.focal_uncertainty):
+                parts.append(
+                    f"{label}the tracks barely fix the calibration: focal length uncertain by +-"
+                    f"{100 * c.focal_uncertainty:.0f} % ({100 * self.level:.0f} % ranges {c.text()})"
+                )
+            else:
+                parts.append(f"{label}the tracks may not fix the calibration: pycolmap could not estimate the "
+                             "covariance of the bundle adjustment (rank deficient), so no range is finite")
+        if not parts:
+            return ""
+        return "; ".join(parts) + " (a motion close to critical, nearly pure translation or rotations nearly " \
+            "about one axis, or heavy noise)"
+
+
+def camera_ranges(camera_id: int, K: np.ndarray, std: np.ndarray, level: float = RANGE_LEVEL) -> CameraRanges:
+    """Simultaneous ``level`` ranges of fx, fy, cx, cy: K +- sqrt(chi2_4(level)) std (module docstring)."""
+    centre = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], float)
+    std = np.asarray(std, float)
+    half = math.sqrt(scipy.stats.chi2.ppf(level, len(NAMES))) * std
+    return CameraRanges(camera_id, centre, std, centre - half, centre + half)
+
+
+def noise_scaled_std(reconstruction: pycolmap.Reconstruction, refine_distortion: bool) -> dict[int, np.ndarray]:
+    """camera_id -> (4,) 1-sigma of fx, fy, cx, cy, the covariance scaled by the unbiased noise variance.
+
+    :func:`intrinsics_std` scales by RMS^2 = sum r^2 / n, which is low by the factor
+    (n - p) / n (p: 6 per pose + 3 per point + the intrinsics - 7); the ranges use
+    sum r^2 / (n - p), the least-squares estimate of the noise variance.
+    """
+    rms = model_reprojection_rms(reconstruction)
+    residuals = 2 * sum(image.num_points3D for image in reconstruction.images.values() if image.has_pose)
+    intrinsics = sum((8 if refine_distortion else 4) for _ in reconstruction.cameras)
+    parameters = POSE_DOF * reconstruction.num_reg_images() + POINT_DOF * reconstruction.num_points3D() + intrinsics
+    dof = residuals - (parameters - GAUGE_DOF)
+    scale = math.sqrt(residuals / dof) if dof > 0 and rms > 0 else math.nan
+    return {camera_id: std * scale for camera_id, std in intrinsics_std(reconstruction, refine_distortion).items()}
+
+
+def intrinsics_ranges(
+    reconstruction: pycolmap.Reconstruction, refine_distortion: bool, fit: str, level: float = RANGE_LEVEL,
+) -> IntrinsicsRanges:
+    """The ranges of every camera of ``reconstruction``, which must be at a bundle adjustment optimum.
+
+    ``refine_distortion``: whether that adjustment refined the distortion too (the
+    covariance is of the same parameterisation); ``fit`` says which fit it is, for the report.
+    """
+    stds = noise_scaled_std(reconstruction, refine_distortion)
+    cameras = tuple(
+        camera_ranges(camera_id, reconstruction.camera(camera_id).calibration_matrix(), stds[camera_id], level)
+        for camera_id in sorted(reconstruction.cameras)
+    )
+    return IntrinsicsRanges(cameras, level, fit)
+
+
+def ranges_warnings(
+    ranges: IntrinsicsRanges, written: pycolmap.Reconstruction, adjusted: bool, strict: bool, source: Path | None,
+) -> list[str]:
+    """The warnings the ranges give about the ``written`` model (``adjusted``: its K is the bundle-adjusted one).
+
+    Tracks that barely fix K: a warning, or with ``strict`` an AutocalError naming
+    ``source`` (nothing is written then).  A certified K written without adjustment that
+    lies outside the ranges: a warning (the check ``intrinsics`` of checks.py decides
+    whether the misfit is material).
+    """
+    lines = []
+    if ranges.weak:
+        if strict:
+            raise AutocalError(f"metric upgrade: {ranges.message()} (strict: nothing written)", source)
+        lines.append(f"{ranges.message()}; the best model is written, with these ranges in the report")
+    outside = [c for c in ranges.cameras if not np.all(c.contains(written.camera(c.camera_id).calibration_matrix()))]
+    if outside and not adjusted:
+        lines.append(
+            "the written K (the certified optimum of (24)) lies outside the ranges its tracks allow ("
+            + "; ".join(c.text() for c in outside) + "): --bundle-adjust writes the fitted K"
+        )
+    return lines

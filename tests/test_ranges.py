@@ -1,0 +1,160 @@
+"""Ranges of the intrinsics the tracks allow (stratified/ranges.py), weak calibrations and --strict.
+
+Every scene is generated here with its truth (fx = fy = 500 at 640 x 480, principal
+point at the centre): near-critical orbits (colmap_autocal/testing/critical.py), 15 px
+noise, 3 views, 10 points.  The property tested on every seed, none chosen: a result
+that exits 0 has the true K inside its ranges; one that does not is flagged (exit 3).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+from colmap_autocal.io.model import Observations, build_reconstruction, observations_from_reconstruction
+from colmap_autocal.reporting.html_report import render_report
+from colmap_autocal.reporting.ranges_report import ranges_section
+from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, camera_ranges
+from colmap_autocal.testing.critical import F_TRUE, IMAGE_SIZE, near_orbit, true_K
+
+NAMES = ("fx", "fy", "cx", "cy")
+
+
+def _write(observations: Observations, K: np.ndarray, folder) -> None:
+    folder.mkdir(parents=True)
+    build_reconstruction(observations, K, observations.cam_from_world, observations.points_xyz).write_binary(str(folder))
+
+
+def pycolmap_scene(noise_px: float, seed: int, views: int = 10, points: int = 80) -> Observations:
+    """pycolmap's synthetic scene (PINHOLE fx = fy = 500, 640 x 480) with Gaussian pixel noise."""
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 1, views
+    options.num_points3D = points
+    options.camera_width, options.camera_height = IMAGE_SIZE
+    options.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [F_TRUE, F_TRUE, IMAGE_SIZE[0] / 2, IMAGE_SIZE[1] / 2]
+    pycolmap.set_random_seed(seed)
+    observations = observations_from_reconstruction(pycolmap.synthesize_dataset(options))
+    noise = np.random.default_rng(seed).normal(0.0, noise_px, observations.obs_xy.shape)
+    return dataclasses.replace(observations, obs_xy=observations.obs_xy + noise)
+
+
+def _upgrade(cli, tmp_path, observations: Observations, *options: str) -> tuple[int, str, str, dict | None]:
+    _write(observations, true_K(), tmp_path / "in")
+    report = tmp_path / "report.json"
+    code, out, err = cli("upgrade", tmp_path / "in", tmp_path / "out", "--report", report, *options)
+    return code, out, err, json.loads(report.read_text()) if report.is_file() else None
+
+
+def _inside(camera: dict, K: np.ndarray) -> bool:
+    values = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    return all(camera[name][0] <= value <= camera[name][1] for name, value in zip(NAMES, values))
+
+
+def _check_codes(report: dict) -> set[str]:
+    return {c["code"] for c in report["checks"]}
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_near_critical_orbit_writes_a_model_whose_ranges_hold_the_truth(tmp_path, cli, seed):
+    # Cameras tilted +-3 degrees off a one-axis orbit, 1.5 px noise: the tracks fix f to +-25-85 %.
+    observations, K = near_orbit(seed=seed)
+    code, out, err, report = _upgrade(cli, tmp_path, observations, "--bundle-adjust", "--max-nodes", "40")
+    assert (tmp_path / "out" / "cameras.bin").is_file()
+    ranges = report["intrinsics_ranges"]
+    (camera,) = ranges["cameras"]
+    assert ranges["weak"] and camera["weak"] and camera["focal_uncertainty"] > MAX_FOCAL_UNCERTAINTY
+    assert "barely fix the calibration" in out  # the summary's warning, with the ranges
+    assert "[WEAK]" in out
+    if code == 0:
+        assert _inside(camera, K), camera  # exit 0: no confident wrong answer
+    else:
+        assert code == 3 and report["checks"], err  # a K outside its ranges' truth must be flagged
+
+
+def test_strict_turns_a_weak_calibration_into_one_error_line_and_writes_nothing(tmp_path, cli, one_line_error):
+    observations, _ = near_orbit(seed=0)
+    code, out, err, report = _upgrade(cli, tmp_path, observations, "--bundle-adjust", "--max-nodes", "40", "--strict")
+    one_line_error(code, err, "colmap-autocal upgrade: error: ", "barely fix the calibration", "strict")
+    assert report is None and not (tmp_path / "out").exists()
+
+
+def test_15_px_noise_gives_a_weak_calibration_with_the_truth_inside_its_ranges(tmp_path, cli):
+    # Issue 15: fx far off and both stages certified, exit 0.  Now the ranges show how little is known.
+    code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(15.0, seed=2), "--max-nodes", "200")
+    (camera,) = report["intrinsics_ranges"]["cameras"]
+    assert camera["weak"] and camera["focal_uncertainty"] > 0.2
+    assert _inside(camera, true_K())
+    assert "barely fix the calibration" in out
+    K_written = np.array(report["K"])
+    assert abs(K_written[1, 1] / F_TRUE - 1) > 0.1  # the certified K is far off, as the ranges allow
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_three_views_certified_far_from_what_the_tracks_allow_is_flagged(tmp_path, cli, seed):
+    # Issue 15: 3 views certified 20 % off where the tracks allow about 1 %.
+    code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed, views=3), "--max-nodes", "200")
+    K_written = np.array(report["K"])
+    assert abs(K_written[0, 0] / F_TRUE - 1) > 0.3  # the algebraic optimum is far from the truth
+    assert code == 3 and "intrinsics" in _check_codes(report), err
+    assert any("the tracks contradict the written K" in line and "99 % ranges" in line for line in err.splitlines())
+    (camera,) = report["intrinsics_ranges"]["cameras"]
+    assert not _inside(camera, K_written)
+    assert abs(camera["centre"][0] / F_TRUE - 1) < 0.1  # the fit the flag points to is near the truth
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_ten_points_give_no_confident_wrong_answer(tmp_path, cli, seed):
+    # Issue 15: 10 points certified 5 % / 35 px off.  Exit 0 only with the truth inside the ranges, and a
+    # written K outside them is said.
+    code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed, points=10), "--max-nodes", "200")
+    (camera,) = report["intrinsics_ranges"]["cameras"]
+    K_written = np.array(report["K"])
+    if code == 0:
+        assert _inside(camera, true_K()), camera
+    else:
+        assert code == 3 and "intrinsics" in _check_codes(report), err
+    if not _inside(camera, K_written):
+        assert "lies outside the ranges its tracks allow" in out
+
+
+def test_clean_tracks_fix_the_calibration_and_hold_the_truth(tmp_path, cli):
+    code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed=4), "--bundle-adjust")
+    assert code == 0, err
+    (camera,) = report["intrinsics_ranges"]["cameras"]
+    assert not report["intrinsics_ranges"]["weak"] and camera["focal_uncertainty"] < 0.05
+    assert _inside(camera, true_K())
+    assert "barely fix" not in out
+
+
+def test_ranges_are_the_joint_99_percent_projections():
+    ranges = camera_ranges(1, true_K(), np.array([10.0, 20.0, 5.0, np.nan]))
+    half = (ranges.high - ranges.low) / 2
+    np.testing.assert_allclose(half[:3], np.array([10.0, 20.0, 5.0]) * np.sqrt(13.2767), rtol=1e-4)  # chi2_4(0.99)
+    assert ranges.focal_uncertainty == pytest.approx(20.0 * np.sqrt(13.2767) / F_TRUE, rel=1e-4)
+    assert not ranges.contains(true_K())[3]  # an unknown range holds nothing
+    unknown = camera_ranges(1, true_K(), np.full(4, np.nan))
+    assert unknown.weak and unknown.focal_uncertainty == np.inf
+
+
+def test_html_report_shows_the_ranges():
+    block = {"level": 0.99, "method": "m", "fit": "f", "max_focal_uncertainty": 0.1, "weak": True, "cameras": [
+        {"camera_id": 1, "fx": [381.1, 576.9], "fy": [290.8, 644.9], "cx": [251.9, 387.3], "cy": [None, None],
+         "focal_uncertainty": 0.378, "weak": True}]}
+    section = ranges_section({"intrinsics_ranges": block})
+    assert "id='ranges'" in section and "[381.10, 576.90]" in section and "&plusmn;37.8 %" in section
+    assert "barely fix" in section and "weak" in section
+    assert ranges_section({"intrinsics_ranges": None}) == ""
+    page = render_report(_report_data({"intrinsics_ranges": block}))
+    assert "Ranges the tracks allow (99 %" in page
+
+
+def _report_data(report: dict):
+    from colmap_autocal.reporting.html_report import ReportData
+
+    return ReportData(report=report, errors_before=np.ones(3), errors_before_label="input", errors_after=np.ones(3),
+                      points=np.random.default_rng(0).normal(size=(5, 3)), cam_from_world=np.tile(np.eye(3, 4), (2, 1, 1)))
