@@ -9,6 +9,7 @@ import numpy as np
 import pycolmap
 import pytest
 
+from colmap_autocal.checks import upgrade_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import Observations, observations_from_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
@@ -196,9 +197,15 @@ def _pure_translation_observations(seed: int) -> Observations:
     )
 
 
-def test_pure_translation_is_refused_with_a_clear_error():
-    with pytest.raises(AutocalError, match="calibration"):
-        upgrade_observations(_pure_translation_observations(0), UpgradeOptions(**FAST))
+def test_pure_translation_is_a_weak_calibration_flagged_and_refused_when_strict():
+    # Noise keeps (24)'s Jacobian of full rank, so the tracks decide: they leave f free.
+    observations = _pure_translation_observations(0)
+    result = upgrade_observations(observations, UpgradeOptions(**FAST))
+    assert result.ranges.weak and result.ranges.cameras[0].focal_uncertainty > 0.5
+    assert any("barely fix the calibration" in w for w in result.warnings)
+    assert "bounds" in {flag.code for flag in upgrade_checks(result)}  # exit 3: K decided by the search region
+    with pytest.raises(AutocalError, match="barely fix the calibration.*strict"):
+        upgrade_observations(observations, UpgradeOptions(**FAST, strict=True))
 
 
 def test_orient_in_front_undoes_the_point_reflection():
