@@ -1,25 +1,23 @@
 """Ranges of the intrinsics the tracks allow (stratified/ranges.py), weak calibrations and --strict.
 
 Every scene is generated here with its truth (fx = fy = 500 at 640 x 480, principal
-point at the centre): near-critical orbits (colmap_autocal/testing/critical.py), 15 px
+point at the centre): near-critical orbits (colmap_autocal/testing/weak_scenes.py), 15 px
 noise, 3 views, 10 points.  The property tested on every seed, none chosen: a result
 that exits 0 has the true K inside its ranges; one that does not is flagged (exit 3).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import numpy as np
-import pycolmap
 import pytest
 
-from colmap_autocal.io.model import Observations, build_reconstruction, observations_from_reconstruction
+from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.reporting.html_report import render_report
 from colmap_autocal.reporting.ranges_report import ranges_section
 from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, camera_ranges
-from colmap_autocal.testing.critical import F_TRUE, IMAGE_SIZE, near_orbit, true_K
+from colmap_autocal.testing.weak_scenes import F_TRUE, near_orbit, pycolmap_scene, true_K
 
 NAMES = ("fx", "fy", "cx", "cy")
 
@@ -27,20 +25,6 @@ NAMES = ("fx", "fy", "cx", "cy")
 def _write(observations: Observations, K: np.ndarray, folder) -> None:
     folder.mkdir(parents=True)
     build_reconstruction(observations, K, observations.cam_from_world, observations.points_xyz).write_binary(str(folder))
-
-
-def pycolmap_scene(noise_px: float, seed: int, views: int = 10, points: int = 80) -> Observations:
-    """pycolmap's synthetic scene (PINHOLE fx = fy = 500, 640 x 480) with Gaussian pixel noise."""
-    options = pycolmap.SyntheticDatasetOptions()
-    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 1, views
-    options.num_points3D = points
-    options.camera_width, options.camera_height = IMAGE_SIZE
-    options.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    options.camera_params = [F_TRUE, F_TRUE, IMAGE_SIZE[0] / 2, IMAGE_SIZE[1] / 2]
-    pycolmap.set_random_seed(seed)
-    observations = observations_from_reconstruction(pycolmap.synthesize_dataset(options))
-    noise = np.random.default_rng(seed).normal(0.0, noise_px, observations.obs_xy.shape)
-    return dataclasses.replace(observations, obs_xy=observations.obs_xy + noise)
 
 
 def _upgrade(cli, tmp_path, observations: Observations, *options: str) -> tuple[int, str, str, dict | None]:

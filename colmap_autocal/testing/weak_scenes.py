@@ -1,16 +1,24 @@
-"""Seeded near-critical scenes: cameras orbiting about one axis, tilted a little off it.
+"""Seeded scenes whose tracks fix K weakly or whose (24) is a poor guide, with their truth.
 
-Rotations all about one axis are a critical motion of self-calibration (the focal
-lengths and principal point are free along a family); a small tilt of each camera out
-of the orbit's plane makes the motion nearly critical, so noisy tracks fix K only
-loosely.  The ground truth is fx = fy = 500, principal point at the centre of 640 x 480.
+* :func:`near_orbit`: cameras orbiting about one axis, tilted a little off it.
+  Rotations all about one axis are a critical motion of self-calibration (the focal
+  lengths and principal point are free along a family); a small tilt of each camera
+  out of the orbit's plane makes the motion nearly critical, so noisy tracks fix K
+  only loosely.
+* :func:`pycolmap_scene`: pycolmap's synthetic dataset with heavy noise, few views or
+  few points (issue 15's cases).
+
+The ground truth is fx = fy = 500, principal point at the centre of 640 x 480.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import dataclasses
 
-from colmap_autocal.io.model import Observations
+import numpy as np
+import pycolmap
+
+from colmap_autocal.io.model import Observations, observations_from_reconstruction
 from colmap_autocal.testing.render import look_at
 
 F_TRUE = 500.0
@@ -52,3 +60,17 @@ def near_orbit(num_views: int = 8, tilt: float = 0.05, noise_px: float = 1.5, se
         obs_xy=xy, cam_from_world=poses, K=np.tile(K, (m, 1, 1)), points_xyz=points,
     )
     return observations, K
+
+
+def pycolmap_scene(noise_px: float, seed: int, views: int = 10, points: int = 80) -> Observations:
+    """pycolmap's synthetic scene (one PINHOLE camera, the true K) with Gaussian pixel noise ``noise_px``."""
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 1, 1, views
+    options.num_points3D = points
+    options.camera_width, options.camera_height = IMAGE_SIZE
+    options.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    options.camera_params = [F_TRUE, F_TRUE, IMAGE_SIZE[0] / 2, IMAGE_SIZE[1] / 2]
+    pycolmap.set_random_seed(seed)
+    observations = observations_from_reconstruction(pycolmap.synthesize_dataset(options))
+    noise = np.random.default_rng(seed).normal(0.0, noise_px, observations.obs_xy.shape)
+    return dataclasses.replace(observations, obs_xy=observations.obs_xy + noise)
