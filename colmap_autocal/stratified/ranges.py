@@ -12,10 +12,12 @@ linearisation at the optimum) and hold for the minimum the bundle adjustment rea
 Why not the search's regions.  The alternative the branch and bound offers, the DIACs
 whose objective (24) is within a statistical tolerance of the optimum (bound
 tightening with that cap gives a proven outer box), is a statement about an algebraic
-objective: measured on 13 near-critical or noisy synthetic scenes, it left the true K
-out on 4 (3 views: fx range [106, 449] px for a true 500; 10 points: cx [258, 295] for
-320), because the error of (24) is biased and compounds from the plane at infinity.
-The bundle adjustment's ranges are about the image error the data are made of.
+objective: measured on 13 near-critical or noisy synthetic scenes (bench/bench_ranges.py),
+it left the true K out on 4 (3 views: fx range [106, 449] px for a true 500; 10 points:
+cx [258, 295] for 320), because the error of (24) is biased and compounds from the plane
+at infinity.  The bundle adjustment's ranges, about the image error the data are made of,
+held it on 11 (one adjustment caught in a worse minimum, one covariance pycolmap could
+not estimate).  Being first order, the ranges of a weak calibration are indicative only.
 
 Weak calibration.  When the focal range is wider than +-MAX_FOCAL_UNCERTAINTY of the
 focal length (or the covariance is singular: no finite range), the tracks do not fix
