@@ -33,7 +33,7 @@ figures); no flag means nothing was found, not that the result is true.
     certified fx 202 px where the tracks' least-squares fit gives 492 +- 3 and the
     truth is 500).  Holding K at the written one and fitting poses and points (a bundle
     adjustment of a copy, intrinsics fixed) against the fit with fx, fy, cx, cy free
-    are nested least squares again, 4 parameters per camera apart: the same F-test at
+    are nested least squares again, the fitted intrinsics apart: the same F-test at
     FIT_TEST_LEVEL and the same MATERIAL_MISFIT as ``fit``.  A flag names the ranges the
     tracks allow (stratified/ranges.py); ``--bundle-adjust`` writes the fitted K.  When
     the bundle adjustment ran, the written K is the fitted one and there is nothing to test.
@@ -195,8 +195,9 @@ def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
     projective = result.projective
     cameras = len(result.reconstruction.cameras)
-    p_free = 6 * len(projective.cameras) - METRIC_GAUGE + 4 * cameras + 3 * len(projective.points)
-    test = nested_test(rms_held, rms_free, 2 * len(projective.obs_image), 4 * cameras, p_free)
+    intrinsics = INTRINSIC_PARAMETERS.get(result.least_squares.camera_model, 4) * cameras  # freed in the fit only
+    p_free = 6 * len(projective.cameras) - METRIC_GAUGE + intrinsics + 3 * len(projective.points)
+    test = nested_test(rms_held, rms_free, 2 * len(projective.obs_image), intrinsics, p_free)
     if test is None or not (math.isfinite(rms_held) and math.isfinite(rms_free)):
         return ()
     if test.p_value >= FIT_TEST_LEVEL or test.misfit_ratio < MATERIAL_MISFIT:
