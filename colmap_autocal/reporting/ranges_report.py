@@ -17,7 +17,8 @@ from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, NAMES, Intri
 
 METHOD = (
     "simultaneous ranges: the projections of the confidence ellipsoid of (fx, fy, cx, cy) from the covariance of the "
-    "metric bundle adjustment (first order, Gaussian image noise)"
+    "metric bundle adjustment (first order, Gaussian image noise; error of the camera model itself, such as "
+    "unmodelled lens distortion, is not included)"
 )
 
 
