@@ -142,3 +142,19 @@ def _report_data(report: dict):
 
     return ReportData(report=report, errors_before=np.ones(3), errors_before_label="input", errors_after=np.ones(3),
                       points=np.random.default_rng(0).normal(size=(5, 3)), cam_from_world=np.tile(np.eye(3, 4), (2, 1, 1)))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_three_views_bundle_adjusted_never_exit_0_with_the_truth_outside_the_ranges(tmp_path, cli, seed):
+    # From a certified K on the range edge the bundle adjustment can stop in a worse minimum (seed 1: fx 475
+    # +- 5 where the tracks' best fit is 501); the restarts of the `minimum` check find the better one.
+    code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed, views=3), "--bundle-adjust",
+                                      "--max-nodes", "200")
+    (camera,) = report["intrinsics_ranges"]["cameras"]
+    if code == 0:
+        assert _inside(camera, true_K()), camera
+    else:
+        assert code == 3 and report["checks"], err
+    if seed == 1:  # the case measured: the better minimum found is the tracks' best fit, near the truth
+        line = next(c["message"] for c in report["checks"] if c["code"] == "minimum")
+        assert abs(float(line.split(" with fx ")[1].split()[0]) / F_TRUE - 1) < 0.01
