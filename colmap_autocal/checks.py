@@ -28,12 +28,37 @@ figures); no flag means nothing was found, not that the result is true.
     vary between images.  A critical motion is not caught here: there a whole family
     of metric models fits equally well, which is what the next check is for.
 
-``bounds`` -- K on or outside the intrinsics ranges (``options.bounds.resolved``).
+``intrinsics`` -- the written K is contradicted by the tracks.  Without bundle adjustment
+    the written K is the certified optimum of (24), an algebraic objective: on few views
+    or few points it can be far from every K the image error allows (measured: 3 views
+    certified fx 202 px where the tracks' least-squares fit gives 492 +- 3 and the
+    truth is 500).  Holding K at the written one and fitting poses and points (a bundle
+    adjustment of a copy, intrinsics fixed) against the fit with fx, fy, cx, cy free
+    are nested least squares again, the fitted intrinsics apart: the same F-test at
+    FIT_TEST_LEVEL and the same MATERIAL_MISFIT as ``fit``.  A flag names the ranges the
+    tracks allow (stratified/ranges.py); ``--bundle-adjust`` writes the fitted K.  When
+    the bundle adjustment ran, the written K is the fitted one and there is nothing to test.
+
+``minimum`` -- the least-squares fit is a local minimum.  The fit starts from the certified
+    K; when that K lies on an edge of the intrinsics ranges (decided by the region, not
+    the data) the start can be far off and the bundle adjustment stop in a worse minimum
+    (measured: 3 views, certified fy on the 0.3x edge, fit fx 475 +- 5 at RMS 0.335 px
+    where the maximum-likelihood fit is fx 501 at 0.303 px).  Then the metric model is
+    rebuilt by eq. (4) from the plane at infinity with each K of a ladder (RESTART_FOCALS
+    focal lengths geometric over the focal range, square pixels, principal point at the
+    centre) and fitted; a fit with a lower RMS, its K inside the intrinsics ranges and
+    outside the reported ranges, is a flag: the written fit and its ranges come from the
+    wrong minimum.
+
+``bounds`` -- the written K on or outside the intrinsics ranges (``options.bounds.resolved``).
     The optimum over a region that lies on the region's edge is decided by the region,
     not by the data (a critical motion pushes it there: an orbit about one axis
-    leaves the focal lengths and principal point free along a family).  Both the
-    certified K and the written one (after bundle adjustment, which is not confined
-    to the ranges) are checked.  The skew is not: its range is a prior that keeps
+    leaves the focal lengths and principal point free along a family).  The written K
+    is checked: the certified one without bundle adjustment, else the adjusted one
+    (which is not confined to the ranges).  A certified K on the edge that the bundle
+    adjustment left is no flag: the metric stage's message says so (a warning), the
+    ranges say how well the tracks fix the written K, and ``fit`` flags an adjustment
+    caught in a worse minimum by the start.  The skew is not: its range is a prior that keeps
     the search near a COLMAP camera (which has none, it is dropped on writing), so
     an estimate on it is expected under noise and changes no written intrinsic.
 
@@ -49,6 +74,7 @@ figures); no flag means nothing was found, not that the result is true.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -57,7 +83,17 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.handeye.search import HandEyeResult
-from colmap_autocal.stratified.upgrade import UpgradeResult, bundle_adjust_model
+from colmap_autocal.io.model import build_reconstruction, observations_from_reconstruction
+from colmap_autocal.projective.normalization import image_normalization
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.stratified.groups import group_metric_poses
+from colmap_autocal.stratified.metric_model import metric_points, metric_upgrade_transform
+from colmap_autocal.stratified.upgrade import (
+    UpgradeResult,
+    bundle_adjust_model,
+    bundle_adjustment_options,
+    orient_in_front,
+)
 
 # Level of the fit test: one clean run in a thousand is flagged by chance.
 FIT_TEST_LEVEL = 1e-3
@@ -74,6 +110,9 @@ PROJECTIVE_GAUGE = 15
 METRIC_GAUGE = 7
 # Intrinsic parameters of the camera models the metric model is written in.
 INTRINSIC_PARAMETERS = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8}
+# Starts of the ``minimum`` check: on the default focal range (0.3x to 10x the larger side)
+# 7 focal lengths are 1.8x apart, within the basin of a bundle adjustment in the cases measured.
+RESTART_FOCALS = 7
 # A hand-eye residual this small is zero to rounding: 1e-6 rad (0.2 arc seconds) is far below
 # any bearing's accuracy (a pixel at f = 5000 px is 2e-4 rad) and above the LPs' 1e-9 tolerance.
 HANDEYE_RESIDUAL_FLOOR_RAD = 1e-6
@@ -112,16 +151,23 @@ def fit_test(
 
     RMS values are per coordinate (pixels), over ``num_observations`` 2D observations.
     """
-    coordinates = 2 * num_observations
     p_projective = 11 * num_images - PROJECTIVE_GAUGE + 3 * num_points
     p_metric = 6 * num_images - METRIC_GAUGE + intrinsic_parameters + 3 * num_points
-    difference, residual_dof = p_projective - p_metric, coordinates - p_projective
+    return nested_test(rms_metric, rms_projective, 2 * num_observations, p_projective - p_metric, p_projective)
+
+
+def nested_test(rms_small: float, rms_large: float, coordinates: int, difference: int, p_large: int) -> FitTest | None:
+    """F-test of a least-squares fit with ``difference`` fewer parameters than one with ``p_large``; None without redundancy.
+
+    RMS values per coordinate over ``coordinates`` residuals (module docstring, ``fit``).
+    """
+    residual_dof = coordinates - p_large
     if difference < 1 or residual_dof < 1:
         return None
-    rss_metric, rss_projective = coordinates * rms_metric**2, coordinates * rms_projective**2
+    rss_small, rss_large = coordinates * rms_small**2, coordinates * rms_large**2
     # Noise-free data: the variance estimate is floored at rounding, so exact fits pass.
-    variance = max(rss_projective / residual_dof, NUMERICAL_RMS_PIXELS**2)
-    excess = max(rss_metric - rss_projective, 0.0)
+    variance = max(rss_large / residual_dof, NUMERICAL_RMS_PIXELS**2)
+    excess = max(rss_small - rss_large, 0.0)
     statistic = excess / difference / variance
     return FitTest(
         statistic=statistic,
@@ -139,6 +185,9 @@ def metric_least_squares(result: UpgradeResult) -> tuple[float, int, str]:
     (the result is left as it is).
     """
     bundle = result.bundle_adjustment
+    if bundle is None and result.least_squares is not None:
+        return result.least_squares.rms_after, INTRINSIC_PARAMETERS.get(result.least_squares.camera_model, 4), \
+            "after bundle adjustment of a copy"
     if bundle is None:
         copy = pycolmap.Reconstruction(result.reconstruction)
         # Only the RSS is needed: no covariance (it cost as much as the adjustment at 100 images).
@@ -171,32 +220,115 @@ def fit_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     )),)
 
 
+def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
+    """``intrinsics``: the written (certified) K fits the tracks significantly worse than the fitted K."""
+    if result.bundle_adjustment is not None or result.least_squares is None:
+        return ()  # the written K is the least-squares one
+    held = pycolmap.Reconstruction(result.reconstruction)
+    pycolmap.bundle_adjustment(held, bundle_adjustment_options(refine_intrinsics=False))
+    rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
+    projective = result.projective
+    cameras = len(result.reconstruction.cameras)
+    intrinsics = INTRINSIC_PARAMETERS.get(result.least_squares.camera_model, 4) * cameras  # freed in the fit only
+    p_free = 6 * len(projective.cameras) - METRIC_GAUGE + intrinsics + 3 * len(projective.points)
+    test = nested_test(rms_held, rms_free, 2 * len(projective.obs_image), intrinsics, p_free)
+    if test is None or not (math.isfinite(rms_held) and math.isfinite(rms_free)):
+        return ()
+    if test.p_value >= FIT_TEST_LEVEL or test.misfit_ratio < MATERIAL_MISFIT:
+        return ()
+    allowed = "" if result.ranges is None else "; " + "; ".join(
+        f"{100 * result.ranges.level:.0f} % ranges{'' if cameras == 1 else f' of camera {c.camera_id}'}: {c.text()}"
+        for c in result.ranges.cameras)
+    return (Flag("intrinsics", (
+        f"the tracks contradict the written K ({_intrinsics_text(result.K)}): reprojection RMS {rms_held:.4g} px with "
+        f"it held against {rms_free:.4g} px with fx, fy, cx, cy fitted, F = {test.statistic:.3g} on "
+        f"({test.dof_difference}, {test.dof_residual}) degrees of freedom, p = {test.p_value:.2g}, misfit "
+        f"{test.misfit_ratio:.2g} of the noise{allowed}: the certified optimum of (24) is not what the image error "
+        "says; --bundle-adjust writes the fitted K"
+    )),)
+
+
+def restart_fit(result: UpgradeResult, fraction: float) -> tuple[float, np.ndarray, float]:
+    """(RMS px, fitted K of the first camera, its start fx) of the metric model of eq. (4) with a ladder K.
+
+    Each camera's K: fx = fy = low (high / low)^fraction of its focal range, the principal
+    point at its image centre, no skew; the model is rebuilt from the result's projective
+    cameras and points and plane at infinity, then bundle-adjusted (intrinsics free).
+    """
+    observations = observations_from_reconstruction(result.reconstruction)  # the written (inlier) tracks, in order
+    p = result.affine.plane_at_infinity[:3] / result.affine.plane_at_infinity[3]
+    calibrations, Ks = [], []
+    for c in result.cameras:
+        low, high = result.options.bounds.resolved(c.group.image_size).fx
+        f, (w, h) = low * (high / low) ** fraction, c.group.image_size
+        K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
+        K_normalized = image_normalization(w, h) @ K
+        calibrations.append(dataclasses.replace(c, K=K, K_normalized=K_normalized / K_normalized[2, 2]))
+        Ks.append(K)
+    H = metric_upgrade_transform(calibrations[0].K_normalized, p)
+    poses = group_metric_poses(result.projective.cameras, H, tuple(calibrations))
+    poses, points, _ = orient_in_front(poses, metric_points(result.projective.points, H), observations.obs_image,
+                                       observations.obs_point)
+    image_camera = np.empty(observations.num_images, np.int64)
+    for g, c in enumerate(calibrations):
+        image_camera[c.group.views] = g
+    model = build_reconstruction(observations, np.array(Ks), poses, points, skew_warning_tol=math.inf,
+                                 image_camera=image_camera, camera_ids=tuple(c.group.camera_id for c in calibrations))
+    fit = bundle_adjust_model(model, refine_distortion=False)
+    return fit.rms_after, fit.K_after, Ks[0][0, 0]
+
+
+def minimum_flags(result: UpgradeResult) -> tuple[Flag, ...]:
+    """``minimum``: a fit from another start (module docstring) beats the reported one with a K outside its ranges."""
+    if result.least_squares is None or result.ranges is None or any(c.metric is None for c in result.cameras):
+        return ()
+    on_edge = any(name != "skew" for c in result.cameras
+                  for name in result.options.bounds.parameters_at_bounds(c.K, c.group.image_size))
+    written = observations_from_reconstruction(result.reconstruction)
+    if not on_edge or written.num_images != len(result.projective.cameras) or \
+            written.num_points != len(result.projective.points):
+        return ()
+    bounds, size = result.options.bounds, result.cameras[0].group.image_size
+    fits = [restart_fit(result, fraction) for fraction in np.linspace(0.0, 1.0, RESTART_FOCALS)]
+    # Only minima inside the intrinsics ranges compete: the user's region is where K is.
+    fits = [f for f in fits if math.isfinite(f[0]) and not bounds.parameters_at_bounds(f[1], size)]
+    if not fits:
+        return ()
+    rms, K, start = min(fits, key=lambda f: f[0])
+    reported = result.least_squares.rms_after
+    if not rms < reported or np.all(result.ranges.cameras[0].contains(K)):
+        return ()
+    return (Flag("minimum", (
+        f"the least-squares fit is a local minimum: from fx = fy = {start:.1f} px (eq. (4), centred principal point) "
+        f"the tracks reach RMS {rms:.4g} px with {_intrinsics_text(K)}, against {reported:.4g} px from the certified K "
+        f"on the edge of the intrinsics ranges; that K lies outside the reported ranges ({result.ranges.cameras[0].text()})"
+    )),)
+
+
 def _intrinsics_text(K: np.ndarray) -> str:
     return f"fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {K[0, 2]:.1f} cy {K[1, 2]:.1f}"
 
 
 def bounds_flags(result: UpgradeResult) -> tuple[Flag, ...]:
-    """``bounds``: the certified or the written K on or outside the intrinsics ranges (not the skew)."""
+    """``bounds``: the written K on or outside the intrinsics ranges (not the skew)."""
     bounds = result.options.bounds
     resolved = bounds.resolved(result.image_size)
     ranges = ", ".join(f"{name} [{getattr(resolved, name)[0]:.1f}, {getattr(resolved, name)[1]:.1f}]"
                        for name in ("fx", "fy", "cx", "cy"))
-    flags = []
-    for label, K in (("certified K", result.K_certified), ("written K", result.K)):
-        if label == "written K" and result.bundle_adjustment is None:
-            break  # the written K is the certified one, without its skew
-        names = [name for name in bounds.parameters_at_bounds(K, result.image_size) if name != "skew"]
-        if names:
-            flags.append(Flag("bounds", (
-                f"the {label} ({_intrinsics_text(K)}) has {', '.join(names)} on or outside the intrinsics ranges "
-                f"({ranges}): the search region decides it, not the data (a critical motion, or ranges to widen)"
-            )))
-    return tuple(flags)
+    # Without bundle adjustment the written K is the certified one, without its skew.
+    label, K = ("certified K", result.K_certified) if result.bundle_adjustment is None else ("written K", result.K)
+    names = [name for name in bounds.parameters_at_bounds(K, result.image_size) if name != "skew"]
+    if not names:
+        return ()
+    return (Flag("bounds", (
+        f"the {label} ({_intrinsics_text(K)}) has {', '.join(names)} on or outside the intrinsics ranges "
+        f"({ranges}): the search region decides it, not the data (a critical motion, or ranges to widen)"
+    )),)
 
 
 def upgrade_checks(result: UpgradeResult) -> tuple[Flag, ...]:
     """Every check of an upgrade (module docstring); the caller decides what to do with them."""
-    return bounds_flags(result) + fit_flags(result)
+    return bounds_flags(result) + fit_flags(result) + intrinsics_flags(result) + minimum_flags(result)
 
 
 def handeye_checks(result: HandEyeResult) -> tuple[Flag, ...]:

@@ -73,6 +73,7 @@ from colmap_autocal.stratified.metric_model import (
     metric_points,
     metric_upgrade_transform,
 )
+from colmap_autocal.stratified.ranges import IntrinsicsRanges, intrinsics_ranges, ranges_warnings
 
 logger = logging.getLogger(__name__)
 
@@ -122,6 +123,7 @@ class UpgradeOptions:
     text: bool = False  # write the model as text instead of binary
     camera_model: str = "auto"
     affine_reweight: bool = False  # scale the views at the found plane and search again (_affine_stage)
+    strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -178,6 +180,10 @@ class UpgradeResult:
     # ``metric`` above are the first's.  K_written: the written model's K per camera.
     cameras: tuple[GroupCalibration, ...] = ()
     K_written: tuple[np.ndarray, ...] = ()
+    # The metric least-squares fit of the tracks (the written model's bundle adjustment, or
+    # a copy's when none ran) and the ranges of the intrinsics it allows (stratified/ranges.py).
+    least_squares: BundleAdjustment | None = None
+    ranges: IntrinsicsRanges | None = None
 
     @property
     def certified(self) -> bool:
@@ -270,6 +276,23 @@ def _affine_stage(
 def metric_camera_model(camera_model: str) -> str:
     """The metric stage's model for the option: the free K for "free", square pixels for "auto" and "square"."""
     return "free" if camera_model == "free" else "square"
+
+
+def least_squares_ranges(
+    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, refine_distortion: bool,
+    camera_model: str, first_camera_id: int,
+) -> tuple[BundleAdjustment, IntrinsicsRanges]:
+    """The metric least-squares fit of the tracks and the ranges of the intrinsics it allows.
+
+    The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
+    started from the written (certified) K in the metric stage's camera model;
+    ``reconstruction`` is left as it is then.
+    """
+    if bundle is not None:
+        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment")
+    copy = pycolmap.Reconstruction(reconstruction)
+    fit = bundle_adjust_model(copy, False, metric_camera_model(camera_model), first_camera_id=first_camera_id)
+    return fit, intrinsics_ranges(fit, "a bundle adjustment of a copy of the written model, from its K")
 
 
 def upgrade_observations(
@@ -371,6 +394,12 @@ def upgrade_observations(
         )
         stage_seconds["bundle_adjustment"] = bundle.seconds
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
+    clock = time.perf_counter()
+    least_squares, ranges = least_squares_ranges(
+        reconstruction, bundle, options.refine_distortion, options.camera_model, groups[0].camera_id
+    )
+    stage_seconds["ranges"] = time.perf_counter() - clock
+    warnings.extend(ranges_warnings(ranges, reconstruction, bundle is not None, options.strict, observations.source))
 
     for message in warnings[stage_warnings:]:
         logger.warning("upgrade: %s", message)
@@ -401,6 +430,8 @@ def upgrade_observations(
         outliers=rejection,
         cameras=calibrations,
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
+        least_squares=least_squares,
+        ranges=ranges,
     )
     logger.info(
         "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",
