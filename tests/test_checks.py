@@ -62,11 +62,15 @@ def _check_lines(err: str) -> list[str]:
     return [line for line in err.splitlines() if line.startswith("colmap-autocal upgrade: check failed: ")]
 
 
-def test_one_axis_orbit_is_flagged_with_exit_3_and_the_model_still_written(tmp_path, cli):
+@pytest.mark.parametrize("camera_model", ["auto", "free"])
+def test_one_axis_orbit_is_flagged_with_exit_3_and_the_model_still_written(tmp_path, cli, camera_model):
     observations, K = orbit_model()
     _write(observations, K, tmp_path / "in")
     report = tmp_path / "report.json"
-    code, _, err = cli("upgrade", tmp_path / "in", tmp_path / "out", "--report", report, "--max-seconds", "5")
+    code, _, err = cli(
+        "upgrade", tmp_path / "in", tmp_path / "out", "--report", report, "--max-seconds", "5",
+        "--camera-model", camera_model,
+    )
     assert code == 3, err
     lines = _check_lines(err)
     assert lines and any("intrinsics ranges" in line for line in lines), err
@@ -78,7 +82,8 @@ def test_one_axis_orbit_is_flagged_with_exit_3_and_the_model_still_written(tmp_p
     assert abs(K_out[1, 1] / F_TRUE - 1) > 0.2 or abs(K_out[0, 0] / F_TRUE - 1) > 0.2
     # And the ranges say the tracks leave the focal length free (a critical motion).
     assert data["intrinsics_ranges"]["weak"]
-    assert not (data["intrinsics_ranges"]["cameras"][0]["focal_uncertainty"] or float("inf")) < 1.0
+    if camera_model == "free":  # the free K's family of equal cost leaves the focal length unbounded
+        assert not (data["intrinsics_ranges"]["cameras"][0]["focal_uncertainty"] or float("inf")) < 1.0
 
 
 def noisy_model(noise_px: float, seed: int) -> tuple[Observations, np.ndarray]:
