@@ -13,7 +13,7 @@ Why not the search's regions.  The alternative the branch and bound offers, the 
 whose objective (24) is within a statistical tolerance of the optimum (bound
 tightening with that cap gives a proven outer box), is a statement about an algebraic
 objective: measured on 13 near-critical or noisy synthetic scenes (bench/bench_ranges.py),
-it left the true K out on 4 (3 views: fx range [106, 449] px for a true 500; 10 points:
+it left the true K out on 4 and 5 of two runs (3 views: fx range [106, 449] px for a true 500; 10 points:
 cx [258, 295] for 320), because the error of (24) is biased and compounds from the plane
 at infinity.  The bundle adjustment's ranges, about the image error the data are made of,
 held it on 11 (the other two: adjustments caught in a worse minimum by a certified start
