@@ -2,8 +2,8 @@
 
 What the ranges are.  The maximum-likelihood fit of the tracks (pycolmap bundle
 adjustment with the intrinsics free, from the certified K) has, under Gaussian image
-noise, the 4x4 covariance C of (fx, fy, cx, cy) (:func:`intrinsics_std`, pycolmap's
-Schur-complement covariance scaled by the noise).  The 99 % confidence ellipsoid
+noise, the 4x4 covariance C of (fx, fy, cx, cy) (:func:`noise_scaled_std`: pycolmap's
+Schur-complement covariance scaled by the unbiased noise variance).  The 99 % confidence ellipsoid
 {dK : dK^T C^-1 dK <= chi2_4(0.99)} projects on each axis to K_i +- sqrt(chi2_4(0.99) C_ii)
 (3.64 sigma): every K of the ellipsoid lies in the four ranges at once, so they are
 simultaneous 99 % ranges, not one-at-a-time ones.  They are first order (the
@@ -13,9 +13,9 @@ Why not the search's regions.  The alternative the branch and bound offers, the 
 whose objective (24) is within a statistical tolerance of the optimum (bound
 tightening with that cap gives a proven outer box), is a statement about an algebraic
 objective: measured on 13 near-critical or noisy synthetic scenes (bench/bench_ranges.py),
-it left the true K out on 4 and 5 of two runs (3 views: fx range [106, 449] px for a true 500; 10 points:
-cx [258, 295] for 320), because the error of (24) is biased and compounds from the plane
-at infinity.  The bundle adjustment's ranges, about the image error the data are made of,
+it left the true K out on 4 and 5 of two runs (3 views: fx range [106, 449] px for a true
+500; 10 points: cx [258, 295] for 320), because the error of (24) is biased and compounds
+from the plane at infinity.  The bundle adjustment's ranges, about the image error the data are made of,
 held it on 11 (the other two: adjustments caught in a worse minimum by a certified start
 on the region's edge, both flagged by checks.py).  Being first order, the ranges of a
 weak calibration are indicative only.
