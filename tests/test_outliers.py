@@ -7,6 +7,8 @@ adjustment with the intrinsics held fixed, as COLMAP would have fitted them.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -80,3 +82,23 @@ def test_consistent_subset_drops_short_tracks_and_thin_images_together():
     images, points, kept = consistent_subset(inliers, obs_image, obs_point, 4, 8)
     assert images.tolist() == [0, 1, 2] and points.tolist() == list(range(7))
     assert np.all(obs_image[kept] < 3) and np.all(obs_point[kept] < 7) and len(kept) == 21
+
+
+def test_a_point_on_the_edge_of_a_principal_plane_is_an_outlier_from_the_start():
+    # A mapper's BA of gross outliers can leave a point next to a camera's principal plane: its
+    # observation there reprojects ~1e9 px off and would dominate least squares.
+    model, scene = wrong_intrinsics_model(10, 0.1, seed=3)
+    observations = observations_from_reconstruction(model)
+    first = int(np.flatnonzero(observations.obs_image == 0)[0])
+    j = int(observations.obs_point[first])
+    pose = observations.cam_from_world[0]
+    in_camera = pose[:, :3] @ observations.points_xyz[j] + pose[:, 3]
+    in_camera[2] = 1e-9 * np.linalg.norm(in_camera)
+    points_xyz = observations.points_xyz.copy()
+    points_xyz[j] = pose[:, :3].T @ (in_camera - pose[:, 3])
+    rec = projective_reconstruction(dataclasses.replace(observations, points_xyz=points_xyz))
+    kept = rec.outliers.kept_observations
+    assert first not in kept and rec.outliers.num_outliers >= 1
+    # Everything else is explained as in the clean model: the noise estimate is the scene's.
+    assert rec.outliers.num_dropped_observations < 0.01 * len(observations.obs_image)
+    assert 0.8 * scene.noise_pixels < rec.outliers.sigma_pixels < 1.05 * scene.noise_pixels

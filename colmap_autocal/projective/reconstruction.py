@@ -7,7 +7,8 @@ bundle adjustment (:mod:`colmap_autocal.projective.bundle`), then the change of 
 to the paper's P_1 = [I|0] (eq. (3)-(4)).  Homogeneous points are conditioned by the
 projective analogue of Hartley's normalization (H&Z 4.4.4, :func:`whitening`).
 
-Outliers (:func:`robust_fit`).  The least-squares BA runs first; when its residuals hold
+Outliers (:func:`robust_fit`).  Observations the start misses by more than the image's
+diagonal are outliers before any fit.  The least-squares BA runs first; when its residuals hold
 no outlier by a test on a Weibull tail fitted to them (real keypoints' tails are heavier
 than the Gaussian, :func:`colmap_autocal.projective.bundle.tail_threshold`) and that tail
 is one of keypoint noise (its threshold inside the image's diagonal), it is the result
@@ -283,6 +284,44 @@ def _pixel_noise(
     return norms, sigma, float(inlier_threshold(sigma, len(observations.obs_image), OUTLIER_ALPHA))
 
 
+def _smallest_diagonal(observations: Observations) -> float:
+    """The smallest image diagonal, pixels: no residual of a fit that explains an observation exceeds it."""
+    return float(np.min(np.linalg.norm(observations.image_sizes, axis=1)))
+
+
+def _without(
+    rejected: np.ndarray, cameras: np.ndarray, points: np.ndarray, observations: Observations, xy: np.ndarray,
+    max_iterations: int,
+) -> tuple[BundleResult, OutlierRejection]:
+    """:func:`robust_fit` of the tracks left when the ``rejected`` observations (k,) are outliers from the start."""
+    m, n, k = observations.num_images, observations.num_points, len(observations.obs_image)
+    images, kept_points, kept = consistent_subset(~rejected, observations.obs_image, observations.obs_point, m, n)
+    if len(images) < MIN_IMAGES:
+        raise AutocalError(
+            f"only {len(images)} image(s) keep {MIN_IMAGE_OBSERVATIONS} or more observations that the model "
+            f"reprojects within the image; self-calibration needs {MIN_IMAGES}", observations.source,
+        )
+    subset = OutlierRejection(k, int(rejected.sum()), k - len(kept), n - len(kept_points), m - len(images),
+                              np.nan, np.nan, images, kept_points, kept)
+    fit, inner = robust_fit(
+        cameras[images], points[kept_points], restrict_observations(observations, subset), xy[kept], max_iterations
+    )
+    final_images, final_points = images[inner.kept_images], kept_points[inner.kept_points]
+    final = kept[inner.kept_observations]
+    return fit, OutlierRejection(
+        num_observations=k,
+        num_outliers=int(rejected.sum()) + inner.num_outliers,
+        num_dropped_observations=k - len(final),
+        num_points_dropped=n - len(final_points),
+        num_images_dropped=m - len(final_images),
+        sigma_pixels=inner.sigma_pixels,
+        threshold_pixels=inner.threshold_pixels,
+        kept_images=final_images,
+        kept_points=final_points,
+        kept_observations=final,
+    )
+
+
 def robust_fit(
     cameras: np.ndarray,
     points: np.ndarray,
@@ -300,6 +339,13 @@ def robust_fit(
     obs_image, obs_point = observations.obs_image, observations.obs_point
     m, n, k = observations.num_images, observations.num_points, len(obs_image)
     every = np.arange(k)
+    # An observation the start misses by more than the image's diagonal (a point next to a
+    # camera's principal plane, left there by a mapper's BA of gross outliers) is no image of
+    # its point near the start; it would dominate least squares, or overflow in another frame.
+    start_norms = np.linalg.norm(reprojection_residuals(cameras, points, obs_image, obs_point, xy), axis=1)
+    unexplained = ~(start_norms * pixel_scales(observations) <= _smallest_diagonal(observations))
+    if unexplained.any():
+        return _without(unexplained, cameras, points, observations, xy, max_iterations)
     least_squares = projective_bundle_adjustment(
         cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations
     )
@@ -311,8 +357,7 @@ def robust_fit(
     # image's diagonal describes no keypoint noise but a fit that explains nothing: with 20 %
     # outliers on corner, least squares drifts to a robust sigma of 36 px and its tail to 1,100 px.
     tail = tail_threshold(norms, k, OUTLIER_ALPHA, FLOAT32_ROUNDING * float(np.max(observations.image_sizes)))
-    diagonal = float(np.min(np.linalg.norm(observations.image_sizes, axis=1)))
-    if tail < diagonal and np.all(norms <= max(threshold, tail)):
+    if tail < _smallest_diagonal(observations) and np.all(norms <= max(threshold, tail)):
         everything = OutlierRejection(k, 0, 0, 0, 0, sigma, threshold, np.arange(m), np.arange(n), every)
         return least_squares, everything
 
