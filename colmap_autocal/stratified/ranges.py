@@ -1,7 +1,7 @@
 """The ranges of fx, fy, cx, cy that the tracks allow, and whether they fix the calibration.
 
 What the ranges are.  The maximum-likelihood fit of the tracks (pycolmap bundle
-adjustment with the intrinsics free, from the certified K) has, under Gaussian image
+adjustment with the intrinsics of the metric stage's camera model free, from the certified K) has, under Gaussian image
 noise, the 4x4 covariance C of (fx, fy, cx, cy) (:mod:`colmap_autocal.stratified.uncertainty`:
 pycolmap's Schur-complement covariance scaled by the unbiased noise variance).  The 99 %
 confidence ellipsoid
