@@ -14,7 +14,8 @@ import pytest
 
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.projective.bundle import inlier_threshold, robust_sigma
-from colmap_autocal.projective.reconstruction import OUTLIER_ALPHA, consistent_subset, projective_reconstruction
+from colmap_autocal.projective.outliers import OUTLIER_ALPHA, consistent_subset
+from colmap_autocal.projective.reconstruction import projective_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.outliers import with_random_pixel_outliers

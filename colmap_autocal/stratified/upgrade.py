@@ -18,7 +18,7 @@ camera is counted and reported (it means the plane at infinity or K is wrong, or
 track is an outlier).
 
 Outliers.  The projective stage rejects outlier observations (and the tracks and images
-left too thin by them, :func:`colmap_autocal.projective.reconstruction.robust_fit`); every
+left too thin by them, :func:`colmap_autocal.projective.outliers.robust_fit`); every
 later stage, and the model written out, uses the tracks it kept.  The result counts
 what was dropped.
 """
@@ -41,12 +41,8 @@ from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import Observations, build_reconstruction, write_reconstruction
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.incremental import read_input
-from colmap_autocal.projective.reconstruction import (
-    OutlierRejection,
-    ProjectiveReconstruction,
-    projective_reconstruction,
-    restrict_observations,
-)
+from colmap_autocal.projective.outliers import OutlierRejection, restrict_observations
+from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.groups import (
