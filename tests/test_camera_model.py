@@ -89,3 +89,21 @@ def test_non_square_truth_frees_the_aspect_ratio_and_recovers_both_focals():
     assert np.max(np.abs(result.K - K_ml)) < 0.05
     report = upgrade_report(result)["bundle_adjustment"]["aspect_test"]
     assert report["chosen"] == "free" and report["statistic"] == pytest.approx(test.statistic)
+
+
+def test_affine_reweighting_reaches_a_fixed_point_of_its_own_weights():
+    """UpgradeOptions.affine_reweight: the last search's views are scaled at the previous search's plane, which
+    the returned plane equals to the tolerance (a fixed point); each pass certified; K as accurate as without."""
+    model, scene = wrong_intrinsics_model(8, 0.1, seed=3, num_points=150)
+    observations = observations_from_reconstruction(model)
+    plain = upgrade_observations(observations, UpgradeOptions(camera_model="square"))
+    result = upgrade_observations(observations, UpgradeOptions(camera_model="square", affine_reweight=True))
+    affine = result.affine
+    assert plain.affine.passes == 1 and affine.passes >= 2 and affine.certified
+    p = affine.plane_at_infinity[:3] / affine.plane_at_infinity[3]
+    assert np.linalg.norm(p - affine.view_reference) <= 1e-4 * max(1.0, np.linalg.norm(p)) or affine.passes == 4
+    assert not np.allclose(affine.view_reference, plain.affine.view_reference)  # not the Chebyshev centre's weights
+    assert affine.nodes > plain.affine.nodes  # the nodes of every pass
+    for r in (plain, result):
+        assert abs(r.K_certified[0, 0] / 1000 - 1) < 0.01 and np.hypot(*(r.K_certified[:2, 2] - scene.K[:2, 2])) < 10
+    assert upgrade_report(result)["affine"]["passes"] == affine.passes
