@@ -70,7 +70,7 @@ class BundleAdjustment:
     rms_after: float  # pixels
     K_before: np.ndarray  # (3, 3)
     K_after: np.ndarray  # (3, 3)
-    distortion: tuple[float, ...]  # k1, k2, p1, p2 when refined, else ()
+    distortion: tuple[float, ...]  # k1, k2 (RADIAL) or k1, k2, p1, p2 (OPENCV) when refined, else ()
     camera_model: str
     seconds: float
     K_std: np.ndarray  # (4,) 1-sigma of fx, fy, cx, cy in pixels (NaN when unknown)
@@ -141,7 +141,8 @@ def bundle_adjust_model(
 
     ``camera_model`` "square": one focal length (SIMPLE_PINHOLE, RADIAL with
     ``refine_distortion``); "free": fx and fy (PINHOLE, OPENCV with k1, k2, p1, p2).
-    Distortion terms start from zero.  Modifies ``reconstruction`` in place.
+    Distortion terms the cameras lack start from zero (a RADIAL fit's k1, k2 are kept
+    into OPENCV).  Modifies ``reconstruction`` in place.
     """
     start = time.perf_counter()
     rms_before = model_reprojection_rms(reconstruction)
