@@ -24,6 +24,7 @@ import pycolmap
 from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.synthetic import wrong_intrinsics_model
+from colmap_autocal_cli.run import native_stderr_silenced
 
 MODELS = ("auto", "square", "free")
 
@@ -53,10 +54,11 @@ def main() -> None:
             model, scene = wrong_intrinsics_model(args.views, args.noise, seed=seed, num_points=args.points,
                                                   principal_point_true=(530, 400), fy_true=1000.0 * ratio)
             observations = observations_from_reconstruction(model)
-            for name in MODELS:
+            for name in MODELS:  # COLMAP's BA log lines to /dev/null
                 start = time.perf_counter()
-                result = upgrade_observations(observations, UpgradeOptions(
-                    camera_model=name, bundle_adjust=True, affine_max_seconds=30.0, metric_max_seconds=30.0))
+                with native_stderr_silenced():
+                    result = upgrade_observations(observations, UpgradeOptions(
+                        camera_model=name, bundle_adjust=True, affine_max_seconds=30.0, metric_max_seconds=30.0))
                 test = result.bundle_adjustment.aspect_test
                 rows[name].append((*errors(result.K_certified, scene.K), *errors(result.K, scene.K),
                                    result.metric.nodes, result.metric.seconds,
