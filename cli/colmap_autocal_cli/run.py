@@ -35,6 +35,7 @@ from colmap_autocal_cli.upgrade import (
     EPILOG,
     add_search_arguments,
     add_undistort_arguments,
+    aspect_line,
     failed_checks,
     options_from_args,
     undistorted_line,
@@ -207,6 +208,8 @@ def summary(result: SceneResult) -> str:
     lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
     if upgrade.bundle_adjustment is not None:
         lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+        if upgrade.bundle_adjustment.aspect_test is not None:
+            lines.append(f"  {aspect_line(upgrade.bundle_adjustment.aspect_test)}")
     for stage in ("affine", "metric"):
         s = getattr(upgrade, stage)
         status = "certified" if s.certified else f"NOT certified ({s.stop_reason})"

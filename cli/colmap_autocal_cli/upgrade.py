@@ -97,6 +97,14 @@ def add_undistort_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def aspect_line(test) -> str:
+    """The camera model test of the final bundle adjustment, in one line (upgrade and run summaries)."""
+    K = test.K_free
+    decision = f"aspect ratio freed (fx/fy {K[0, 0] / K[1, 1]:.5f})" if test.chosen == "free" else "square pixels kept"
+    return (f"camera model: F = {test.statistic:.3g} on ({test.dof}, {test.dof_residual}) dof, p = {test.p_value:.2g} "
+            f"(level {test.level:g}): {decision}")
+
+
 def parse_focal_range(values: list[str]) -> dict:
     """IntrinsicsBounds arguments from ``--focal-range``: pixels, or factors with an x suffix."""
     suffixed = [v.strip().lower().endswith("x") for v in values]
@@ -176,6 +184,8 @@ def summary(result: UpgradeResult) -> str:
             f"  K of the metric stage, before bundle adjustment: fx {Kc[0, 0]:.3f}  fy {Kc[1, 1]:.3f}  cx {Kc[0, 2]:.3f}  "
             f"cy {Kc[1, 2]:.3f}"
         )
+        if bundle.aspect_test is not None:
+            lines.append(f"  {aspect_line(bundle.aspect_test)}")
     frame = "input" if result.projective.has_input_frame else "projective: a database has no model frame"
     lines.append(f"  plane at infinity ({frame}): " + np.array2string(result.plane_at_infinity, precision=6))
     lines.append(_stage_line("affine", result.affine, result.options.affine_epsilon))
