@@ -37,6 +37,7 @@ from colmap_autocal_cli.upgrade import (
     add_search_arguments,
     add_strict_argument,
     add_undistort_arguments,
+    aspect_line,
     failed_checks,
     options_from_args,
     ranges_lines,
@@ -217,6 +218,8 @@ def summary(result: SceneResult) -> str:
         lines.append(_k_line("K certified (metric stage):", upgrade.K_certified))
         if upgrade.bundle_adjustment is not None:
             lines.append(_k_line("K after bundle adjustment:", upgrade.K))
+    if upgrade.bundle_adjustment is not None and upgrade.bundle_adjustment.aspect_test is not None:
+        lines.append(f"  {aspect_line(upgrade.bundle_adjustment.aspect_test)}")
     lines += std_lines(upgrade)
     for stage in ("affine", "metric"):
         s = getattr(upgrade, stage)
