@@ -2,16 +2,17 @@
 
 The robust projective bundle adjustment (:func:`robust_fit`).  Observations the start
 misses by more than the image's diagonal are outliers before any fit.  The least-squares
-BA runs first; when its residuals hold no outlier by a test on a Weibull tail fitted to
-them (real keypoints' tails are heavier than the Gaussian,
-:func:`colmap_autocal.projective.bundle.tail_threshold`) and that tail is one of keypoint
-noise (its threshold inside the image's diagonal), it is the result (clean data: exactly
-the plain BA).  Otherwise Cauchy's loss (scale from the robust sigma) is minimized from
-the same start in two passes, and observations failing a chi-square 2-dof test at
-family-wise level OUTLIER_ALPHA, or whose projective depth has the sign of a point behind
-its camera (against its track's majority, :mod:`colmap_autocal.projective.signs`), are
-rejected, tracks left with fewer than 2 views and images with fewer than 6 observations
-(an 11-dof camera) are dropped, and the least-squares BA is re-run on what is left.
+BA runs first; it is the result (clean data: exactly the plain BA) when its residuals
+hold no outlier by a test on a Weibull tail fitted to them (real keypoints' tails are
+heavier than the Gaussian, :func:`colmap_autocal.projective.bundle.tail_threshold`), that
+tail is one of keypoint noise (its threshold inside the image's diagonal) and every
+track's depths have one sign.  Otherwise Cauchy's loss (scale from the robust sigma) is
+minimized from the same start in two passes, and observations failing a chi-square 2-dof
+test at family-wise level OUTLIER_ALPHA, or whose projective depth has the sign of a
+point behind its camera (against its track's majority,
+:mod:`colmap_autocal.projective.signs`), are rejected, tracks left with fewer than 2
+views and images with fewer than 6 observations (an 11-dof camera) are dropped, and the
+least-squares BA is re-run on what is left.
 Everything is counted in :class:`OutlierRejection`.
 """
 
@@ -228,8 +229,14 @@ def robust_fit(
     # 10-20 % (points left with depths of both signs).  A tail whose threshold exceeds the
     # image's diagonal describes no keypoint noise but a fit that explains nothing: with 20 %
     # outliers on corner, least squares drifts to a robust sigma of 36 px and its tail to 1,100 px.
+    # Nor is a fit clean that explains an observation from behind its camera.
     tail = tail_threshold(norms, k, OUTLIER_ALPHA, FLOAT32_ROUNDING * float(np.max(observations.image_sizes)))
-    if tail < _smallest_diagonal(observations) and np.all(norms <= max(threshold, tail)):
+    depths = projective_depths(least_squares.cameras, least_squares.points, obs_image, obs_point)
+    if (
+        tail < _smallest_diagonal(observations)
+        and np.all(norms <= max(threshold, tail))
+        and not wrong_side(depths, obs_image, obs_point, m, n).any()
+    ):
         everything = OutlierRejection(k, 0, 0, 0, 0, sigma, threshold, np.arange(m), np.arange(n), every)
         return least_squares, everything
 
