@@ -39,17 +39,6 @@ figures); no flag means nothing was found, not that the result is true.
     tracks allow (stratified/ranges.py); ``--bundle-adjust`` writes the fitted K.  When
     the bundle adjustment ran, the written K is the fitted one and there is nothing to test.
 
-``minimum`` -- the least-squares fit is a local minimum.  The fit starts from the certified
-    K; when that K lies on an edge of the intrinsics ranges (decided by the region, not
-    the data) the start can be far off and the bundle adjustment stop in a worse minimum
-    (measured: 3 views, certified fy on the 0.3x edge, fit fx 475 +- 5 at RMS 0.335 px
-    where the maximum-likelihood fit is fx 501 at 0.303 px).  Then the metric model is
-    rebuilt by eq. (4) from the plane at infinity with each K of a ladder (RESTART_FOCALS
-    focal lengths geometric over the focal range, square pixels, principal point at the
-    centre) and fitted; a fit with a lower RMS, its K inside the intrinsics ranges and
-    outside the reported ranges, is a flag: the written fit and its ranges come from the
-    wrong minimum.
-
 ``bounds`` -- the written K on or outside the intrinsics ranges (``options.bounds.resolved``).
     The optimum over a region that lies on the region's edge is decided by the region,
     not by the data (a critical motion pushes it there: an orbit about one axis
@@ -74,7 +63,6 @@ figures); no flag means nothing was found, not that the result is true.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -83,16 +71,12 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.handeye.search import HandEyeResult
-from colmap_autocal.io.model import build_reconstruction, observations_from_reconstruction
-from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.reprojection import model_reprojection_rms
-from colmap_autocal.stratified.groups import group_metric_poses
-from colmap_autocal.stratified.metric_model import metric_points, metric_upgrade_transform
+from colmap_autocal.stratified.camera_model import adjust_in_canonical_gauge
 from colmap_autocal.stratified.upgrade import (
     UpgradeResult,
     bundle_adjust_model,
     bundle_adjustment_options,
-    orient_in_front,
 )
 
 # Level of the fit test: one clean run in a thousand is flagged by chance.
@@ -110,9 +94,6 @@ PROJECTIVE_GAUGE = 15
 METRIC_GAUGE = 7
 # Intrinsic parameters of the camera models the metric model is written in.
 INTRINSIC_PARAMETERS = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV": 8}
-# Starts of the ``minimum`` check: on the default focal range (0.3x to 10x the larger side)
-# 7 focal lengths are 1.8x apart, within the basin of a bundle adjustment in the cases measured.
-RESTART_FOCALS = 7
 # A hand-eye residual this small is zero to rounding: 1e-6 rad (0.2 arc seconds) is far below
 # any bearing's accuracy (a pixel at f = 5000 px is 2e-4 rad) and above the LPs' 1e-9 tolerance.
 HANDEYE_RESIDUAL_FLOOR_RAD = 1e-6
@@ -225,7 +206,7 @@ def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     if result.bundle_adjustment is not None or result.least_squares is None:
         return ()  # the written K is the least-squares one
     held = pycolmap.Reconstruction(result.reconstruction)
-    pycolmap.bundle_adjustment(held, bundle_adjustment_options(refine_intrinsics=False))
+    adjust_in_canonical_gauge(held, bundle_adjustment_options(refine_intrinsics=False))
     rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
     projective = result.projective
     cameras = len(result.reconstruction.cameras)
@@ -245,63 +226,6 @@ def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
         f"({test.dof_difference}, {test.dof_residual}) degrees of freedom, p = {test.p_value:.2g}, misfit "
         f"{test.misfit_ratio:.2g} of the noise{allowed}: the certified optimum of (24) is not what the image error "
         "says; --bundle-adjust writes the fitted K"
-    )),)
-
-
-def restart_fit(result: UpgradeResult, fraction: float) -> tuple[float, np.ndarray, float]:
-    """(RMS px, fitted K of the first camera, its start fx) of the metric model of eq. (4) with a ladder K.
-
-    Each camera's K: fx = fy = low (high / low)^fraction of its focal range, the principal
-    point at its image centre, no skew; the model is rebuilt from the result's projective
-    cameras and points and plane at infinity, then bundle-adjusted (intrinsics free).
-    """
-    observations = observations_from_reconstruction(result.reconstruction)  # the written (inlier) tracks, in order
-    p = result.affine.plane_at_infinity[:3] / result.affine.plane_at_infinity[3]
-    calibrations, Ks = [], []
-    for c in result.cameras:
-        low, high = result.options.bounds.resolved(c.group.image_size).fx
-        f, (w, h) = low * (high / low) ** fraction, c.group.image_size
-        K = np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]])
-        K_normalized = image_normalization(w, h) @ K
-        calibrations.append(dataclasses.replace(c, K=K, K_normalized=K_normalized / K_normalized[2, 2]))
-        Ks.append(K)
-    H = metric_upgrade_transform(calibrations[0].K_normalized, p)
-    poses = group_metric_poses(result.projective.cameras, H, tuple(calibrations))
-    poses, points, _ = orient_in_front(poses, metric_points(result.projective.points, H), observations.obs_image,
-                                       observations.obs_point)
-    image_camera = np.empty(observations.num_images, np.int64)
-    for g, c in enumerate(calibrations):
-        image_camera[c.group.views] = g
-    model = build_reconstruction(observations, np.array(Ks), poses, points, skew_warning_tol=math.inf,
-                                 image_camera=image_camera, camera_ids=tuple(c.group.camera_id for c in calibrations))
-    fit = bundle_adjust_model(model, refine_distortion=False)
-    return fit.rms_after, fit.K_after, Ks[0][0, 0]
-
-
-def minimum_flags(result: UpgradeResult) -> tuple[Flag, ...]:
-    """``minimum``: a fit from another start (module docstring) beats the reported one with a K outside its ranges."""
-    if result.least_squares is None or result.ranges is None or any(c.metric is None for c in result.cameras):
-        return ()
-    on_edge = any(name != "skew" for c in result.cameras
-                  for name in result.options.bounds.parameters_at_bounds(c.K, c.group.image_size))
-    written = observations_from_reconstruction(result.reconstruction)
-    if not on_edge or written.num_images != len(result.projective.cameras) or \
-            written.num_points != len(result.projective.points):
-        return ()
-    bounds, size = result.options.bounds, result.cameras[0].group.image_size
-    fits = [restart_fit(result, fraction) for fraction in np.linspace(0.0, 1.0, RESTART_FOCALS)]
-    # Only minima inside the intrinsics ranges compete: the user's region is where K is.
-    fits = [f for f in fits if math.isfinite(f[0]) and not bounds.parameters_at_bounds(f[1], size)]
-    if not fits:
-        return ()
-    rms, K, start = min(fits, key=lambda f: f[0])
-    reported = result.least_squares.rms_after
-    if not rms < reported or np.all(result.ranges.cameras[0].contains(K)):
-        return ()
-    return (Flag("minimum", (
-        f"the least-squares fit is a local minimum: from fx = fy = {start:.1f} px (eq. (4), centred principal point) "
-        f"the tracks reach RMS {rms:.4g} px with {_intrinsics_text(K)}, against {reported:.4g} px from the certified K "
-        f"on the edge of the intrinsics ranges; that K lies outside the reported ranges ({result.ranges.cameras[0].text()})"
     )),)
 
 
@@ -328,7 +252,7 @@ def bounds_flags(result: UpgradeResult) -> tuple[Flag, ...]:
 
 def upgrade_checks(result: UpgradeResult) -> tuple[Flag, ...]:
     """Every check of an upgrade (module docstring); the caller decides what to do with them."""
-    return bounds_flags(result) + fit_flags(result) + intrinsics_flags(result) + minimum_flags(result)
+    return bounds_flags(result) + fit_flags(result) + intrinsics_flags(result)
 
 
 def handeye_checks(result: HandEyeResult) -> tuple[Flag, ...]:

@@ -144,17 +144,19 @@ def _report_data(report: dict):
                       points=np.random.default_rng(0).normal(size=(5, 3)), cam_from_world=np.tile(np.eye(3, 4), (2, 1, 1)))
 
 
+@pytest.mark.parametrize("camera_model", ["auto", "free"])
 @pytest.mark.parametrize("seed", range(3))
-def test_three_views_bundle_adjusted_never_exit_0_with_the_truth_outside_the_ranges(tmp_path, cli, seed):
-    # From a certified K on the range edge the bundle adjustment can stop in a worse minimum (seed 1: fx 475
-    # +- 5 where the tracks' best fit is 501); the restarts of the `minimum` check find the better one.
+def test_three_views_bundle_adjusted_never_exit_0_with_the_truth_outside_the_ranges(tmp_path, cli, seed, camera_model):
+    # From a certified K on the range edge the bundle adjustment could stop in a worse minimum (seed 1, in the
+    # input's frame: square fx 471.7 +- 3.5, free 475.3 +- 3.4, where the tracks' best fit is 501); it runs in eq. (4)'s
+    # gauge and is restarted from a ladder of K (stratified/restarts.py), so the written fit is the best one.
     code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed, views=3), "--bundle-adjust",
-                                      "--max-nodes", "200")
+                                      "--max-nodes", "200", "--camera-model", camera_model)
     (camera,) = report["intrinsics_ranges"]["cameras"]
     if code == 0:
         assert _inside(camera, true_K()), camera
     else:
         assert code == 3 and report["checks"], err
-    if seed == 1:  # the case measured: the better minimum found is the tracks' best fit, near the truth
-        line = next(c["message"] for c in report["checks"] if c["code"] == "minimum")
-        assert abs(float(line.split(" with fx ")[1].split()[0]) / F_TRUE - 1) < 0.01
+    if seed == 1:  # the case measured: the written fit is the tracks' best, near the truth
+        K_written = np.array(report["K"])
+        assert abs(K_written[0, 0] / F_TRUE - 1) < 0.01 and abs(K_written[1, 1] / F_TRUE - 1) < 0.01, K_written

@@ -142,6 +142,34 @@ def bundle_adjustment_options(refine_intrinsics: bool, refine_distortion: bool =
     return options
 
 
+def canonical_from_world(reconstruction: pycolmap.Reconstruction) -> pycolmap.Sim3d:
+    """The similarity to the gauge of eq. (4): the first registered camera at the origin, unaligned, points at median depth 1.
+
+    pycolmap's bundle adjustment is not gauge invariant in practice: measured on 3 views of
+    pycolmap's synthetic scene, from the same certified K the square fit stops at RMS 5.35 px
+    (fx 158) in the input's frame and reaches the maximum-likelihood fit (0.303 px, fx 501) in
+    this one (docs/design.md 5.10).
+    """
+    image = reconstruction.image(min(i for i, im in reconstruction.images.items() if im.has_pose))
+    pose = image.cam_from_world()
+    points = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    depth = np.median(np.linalg.norm(points @ pose.rotation.matrix().T + pose.translation, axis=1)) if len(points) else 1.0
+    scale = 1.0 / depth if np.isfinite(depth) and depth > 0 else 1.0
+    return pycolmap.Sim3d(scale, pose.rotation, scale * np.asarray(pose.translation, float))
+
+
+def adjust_in_canonical_gauge(reconstruction: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions) -> None:
+    """pycolmap.bundle_adjustment of ``reconstruction`` in the gauge of :func:`canonical_from_world`, in place.
+
+    The model is moved back to its own frame afterwards: poses and points as the adjustment
+    leaves them, up to that similarity, which changes no reprojection or intrinsic.
+    """
+    canonical = canonical_from_world(reconstruction)
+    reconstruction.transform(canonical)
+    pycolmap.bundle_adjustment(reconstruction, options)
+    reconstruction.transform(canonical.inverse())
+
+
 def bundle_adjust_model(
     reconstruction: pycolmap.Reconstruction,
     refine_distortion: bool,
@@ -169,7 +197,7 @@ def bundle_adjust_model(
     set_camera_model(reconstruction, pycolmap_model(camera_model, refine_distortion))
     options = bundle_adjustment_options(True, refine_distortion)
     options.ceres.solver_options.function_tolerance = function_tolerance
-    pycolmap.bundle_adjustment(reconstruction, options)
+    adjust_in_canonical_gauge(reconstruction, options)
     camera = reconstruction.camera(camera_id)
     params = np.asarray(camera.params, float)
     first_extra = 3 if camera_model == "square" else 4
@@ -202,7 +230,10 @@ def with_uncertainty(
 ) -> BundleAdjustment:
     """``bundle`` with every camera's 1-sigma at ``reconstruction``, the optimum it describes."""
     K_before = {c.camera_id: c.K_before for c in bundle.cameras}
+    canonical = canonical_from_world(reconstruction)  # the gauge the adjustment ran in (intrinsics are invariant)
+    reconstruction.transform(canonical)
     cameras, uncertainty = camera_adjustments(reconstruction, K_before, bundle_adjustment_options(True, refine_distortion))
+    reconstruction.transform(canonical.inverse())
     first = next(c for c in cameras if c.camera_id == camera_id)
     return replace(
         bundle, K_std=first.K_std, cameras=cameras, sigma_pixels=uncertainty.sigma,

@@ -54,3 +54,24 @@ def metric_points(points: np.ndarray, H: np.ndarray) -> np.ndarray:
 def depths(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(m, n) depths of every point in every camera: z of R_i X_j + t_i."""
     return np.einsum("ik,jk->ij", poses[:, 2, :3], points) + poses[:, 2, 3][:, None]
+
+
+def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
+    """(k,) depth of each observed point in the camera that observes it."""
+    return depths(poses, points)[obs_image, obs_point]
+
+
+def orient_in_front(
+    poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The sign of the metric frame (X -> -X, t -> -t) with most observations in front.
+
+    Returns (poses, points, number of observations still at non-positive depth).
+    """
+    d = observation_depths(poses, points, obs_image, obs_point)
+    if np.sum(d > 0) < np.sum(d < 0):
+        poses = poses.copy()
+        poses[:, :, 3] *= -1.0
+        points = -points
+        d = -d
+    return poses, points, int(np.sum(d <= 0))

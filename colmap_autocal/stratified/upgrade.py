@@ -26,7 +26,6 @@ what was dropped.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -38,7 +37,7 @@ import pycolmap
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
-from colmap_autocal.io.model import Observations, build_reconstruction, write_reconstruction
+from colmap_autocal.io.model import Observations, write_reconstruction
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.reconstruction import (
@@ -50,7 +49,12 @@ from colmap_autocal.projective.reconstruction import (
 from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
-from colmap_autocal.stratified.camera_model import CAMERA_MODELS, BundleAdjustment, final_bundle_adjustment
+from colmap_autocal.stratified.camera_model import (
+    CAMERA_MODELS,
+    BundleAdjustment,
+    final_bundle_adjustment,
+    with_uncertainty,
+)
 from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
 from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
 from colmap_autocal.stratified.groups import (
@@ -59,21 +63,23 @@ from colmap_autocal.stratified.groups import (
     camera_groups,
     camera_label,
     check_grouping,
-    first_view_calibration,
-    group_metric_poses,
     group_warnings,
-    image_groups,
     modulus_pairs,
 )
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
-from colmap_autocal.stratified.metric_model import (
-    depths,
-    infinite_homographies,
-    metric_points,
-    metric_upgrade_transform,
-)
+from colmap_autocal.stratified.metric_model import infinite_homographies
+from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
 from colmap_autocal.stratified.ranges import IntrinsicsRanges, intrinsics_ranges, ranges_warnings
+from colmap_autocal.stratified.restarts import (
+    Restart,
+    align_to_input,
+    best_fit,
+    inside_bounds,
+    ladder_calibrations,
+    metric_model,
+    start_on_edge,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -192,27 +198,6 @@ class UpgradeResult:
         return bool(self.affine.certified and self.metric.certified and groups_certified)
 
 
-def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
-    """(k,) depth of each observed point in the camera that observes it."""
-    return depths(poses, points)[obs_image, obs_point]
-
-
-def orient_in_front(
-    poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """The sign of the metric frame (X -> -X, t -> -t) with most observations in front.
-
-    Returns (poses, points, number of observations still at non-positive depth).
-    """
-    d = observation_depths(poses, points, obs_image, obs_point)
-    if np.sum(d > 0) < np.sum(d < 0):
-        poses = poses.copy()
-        poses[:, :, 3] *= -1.0
-        points = -points
-        d = -d
-    return poses, points, int(np.sum(d <= 0))
-
-
 def _searched(stage: str, search: Callable[..., StageResult], progress: StageProgress | None, *args, **kwargs) -> StageResult:
     """``search(*args, **kwargs)``, one branch and bound, its snapshots sent to ``progress`` as ``stage``.
 
@@ -279,20 +264,30 @@ def metric_camera_model(camera_model: str) -> str:
 
 
 def least_squares_ranges(
-    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, refine_distortion: bool,
-    camera_model: str, first_camera_id: int,
-) -> tuple[BundleAdjustment, IntrinsicsRanges]:
-    """The metric least-squares fit of the tracks and the ranges of the intrinsics it allows.
+    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, options: UpgradeOptions,
+    first_camera_id: int, restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]],
+    sizes: dict[int, tuple[int, int]],
+) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None]:
+    """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came from.
 
     The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
-    started from the written (certified) K in the metric stage's camera model;
-    ``reconstruction`` is left as it is then.
+    started from the written (certified) K in the metric stage's camera model, or the
+    better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
+    their start fx); ``reconstruction`` is left as it is then.
     """
     if bundle is not None:
-        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment")
-    copy = pycolmap.Reconstruction(reconstruction)
-    fit = bundle_adjust_model(copy, False, metric_camera_model(camera_model), first_camera_id=first_camera_id)
-    return fit, intrinsics_ranges(fit, "a bundle adjustment of a copy of the written model, from its K")
+        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None
+    model = metric_camera_model(options.camera_model)
+
+    def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
+        return copy, bundle_adjust_model(copy, False, model, first_camera_id=first_camera_id, covariance=False)
+
+    (copy, fit), restart = best_fit(
+        fitted(pycolmap.Reconstruction(reconstruction)), lambda: [(f, fitted(m)) for f, m in restarts()],
+        lambda fit: fit[1].rms_after, lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
+    fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
+    start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
+    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart
 
 
 def upgrade_observations(
@@ -350,10 +345,7 @@ def upgrade_observations(
     stage_warnings = len(warnings)
 
     clock = time.perf_counter()
-    H = metric_upgrade_transform(first_view_calibration(calibrations, H_inf), p)
-    poses = group_metric_poses(projective.cameras, H, calibrations)
-    points = metric_points(projective.points, H)
-    poses, points, behind = orient_in_front(poses, points, observations.obs_image, observations.obs_point)
+    reconstruction, behind = metric_model(observations, projective, p, H_inf, groups, calibrations)
     if behind:
         warnings.append(
             f"{behind} of {len(observations.obs_image)} observations lie behind their camera in the metric model "
@@ -373,31 +365,37 @@ def upgrade_observations(
                 f"{camera_label(c, calibrations)}skew {c.K[0, 1]:.3g} px ({c.K[0, 1] / c.K[0, 0]:.2g} of fx) is "
                 "dropped: a COLMAP PINHOLE camera has none"
             )
-    reconstruction = build_reconstruction(
-        observations, np.array([c.K for c in calibrations]), poses, points, skew_warning_tol=math.inf,
-        image_camera=image_groups(groups, observations.num_images), camera_ids=tuple(g.camera_id for g in groups),
-    )
-    if options.align_to_input and observations.model_frame:
-        # The least-squares similarity of the points onto the input's (Umeyama); None when degenerate.
-        input_from_metric = pycolmap.estimate_sim3d(points, observations.points_xyz)
-        if input_from_metric is None:
-            warnings.append("the points are degenerate for a similarity: the metric model keeps eq. (4)'s gauge")
-        else:
-            reconstruction.transform(input_from_metric)
     rms_metric = model_reprojection_rms(reconstruction)
     stage_seconds["metric_model"] = time.perf_counter() - clock
 
-    bundle = None
+    def restart_models() -> list[tuple[float, pycolmap.Reconstruction]]:
+        if not start_on_edge(calibrations, options.bounds):  # a start the data chose: no restart
+            return []
+        return [(ladder[0].K[0, 0], metric_model(observations, projective, p, H_inf, groups, ladder)[0])
+                for ladder in ladder_calibrations(calibrations, options.bounds)]
+
+    sizes = {g.camera_id: g.image_size for g in groups}
+    bundle, restart = None, None
     if options.bundle_adjust:
-        reconstruction, bundle = final_bundle_adjustment(
-            reconstruction, options.refine_distortion, options.camera_model, groups[0].camera_id
-        )
-        stage_seconds["bundle_adjustment"] = bundle.seconds
+        clock = time.perf_counter()
+
+        def adjusted(model: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
+            return final_bundle_adjustment(model, options.refine_distortion, options.camera_model, groups[0].camera_id)
+
+        (reconstruction, bundle), restart = best_fit(
+            adjusted(reconstruction), lambda: [(f, adjusted(model)) for f, model in restart_models()],
+            lambda fit: fit[1].rms_after, lambda fit: inside_bounds(fit[1], options.bounds, sizes),
+            lambda fit: fit[1].K_after)
+        stage_seconds["bundle_adjustment"] = time.perf_counter() - clock
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
     clock = time.perf_counter()
-    least_squares, ranges = least_squares_ranges(
-        reconstruction, bundle, options.refine_distortion, options.camera_model, groups[0].camera_id
-    )
+    least_squares, ranges, copy_restart = least_squares_ranges(
+        reconstruction, bundle, options, groups[0].camera_id, restart_models, sizes)
+    restart = copy_restart or restart  # one of them is None: the copy's fit runs without bundle adjustment only
+    if restart is not None and not np.all(ranges.cameras[0].contains(restart.K_certified_start)):  # the start mattered
+        warnings.append(restart.message(written=bundle is not None))
+    if options.align_to_input and observations.model_frame:  # after the adjustments, which converge in eq. (4)'s gauge
+        warnings.extend(filter(None, [align_to_input(reconstruction, observations)]))
     stage_seconds["ranges"] = time.perf_counter() - clock
     warnings.extend(ranges_warnings(ranges, reconstruction, bundle is not None, options.strict, observations.source))
 
