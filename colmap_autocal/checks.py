@@ -47,7 +47,8 @@ figures); no flag means nothing was found, not that the result is true.
     (which is not confined to the ranges).  A certified K on the edge that the bundle
     adjustment left is no flag: the metric stage's message says so (a warning), the
     ranges say how well the tracks fix the written K, and ``fit`` flags an adjustment
-    caught in a worse minimum by the start.  The skew is not: its range is a prior that keeps
+    caught in a worse minimum by the start (the upgrade restarts it from a ladder of K when
+    the certified K is on the edge: stratified/restarts.py).  The skew is not: its range is a prior that keeps
     the search near a COLMAP camera (which has none, it is dropped on writing), so
     an estimate on it is expected under noise and changes no written intrinsic.
 

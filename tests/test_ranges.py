@@ -9,6 +9,7 @@ that exits 0 has the true K inside its ranges; one that does not is flagged (exi
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.reporting.html_report import render_report
 from colmap_autocal.reporting.ranges_report import ranges_section
 from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, camera_ranges
+from colmap_autocal.stratified.restarts import best_fit, fit_rms
 from colmap_autocal.testing.weak_scenes import F_TRUE, near_orbit, pycolmap_scene, true_K
 
 NAMES = ("fx", "fy", "cx", "cy")
@@ -160,3 +162,30 @@ def test_three_views_bundle_adjusted_never_exit_0_with_the_truth_outside_the_ran
     if seed == 1:  # the case measured: the written fit is the tracks' best, near the truth
         K_written = np.array(report["K"])
         assert abs(K_written[0, 0] / F_TRUE - 1) < 0.01 and abs(K_written[1, 1] / F_TRUE - 1) < 0.01, K_written
+
+
+def test_restarts_keep_the_lowest_fit_inside_the_ranges_that_leaves_no_observation_behind():
+    # Fits as (rms, inside the intrinsics ranges, fx); best_fit compares them as the upgrade does.
+    def pick(certified, restarts):
+        return best_fit(certified, lambda: restarts, lambda f: f[0], lambda f: f[1], lambda f: np.diag([f[2], f[2], 1.0]))
+
+    certified = (5.35, True, 158.0)
+    fit, restart = pick(certified, [(192.0, (0.3032, True, 500.7)), (344.0, (0.2, False, 90.0)), (618.0, (35.0, True, 171.5))])
+    assert fit == (0.3032, True, 500.7) and restart.start_focal == 192.0  # the 0.2 px fit is outside the ranges
+    assert restart.rms_certified_start == 5.35 and restart.K_certified_start[0, 0] == 158.0
+    assert "that fit is written" in restart.message(written=True) and "ranges come" in restart.message(written=False)
+    assert pick((np.nan, True, 158.0), [(192.0, (0.4, True, 480.0))])[0] == (0.4, True, 480.0)  # a failed fit loses
+    same = (0.3032 * (1 + 1e-7), True, 500.6)
+    assert pick(same, [(192.0, (0.3032, True, 500.7))]) == (same, None)  # one minimum: no restart
+    assert pick(certified, [(192.0, (np.nan, True, 500.0))]) == (certified, None)
+
+
+def test_a_fit_with_an_observation_behind_its_camera_has_no_rms(tmp_path):
+    observations, K = near_orbit(seed=0)
+    model = build_reconstruction(observations, K, observations.cam_from_world, observations.points_xyz)
+    figures = SimpleNamespace(rms_after=1.5)
+    assert fit_rms(model, figures) == 1.5  # every point in front of every camera
+    R, t = observations.cam_from_world[0, :, :3], observations.cam_from_world[0, :, 3]
+    point_id = int(observations.point_ids[0])
+    model.points3D[point_id].xyz = R.T @ (np.array([0.0, 0.0, -10.0]) - t)  # 10 units behind the first camera
+    assert np.isnan(fit_rms(model, figures))

@@ -29,6 +29,7 @@ import pycolmap
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction
+from colmap_autocal.reprojection import model_residuals
 from colmap_autocal.stratified.camera_model import BundleAdjustment
 from colmap_autocal.stratified.groups import (
     CameraGroup,
@@ -103,7 +104,7 @@ def best_fit(
     """The fit from the certified K, or the restart fit (start fx, fit) of lowest RMS inside the ranges when lower.
 
     ``restarts`` is called once (the fits are costly); a fit from the certified K whose
-    RMS is not finite (a failed adjustment) loses to any finite restart inside the ranges.
+    RMS is not finite (a failed adjustment, :func:`fit_rms`) loses to any finite restart inside the ranges.
     """
     candidates = [(start, fit) for start, fit in restarts() if math.isfinite(rms(fit)) and inside(fit)]
     if not candidates:
@@ -151,6 +152,17 @@ def align_to_input(reconstruction: pycolmap.Reconstruction, observations: Observ
         return "the points are degenerate for a similarity: the metric model keeps eq. (4)'s gauge"
     reconstruction.transform(input_from_metric)
     return ""
+
+
+def fit_rms(reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment) -> float:
+    """The fit's RMS (px) when every observation lies in front of its camera, else NaN (a failed fit).
+
+    The RMS counts only the observations in front (:func:`colmap_autocal.reprojection.model_residuals`):
+    measured at 15 px noise, a restart with 80 of 800 behind reached 13.58 px against 13.80 px,
+    a better figure from fewer residuals, not a better fit.
+    """
+    observed = sum(point.track.length() for point in reconstruction.points3D.values())
+    return bundle.rms_after if len(model_residuals(reconstruction)) == observed else math.nan
 
 
 def inside_bounds(bundle: BundleAdjustment, bounds: IntrinsicsBounds, sizes: dict[int, tuple[int, int]]) -> bool:

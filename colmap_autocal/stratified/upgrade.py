@@ -75,6 +75,7 @@ from colmap_autocal.stratified.restarts import (
     Restart,
     align_to_input,
     best_fit,
+    fit_rms,
     inside_bounds,
     ladder_calibrations,
     metric_model,
@@ -284,7 +285,7 @@ def least_squares_ranges(
 
     (copy, fit), restart = best_fit(
         fitted(pycolmap.Reconstruction(reconstruction)), lambda: [(f, fitted(m)) for f, m in restarts()],
-        lambda fit: fit[1].rms_after, lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
+        lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
     fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
     return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart
@@ -384,7 +385,7 @@ def upgrade_observations(
 
         (reconstruction, bundle), restart = best_fit(
             adjusted(reconstruction), lambda: [(f, adjusted(model)) for f, model in restart_models()],
-            lambda fit: fit[1].rms_after, lambda fit: inside_bounds(fit[1], options.bounds, sizes),
+            lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], options.bounds, sizes),
             lambda fit: fit[1].K_after)
         stage_seconds["bundle_adjustment"] = time.perf_counter() - clock
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
