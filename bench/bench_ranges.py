@@ -16,6 +16,7 @@ Printed per scene: the certified K, both sets of ranges, whether each holds the 
 
     python bench/bench_ranges.py                # 13 scenes (seeds 1-3, 0-2, 0-2, 0-3)
     python bench/bench_ranges.py --seeds 0 1    # every kind on these seeds
+    python bench/bench_ranges.py --camera-model free   # the free K (default: auto, square pixels unless rejected)
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import scipy.stats
 from colmap_autocal.checks import upgrade_checks
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.stratified import intrinsics as K_box
+from colmap_autocal.stratified.camera_model import CAMERA_MODELS
 from colmap_autocal.stratified.diac_relaxation import DiacRelaxation
 from colmap_autocal.stratified.metric import normalize_homographies
 from colmap_autocal.stratified.metric_model import infinite_homographies
@@ -107,6 +109,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, nargs="*", help="seeds for every kind (default: each kind's own)")
     parser.add_argument("--max-seconds", type=float, default=15.0, help="limit of each search stage")
+    parser.add_argument("--camera-model", default="auto", choices=CAMERA_MODELS, help="UpgradeOptions.camera_model")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     truth = true_K()
@@ -117,7 +120,7 @@ def main() -> None:
         for seed in args.seeds if args.seeds is not None else seeds:
             start = time.perf_counter()
             result = upgrade_observations(scene(seed), UpgradeOptions(
-                affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds))
+                affine_max_seconds=args.max_seconds, metric_max_seconds=args.max_seconds, camera_model=args.camera_model))
             search = search_ranges(result)
             camera = result.ranges.cameras[0]
             tracks = np.stack([camera.low, camera.high], axis=1)

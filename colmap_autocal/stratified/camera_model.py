@@ -268,7 +268,9 @@ def final_bundle_adjustment(
     dof = len(reconstruction.cameras) * (PARAMETER_COUNT[free.camera_model] - PARAMETER_COUNT[square.camera_model])
     dof_residual = num_residuals - free_fit_parameters(free_model)
     statistic, p_value = nested_f_test(rss_square, rss_free, dof, dof_residual)
-    chosen = "free" if p_value < TEST_LEVEL else "square"
+    # A square fit with a non-finite RSS failed (the test cannot prefer it): measured on an orbit, in the input's frame.
+    failed = not np.isfinite(rss_square) and np.isfinite(rss_free)
+    chosen = "free" if p_value < TEST_LEVEL or failed else "square"
     test = AspectTest(
         statistic=statistic, dof=dof, dof_residual=dof_residual, p_value=p_value, level=TEST_LEVEL,
         rss_square=rss_square, rss_free=rss_free, num_residuals=num_residuals, K_square=square.K_after,
