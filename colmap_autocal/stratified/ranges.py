@@ -17,8 +17,9 @@ objective: measured on 13 near-critical or noisy synthetic scenes (bench/bench_r
 it left the true K out on 4 and 5 of two runs (3 views: fx range [106, 449] px for a true
 500; 10 points: cx [258, 295] for 320), because the error of (24) is biased and compounds
 from the plane at infinity.  The bundle adjustment's ranges, about the image error the data are made of,
-held it on 11 (the other two: adjustments caught in a worse minimum by a certified start
-on the region's edge, both flagged by checks.py).  Being first order, the ranges of a
+held it on 12 under the default camera model, 11 with the free one (the misses: orbits
+whose plane at infinity leaves observations behind a camera in every fit, flagged by
+checks.py; docs/design.md 5.10).  Being first order, the ranges of a
 weak calibration are indicative only.
 
 Weak calibration.  When the focal range is wider than +-MAX_FOCAL_UNCERTAINTY of the
