@@ -20,26 +20,12 @@ from colmap_autocal.io.model import Observations, build_reconstruction, observat
 from colmap_autocal.testing.handeye_scenes import ball_scene
 from colmap_autocal.testing.render import look_at
 from colmap_autocal.testing.synthetic import random_scene
-
-F_TRUE = 500.0
-IMAGE_SIZE = (640, 480)
+from colmap_autocal.testing.weak_scenes import F_TRUE, IMAGE_SIZE, seen_by_every_camera, true_K
 
 
 def _model(poses: np.ndarray, points: np.ndarray, noise_px: float, seed: int) -> tuple[Observations, np.ndarray]:
     """Observations of ``points`` by cameras ``poses`` with the true K (fx = fy = 500), Gaussian pixel noise."""
-    rng = np.random.default_rng(seed)
-    (w, h), m, n = IMAGE_SIZE, len(poses), len(points)
-    K = np.array([[F_TRUE, 0.0, w / 2], [0.0, F_TRUE, h / 2], [0.0, 0.0, 1.0]])
-    in_camera = np.einsum("mij,nj->mni", poses[:, :, :3], points) + poses[:, None, :, 3]
-    uvw = in_camera @ K.T
-    xy = (uvw[..., :2] / uvw[..., 2:]).reshape(-1, 2) + rng.normal(0.0, noise_px, (m * n, 2))
-    observations = Observations(
-        image_ids=np.arange(1, m + 1), image_names=tuple(f"image{i:03d}.png" for i in range(m)),
-        camera_ids=np.ones(m, dtype=np.int64), image_sizes=np.tile(IMAGE_SIZE, (m, 1)),
-        point_ids=np.arange(1, n + 1), obs_image=np.repeat(np.arange(m), n), obs_point=np.tile(np.arange(n), m),
-        obs_xy=xy, cam_from_world=poses, K=np.tile(K, (m, 1, 1)), points_xyz=points,
-    )
-    return observations, K
+    return seen_by_every_camera(poses, points, noise_px, np.random.default_rng(seed)), true_K()
 
 
 def orbit_model(num_views: int = 8, noise_px: float = 0.5, seed: int = 0) -> tuple[Observations, np.ndarray]:

@@ -48,18 +48,24 @@ def near_orbit(num_views: int = 8, tilt: float = 0.05, noise_px: float = 1.5, se
         look_at((RADIUS * np.cos(a), RADIUS * np.sin(a), z), rng.normal(0.0, 0.5, 3), up=(0.0, 0.0, 1.0))
         for a, z in zip(angles, heights)
     ])
+    return seen_by_every_camera(poses, points, noise_px, rng), true_K()
+
+
+def seen_by_every_camera(
+    poses: np.ndarray, points: np.ndarray, noise_px: float, rng: np.random.Generator
+) -> Observations:
+    """Every point (n, 3) seen by every camera ``poses`` (m, 3, 4) with :func:`true_K`, Gaussian pixel noise."""
     K = true_K()
     m, n = len(poses), len(points)
     in_camera = np.einsum("mij,nj->mni", poses[:, :, :3], points) + poses[:, None, :, 3]
     uvw = in_camera @ K.T
     xy = (uvw[..., :2] / uvw[..., 2:]).reshape(-1, 2) + rng.normal(0.0, noise_px, (m * n, 2))
-    observations = Observations(
+    return Observations(
         image_ids=np.arange(1, m + 1), image_names=tuple(f"image{i:03d}.png" for i in range(m)),
         camera_ids=np.ones(m, dtype=np.int64), image_sizes=np.tile(IMAGE_SIZE, (m, 1)),
         point_ids=np.arange(1, n + 1), obs_image=np.repeat(np.arange(m), n), obs_point=np.tile(np.arange(n), m),
         obs_xy=xy, cam_from_world=poses, K=np.tile(K, (m, 1, 1)), points_xyz=points,
     )
-    return observations, K
 
 
 def pycolmap_scene(noise_px: float, seed: int, views: int = 10, points: int = 80) -> Observations:
