@@ -207,7 +207,9 @@ def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     if result.bundle_adjustment is not None or result.least_squares is None:
         return ()  # the written K is the least-squares one
     held = pycolmap.Reconstruction(result.reconstruction)
-    adjust_in_canonical_gauge(held, bundle_adjustment_options(refine_intrinsics=False))
+    options = bundle_adjustment_options(refine_intrinsics=False)
+    options.ceres.solver_options.function_tolerance = FIT_BA_FUNCTION_TOLERANCE  # its RSS only, as the fit test's
+    adjust_in_canonical_gauge(held, options)
     rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
     projective = result.projective
     cameras = len(result.reconstruction.cameras)
