@@ -1,6 +1,6 @@
 """colmap-autocal on real photos with a measured K: certified K before BA and final K against the truth.
 
-    nice python bench/bench_real.py [/work/shared/data/strecha-castle-P19] [--work DIR]
+    nice python bench/bench_real.py [../shared/data/strecha-castle-P19] [--work DIR]
 
 Copies the data set (images/ and truth.json, which the run never reads) to a fresh work
 folder, runs ``colmap-autocal run`` on the copy (the default camera model: square pixels,
@@ -29,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_DATA = Path("/work/shared/data/strecha-castle-P19")
+# The development data live beside the repository (read-only there: the bench works on a copy).
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha-castle-P19"
 CLI = [sys.executable, "-m", "colmap_autocal_cli.main"]
 TARGETS = {"certified": (2.0, 10.0), "final": (0.1, 3.0)}  # issue 12: focal percent, principal point px
 

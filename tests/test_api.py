@@ -7,7 +7,7 @@ import pycolmap
 import pytest
 
 import colmap_autocal
-from colmap_autocal.io.model import Observations, build_reconstruction
+from colmap_autocal.io.model import build_reconstruction
 from colmap_autocal.testing.handeye_scenes import ball_scene
 
 # .ci/run runs these again at the lowest supported pycolmap
@@ -56,13 +56,7 @@ def test_upgrade_of_an_in_memory_reconstruction_finds_the_true_K(noise_px, focal
 
 def test_calibrate_hand_eye_of_an_in_memory_reconstruction_and_pose_mapping():
     scene = ball_scene(0, 0.0, n_points=40, n_poses=6, seed=51)
-    m = len(scene.names)
-    observations = Observations(
-        image_ids=np.arange(1, m + 1), image_names=scene.names, camera_ids=np.ones(m, dtype=np.int64),
-        image_sizes=np.tile(scene.image_size, (m, 1)), point_ids=np.arange(1, len(scene.points_model) + 1),
-        obs_image=scene.obs_pose, obs_point=scene.obs_point, obs_xy=scene.obs_xy,
-        cam_from_world=scene.cam_from_world, K=scene.K, points_xyz=scene.points_model,
-    )
+    observations = scene.observations()
     reconstruction = build_reconstruction(observations, scene.K[0], scene.cam_from_world, scene.points_model)
     poses = dict(zip(scene.names, scene.base_from_gripper))
     result = colmap_autocal.calibrate_hand_eye(reconstruction, poses, workers=1, sigma_min=0.3)

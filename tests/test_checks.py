@@ -134,13 +134,7 @@ def test_fit_test_follows_the_f_distribution_of_nested_fits():
 
 def _handeye_folder(tmp_path, noise_rad: float):
     scene = ball_scene(0, noise_rad, n_points=40, n_poses=6, seed=51)
-    m = len(scene.names)
-    observations = Observations(
-        image_ids=np.arange(1, m + 1), image_names=scene.names, camera_ids=np.ones(m, dtype=np.int64),
-        image_sizes=np.tile(scene.image_size, (m, 1)), point_ids=np.arange(1, len(scene.points_model) + 1),
-        obs_image=scene.obs_pose, obs_point=scene.obs_point, obs_xy=scene.obs_xy,
-        cam_from_world=scene.cam_from_world, K=scene.K, points_xyz=scene.points_model,
-    )
+    observations = scene.observations()
     model = tmp_path / "sparse"
     model.mkdir()
     build_reconstruction(observations, scene.K[0], scene.cam_from_world, scene.points_model).write_binary(str(model))

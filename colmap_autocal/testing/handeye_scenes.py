@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.handeye.geometry import transform_from
+from colmap_autocal.io.model import Observations
 from colmap_autocal.testing.render import look_at
 
 BALL_RADIUS = 1000.0  # mm, Sect. 7.1
@@ -45,6 +46,16 @@ class SyntheticHandEye:
     cam_from_gripper: np.ndarray  # (4, 4) ground truth X
     true_cam_from_world: np.ndarray  # (N, 3, 4) metric poses in the base frame
     names: tuple[str, ...]
+
+    def observations(self) -> Observations:
+        """The scene as the tracks of a COLMAP model: its poses, points and observations, one camera."""
+        m = len(self.names)
+        return Observations(
+            image_ids=np.arange(1, m + 1), image_names=self.names, camera_ids=np.ones(m, dtype=np.int64),
+            image_sizes=np.tile(self.image_size, (m, 1)), point_ids=np.arange(1, len(self.points_model) + 1),
+            obs_image=self.obs_pose, obs_point=self.obs_point, obs_xy=self.obs_xy,
+            cam_from_world=self.cam_from_world, K=self.K, points_xyz=self.points_model,
+        )
 
 
 def random_transform(rng: np.random.Generator, translation_norm: float) -> np.ndarray:
