@@ -53,9 +53,10 @@ import cv2
 import numpy as np
 
 from colmap_autocal.handeye.baselines import METHODS, _opencv, opencv_baselines, solution_residual
-from colmap_autocal.handeye.calibrate import refine_from_starts, tracks_from_observations
+from colmap_autocal.handeye.calibrate import tracks_from_observations
 from colmap_autocal.handeye.geometry import vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.recommend import recommend
 from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.testing.handeye_scenes import (
     FOV_LEVELS,
@@ -105,9 +106,10 @@ def _estimates(scene, data, args):
     best = min(usable, key=lambda b: b.residual_linf_rad)
     result = solve(data, args, best.cam_from_gripper)
     starts = [("search", result.cam_from_gripper)] + [(b.method, b.cam_from_gripper) for b in usable]
-    two_view = refine_from_starts(data, starts)
-    bundle = refine_from_starts(data, starts, tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy))
-    estimates = [result.cam_from_gripper] + [result.cam_from_gripper if f is None else f[0].cam_from_gripper for f in (two_view, bundle)]
+    two_view = recommend(data, starts)
+    bundle = recommend(data, starts, tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy))
+    estimates = [result.cam_from_gripper] + [result.cam_from_gripper if f is None else f.refined.cam_from_gripper
+                                             for f in (two_view, bundle)]
     return result, estimates + [best.cam_from_gripper]
 
 

@@ -39,6 +39,7 @@ class BaselineResult:
     residual_linf_rad: float  # Problem 1 objective on the search's correspondences
     chirality_ok: bool  # every correspondence in front (weak chirality, geometry.py)
     seconds: float
+    model_scale: float = float("nan")  # robot units per model unit the model's poses were rescaled by
 
 
 def solution_residual(data: HandEyeData, cam_from_gripper: np.ndarray) -> tuple[float, bool]:
@@ -78,9 +79,17 @@ def model_scale(data: HandEyeData) -> float:
     return scale
 
 
-def opencv_baselines(data: HandEyeData, methods: tuple[str, ...] = tuple(METHODS)) -> tuple[BaselineResult, ...]:
-    """Each OpenCV method on the model rescaled to robot units, with its residual."""
-    scale = model_scale(data)
+def opencv_baselines(
+    data: HandEyeData, methods: tuple[str, ...] = tuple(METHODS), *, scale: float | None = None
+) -> tuple[BaselineResult, ...]:
+    """Each OpenCV method on the model rescaled to robot units by ``scale`` (default: :func:`model_scale`),
+    with its residual.
+
+    The default scale is solved with t_X from the motions, where a robot's translation errors and a
+    capture at one distance from the target make it wrong by percent (issue 10); calibrate.py reruns the
+    methods with the scale of the recommended bundle (refine.model_scale_from_centers).
+    """
+    scale = model_scale(data) if scale is None else float(scale)
     logger.info("model scale: %.6g robot units per model unit", scale)
     scaled = data.cam_from_world.copy()
     scaled[:, :, 3] *= scale
@@ -97,5 +106,5 @@ def opencv_baselines(data: HandEyeData, methods: tuple[str, ...] = tuple(METHODS
             logger.warning("OpenCV %s returned a non-finite result", name)
             continue
         residual, chirality_ok = solution_residual(data, x)
-        out.append(BaselineResult(name, x, residual, chirality_ok, seconds))
+        out.append(BaselineResult(name, x, residual, chirality_ok, seconds, scale))
     return tuple(out)

@@ -30,13 +30,9 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines, solution_residual
 from colmap_autocal.handeye.motion_certificate import MotionCertificate, certify_motions
 from colmap_autocal.handeye.motions import MIN_POSES, HandEyeData, bearings, build_handeye_data
-from colmap_autocal.handeye.pose_refine import (
-    RobotConsistency,
-    bundle_with_robot_errors,
-    pose_refine_hand_eye,
-    robot_consistency,
-)
-from colmap_autocal.handeye.refine import RefinedResult, Tracks, bundle_refine_hand_eye, refine_hand_eye
+from colmap_autocal.handeye.pose_refine import RobotConsistency
+from colmap_autocal.handeye.recommend import CERTIFICATES, StartOutcome, recommend
+from colmap_autocal.handeye.refine import RefinedResult, Tracks
 from colmap_autocal.handeye.robot_log import RobotLog
 from colmap_autocal.handeye.search import (
     SIGMA_MIN,
@@ -132,47 +128,14 @@ class CalibrationResult(HandEyeResult):
     motion_certificate: MotionCertificate | None = None  # the motions' L-inf certificate (motion_certificate.py)
     robot_check: RobotConsistency | None = None  # are the robot's poses as accurate as the tracks? (pose_refine.py)
     refined_tied: RefinedResult | None = None  # the bundle tied to the robot, when the robot check replaced it
+    starts: tuple[StartOutcome, ...] = ()  # where the recommendation's objective led from each start (recommend.py)
+    baselines_scale_source: str = ""  # what the OpenCV methods' model scale came from
+    search_budget_seconds: float | None = None  # the paper's search's time limit as applied (max_seconds or the budget)
 
-
-def refine_from_starts(
-    data: HandEyeData,
-    starts: list[tuple[str, np.ndarray]],
-    tracks: Tracks | None = None,
-    *,
-    refine_intrinsics: bool = False,
-) -> tuple[RefinedResult, str] | None:
-    """The refinement of lowest cost over several starting solutions, and the name of its start.
-
-    Two-view (Sampson) least squares from each start; the first start is the
-    search's solution, the others (the classical solutions) only matter when the
-    search stopped early far from the optimum.  A refinement that breaks chirality
-    is discarded.  With ``tracks``, the bundle adjustment (maximum likelihood over
-    all observations) then starts from the best one and replaces it when it keeps
-    chirality; ``refine_intrinsics`` frees the cameras' fx, fy, cx, cy in it.
-    """
-    best: tuple[float, RefinedResult, str] | None = None
-    for name, start in starts:
-        refined = refine_hand_eye(data, start)
-        if not refined.chirality_ok or not math.isfinite(refined.residual_rms_rad):
-            logger.info("refinement from %s discarded (chirality %s)", name, refined.chirality_ok)
-            continue
-        # Strictly lower cost by a relative margin: equal optima keep the search's start.
-        if best is None or refined.residual_rms_rad < best[0] * (1 - 1e-9):
-            best = (refined.residual_rms_rad, refined, name)
-    if best is None:
-        return None
-    refined, name = best[1], best[2]
-    if tracks is not None:
-        try:
-            bundle = bundle_refine_hand_eye(data, tracks, refined.cam_from_gripper, refine_intrinsics=refine_intrinsics)
-        except AutocalError as error:
-            logger.warning("no bundle refinement (%s); the two-view refinement is reported", error)
-        else:
-            if bundle.chirality_ok:
-                refined = bundle
-            else:
-                logger.warning("the bundle refinement breaks chirality; the two-view refinement is reported")
-    return dataclasses.replace(refined, started_from=name), name
+    @property
+    def rests_on(self) -> tuple[str, ...]:
+        """The certificates ("search", "motion certificate") whose X reached the recommended one."""
+        return tuple(s.name for s in self.starts if s.reached and s.name in CERTIFICATES)
 
 
 def calibrate_hand_eye(
@@ -186,19 +149,23 @@ def calibrate_hand_eye(
     refine: bool = True,
     tracks: Tracks | None = None,
     refine_intrinsics: bool = False,
+    budget_if_motions_certified: float | None = None,
 ) -> CalibrationResult:
     """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method,
-    and (``refine``) its least-squares refinement in ``refined``.
+    and (``refine``) the recommended least-squares X in ``refined`` (recommend.py).
 
     The OpenCV methods and the motions' certificate always run (the best chiral one by
     epipolar residual gives the initial eps_min); ``baselines`` keeps the OpenCV results
-    in the returned result.  ``tracks`` (default: those of a
+    in the returned result, rerun with the model scale of the recommended bundle when there is one
+    (``baselines_scale_source`` says which).  ``tracks`` (default: those of a
     :class:`ModelHandEyeData`) enable the bundle refinement; ``refine_intrinsics``
     frees fx, fy, cx, cy in it (worth it when the model's K is doubtful, e.g. from
     self-calibration; it costs accuracy when K is right, most with narrow fields of view).
 
     The search stops after ``max_seconds`` (default DEFAULT_MAX_SECONDS; None: no
-    limit), and its result is then not certified.  ``workers`` (default: one per
+    limit), or after ``budget_if_motions_certified`` when that is smaller and the motion
+    certificate holds (the scene run's budget: the recommendation can rest on that certificate),
+    and its result is then not certified.  ``workers`` (default: one per
     CPU) is capped at the CPU count.  Bad options are an AutocalError, raised
     before any work.
     """
@@ -220,51 +187,39 @@ def calibrate_hand_eye(
         if chiral and math.isfinite(residual):
             candidates.append((residual, motion.cam_from_gripper))  # one more start for the search's eps_min
     initial = min(candidates, key=lambda c: c[0])[1] if candidates else None
+    budget = max_seconds
+    if budget_if_motions_certified is not None and motion is not None and motion.certified:
+        budget = budget_if_motions_certified if budget is None else min(budget, budget_if_motions_certified)
     result = solve_branch_and_bound(
-        data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=max_seconds, max_nodes=max_nodes
+        data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=budget, max_nodes=max_nodes
     )
-    refined = tied = check = None
+    recommendation = None
     if refine:
         starts = [("search", result.cam_from_gripper)] + [(f"opencv {b.method}", b.cam_from_gripper) for b in usable]
         if motion is not None:
             starts.append(("motion certificate", motion.cam_from_gripper))
         tracks = tracks if tracks is not None else getattr(data, "tracks", None)
-        found = refine_from_starts(data, starts, tracks, refine_intrinsics=refine_intrinsics)
-        if found is None:
+        recommendation = recommend(data, starts, tracks, refine_intrinsics=refine_intrinsics)
+        if recommendation is None:
             logger.warning("no least-squares refinement kept chirality; only the L-inf solution is reported")
         else:
-            refined, origin = found
-            logger.info("refined from the %s solution", origin)
-            if refined.residual == "bundle" and motion is not None:
-                refined, tied, check = _robot_errors_checked(data, tracks, refined, motion)
+            logger.info("recommended X: %s, from the %s solution; reached from %s", recommendation.refined.residual,
+                        recommendation.refined.started_from,
+                        ", ".join(s.name for s in recommendation.starts if s.reached))
+    scale_source = "motions: Tsai's rotation, then t_X and the scale by least squares (baselines.model_scale)"
+    refined = None if recommendation is None else recommendation.refined
+    if baselines and refined is not None and refined.model_scale is not None and math.isfinite(refined.model_scale):
+        classical = opencv_baselines(data, scale=refined.model_scale)
+        scale_source = f"the recommended bundle's cameras ({refined.residual}: refine.model_scale_from_centers)"
     fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
     fields["baselines"] = classical if baselines else ()
-    return CalibrationResult(**fields, refined=refined, motion_certificate=motion, robot_check=check, refined_tied=tied)
-
-
-def _robot_errors_checked(
-    data: HandEyeData, tracks: Tracks, bundle: RefinedResult, motion: MotionCertificate
-) -> tuple[RefinedResult, RefinedResult | None, RobotConsistency]:
-    """(recommended, the tied bundle it replaced or None, the robot check) after the bundle tied to the robot.
-
-    When the tracks fit significantly worse with the cameras tied to the robot than with the
-    model's own cameras (pose_refine.robot_consistency), the robot's poses have errors the tied
-    bundle must absorb; the bundle that corrects each robot pose (maximum likelihood under both
-    noises, its robot noise started from the absolute-pose fit) is then recommended instead.
-    """
-    check = robot_consistency(data, tracks, bundle.cam_from_gripper)
-    if check.consistent:
-        return bundle, None, check
-    logger.warning("the tracks fit worse with the cameras tied to the robot (bearing RMS %.3g rad) than with the "
-                   "model's cameras (%.3g rad; F %.3g): the robot's poses have errors; refining them too",
-                   check.rms_tied_rad, check.rms_free_rad, check.statistic)
-    poses = pose_refine_hand_eye(data, motion.cam_from_gripper, motion.model_scale)
-    ml, _, _ = bundle_with_robot_errors(data, tracks, bundle.cam_from_gripper, check.rms_free_rad,
-                                        math.radians(poses.rotation_noise_deg), poses.translation_noise)
-    if not ml.chirality_ok:
-        logger.warning("the bundle with robot pose errors breaks chirality; the bundle tied to the robot is reported")
-        return bundle, None, check
-    return dataclasses.replace(ml, started_from=bundle.started_from), bundle, check
+    return CalibrationResult(
+        **fields, refined=refined, motion_certificate=motion,
+        robot_check=None if recommendation is None else recommendation.check,
+        refined_tied=None if recommendation is None else recommendation.tied,
+        starts=() if recommendation is None else recommendation.starts,
+        baselines_scale_source=scale_source if baselines else "", search_budget_seconds=budget,
+    )
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -306,6 +261,7 @@ def refined_report(refined: RefinedResult) -> dict:
         "started_from": refined.started_from,
         "converged": refined.converged,
         "intrinsics_fx_fy_cx_cy": None if refined.intrinsics is None else np.round(refined.intrinsics, 6).tolist(),
+        "model_scale": refined.model_scale,
         "certified": False,
         "note": "least-squares refinement of the certified L-inf solution: the recommended estimate under "
         "Gaussian noise; no global-optimality certificate (that belongs to the top-level cam_from_gripper)"
@@ -329,6 +285,31 @@ def robot_check_report(result: CalibrationResult) -> dict:
             "poses give X this far apart; the latter is recommended (refined)",
         }
     return out
+
+
+def recommendation_report(result: CalibrationResult) -> dict:
+    """The ``recommendation`` entry: where each start led, the certificates the recommended X rests on, and how
+    far the certified objectives' own optima lie from it (they disagree when robot pose errors dominate them)."""
+    recommended = result.refined.cam_from_gripper
+    own = {"search": result.cam_from_gripper}
+    if result.motion_certificate is not None:
+        own["motion certificate"] = result.motion_certificate.cam_from_gripper
+    return {
+        "objective": result.refined.residual,
+        "rests_on": list(result.rests_on),
+        "starts": [{
+            "name": s.name, "reached": s.reached, "cost": s.cost,
+            "rotation_deg": None if s.cam_from_gripper is None else _angle_deg(s.cam_from_gripper, recommended),
+            "translation": None if s.cam_from_gripper is None
+            else float(np.linalg.norm(s.cam_from_gripper[:3, 3] - recommended[:3, 3])),
+        } for s in result.starts],
+        "certified_optima": {name: {
+            "rotation_deg": _angle_deg(x, recommended),
+            "translation": float(np.linalg.norm(x[:3, 3] - recommended[:3, 3])),
+        } for name, x in own.items()},
+        "note": "rests_on: the certificates whose X the recommendation's objective led to the recommended X; "
+        "certified_optima: how far each certified objective's own optimum lies from it",
+    }
 
 
 def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | None = None, robot_log: str | Path | None = None) -> dict:
@@ -360,8 +341,11 @@ def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | 
         ],
         "correspondences": data.num_correspondences,
     }
+    if result.search_budget_seconds is not None:
+        out["search_budget_seconds"] = result.search_budget_seconds
     if result.refined is not None:
         out["refined"] = refined_report(result.refined)
+        out["recommendation"] = recommendation_report(result)
     if result.motion_certificate is not None:
         out["motion_certificate"] = motion_certificate_report(result.motion_certificate)
     if result.robot_check is not None:
@@ -376,7 +360,9 @@ def report(result: CalibrationResult, data: HandEyeData, *, model: str | Path | 
                 "cam_from_gripper": np.round(b.cam_from_gripper, 12).tolist(),
                 "residual_linf_rad": b.residual_linf_rad,
                 "chirality_ok": b.chirality_ok,
+                "model_scale": b.model_scale,
             }
             for b in result.baselines
         }
+        out["baselines_scale_source"] = result.baselines_scale_source
     return out

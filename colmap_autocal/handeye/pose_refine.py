@@ -35,7 +35,14 @@ from threadpoolctl import threadpool_limits
 
 from colmap_autocal.handeye.geometry import epipolar_terms, residual_and_chirality, rotation_from_vector, transform_from
 from colmap_autocal.handeye.motions import HandEyeData
-from colmap_autocal.handeye.refine import RefinedResult, Tracks, bearing_residuals, tangent_bases, triangulate_rays
+from colmap_autocal.handeye.refine import (
+    RefinedResult,
+    Tracks,
+    bearing_residuals,
+    model_scale_from_centers,
+    tangent_bases,
+    triangulate_rays,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -209,15 +216,16 @@ EM_ROUNDS = 3  # re-estimations of the robot's pose noise in :func:`bundle_with_
 @threadpool_limits.wrap(limits=1, user_api="blas")  # small dense products: threads only contend
 def bundle_with_robot_errors(
     data: HandEyeData, tracks: Tracks, cam_from_gripper: np.ndarray, bearing_noise: float,
-    rotation_noise_rad: float, translation_noise: float,
+    rotation_noise_rad: float, translation_noise: float, *, em_rounds: int = EM_ROUNDS,
 ) -> tuple[RefinedResult, float, float]:
     """Maximum likelihood X under pixel noise and robot pose noise: the bundle with each robot pose corrected.
 
     Cameras cam_k_from_base = X (G_k Exp(e_k))^-1, unknowns X, the points (base frame) and the
     corrections e_k (rotation vector, translation in the gripper frame) of each robot pose;
     residuals the bearing errors / ``bearing_noise`` and e_k / (rotation, translation noise).
-    At most MAX_POINTS tracks (seeded random subset).  The robot's noise is re-estimated EM_ROUNDS
-    times (sigma^2 = (|e|^2 + trace Cov e) / 3N per component, the EM update of a variance component).
+    At most MAX_POINTS tracks (seeded random subset, the same for every start).  The robot's noise is
+    re-estimated ``em_rounds`` - 1 times after the first fit (1: the given noise, so that the costs of several
+    starts compare) (sigma^2 = (|e|^2 + trace Cov e) / 3N per component, the EM update of a variance component).
     Central-difference Jacobian by column groups (points and pose corrections touch disjoint rows:
     15 pairs of evaluations), Levenberg-Marquardt.
     Returns (X, rotation noise in rad, translation noise in robot units).
@@ -290,23 +298,29 @@ def bundle_with_robot_errors(
         return jac
 
     p = np.concatenate([np.zeros(6), points.ravel(), np.zeros(6 * n_poses)])
-    for _ in range(EM_ROUNDS):
+    covariance = None
+    for _ in range(max(em_rounds, 1)):
+        if covariance is not None:  # the EM update of the two variance components, from the previous fit
+            e = unpack(p)[2]
+            cov_e = np.diag(covariance)[6 + 3 * n_points:].reshape(n_poses, 6)
+            sigmas = np.sqrt(np.array([np.sum(e[:, :3] ** 2 + cov_e[:, :3]),
+                                       np.sum(e[:, 3:] ** 2 + cov_e[:, 3:])]) / (3 * n_poses))
+            sigmas = np.maximum(sigmas, 1e-9)
         solution = least_squares(residuals, p, jac=jacobian, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
                                  max_nfev=200)
         p = solution.x
         jac = solution.jac
         normal = jac.T @ jac
         covariance = np.linalg.inv(normal + 1e-12 * np.trace(normal) / len(normal) * np.eye(len(normal)))
-        e = unpack(p)[2]
-        cov_e = np.diag(covariance)[6 + 3 * n_points:].reshape(n_poses, 6)
-        sigmas = np.sqrt(np.array([np.sum(e[:, :3] ** 2 + cov_e[:, :3]), np.sum(e[:, 3:] ** 2 + cov_e[:, 3:])]) / (3 * n_poses))
-        sigmas = np.maximum(sigmas, 1e-9)
-    xp = unpack(p)[0]
+    xp, _, e = unpack(p)
     r_x, t_x = rotation_from_vector(xp[:3]) @ r0, (t0 + xp[3:]) * unit
     terms = epipolar_terms(r_x, -r_x.T @ t_x / unit, np.asarray(data.rotation_b, float), np.asarray(data.t_b, float) / unit,
                            np.asarray(data.u, float), np.asarray(data.v, float), np.asarray(data.motion))
     residual_linf, chirality_ok = residual_and_chirality(terms)
     final = solution.fun[:2 * n_obs] * bearing_noise
+    corrected_rot = np.einsum("kij,kjl->kil", g[:, :3, :3], Rotation.from_rotvec(e[:, :3]).as_matrix())
+    corrected_t = np.einsum("kij,kj->ki", g[:, :3, :3], e[:, 3:]) + g[:, :3, 3]
+    centers = (corrected_t + np.einsum("kij,j->ki", corrected_rot, -r_x.T @ t_x / unit)) * unit
     refined = RefinedResult(
         cam_from_gripper=transform_from(r_x, t_x),
         residual="bundle_robot_errors",
@@ -319,6 +333,8 @@ def bundle_with_robot_errors(
         iterations=int(solution.nfev),
         seconds=time.perf_counter() - start,
         converged=bool(solution.success),
+        cost=float(np.sum(solution.fun**2)),
+        model_scale=model_scale_from_centers(data.cam_from_world, centers),
     )
     logger.info("bundle with robot pose errors: robot noise %.3g deg / %.3g units per axis, %.2f s",
                 math.degrees(sigmas[0]), sigmas[1] * unit, refined.seconds)

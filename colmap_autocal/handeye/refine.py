@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.geometry import (
@@ -66,6 +67,25 @@ class RefinedResult:
     converged: bool
     started_from: str = ""  # which solution the refinement started from (calibrate.py)
     intrinsics: np.ndarray | None = None  # (C, 4) fx, fy, cx, cy (pixels) per camera, when refined too
+    cost: float = float("nan")  # the objective minimized at the solution (sum of its squared residuals)
+    model_scale: float | None = None  # robot units per model unit of the cameras this bundle fits (model_scale_from_centers)
+
+
+def model_scale_from_centers(cam_from_world: np.ndarray, base_centers: np.ndarray) -> float:
+    """The model's scale (robot units per model unit) fitting the model's camera centres to those of a bundle.
+
+    ``cam_from_world`` (N, 3, 4) the model's poses, ``base_centers`` (N, 3) the same cameras' centres in the
+    robot's base frame.  The similarity of least squares (Umeyama 1991): the rotation aligning the centred
+    point sets (scipy's Kabsch), then s = sum <b_k, R m_k> / sum |m_k|^2.  The bundle's points are metric
+    through the robot, so this is the scale the tracks and the robot fit together, not one solved with t_X
+    from the motions (baselines.py).
+    """
+    cam_from_world = np.asarray(cam_from_world, float)
+    model = -np.einsum("kji,kj->ki", cam_from_world[:, :, :3], cam_from_world[:, :, 3])
+    m = model - model.mean(axis=0)
+    b = np.asarray(base_centers, float) - np.mean(base_centers, axis=0)
+    rotation, _ = Rotation.align_vectors(b, m)
+    return float(np.sum(b * rotation.apply(m)) / max(np.sum(m * m), 1e-300))
 
 
 def sampson_residuals(terms: EpipolarTerms) -> np.ndarray:
@@ -307,6 +327,8 @@ def bundle_refine_hand_eye(
     residual_linf, chirality_ok = residual_and_chirality(epipolar_terms(
         rotation, t_prime, np.asarray(data.rotation_b, float), np.asarray(data.t_b, float) / unit,
         np.asarray(data.u, float), np.asarray(data.v, float), np.asarray(data.motion)))
+    base_from_gripper = np.asarray(data.base_from_gripper, float)
+    centers = base_from_gripper[:, :3, 3] + np.einsum("kij,j->ki", base_from_gripper[:, :3, :3], -rotation.T @ t_x * unit)
     result = RefinedResult(
         cam_from_gripper=transform_from(rotation, t_x * unit),
         residual="bundle_intrinsics" if refine_intrinsics else "bundle",
@@ -320,6 +342,8 @@ def bundle_refine_hand_eye(
         seconds=time.perf_counter() - start,
         converged=converged,
         intrinsics=intrinsics.reshape(-1, 4) if refine_intrinsics else None,
+        cost=float(np.sum(final**2)),
+        model_scale=model_scale_from_centers(data.cam_from_world, centers),
     )
     logger.info(
         "bundle refinement: %d points, %d observations, rms %.3g rad, rotation 1-sigma %.3g deg, translation 1-sigma "
