@@ -52,7 +52,10 @@ figures); no flag means nothing was found, not that the result is true.
     the search near a COLMAP camera (which has none, it is dropped on writing), so
     an estimate on it is expected under noise and changes no written intrinsic.
 
-``handeye_gap`` -- a hand-eye certificate that certifies nothing.  The search proves
+``handeye_gap`` -- a hand-eye certificate that certifies nothing.  The check judges the
+    certificate the answer rests on: with a recommended (refined) X, the certificates whose X the
+    recommendation's objective led to it (the paper's search, the motion certificate: the first that
+    passes), and a recommendation reached from neither is flagged too; without one, the paper's.  The search proves
     that the optimum lies in [lower_bound, residual].  When the gap is at least as
     wide as the lower bound (lower bound <= residual / 2, a lower bound of 0
     included), an X with half the returned residual has not been excluded: the
@@ -258,17 +261,51 @@ def upgrade_checks(result: UpgradeResult) -> tuple[Flag, ...]:
     return bounds_flags(result) + fit_flags(result) + intrinsics_flags(result)
 
 
+def _bounds_nothing(residual: float, lower: float) -> bool:
+    """The gap rule of ``handeye_gap``: a gap at least as wide as the lower bound, above the rounding floor."""
+    return residual > HANDEYE_RESIDUAL_FLOOR_RAD and residual - lower >= lower
+
+
+def handeye_certificates(result: HandEyeResult) -> list[tuple[str, float, float, str]]:
+    """(name, residual, lower bound, stop) of the certificates the answer rests on, the one the check judges first.
+
+    With a recommended (refined) X, those whose X the recommendation's objective led to it
+    (``rests_on``, handeye/recommend.py: the paper's search, the motion certificate); else the paper's.
+    """
+    search = ("search", float(result.residual_linf_rad), float(result.lower_bound_rad),
+              f"stopped by {result.stopped_by}, sigma_min {result.sigma_min:g} rad")
+    if getattr(result, "refined", None) is None:
+        return [search]
+    out = []
+    for name in result.rests_on:
+        if name == "search":
+            out.append(search)
+        elif name == "motion certificate" and result.motion_certificate is not None:
+            r = result.motion_certificate.rotation
+            out.append((name, float(r.residual_rad), float(r.lower_bound_rad),
+                        "certified" if r.certified else "not certified"))
+    # Certificates that pass first: the answer rests on any one of them.
+    return sorted(out, key=lambda c: _bounds_nothing(c[1], c[2]))
+
+
 def handeye_checks(result: HandEyeResult) -> tuple[Flag, ...]:
-    """``handeye_gap``: a gap at least as wide as the lower bound it certifies (module docstring)."""
-    residual, lower = float(result.residual_linf_rad), float(result.lower_bound_rad)
-    gap = residual - lower
-    if not residual > HANDEYE_RESIDUAL_FLOOR_RAD or gap < lower:
+    """``handeye_gap``: the certificate the answer rests on bounds nothing (module docstring), or it rests on none."""
+    certificates = handeye_certificates(result)
+    if not certificates:
+        starts = ", ".join(s.name for s in result.starts if s.reached) or "none"
+        return (Flag("handeye_gap", (
+            f"the recommended hand-eye X rests on no certificate: neither the paper's search nor the motion certificate "
+            f"led to it (reached from: {starts}); compare it with the certified X in the report"
+        )),)
+    name, residual, lower, stop = certificates[0]
+    if not _bounds_nothing(residual, lower):
         return ()
+    what = "the hand-eye certificate" if name == "search" else f"the {name} the recommended X rests on"
+    others = "".join(f"; the {n}: residual {r:.4g} rad, lower bound {b:.4g} rad" for n, r, b, _ in certificates[1:])
     return (Flag("handeye_gap", (
-        f"the hand-eye certificate bounds nothing: L-inf residual {residual:.4g} rad ({math.degrees(residual):.3g} deg), "
-        f"lower bound {lower:.4g} rad, gap {gap:.4g} rad is not smaller than the lower bound (stopped by "
-        f"{result.stopped_by}, sigma_min {result.sigma_min:g} rad): a smaller --sigma-min, or a robot log that "
-        "does not belong to these images"
+        f"{what} bounds nothing: L-inf residual {residual:.4g} rad ({math.degrees(residual):.3g} deg), "
+        f"lower bound {lower:.4g} rad, gap {residual - lower:.4g} rad is not smaller than the lower bound ({stop})"
+        f"{others}: a smaller --sigma-min, or a robot log that does not belong to these images"
     )),)
 
 

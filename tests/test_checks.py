@@ -147,15 +147,58 @@ def _handeye_folder(tmp_path, noise_rad: float):
     return model, log
 
 
-def test_handeye_with_a_coarse_sigma_min_is_flagged(tmp_path, cli):
+def test_handeye_with_a_coarse_sigma_min_is_judged_on_the_certificate_the_answer_rests_on(tmp_path, cli):
+    """The paper's gap is not closed at sigma_min 1 rad, but the recommended X was reached from the motion
+    certificate too, which holds: the check judges that one and says so (before: exit 3 on the paper's gap)."""
     model, log = _handeye_folder(tmp_path, noise_rad=1e-3)
     report = tmp_path / "handeye.json"
-    code, _, err = cli("handeye", model, log, "--sigma-min", "1", "--workers", "1", "--report", report)
-    assert code == 3, err
-    assert any(line.startswith("colmap-autocal handeye: check failed: ") for line in err.splitlines()), err
+    code, out, err = cli("handeye", model, log, "--sigma-min", "1", "--workers", "1", "--report", report)
+    assert code == 0, err
     data = json.loads(report.read_text())
-    assert [c["code"] for c in data["checks"]] == ["handeye_gap"]
-    assert data["residual_linf_rad"] - data["lower_bound_rad"] >= data["lower_bound_rad"]
+    assert data["checks"] == [] and not data["certified"]
+    assert data["residual_linf_rad"] - data["lower_bound_rad"] >= data["lower_bound_rad"]  # the paper's bounds nothing
+    assert "motion certificate" in data["recommendation"]["rests_on"]
+    assert data["motion_certificate"]["certified"]  # the ball's model rotations are exact: residual 2e-7 rad
+    assert "rests on" in out and "motion certificate" in out
+
+
+class _Rotation:
+    def __init__(self, residual, lower):
+        self.residual_rad, self.lower_bound_rad, self.certified = residual, lower, lower >= 0.99 * residual
+
+
+class _Motion:
+    def __init__(self, residual, lower):
+        self.rotation = _Rotation(residual, lower)
+
+
+class _Start:
+    def __init__(self, name, reached):
+        self.name, self.reached = name, reached
+
+
+class _Recommended:
+    """A refined result: the paper's search bounds nothing; the motion certificate is tight or not."""
+
+    residual_linf_rad, lower_bound_rad, stopped_by, sigma_min = 1e-2, 0.0, "time_limit", 5e-4
+    refined = object()
+
+    def __init__(self, rests_on, motion_lower):
+        self.rests_on = rests_on
+        self.starts = [_Start(name, True) for name in rests_on] + [_Start("opencv park", True)]
+        self.motion_certificate = _Motion(5e-3, motion_lower)
+
+
+@pytest.mark.parametrize("rests_on, motion_lower, flagged, named", [
+    (("search", "motion certificate"), 4.95e-3, False, None),  # the motion certificate holds: it is the one judged
+    (("motion certificate",), 1e-3, True, "motion certificate"),  # it bounds nothing: flagged, named
+    (("search",), 4.95e-3, True, "hand-eye certificate"),  # reached only from the paper's search, which bounds nothing
+    ((), 4.95e-3, True, "no certificate"),  # reached from an OpenCV start only
+])
+def test_handeye_check_judges_the_certificates_the_recommendation_rests_on(rests_on, motion_lower, flagged, named):
+    flags = handeye_checks(_Recommended(rests_on, motion_lower))
+    assert bool(flags) is flagged
+    assert all(f.code == "handeye_gap" and named in f.message for f in flags)
 
 
 @pytest.mark.parametrize("residual, lower, flagged", [

@@ -219,10 +219,12 @@ def test_cli_reports_the_bundle_refinement_of_the_models_tracks(tmp_path, capsys
 
     scene, model, log = _write_scene(tmp_path, noise=1e-3, seed=53)
     path = tmp_path / "handeye.json"
-    # At sigma_min 0.3 the lower bound is 0: the result check flags the certificate (exit 3), the report is written.
+    # At sigma_min 0.3 the paper's lower bound is 0, but the refined X rests on the motion certificate too, which
+    # holds: the result check judges that one (exit 0; before, exit 3 on the paper's gap).
     assert main(["handeye", str(model), str(log), "--report", str(path), "--workers", "1", "--sigma-min", "0.3",
-                 "--refine-intrinsics"]) == 3
+                 "--refine-intrinsics"]) == 0
     out = json.loads(path.read_text())
+    assert out["checks"] == [] and "motion certificate" in out["recommendation"]["rests_on"]
     truth = scene.cam_from_gripper
     assert out["stopped_by"] == "sigma_min" and out["certified"] is False  # gap not closed at sigma_min 0.3
     refined = out["refined"]

@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from colmap_autocal.handeye.calibrate import RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.pipeline.batch import SUMMARY_CSV, SUMMARY_HTML, BatchOptions, SceneRow, run_batch, summary_text
 from colmap_autocal.pipeline.scene import SceneOptions
 from colmap_autocal_cli.progress import new_bar
@@ -74,7 +75,8 @@ class SceneBar:
 def scene_options(args: argparse.Namespace) -> SceneOptions:
     return SceneOptions(upgrade=scene_upgrade_options(args), matcher=args.matcher, seed=args.seed,
                         skip_missing_poses=args.skip_missing, handeye_workers=1,
-                        handeye_max_seconds=args.handeye_max_seconds)
+                        handeye_max_seconds=args.handeye_max_seconds,
+                        handeye_budget_if_certified=None if args.handeye_full_search else RUN_SEARCH_BUDGET_SECONDS)
 
 
 def batch_command(args: argparse.Namespace) -> int:

@@ -96,6 +96,12 @@ def certificate_lines(result) -> list[str]:
                      f"objective): residual {r.residual_rad:.6g} rad, lower bound {r.lower_bound_rad:.6g} rad, "
                      f"{'certified' if r.certified else 'NOT certified'} in {r.seconds:.2f} s; model scale "
                      f"{motion.model_scale:.6g} robot units per model unit")
+    if result.refined is not None:
+        rests = " and ".join(f"the {n}" if n != "search" else "the paper's search" for n in result.rests_on) or "no certificate"
+        budget = ""
+        if result.stopped_by == "time_limit" and result.search_budget_seconds is not None:
+            budget = f"; the paper's search stopped on its {result.search_budget_seconds:g} s limit, uncertified"
+        lines.append(f"recommended X ({result.refined.residual}) rests on {rests} (the result check judges it){budget}")
     check = result.robot_check
     if check is not None and not check.consistent:
         lines.append(f"robot check: the tracks fit worse tied to the robot (bearing RMS {check.rms_tied_rad:.3g} rad) "

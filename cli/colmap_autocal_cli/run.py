@@ -16,7 +16,7 @@ import numpy as np
 
 from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.handeye.rosbag_log import extract_images
 from colmap_autocal.handeye.time_offset import RobotLogOptions
 from colmap_autocal.io.undistort import check_undistort_output, undistort_model
@@ -174,6 +174,9 @@ def add_scene_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skip-missing", action="store_true", help="ignore robot log images that are not in the model")
     parser.add_argument("--handeye-max-seconds", type=float, default=DEFAULT_MAX_SECONDS, metavar="S",
                         help=f"stop the hand-eye search (reported uncertified) after this time (default {DEFAULT_MAX_SECONDS:g})")
+    parser.add_argument("--handeye-full-search", action="store_true",
+                        help="run the paper's hand-eye search to --handeye-max-seconds even when the motion certificate "
+                        f"holds (default: it stops after {RUN_SEARCH_BUDGET_SECONDS:g} s then)")
     parser.add_argument("--seed", type=int, default=0, help="COLMAP mapper's random seed (default 0)")
 
 
@@ -191,6 +194,7 @@ def scene_options(args: argparse.Namespace) -> SceneOptions:
     return SceneOptions(
         upgrade=scene_upgrade_options(args), matcher=args.matcher, seed=args.seed, skip_missing_poses=args.skip_missing,
         handeye_workers=args.handeye_workers, handeye_max_seconds=args.handeye_max_seconds, largest=args.largest,
+        handeye_budget_if_certified=None if args.handeye_full_search else RUN_SEARCH_BUDGET_SECONDS,
         robot_log=RobotLogOptions(
             path=Path(args.robot_log) if args.robot_log else None, timestamps=Path(args.timestamps) if args.timestamps else None,
             time_offset=args.time_offset, invert=args.invert, bag=bag_topics(args),

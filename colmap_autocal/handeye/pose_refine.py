@@ -54,6 +54,9 @@ ROBOT_TEST_LEVEL = 1e-3
 # upgrade fit check's MATERIAL_MISFIT.  With 10^4 observations the F-test alone flags the few-percent
 # differences of residual conventions (pixels in the model's BA, bearings here) that move X by nothing.
 MATERIAL_MISFIT = 0.5
+# A tied bearing RMS below this is zero to rounding (noise-free data): 1e-6 px at f = 1000 px, the upgrade
+# checks' NUMERICAL_RMS_PIXELS; ratios of such residuals are rounding, not robot errors.
+NUMERICAL_RMS_RAD = 1e-9
 
 
 def _log(rotations: np.ndarray) -> np.ndarray:
@@ -198,7 +201,7 @@ def robot_consistency(data: HandEyeData, tracks: Tracks, cam_from_gripper: np.nd
     dof_difference, dof_free = max(6 * n - 13, 1), max(count - (6 * n - 7) - 3 * points, 1)
     statistic = max(rss_tied - rss_free, 0.0) / dof_difference / max(rss_free / dof_free, 1e-300)
     p_value = float(scipy.stats.f.sf(statistic, dof_difference, dof_free))
-    material = rss_tied - rss_free >= MATERIAL_MISFIT**2 * rss_free
+    material = rss_tied - rss_free >= MATERIAL_MISFIT**2 * rss_free and math.sqrt(rss_tied / count) > NUMERICAL_RMS_RAD
     result = RobotConsistency(statistic, p_value, math.sqrt(rss_tied / count), math.sqrt(rss_free / count),
                               p_value >= ROBOT_TEST_LEVEL or not material)
     logger.info("robot consistency: bearing RMS %.3g rad tied to the robot, %.3g with the model's cameras, F %.3g, p %.3g",

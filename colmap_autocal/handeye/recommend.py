@@ -25,9 +25,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.handeye.geometry import rotation_angle
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.pose_refine import (
     EM_ROUNDS,
@@ -77,7 +77,8 @@ def same_solution(a: np.ndarray, b: np.ndarray, refined: RefinedResult) -> bool:
     translation_tol = max(REACH_SIGMAS * refined.translation_std, REACH_FLOOR_RAD * unit)
     if not (math.isfinite(rotation_tol) and math.isfinite(translation_tol)):
         return False
-    return (float(rotation_angle(a[:3, :3].T @ b[:3, :3])) <= rotation_tol
+    # The rotation vector's norm: arccos of the trace loses half the digits near 0 (1.5e-8 rad for equal X).
+    return (float(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()) <= rotation_tol
             and float(np.linalg.norm(a[:3, 3] - b[:3, 3])) <= translation_tol)
 
 
@@ -100,15 +101,23 @@ def _outcomes(results: list[tuple[str, RefinedResult | None]], best: RefinedResu
 
 def _bundles(data: HandEyeData, tracks: Tracks, two_view: list[tuple[str, RefinedResult]],
              refine_intrinsics: bool) -> list[tuple[str, RefinedResult | None]]:
-    """The bundle tied to the robot from each start's two-view refinement (None where it fails)."""
+    """The bundle tied to the robot from each start's two-view refinement (None where it fails); starts whose
+    two-view refinements converged together (same_solution) share one bundle."""
     out: list[tuple[str, RefinedResult | None]] = []
+    done: list[tuple[RefinedResult, RefinedResult | None]] = []
     for name, start in two_view:
+        known = next((b for t, b in done if same_solution(t.cam_from_gripper, start.cam_from_gripper, start)), False)
+        if known is not False:
+            out.append((name, known))
+            continue
         try:
             bundle = bundle_refine_hand_eye(data, tracks, start.cam_from_gripper, refine_intrinsics=refine_intrinsics)
         except AutocalError as error:
             logger.info("no bundle refinement from %s (%s)", name, error)
             bundle = None
-        out.append((name, bundle if bundle is not None and bundle.chirality_ok else None))
+        bundle = bundle if bundle is not None and bundle.chirality_ok else None
+        done.append((start, bundle))
+        out.append((name, bundle))
     return out
 
 

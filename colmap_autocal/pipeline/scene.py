@@ -48,7 +48,7 @@ from colmap_autocal.handeye import (
     read_timestamps,
 )
 from colmap_autocal.handeye import report as handeye_report
-from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.time_offset import RobotLogOptions, read_synchronized_log, sync_report
@@ -99,6 +99,8 @@ class SceneOptions:
     handeye_workers: int | None = None  # processes of the hand-eye search (None: all CPUs)
     # The full rotation search takes minutes on 2 cores; past this it stops, reported uncertified.
     handeye_max_seconds: float | None = DEFAULT_MAX_SECONDS
+    # And past this when the motion certificate holds (calibrate.RUN_SEARCH_BUDGET_SECONDS; None: the full limit).
+    handeye_budget_if_certified: float | None = RUN_SEARCH_BUDGET_SECONDS
     robot_log: RobotLogOptions = field(default_factory=RobotLogOptions)  # another log, its clock and direction
     # Only the main model (SCENE/sparse/0, or the mapper's largest), not the other sub-models next to it.
     largest: bool = False
@@ -297,7 +299,8 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         )
         data = handeye_data_from_model(metric, synced.log, skip_unknown=options.skip_missing_poses)
         handeye = calibrate_hand_eye(
-            data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds
+            data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds,
+            budget_if_motions_certified=options.handeye_budget_if_certified,
         )
         progress.step("hand-eye branch and bound", 1, 1)
         stage_seconds["handeye"] = time.perf_counter() - clock
