@@ -4,6 +4,7 @@
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
     python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py]
     python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1] [--poses 10]
+    python bench/bench_handeye.py eyeinhand-poses [--trials 8] [--pose-counts 8 10 12 15 20 30]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
 error of the paper (mean distance between the scene points mapped into the gripper
@@ -345,6 +346,49 @@ def eyeinhand(args) -> None:
                       f"{np.linalg.norm(x[:3, 3] - scene.cam_from_gripper[:3, 3]):8.3f} mm")
 
 
+def eyeinhand_poses(args) -> None:
+    """What the planar capture with robot pose errors allows, by pose count: the recommended X's errors beside
+    its own 1-sigma (the corrected bundle's Gauss-Newton covariance, the Cramer-Rao bound to first order) and
+    OpenCV Park with the tool's own scale (the recommended bundle's).  The paper's search is left out: it is one
+    more start, and on this capture every start reaches the same X (the report's ``rests_on``)."""
+    import math
+
+    from colmap_autocal.handeye.motion_certificate import certify_motions
+    from colmap_autocal.handeye.search import certificate_tolerance
+    from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
+
+    print(f"eye-in-hand with robot pose errors (motions off by up to ~0.5 deg / 5 mm), {args.trials} seeds per pose "
+          f"count; errors median / max; 1-sigma as the expected norm of the error; z = RMS of error / 1-sigma; "
+          f"target 0.2 deg and 3 mm; load average {os.getloadavg()[0]:.2f}")
+    print(f"{'poses':>5} {'rot deg':>13} {'1-sigma':>8} {'z':>5} {'t mm':>13} {'1-sigma':>8} {'z':>5} {'scale %':>8} "
+          f"{'in target':>9} | {'Park deg':>13} {'Park mm':>13} | seconds")
+    for n in args.pose_counts:
+        rows, park, wall = [], [], time.perf_counter()
+        for seed in range(args.trials):
+            scene = eye_in_hand_scene(n, robot_error_deg=0.5, robot_error_mm=5.0, seed=seed)
+            data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
+                                      scene.obs_point, scene.obs_xy)
+            tracks = tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+            motion = certify_motions(data, certificate_tolerance)
+            starts = [("motion certificate", motion.cam_from_gripper)]
+            starts += [(f"opencv {b.method}", b.cam_from_gripper) for b in opencv_baselines(data) if b.chirality_ok]
+            refined = recommend(data, starts, tracks).refined
+            deg = rotation_error_deg(refined.cam_from_gripper, scene.cam_from_gripper)
+            mm = float(np.linalg.norm(refined.cam_from_gripper[:3, 3] - scene.cam_from_gripper[:3, 3]))
+            sigma_deg = refined.rotation_std_deg * math.sqrt(3)  # RMS per axis -> expected norm
+            rows.append([deg, sigma_deg, mm, refined.translation_std, 100 * abs(refined.model_scale / 137.0 - 1)])
+            x = opencv_baselines(data, ("park",), scale=refined.model_scale)[0].cam_from_gripper
+            park.append([rotation_error_deg(x, scene.cam_from_gripper),
+                         float(np.linalg.norm(x[:3, 3] - scene.cam_from_gripper[:3, 3]))])
+        a, p = np.array(rows), np.array(park)
+        inside = int(np.sum((a[:, 0] <= 0.2) & (a[:, 2] <= 3.0)))
+        print(f"{n:>5} {np.median(a[:, 0]):>6.3f}/{a[:, 0].max():<6.3f} {a[:, 1].mean():>8.3f} "
+              f"{np.sqrt(np.mean((a[:, 0] / a[:, 1]) ** 2)):>5.2f} {np.median(a[:, 2]):>6.2f}/{a[:, 2].max():<6.2f} "
+              f"{a[:, 3].mean():>8.2f} {np.sqrt(np.mean((a[:, 2] / a[:, 3]) ** 2)):>5.2f} {a[:, 4].mean():>8.2f} "
+              f"{inside:>6}/{args.trials:<2} | {np.median(p[:, 0]):>6.3f}/{p[:, 0].max():<6.3f} "
+              f"{np.median(p[:, 1]):>6.2f}/{p[:, 1].max():<6.2f} | {time.perf_counter() - wall:.0f}", flush=True)
+
+
 def _cpu_seconds() -> float:
     """User + system CPU time of this process and of its finished worker processes."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -367,11 +411,13 @@ def _load_search_copy(path: str):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", choices=("ball", "planar", "timing", "eyeinhand"))
+    parser.add_argument("task", choices=("ball", "planar", "timing", "eyeinhand", "eyeinhand-poses"))
     parser.add_argument("--fov-levels", type=int, nargs="+", default=list(range(FOV_LEVELS)))
     parser.add_argument("--noise-levels", type=float, nargs="+", default=list(PAPER_NOISE))
     parser.add_argument("--trials", type=int, default=1)
     parser.add_argument("--poses", type=int, default=10, help="eyeinhand: poses of the capture (issue 10: 8-15)")
+    parser.add_argument("--pose-counts", type=int, nargs="+", default=[8, 10, 12, 15, 20, 30],
+                        help="eyeinhand-poses: the pose counts to study")
     parser.add_argument("--sigma-min", type=float, default=5e-4)
     parser.add_argument("--root-half-side", type=float, default=0.1)
     parser.add_argument("--full-domain", action="store_true")
@@ -383,7 +429,8 @@ def main() -> None:
     parser.add_argument("--deformation", type=float, default=GRID_DEFORMATION,
                         help="planar: bend of the believed grid, relative to its side (paper: 5%%)")
     args = parser.parse_args()
-    {"ball": ball, "planar": planar, "timing": timing, "eyeinhand": eyeinhand}[args.task](args)
+    {"ball": ball, "planar": planar, "timing": timing, "eyeinhand": eyeinhand,
+     "eyeinhand-poses": eyeinhand_poses}[args.task](args)
 
 
 if __name__ == "__main__":

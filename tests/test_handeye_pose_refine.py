@@ -85,3 +85,47 @@ def test_eye_in_hand_scene_is_the_capture_of_the_issue():
     pose_deg = np.degrees(rotation_angle(np.array([e[:3, :3] for e in errors])))
     pose_mm = np.linalg.norm([e[:3, 3] for e in errors], axis=1)
     assert 0 < pose_deg.max() <= 0.5 / np.sqrt(2) + 1e-9 and 0 < pose_mm.max() <= 5.0 / np.sqrt(2) + 1e-9
+
+
+def test_every_start_is_refined_and_the_recommendation_names_the_certificate_it_rests_on():
+    """A start 60 degrees and 30 mm off and the motion certificate's X reach one recommended X, close to the truth,
+    with the model's scale of its bundle; the recommendation rests on the motion certificate (the only certificate)."""
+    from scipy.spatial.transform import Rotation
+
+    from colmap_autocal.handeye.motion_certificate import certify_motions
+    from colmap_autocal.handeye.recommend import recommend
+    from colmap_autocal.handeye.search import certificate_tolerance
+
+    scene, data, tracks = _scene(seed=2)
+    motion = certify_motions(data, certificate_tolerance)
+    far = motion.cam_from_gripper.copy()
+    far[:3, :3] = Rotation.from_rotvec(np.radians(60) * np.array([0, 0.6, 0.8])).as_matrix() @ far[:3, :3]
+    far[:3, 3] += 30.0
+    result = recommend(data, [("far", far), ("motion certificate", motion.cam_from_gripper)], tracks)
+    assert [s.name for s in result.starts] == ["far", "motion certificate"] and all(s.reached for s in result.starts)
+    assert result.rests_on == ("motion certificate",) and result.refined.residual == "bundle"
+    rotation, translation = _errors(result.refined.cam_from_gripper, scene.cam_from_gripper)
+    assert rotation < 0.1 and translation < 2.0  # measured 0.02 deg / 0.17 mm (7 poses, exact log)
+    assert abs(result.refined.model_scale / 137.0 - 1) < 0.005  # measured 136.90
+
+
+def test_the_bundle_scale_is_the_models_on_exact_data():
+    scene, data, tracks = _scene(pixel_noise=0.0, seed=5)
+    bundle = bundle_refine_hand_eye(data, tracks, scene.cam_from_gripper)
+    assert abs(bundle.model_scale - 137.0) < 1e-6
+
+
+def test_opencv_methods_take_the_recommended_bundles_scale_and_the_run_budget_applies():
+    """With robot pose errors: the baselines are rerun with the recommended bundle's model scale (the report says
+    so), and a budget for the paper's search when the motion certificate holds stops it early, reported as such."""
+    scene, data, tracks = _scene(robot_error_deg=0.5, robot_error_mm=5.0, seed=2)
+    result = calibrate_hand_eye(data, workers=1, baselines=True, tracks=tracks, max_seconds=300,
+                                budget_if_motions_certified=0.5)
+    assert result.motion_certificate.certified and result.search_budget_seconds == 0.5
+    assert result.stopped_by == "time_limit" and result.seconds < 10
+    assert result.refined.residual == "bundle_robot_errors" and "motion certificate" in result.rests_on
+    assert {b.model_scale for b in result.baselines} == {result.refined.model_scale}
+    out = report(result, data)
+    assert out["search_budget_seconds"] == 0.5 and "recommended bundle" in out["baselines_scale_source"]
+    assert out["recommendation"]["rests_on"] == list(result.rests_on)
+    assert set(out["recommendation"]["certified_optima"]) == {"search", "motion certificate"}
