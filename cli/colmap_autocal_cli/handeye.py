@@ -9,7 +9,7 @@ import numpy as np
 from colmap_autocal.checks import flags_report, handeye_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye import calibrate_hand_eye, handeye_data_from_model, read_timestamps, report
-from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS
+from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, rotation_distance_deg
 from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
 from colmap_autocal.handeye.rosbag_log import BagTopics
 from colmap_autocal.handeye.search import SIGMA_MIN
@@ -102,6 +102,14 @@ def certificate_lines(result) -> list[str]:
         if result.stopped_by == "time_limit" and result.search_budget_seconds is not None:
             budget = f"; the paper's search stopped on its {result.search_budget_seconds:g} s limit, uncertified"
         lines.append(f"recommended X ({result.refined.residual}) rests on {rests} (the result check judges it){budget}")
+        recommended = result.refined.cam_from_gripper
+        optima = [("the paper's search", result.cam_from_gripper)]
+        if motion is not None:
+            optima.append(("the motion certificate", motion.cam_from_gripper))
+        lines.append("certified optima from the recommended X (objectives that use the robot's motions as exact "
+                     "disagree when its poses have errors): " + ", ".join(
+                         f"{name} {rotation_distance_deg(x, recommended):.3g} deg / {np.linalg.norm(x[:3, 3] - recommended[:3, 3]):.3g}"
+                         for name, x in optima) + " robot units")
     check = result.robot_check
     if check is not None and not check.consistent:
         lines.append(f"robot check: the tracks fit worse tied to the robot (bearing RMS {check.rms_tied_rad:.3g} rad) "

@@ -226,7 +226,8 @@ def calibrate_hand_eye(
     )
 
 
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+def rotation_distance_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle (degrees) between the rotations of two transforms (4, 4)."""
     return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0))))
 
 
@@ -283,7 +284,7 @@ def robot_check_report(result: CalibrationResult) -> dict:
         tied, recommended = result.refined_tied.cam_from_gripper, result.refined.cam_from_gripper
         out["tied_bundle"] = refined_report(result.refined_tied)
         out["objectives_disagree"] = {
-            "rotation_deg": _angle_deg(tied, recommended),
+            "rotation_deg": rotation_distance_deg(tied, recommended),
             "translation": float(np.linalg.norm(tied[:3, 3] - recommended[:3, 3])),
             "note": "the bundle with the cameras tied to the robot (robot poses exact) and the one correcting the robot "
             "poses give X this far apart; the latter is recommended (refined)",
@@ -303,12 +304,12 @@ def recommendation_report(result: CalibrationResult) -> dict:
         "rests_on": list(result.rests_on),
         "starts": [{
             "name": s.name, "reached": s.reached, "cost": s.cost,
-            "rotation_deg": None if s.cam_from_gripper is None else _angle_deg(s.cam_from_gripper, recommended),
+            "rotation_deg": None if s.cam_from_gripper is None else rotation_distance_deg(s.cam_from_gripper, recommended),
             "translation": None if s.cam_from_gripper is None
             else float(np.linalg.norm(s.cam_from_gripper[:3, 3] - recommended[:3, 3])),
         } for s in result.starts],
         "certified_optima": {name: {
-            "rotation_deg": _angle_deg(x, recommended),
+            "rotation_deg": rotation_distance_deg(x, recommended),
             "translation": float(np.linalg.norm(x[:3, 3] - recommended[:3, 3])),
         } for name, x in own.items()},
         "note": "rests_on: the certificates whose X the recommendation's objective led to the recommended X; "
