@@ -52,6 +52,10 @@ figures); no flag means nothing was found, not that the result is true.
     the search near a COLMAP camera (which has none, it is dropped on writing), so
     an estimate on it is expected under noise and changes no written intrinsic.
 
+``handeye_log`` -- a robot log that does not describe the images: a motion whose robot rotation is, for
+    every X, farther from the camera's than no rotation (motion_certificate.unexplained_motions, a proof
+    with no threshold), or a motion certificate whose proven lower bound exceeds every camera rotation.
+
 ``handeye_gap`` -- a hand-eye certificate that certifies nothing.  The check judges the
     certificate the answer rests on: with a recommended (refined) X, the certificates whose X the
     recommendation's objective led to it (the paper's search, the motion certificate: the first that
@@ -288,8 +292,27 @@ def handeye_certificates(result: HandEyeResult) -> list[tuple[str, float, float,
     return sorted(out, key=lambda c: _bounds_nothing(c[1], c[2]))
 
 
+def handeye_log_flags(result: HandEyeResult) -> tuple[Flag, ...]:
+    """``handeye_log``: robot motions that no X reconciles with the camera's (motion_certificate.unexplained_motions)."""
+    motion = getattr(result, "motion_certificate", None)
+    if motion is None or not (motion.unexplained or motion.bound_exceeds_motions):
+        return ()
+    listed = "; ".join(motion.unexplained[:3]) + (f" and {len(motion.unexplained) - 3} more" if len(motion.unexplained) > 3 else "")
+    what = (f"the robot's rotation of {len(motion.unexplained)} motion(s) ({listed}) is, for every X, farther from the "
+            "camera's than no rotation" if motion.unexplained else
+            f"for every X some robot motion disagrees with its camera motion by at least "
+            f"{math.degrees(motion.rotation.lower_bound_rad):.3g} deg, more than the largest camera rotation")
+    return (Flag("handeye_log", f"{what}: the robot log does not describe these images' motions (another capture, "
+                 "a shuffled or inverted log, or wrong poses)"),)
+
+
 def handeye_checks(result: HandEyeResult) -> tuple[Flag, ...]:
-    """``handeye_gap``: the certificate the answer rests on bounds nothing (module docstring), or it rests on none."""
+    """``handeye_log`` (handeye_log_flags), then ``handeye_gap``: the certificate the answer rests on bounds
+    nothing (module docstring), or it rests on none."""
+    return handeye_log_flags(result) + _handeye_gap_flags(result)
+
+
+def _handeye_gap_flags(result: HandEyeResult) -> tuple[Flag, ...]:
     certificates = handeye_certificates(result)
     if not certificates:
         starts = ", ".join(s.name for s in result.starts if s.reached) or "none"

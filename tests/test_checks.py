@@ -168,6 +168,8 @@ class _Rotation:
 
 
 class _Motion:
+    unexplained, bound_exceeds_motions = (), False  # a log that describes the images
+
     def __init__(self, residual, lower):
         self.rotation = _Rotation(residual, lower)
 

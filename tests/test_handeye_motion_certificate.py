@@ -75,3 +75,39 @@ def test_noisy_certificate_is_a_true_lower_bound(robot_error):
     samples = np.concatenate([Rotation.random(3000, random_state=1).as_matrix(), np.array(near)])
     assert rotation_residuals(samples, data.rotation_a, data.rotation_b).max(axis=1).min() >= result.lower_bound_rad
     assert _angle_deg(result.rotation_x, scene.cam_from_gripper) < 1.0
+
+
+def test_the_angle_difference_bounds_every_motion_residual_by_sampling():
+    """d(R_A R_X, R_X R_B) >= |theta_A - theta_B| for every X (the angle is invariant under conjugation): the
+    proof behind unexplained_motions, checked on random rotations and random X."""
+    rng = np.random.default_rng(3)
+    rotation_a, rotation_b = Rotation.random(50, random_state=4).as_matrix(), Rotation.random(50, random_state=5).as_matrix()
+    gap = np.abs(rotation_angle(rotation_a) - rotation_angle(rotation_b))
+    for x in Rotation.random(200, random_state=int(rng.integers(1 << 30))).as_matrix():
+        assert np.all(rotation_residuals(x, rotation_a, rotation_b)[0] >= gap - 1e-12)
+
+
+def test_a_shuffled_robot_log_is_flagged_and_a_matched_one_with_pose_errors_is_not():
+    from colmap_autocal.checks import handeye_log_flags
+    from colmap_autocal.handeye.motion_certificate import unexplained_motions
+
+    angles = np.radians([10.0, 10.0, 10.0])
+    axis = np.array([0.0, 0.0, 1.0])
+    rotation_a = Rotation.from_rotvec(angles[:, None] * axis).as_matrix()
+    rotation_b = Rotation.from_rotvec(np.radians([10.5, 19.9, 20.0])[:, None] * axis).as_matrix()
+    assert unexplained_motions(rotation_a, rotation_b).tolist() == [False, False, True]
+
+    class Result:
+        def __init__(self, motion):
+            self.motion_certificate = motion
+
+    scene = eye_in_hand_scene(10, seed=3)
+    shuffled = scene.base_from_gripper[np.random.default_rng(1).permutation(10)]
+    data = build_handeye_data(shuffled, scene.cam_from_world, scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+    flags = handeye_log_flags(Result(certify_motions(data, certificate_tolerance)))
+    assert [f.code for f in flags] == ["handeye_log"] and "does not describe" in flags[0].message
+    for seed in range(3):
+        _, matched = _data(robot_error_deg=0.5, robot_error_mm=5.0, seed=seed)
+        motion = certify_motions(matched, certificate_tolerance)
+        assert motion.unexplained == () and not motion.bound_exceeds_motions
+        assert handeye_log_flags(Result(motion)) == ()

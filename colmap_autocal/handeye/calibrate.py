@@ -248,6 +248,8 @@ def motion_certificate_report(motion: MotionCertificate) -> dict:
         "rotation_radius_rad": r.radius_rad,  # every R_X with a residual <= residual_rad lies within this angle
         "translation_residual": motion.translation_residual,
         "model_scale": motion.model_scale,
+        "unexplained_motions": list(motion.unexplained),  # robot rotation worse than none for every X (checks.py)
+        "bound_exceeds_motions": motion.bound_exceeds_motions,
         "scope": "the rotation over all of SO(3); the translation and scale are the exact optimum for that rotation "
         "(stratified, not a joint optimum); not the paper's Problem 1, whose certificate is the top-level one",
     }

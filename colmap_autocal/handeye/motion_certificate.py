@@ -166,6 +166,10 @@ class MotionCertificate:
     rotation: RotationCertificate
     translation_residual: float  # max_i |(R_A_i - I) t_X + s t_A_i - R_X t_B_i| at the optimum (robot units)
     model_scale: float  # s, robot units per model unit
+    # Motions ("image_p image_q") whose robot rotation is, for every X, farther from the camera's than no rotation
+    # (unexplained_motions); and whether the proven bound says that of some motion for every X.
+    unexplained: tuple[str, ...] = ()
+    bound_exceeds_motions: bool = False
 
     @property
     def certified(self) -> bool:
@@ -199,9 +203,28 @@ def translation_for_rotation(data: HandEyeData, rotation_x: np.ndarray) -> tuple
     return x[:3], float(x[3]), float(x[4])
 
 
+def unexplained_motions(rotation_a: np.ndarray, rotation_b: np.ndarray) -> np.ndarray:
+    """Motions whose robot rotation no X can bring closer to the camera's than the identity is: (n,) bool.
+
+    The angle is invariant under conjugation, so d(R_A R_X, R_X R_B) = d(R_A, R_X R_B R_X^T) >= |theta_A -
+    theta_B| for every X, while the identity is theta_A from R_A: theta_B >= 2 theta_A proves, with no
+    threshold, that the log's rotation explains nothing of that motion (a log of other images, or a pose of it
+    that is wrong).  A matched log with 0.5-degree errors and motions of 10 degrees or more never meets it.
+    """
+    theta_a, theta_b = rotation_angle(np.asarray(rotation_a, float)), rotation_angle(np.asarray(rotation_b, float))
+    return theta_b >= 2.0 * theta_a
+
+
 def certify_motions(data: HandEyeData, tolerance_of, *, max_seconds: float | None = None) -> MotionCertificate:
     """The motions' L-inf certificate of a model input: certified R_X (:func:`certify_rotation`), then its
-    L-inf t_X and scale (:func:`translation_for_rotation`)."""
+    L-inf t_X and scale (:func:`translation_for_rotation`), with the motions the log cannot explain.
+
+    ``bound_exceeds_motions``: the proven lower bound is at least the largest camera rotation, so every X
+    leaves some robot motion farther from its camera motion than no motion would be.
+    """
     rotation = certify_rotation(data.rotation_a, data.rotation_b, tolerance_of, max_seconds=max_seconds)
     t_x, scale, residual = translation_for_rotation(data, rotation.rotation_x)
-    return MotionCertificate(transform_from(rotation.rotation_x, t_x), rotation, residual, scale)
+    names = [f"{data.pose_names[p]} {data.pose_names[q]}" if data.pose_names else f"{p} {q}" for p, q in data.pairs]
+    unexplained = tuple(n for n, bad in zip(names, unexplained_motions(data.rotation_a, data.rotation_b)) if bad)
+    exceeds = bool(rotation.lower_bound_rad >= float(np.max(rotation_angle(np.asarray(data.rotation_a, float)))))
+    return MotionCertificate(transform_from(rotation.rotation_x, t_x), rotation, residual, scale, unexplained, exceeds)
