@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.baselines import BaselineResult, opencv_baselines, solution_residual
@@ -227,8 +228,9 @@ def calibrate_hand_eye(
 
 
 def rotation_distance_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """The angle (degrees) between the rotations of two transforms (4, 4)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    """The angle (degrees) between the rotations of two transforms (4, 4), from the rotation vector (arccos of
+    the trace loses half the digits near 0)."""
+    return float(np.degrees(Rotation.from_matrix(a[:3, :3].T @ b[:3, :3]).magnitude()))
 
 
 def motion_certificate_report(motion: MotionCertificate) -> dict:
