@@ -136,3 +136,18 @@ def test_view_basis_looks_down_at_the_flat_scene_from_the_cameras_side(data):
     assert view_basis(below, data.points * [1, 1, -1])[2] @ np.array([0, 0, -1.0]) > 0.95  # up follows the cameras
     assert abs(e1 @ up) < 1e-9 and abs(e2 @ up) < 1e-9 and abs(e1 @ e2) < 1e-9
     assert math.isclose(np.linalg.norm(np.cross(e1, e2) - up), 0.0, abs_tol=1e-9)
+
+
+def test_hand_eye_section_shows_the_recommended_x_and_what_it_rests_on(data):
+    X, refined = np.eye(4), np.eye(4)
+    X[:3, 3], refined[:3, 3] = [0.01, -0.02, 0.1], [0.0123456, -0.02, 0.1]
+    report = dict(data.report, handeye={
+        "cam_from_gripper": X.tolist(), "residual_linf_rad": 0.002, "lower_bound_rad": 0.0, "certified": False,
+        "stopped_by": "time_limit", "nodes": 10, "lps": 3, "seconds": 10.0, "motions": [["a", "b"]], "correspondences": 9,
+        "refined": {"cam_from_gripper": refined.tolist(), "residual": "bundle_robot_errors", "started_from": "search",
+                    "rotation_std_deg": 0.25, "translation_std": 0.004},
+        "recommendation": {"rests_on": ["motion certificate"]},
+    })
+    page = render_report(ReportData(**{**data.__dict__, "report": report}))
+    section = page.split("Recommended cam_from_gripper")[1].split("The paper's L-inf optimum")[0]
+    assert "0.012346" in section and "bundle_robot_errors" in section and "motion certificate" in section

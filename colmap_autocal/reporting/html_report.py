@@ -208,10 +208,28 @@ def handeye_section(data: ReportData) -> str:
                               np.degrees(he.get("residual_linf_rad") or 0.0), "motion (image pair)", "residual (degrees)",
                               "L-inf residual of the solution"))
     return (
-        "<section><h2>Hand-eye calibration</h2>"
+        "<section><h2>Hand-eye calibration</h2>" + recommended_section(he)
+        + "<h3>The paper's L-inf optimum (Problem 1) and its certificate</h3>"
         "<p>cam_from_gripper (translation in robot units):</p>"
         f"{matrix}{facts}{baseline_table}<div class='plots'>{''.join(plots)}</div></section>"
     )
+
+
+def recommended_section(he: dict) -> str:
+    """The recommended X (the report's ``refined``: the one to give the robot) and the certificates it rests on."""
+    refined = he.get("refined")
+    if not refined:
+        return ""
+    X = np.asarray(refined["cam_from_gripper"], float)
+    rests = (he.get("recommendation") or {}).get("rests_on") or []
+    facts = _table(["objective", "started from", "1-sigma rotation (deg)", "1-sigma translation (robot units)",
+                    "rests on"], [[
+        html.escape(str(refined.get("residual"))), html.escape(str(refined.get("started_from"))),
+        _num(refined.get("rotation_std_deg"), 3), _num(refined.get("translation_std"), 3),
+        html.escape(", ".join(rests) or "no certificate"),
+    ]], "numbers")
+    return ("<h3>Recommended cam_from_gripper (least squares, not certified)</h3>"
+            + _table(["", "", "", ""], [[_num(v, 6) for v in row] for row in X], "numbers matrix") + facts)
 
 
 CSS = """
