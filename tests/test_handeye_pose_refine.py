@@ -128,4 +128,7 @@ def test_opencv_methods_take_the_recommended_bundles_scale_and_the_run_budget_ap
     out = report(result, data)
     assert out["search_budget_seconds"] == 0.5 and "recommended bundle" in out["baselines_scale_source"]
     assert out["recommendation"]["rests_on"] == list(result.rests_on)
-    assert set(out["recommendation"]["certified_optima"]) == {"search", "motion certificate"}
+    optima = out["recommendation"]["certified_optima"]
+    assert set(optima) == {"search", "motion certificate"}
+    # The epipolar objective takes the robot's motions as exact: its optimum lies many sigma away (measured 6.4).
+    assert optima["search"]["rotation_sigmas"] > 3

@@ -296,6 +296,16 @@ def robot_check_report(result: CalibrationResult) -> dict:
     return out
 
 
+def _distance(x: np.ndarray, refined: RefinedResult) -> dict:
+    """How far X lies from the recommended one, in degrees / robot units and in its 1-sigma (expected norms)."""
+    rotation = rotation_distance_deg(x, refined.cam_from_gripper)
+    translation = float(np.linalg.norm(x[:3, 3] - refined.cam_from_gripper[:3, 3]))
+    sigma_rotation, sigma_translation = refined.rotation_std_deg * math.sqrt(3), refined.translation_std
+    return {"rotation_deg": rotation, "translation": translation,
+            "rotation_sigmas": rotation / sigma_rotation if sigma_rotation > 0 else None,
+            "translation_sigmas": translation / sigma_translation if sigma_translation > 0 else None}
+
+
 def recommendation_report(result: CalibrationResult) -> dict:
     """The ``recommendation`` entry: where each start led, the certificates the recommended X rests on, and how
     far the certified objectives' own optima lie from it (they disagree when robot pose errors dominate them)."""
@@ -312,12 +322,10 @@ def recommendation_report(result: CalibrationResult) -> dict:
             "translation": None if s.cam_from_gripper is None
             else float(np.linalg.norm(s.cam_from_gripper[:3, 3] - recommended[:3, 3])),
         } for s in result.starts],
-        "certified_optima": {name: {
-            "rotation_deg": rotation_distance_deg(x, recommended),
-            "translation": float(np.linalg.norm(x[:3, 3] - recommended[:3, 3])),
-        } for name, x in own.items()},
+        "certified_optima": {name: _distance(x, result.refined) for name, x in own.items()},
         "note": "rests_on: the certificates whose X the recommendation's objective led to the recommended X; "
-        "certified_optima: how far each certified objective's own optimum lies from it",
+        "certified_optima: how far each certified objective's own optimum lies from it, also in its 1-sigma "
+        "(many sigma: the objectives disagree)",
     }
 
 
