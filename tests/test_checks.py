@@ -160,6 +160,7 @@ def test_handeye_with_a_coarse_sigma_min_is_judged_on_the_certificate_the_answer
     assert "motion certificate" in data["recommendation"]["rests_on"]
     assert data["motion_certificate"]["certified"]  # the ball's model rotations are exact: residual 2e-7 rad
     assert "rests on" in out and "motion certificate" in out
+    assert "hand-eye search (the paper's): at most 300 s" in err  # the default limit, said before the search
 
 
 class _Rotation:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import datetime
+import sys
 
 import numpy as np
 
@@ -118,6 +120,18 @@ def certificate_lines(result) -> list[str]:
     return lines
 
 
+def announce_search(limit_seconds: float | None, motion) -> None:
+    """One line on stderr before the paper's search: how long it may take, and whether an answer already holds."""
+    held = ("the motion certificate holds already" if motion is not None and motion.certified
+            else "no other certificate holds")
+    if limit_seconds is None:
+        print(f"hand-eye search (the paper's): no time limit; {held}", file=sys.stderr, flush=True)
+        return
+    until = datetime.datetime.now() + datetime.timedelta(seconds=limit_seconds)
+    print(f"hand-eye search (the paper's): at most {limit_seconds:g} s, until {until:%H:%M:%S} (then reported "
+          f"uncertified, the recommended X still written); {held}", file=sys.stderr, flush=True)
+
+
 def run_command(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise AutocalError(f"--workers must be at least 1, got {args.workers}")
@@ -137,7 +151,7 @@ def run_command(args: argparse.Namespace) -> int:
     )
     result = calibrate_hand_eye(
         data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds,
-        refine_intrinsics=args.refine_intrinsics,
+        refine_intrinsics=args.refine_intrinsics, on_search_start=announce_search,
     )
     flags = handeye_checks(result)
     if args.report:

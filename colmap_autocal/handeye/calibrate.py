@@ -155,6 +155,7 @@ def calibrate_hand_eye(
     tracks: Tracks | None = None,
     refine_intrinsics: bool = False,
     budget_if_motions_certified: float | None = None,
+    on_search_start=None,
 ) -> CalibrationResult:
     """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method,
     and (``refine``) the recommended least-squares X in ``refined`` (recommend.py).
@@ -172,7 +173,8 @@ def calibrate_hand_eye(
     certificate holds (the scene run's budget: the recommendation can rest on that certificate),
     and its result is then not certified.  ``workers`` (default: one per
     CPU) is capped at the CPU count.  Bad options are an AutocalError, raised
-    before any work.
+    before any work.  ``on_search_start(limit_seconds, motion)`` is called just before the search (the CLI
+    says how long it may take).
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     classical: tuple[BaselineResult, ...] = ()
@@ -195,6 +197,8 @@ def calibrate_hand_eye(
     budget = max_seconds
     if budget_if_motions_certified is not None and motion is not None and motion.certified:
         budget = budget_if_motions_certified if budget is None else min(budget, budget_if_motions_certified)
+    if on_search_start is not None:
+        on_search_start(budget, motion)
     result = solve_branch_and_bound(
         data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=budget, max_nodes=max_nodes
     )
