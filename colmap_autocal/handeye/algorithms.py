@@ -9,8 +9,10 @@ of D can have a residual below eps_min (Algorithm 2):
   from :func:`geometry.widened_bands`, our derivation), the constraints selected
   and pre-tested in 2D, with one addition for narrow fields of view: other bases
   than the widest-aperture one.
-* The LP of Problem 5 (lp.py) over t' decides feasibility; a feasible LP's t' is
-  refined by Problem 6 (:meth:`FeasibilityProblem.refine`) and gives a candidate.
+* The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the
+  first-order LP of first_order.py (ours: bands widened by second-order terms only, once a
+  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes.  A
+  feasible cube's t' is refined by Problem 6 (problem6.py) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -35,10 +37,14 @@ from dataclasses import dataclass
 import highspy
 import numpy as np
 
+from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
     chirality_margin,
+    cross3,
+    cross_map,
     cube_rotation_radius,
+    dot3,
     epipolar_terms,
     motion_axis_perturbation,
     residual_and_chirality,
@@ -47,11 +53,11 @@ from colmap_autocal.handeye.geometry import (
 )
 from colmap_autocal.handeye.lp import margin_lp_highs, solve_margin_lp
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.problem6 import refine_translations
 
 MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
 CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAINTS
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
-REFINE_ITERATIONS = 8  # Levenberg-Marquardt steps of Problem 6
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
 
@@ -68,13 +74,14 @@ class NodeOutcome:
     lp_seconds: float  # CPU time of building and solving the LP
     highs_seconds: float  # CPU time inside HiGHS's run()
     pretest_rejected: bool  # infeasibility decided before any LP (2D pre-test or chirality)
+    first_order_lps: int = 0  # LPs of first_order.py (their time is in lp_seconds and highs_seconds)
 
 
 
 class FeasibilityProblem:
     """Problem 5 and 6 for the data of one calibration; picklable, sent once to each worker."""
 
-    def __init__(self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS) -> None:
+    def __init__(self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
         self.rotation_b = np.asarray(data.rotation_b, float)
@@ -88,8 +95,9 @@ class FeasibilityProblem:
         self._u_t = [np.ascontiguousarray(self.u[a:b].T) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
         self._v_t = [np.ascontiguousarray(self.v[a:b].T) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
         # c = v x R_A u is linear in the 9 entries of R_A: one (9, 3m) map per motion makes it a matrix product.
-        self._cross_maps = [_cross_map(u, v) for u, v in zip(self._u_t, self._v_t)]
+        self._cross_maps = [cross_map(u, v) for u, v in zip(self._u_t, self._v_t)]
         self.max_constraints = max_constraints
+        self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
         self._highs: highspy.Highs | None = None
 
     def __getstate__(self) -> dict:
@@ -107,58 +115,17 @@ class FeasibilityProblem:
         """:func:`geometry.epipolar_terms` of this problem's correspondences at (R_X, t')."""
         return epipolar_terms(rotation_x, t_prime, self.rotation_b, self.t_b, self.u, self.v, self.motion)
 
-    # -- Problem 6 -------------------------------------------------------------------------
-
-    def refine(self, g: np.ndarray, h: np.ndarray, c_hat: np.ndarray, t_prime: np.ndarray) -> np.ndarray:
-        """Problem 6 for K cubes at once: min over t' of sum asin(c_hat . t_hat)^2 at each centre rotation.
-
-        Levenberg-Marquardt with one damping per cube; t_A_i = G_i t' + h_i with
-        G_i = R_bar (R_B_i - I), h_i = R_bar t_B_i.  Shapes: g (K, n, 3, 3),
-        h (K, n, 3), c_hat (K, M, 3), t_prime (K, 3).
-        """
-
-        def evaluate(tp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            t = (np.einsum("knij,kj->kni", g, tp) + h)[:, self.motion]
-            norm = np.linalg.norm(t, axis=2, keepdims=True)
-            t_hat = t / np.maximum(norm, 1e-300)
-            s = np.clip(np.sum(c_hat * t_hat, axis=2), -1 + 1e-12, 1 - 1e-12)
-            r = np.arcsin(s)
-            return r, t_hat, norm[..., 0] * np.sqrt(1 - s * s), np.sum(r * r, axis=1)
-
-        damping = np.full(len(t_prime), 1e-3)
-        r, t_hat, scale, cost = evaluate(t_prime)
-        active = np.ones(len(t_prime), bool)
-        jac = np.empty_like(c_hat)
-        for _ in range(REFINE_ITERATIONS):
-            grad_t = (c_hat - np.sum(c_hat * t_hat, axis=2, keepdims=True) * t_hat) / np.maximum(scale, 1e-300)[..., None]
-            for i, (a, b) in enumerate(zip(self.bounds[:-1], self.bounds[1:])):
-                jac[:, a:b] = grad_t[:, a:b] @ g[:, i]  # rows grad_t^T G_i of motion i
-            jtj = jac.transpose(0, 2, 1) @ jac
-            jtr = (jac.transpose(0, 2, 1) @ r[..., None])[..., 0]
-            diag = np.einsum("kii->ki", jtj) + 1e-12
-            system = jtj + damping[:, None, None] * np.einsum("ki,ij->kij", diag, np.eye(3))
-            step = -np.linalg.solve(system, jtr[..., None])[..., 0]
-            r_new, t_hat_new, scale_new, cost_new = evaluate(t_prime + step)
-            better = active & (cost_new < cost)
-            t_prime = np.where(better[:, None], t_prime + step, t_prime)
-            r = np.where(better[:, None], r_new, r)
-            t_hat = np.where(better[:, None, None], t_hat_new, t_hat)
-            scale = np.where(better[:, None], scale_new, scale)
-            active &= ~better | (cost - cost_new > 1e-10 * cost)
-            cost = np.where(better, cost_new, cost)
-            damping = np.where(better, np.maximum(damping / 10, 1e-9), damping * 10)
-            active &= damping < 1e8
-            if not np.any(active):
-                break
-        return t_prime
-
     # -- Problem 5 -------------------------------------------------------------------------
 
-    def _solve_lp(self, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
-        """:func:`lp.solve_margin_lp` on this process's HiGHS instance, made at the first call."""
+    def _highs_of(self) -> highspy.Highs:
+        """This process's HiGHS instance, made at the first call (not pickled)."""
         if self._highs is None:
             self._highs = margin_lp_highs()
-        return solve_margin_lp(self._highs, rows, rhs)
+        return self._highs
+
+    def _solve_lp(self, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """:func:`lp.solve_margin_lp` on this process's HiGHS instance."""
+        return solve_margin_lp(self._highs_of(), rows, rhs)
 
     def test(self, center: np.ndarray, sigma: float, eps: float, hint: np.ndarray | None = None) -> NodeOutcome:
         """Algorithm 2 for one cube of half-side sigma around ``center`` at eps_min = eps."""
@@ -191,14 +158,17 @@ class FeasibilityProblem:
         psi = motion_axis_perturbation(self.beta, sigma)
         rejected = np.zeros(k_cubes, bool)
         pieces = []
+        pyramids = np.full((k_cubes, len(self.rotation_b), 4, 3), np.nan)  # per motion, for first_order.py
         # Motions with small rotations have the tightest bands: they reject cubes first, and
         # cubes already proven infeasible skip the remaining motions.
         for i in np.argsort(self.beta, kind="stable"):
             alive = np.flatnonzero(~rejected)
             if len(alive) == 0:
                 break
-            infeasible, normals, use = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
+            infeasible, normals, use, located = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
             rejected[alive[infeasible]] = True
+            if located is not None:
+                pyramids[alive, i] = located
             if normals is not None:
                 pieces.append((alive, normals @ g[alive, i], -(normals @ h[alive, i][..., None])[..., 0], use))
         # All rows of a cube side by side, unused ones masked: (K, F, 3), (K, F), (K, F).
@@ -248,11 +218,30 @@ class FeasibilityProblem:
                 stats[int(k)] = (int(counts[k]), True, seconds, own)
                 if len(pending):
                     pending = accept(pending, t_prime)
+        for k in np.flatnonzero(~rejected & np.any(np.isfinite(pyramids[:, :, 0, 0]), axis=1)):
+            if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
+                self._first_order(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
+                                  outcomes, stats, found)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
                 outcomes[k] = outcome
         return outcomes
+
+    def _first_order(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
+        """first_order.py's LP of cube k with Problem 5's rows: prunes the cube or gives it a t' when it has none."""
+        start = time.thread_time()
+        t0 = found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]
+        w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
+        feasible, t_prime, lps, own = first_order_test(self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids,
+                                                       eps, sigma, rows, rhs, t0, LP_TOLERANCE)
+        seconds = time.thread_time() - start
+        count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
+        if not feasible:
+            outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + seconds, highs_s + own, False, lps)
+        elif np.all(np.isfinite(found[k])) or t_prime is not None:
+            found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
+            stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, lps)
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""
@@ -294,17 +283,18 @@ class FeasibilityProblem:
         near = near[np.argsort(res_lp[near], kind="stable")[:REFINE_PER_BATCH]]
         if len(near):
             sub = idx[near]
-            t_ref[near] = self.refine(g[sub], h[sub], self._unit_normals(r_a[sub]), t_lp[near])
+            t_ref[near] = refine_translations(self.motion, self.bounds, g[sub], h[sub], self._unit_normals(r_a[sub]),
+                                              t_lp[near])
             res_near, chi_near = self._center_residual(r_a[sub], g[sub], h[sub], t_ref[near])
             res_ref[near] = np.where(chi_near, res_near, math.inf)
         out = []
         for n, stat in enumerate(stats):
             if res_ref[n] <= res_lp[n] and math.isfinite(res_ref[n]):
-                out.append(NodeOutcome(True, float(res_ref[n]), t_ref[n], *stat, False))
+                out.append(NodeOutcome(True, float(res_ref[n]), t_ref[n], *stat[:4], False, *stat[4:]))
             elif math.isfinite(res_lp[n]):
-                out.append(NodeOutcome(True, float(res_lp[n]), t_lp[n], *stat, False))
+                out.append(NodeOutcome(True, float(res_lp[n]), t_lp[n], *stat[:4], False, *stat[4:]))
             else:
-                out.append(NodeOutcome(True, math.inf, t_lp[n], *stat, False))
+                out.append(NodeOutcome(True, math.inf, t_lp[n], *stat[:4], False, *stat[4:]))
         return out
 
     def _motion_geometry(self, r_a: np.ndarray, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -359,7 +349,7 @@ class FeasibilityProblem:
         intersection of the pyramids' projections onto the base plane (the 2D pre-test).
         """
         k_cubes, m = len(r_a), self._u_t[i].shape[1]
-        none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool))
+        none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool), None)
         if m < 2:
             return none
         c = (r_a.reshape(-1, 9) @ self._cross_maps[i]).reshape(k_cubes, 3, m)
@@ -428,10 +418,10 @@ class FeasibilityProblem:
         bj = tuple(bj_arr[:, a, None] for a in range(3))
         cj = tuple(cj_arr[:, a, None] for a in range(3))
         mj = chirality_margin(sigma, psi, np.linalg.norm(bj_arr, axis=1))[:, None]
-        mk = chirality_margin(sigma, psi, np.sqrt(_dot(bk, bk)))
+        mk = chirality_margin(sigma, psi, np.sqrt(dot3(bk, bk)))
 
-        d = _cross(cj, ck)
-        scale = np.where(_dot(d, bj) >= 0, 1.0, -1.0) / np.maximum(np.sqrt(_dot(d, d)), 1e-300)
+        d = cross3(cj, ck)
+        scale = np.where(dot3(d, bj) >= 0, 1.0, -1.0) / np.maximum(np.sqrt(dot3(d, d)), 1e-300)
         d = tuple(x * scale for x in d)
         one_minus = np.maximum(1.0 - cos * cos, 1e-300)
         edges = []
@@ -444,14 +434,14 @@ class FeasibilityProblem:
             lam = np.sqrt(np.maximum(0.0, 1.0 - (a * p + bb * q)))
             edges.append(tuple(a * cj[x] + bb * ck[x] + lam * d[x] for x in range(3)))
 
-        ok_j = meet & (np.minimum.reduce([_dot(edge, bj) for edge in edges]) > mj)
-        infeasible = np.any(ok_j & (np.maximum.reduce([_dot(edge, bk) for edge in edges]) < -mk), axis=1)
+        ok_j = meet & (np.minimum.reduce([dot3(edge, bj) for edge in edges]) > mj)
+        infeasible = np.any(ok_j & (np.maximum.reduce([dot3(edge, bk) for edge in edges]) < -mk), axis=1)
         keep = ok_j & (np.cumsum(ok_j, axis=1) <= self.max_constraints)
 
         # 2D pre-test in the base plane.
         e1 = tuple(x / np.maximum(np.linalg.norm(bj_arr, axis=1), 1e-300)[:, None] for x in bj)
-        e2 = _cross(cj, e1)
-        angles = [np.arctan2(_dot(edge, e2), _dot(edge, e1)) for edge in edges]
+        e2 = cross3(cj, e1)
+        angles = [np.arctan2(dot3(edge, e2), dot3(edge, e1)) for edge in edges]
         low = np.max(np.where(keep, np.minimum.reduce(angles), -np.inf), axis=1)
         high = np.min(np.where(keep, np.maximum.reduce(angles), np.inf), axis=1)
         infeasible |= keep.any(axis=1) & (low > high)
@@ -463,37 +453,24 @@ class FeasibilityProblem:
         inside_base = tuple(x[ar, first][:, None] for x in inside)
         has = keep.any(axis=1)[:, None]
         faces = (
-            (_cross(edges[3], edges[0]), inside, keep),
-            (_cross(edges[1], edges[2]), inside, keep),
-            (_cross(base[0], base[1]), inside_base, has),
-            (_cross(base[2], base[3]), inside_base, has),
+            (cross3(edges[3], edges[0]), inside, keep),
+            (cross3(edges[1], edges[2]), inside, keep),
+            (cross3(base[0], base[1]), inside_base, has),
+            (cross3(base[2], base[3]), inside_base, has),
         )
         normals = np.empty((k_cubes, 2 * width + 2, 3))
         use, col = [], 0
         for n, towards, mask in faces:
             f = n[0].shape[1]
-            norm = np.sqrt(_dot(n, n))
-            scale = np.where(_dot(n, towards) >= 0, 1.0, -1.0) / np.maximum(norm, 1e-300)
+            norm = np.sqrt(dot3(n, n))
+            scale = np.where(dot3(n, towards) >= 0, 1.0, -1.0) / np.maximum(norm, 1e-300)
             for x in range(3):
                 normals[:, col : col + f, x] = n[x] * scale
             use.append(mask & (norm > 1e-12))
             col += f
-        return infeasible, normals, np.concatenate(use, axis=1)
+        # The kept pyramid with the narrowest cone around its axis localizes s for first_order.py.
+        stack = np.stack([np.stack(edge, axis=-1) for edge in edges], axis=2)  # (K, W, 4, 3)
+        best = np.argmax(np.where(keep, pyramid_axis(stack)[1], -np.inf), axis=1)
+        located = np.where(has[:, :, None], stack[ar, best], np.nan)
+        return infeasible, normals, np.concatenate(use, axis=1), located
 
-
-def _cross_map(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """M (9, 3m) with (R.ravel() @ M).reshape(3, m) = v x (R u) for correspondences u, v given as (3, m)."""
-    skew = np.zeros((u.shape[1], 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -v[2], v[1], -v[0]
-    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = v[2], -v[1], v[0]
-    return np.einsum("map,qm->pqam", skew, u).reshape(9, 3 * u.shape[1])
-
-
-def _dot(a: tuple, b: tuple) -> np.ndarray:
-    """a . b for vectors given as three component arrays."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a: tuple, b: tuple) -> tuple:
-    """a x b for vectors given as three component arrays."""
-    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]

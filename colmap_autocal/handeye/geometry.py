@@ -229,3 +229,21 @@ def transform_from(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     out[:3, :3] = rotation
     out[:3, 3] = translation
     return out
+
+
+def cross_map(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M (9, 3m) with (R.ravel() @ M).reshape(3, m) = v x (R u) for correspondences u, v given as (3, m)."""
+    skew = np.zeros((u.shape[1], 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -v[2], v[1], -v[0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = v[2], -v[1], v[0]
+    return np.einsum("map,qm->pqam", skew, u).reshape(9, 3 * u.shape[1])
+
+
+def dot3(a: tuple, b: tuple) -> np.ndarray:
+    """a . b for vectors given as three component arrays."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross3(a: tuple, b: tuple) -> tuple:
+    """a x b for vectors given as three component arrays."""
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]

@@ -166,6 +166,7 @@ def solve_branch_and_bound(
     lower_bound: bool = True,
     root_center: np.ndarray | None = None,
     root_half_side: float = math.pi,
+    first_order: bool = True,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
 
@@ -175,11 +176,12 @@ def solve_branch_and_bound(
     ``root_half_side`` around ``root_center`` (default: [-pi, pi]^3, all rotations);
     a smaller one is a prior on R_X and the certificate then holds inside it only.
     ``max_seconds`` None is no time limit; bad options are an AutocalError
-    (:func:`check_search_options`).
+    (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
+    first-order LP of first_order.py (for comparison).
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
-    problem = FeasibilityProblem(data, max_constraints)
+    problem = FeasibilityProblem(data, max_constraints, first_order)
     best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
     if initial is not None:
         r0 = np.asarray(initial, float)[:3, :3]
@@ -223,9 +225,9 @@ def solve_branch_and_bound(
                     if outcome.t_prime is not None:
                         solutions[k] = outcome.t_prime
                     state["nodes"] += 1
-                    if outcome.lp_solved:
-                        level_lps += 1
-                        state["lps"] += 1
+                    if outcome.lp_solved or outcome.first_order_lps:
+                        level_lps += outcome.lp_solved + outcome.first_order_lps
+                        state["lps"] += outcome.lp_solved + outcome.first_order_lps
                         state["lp_s"] += outcome.lp_seconds
                         state["highs_s"] += outcome.highs_seconds
                     level_pre += outcome.pretest_rejected
