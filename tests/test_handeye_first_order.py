@@ -64,11 +64,12 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
         d = r_c @ vector_from_rotation(r_c.T @ rotation)  # R = R_c exp([d]), d in the centre's camera frame
         x = np.concatenate([t_prime] + [np.linalg.norm(s_i) * d for s_i in s])
         for j in np.r_[np.argmax(residuals), rng.choice(len(residuals), 4, replace=False)]:
-            a, b, (fa, fb), pair = first_order_rows(r_a, g, h, problem.v, w, problem.motion, edges,
-                                                    float(residuals[j]), sigma)
-            rows = [pair[j], pair[j] + len(a) // 2]
-            slack = (a[rows] @ x - b[rows]) / np.linalg.norm(a[rows], axis=1)
-            assert np.min(slack) >= -1e-12 and np.min(fa @ x - fb) >= -1e-12
+            found = first_order_rows(r_a, g, h, problem.v, w, problem.motion, edges, float(residuals[j]), sigma)
+            rows = [found.pair[j], found.pair[j] + len(found.rhs) // 2]
+            slack = found.slacks(x)[rows] / found.norms()[rows]
+            dense = found.dense(np.array(rows)) @ x - found.rhs[rows]
+            assert np.allclose(dense / found.norms()[rows], slack)
+            assert np.min(slack) >= -1e-12 and np.min(found.fixed @ x - found.fixed_rhs) >= -1e-12
             tightest = min(tightest, float(np.min(slack)))
             checked += 1
     assert checked == 200 and tightest < 1e-3  # some rows come close: the sampling probes the bound

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import highspy
 import numpy as np
@@ -60,6 +60,7 @@ CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAI
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
+SCREEN_SIZE = 48  # correspondences per motion of the screening test (speed only: both tests are valid relaxations)
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,9 @@ class NodeOutcome:
 class FeasibilityProblem:
     """Problem 5 and 6 for the data of one calibration; picklable, sent once to each worker."""
 
-    def __init__(self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True) -> None:
+    def __init__(
+        self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True
+    ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
         self.rotation_b = np.asarray(data.rotation_b, float)
@@ -99,6 +102,14 @@ class FeasibilityProblem:
         self.max_constraints = max_constraints
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
         self._highs: highspy.Highs | None = None
+        # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
+        sizes = np.diff(self.bounds)
+        self.screen = None
+        if screen and np.max(sizes, initial=0) > 2 * SCREEN_SIZE:
+            pick = np.concatenate([np.arange(a, b, max(1, -(-(b - a) // SCREEN_SIZE)))
+                                   for a, b in zip(self.bounds[:-1], self.bounds[1:])])
+            subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -142,6 +153,19 @@ class FeasibilityProblem:
         not solved: the cube's hint is tried first, then the solution of every LP solved
         in the batch (siblings and neighbours share most of their feasible sets).
         """
+        if self.screen is not None and eps < np.pi / 2:
+            # Cubes the subset's test rejects are rejected (fewer rows: a relaxation); the others get the full test.
+            outcomes = self.screen.test_batch(centers, sigma, eps, hints)
+            kept = np.flatnonzero([o.feasible for o in outcomes])
+            if len(kept):
+                full = self._test(centers[kept], sigma, eps, None if hints is None else np.asarray(hints)[kept])
+                for k, outcome in zip(kept, full):
+                    outcomes[k] = outcome
+            return outcomes
+        return self._test(centers, sigma, eps, hints)
+
+    def _test(self, centers: np.ndarray, sigma: float, eps: float, hints: np.ndarray | None) -> list[NodeOutcome]:
+        """:meth:`test_batch` on every correspondence."""
         k_cubes = len(centers)
         no_incumbent = eps >= np.pi / 2
         if cube_rotation_radius(sigma) + eps >= np.pi / 2 and not no_incumbent:
@@ -234,7 +258,7 @@ class FeasibilityProblem:
         t0 = found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
         feasible, t_prime, lps, own = first_order_test(self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids,
-                                                       eps, sigma, rows, rhs, t0, LP_TOLERANCE)
+                                                       eps, sigma, rows, rhs, t0, LP_TOLERANCE, self.beta)
         seconds = time.thread_time() - start
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
         if not feasible:

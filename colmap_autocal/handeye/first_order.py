@@ -31,17 +31,50 @@ are valid for every rotation of the cube; tested by sampling (tests/test_handeye
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import highspy
 import numpy as np
 
-from colmap_autocal.handeye.geometry import cube_rotation_radius
+from colmap_autocal.handeye.geometry import cube_rotation_radius, gamma_bound
 
 # The LP's columns: t' (3), then z_i (3) per localized motion, then the margin.
 _COLWISE = int(highspy.MatrixFormat.kColwise)
 ADD_ROWS = 40  # rows added per round of the row generation of first_order_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
 _MINIMIZE = int(highspy.ObjSense.kMinimize)
+
+
+@dataclass(frozen=True)
+class FirstOrderRows:
+    """The rows of :func:`first_order_rows`, two per correspondence kept compact (t' part and z_i part)."""
+
+    t_coef: np.ndarray  # (2M', 3): row j and row M' + j belong to correspondence j (signs + and -)
+    z_coef: np.ndarray  # (2M', 3) on the columns z_col .. z_col + 2
+    z_col: np.ndarray  # (2M',)
+    rhs: np.ndarray  # (2M',)
+    fixed: np.ndarray  # (F, width): the z boxes and pyramids, always in the LP
+    fixed_rhs: np.ndarray  # (F,)
+    pair: np.ndarray  # (M,) row of each correspondence among the first M' (-1: its motion gives none)
+
+    @property
+    def width(self) -> int:
+        return self.fixed.shape[1] if self.fixed.size else 3
+
+    def norms(self) -> np.ndarray:
+        return np.sqrt(np.einsum("ka,ka->k", self.t_coef, self.t_coef) + np.einsum("ka,ka->k", self.z_coef, self.z_coef))
+
+    def slacks(self, x: np.ndarray) -> np.ndarray:
+        """rows x - rhs, one per row (unscaled)."""
+        z = x[self.z_col[:, None] + np.arange(3)]
+        return self.t_coef @ x[:3] + np.einsum("ka,ka->k", self.z_coef, z) - self.rhs
+
+    def dense(self, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` as a (len(idx), width) matrix."""
+        out = np.zeros((len(idx), self.width))
+        out[:, :3] = self.t_coef[idx]
+        np.put_along_axis(out, self.z_col[idx][:, None] + np.arange(3), self.z_coef[idx], axis=1)
+        return out
 
 
 def remainder_bound(r: float) -> float:
@@ -71,62 +104,67 @@ def pyramid_faces(edges: np.ndarray) -> np.ndarray:
 
 def first_order_rows(
     r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray, motion: np.ndarray,
-    edges: np.ndarray, eps: float, sigma: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The rows A x >= b of the module doc for one cube; x = (t', z_i of each localized motion).
+    edges: np.ndarray, eps: float, sigma: float, beta: np.ndarray | None = None,
+) -> FirstOrderRows:
+    """The rows A x >= b of the module doc for one cube; x = (t', z_i of each motion used).
 
     Shapes: r_a, g (n, 3, 3), h (n, 3) at the cube's centre (algorithms.py); v, w (M, 3) the
     bearings (w = R_A_c u), motion (M,) their motions; edges (n, 4, 3), NaN for a motion
-    without a pyramid (it gives no row).  Returns (A, b, fixed, pair): ``fixed`` the rows of
-    the z boxes and pyramids (always kept), ``pair`` (M,) each correspondence's first row
-    index (its second is M rows further; -1 when its motion is not localized).
+    without a pyramid (it gives no row).  With ``beta`` (n,), the motions' rotation angles, a
+    motion is used only when its band is narrower than Problem 5's for most of its correspondences (eps + gamma_ij,
+    geometry.gamma_bound): wider rows add little and cost an LP.
     """
     r = cube_rotation_radius(sigma)
     sin_eps = math.sin(min(eps, math.pi / 2))
     axis, cos_rho = pyramid_axis(edges)
-    localized = np.flatnonzero(np.all(np.isfinite(edges.reshape(len(edges), -1)), axis=1) & (cos_rho > 0))
-    n_loc = len(localized)
-    column = np.full(len(edges), -1)
-    column[localized] = 3 + 3 * np.arange(n_loc)
-    width = 3 + 3 * n_loc
-    sel = np.flatnonzero(column[motion] >= 0)
+    located = np.all(np.isfinite(edges.reshape(len(edges), -1)), axis=1) & (cos_rho > 0)
+    sel = np.flatnonzero(located[motion])
     mo = motion[sel]
     vi, wi, m, cr = v[sel], w[sel], axis[mo], cos_rho[mo]
     c = np.cross(vi, wi)
+    c_norm = np.linalg.norm(c, axis=1)
     r_at = r_a[mo].transpose(0, 2, 1)  # R_A^T per correspondence
-    # p = H m = (w x m) x v + R_A^T ((m x v) x w);  H = (v.w)(I - R_A^T) - w v^T + R_A^T v w^T
+    q = np.einsum("kab,kb->ka", r_at, vi)  # R_A^T v
+    vw = np.sum(vi * wi, axis=1)
+    # p = H m = (w x m) x v + R_A^T ((m x v) x w) for H = (v.w)(I - R_A^T) - w v^T + R_A^T v w^T, and
+    # ||H||_F <= |v.w| ||I - R_A||_F + ||w v^T - q w^T||_F, with ||I - R_A||_F = 2 sqrt(2) sin(angle / 2).
     p = np.cross(np.cross(wi, m), vi) + np.einsum("kab,kb->ka", r_at, np.cross(np.cross(m, vi), wi))
-    hmat = (np.sum(vi * wi, axis=1)[:, None, None] * (np.eye(3)[None] - r_at) - wi[:, :, None] * vi[:, None, :]
-            + np.einsum("kab,kb->ka", r_at, vi)[:, :, None] * wi[:, None, :])
-    h_norm = np.sqrt(np.einsum("kab,kab->k", hmat, hmat))
-    sin_rho_half = np.sqrt(np.maximum(0.0, (1.0 - cr) / 2.0))
-    k = (sin_eps * np.minimum(1.0, np.linalg.norm(c, axis=1) + 2.0 * r) + remainder_bound(r)
-         + 2.0 * r * h_norm * sin_rho_half) / cr
+    angle_a = np.arccos(np.clip((np.trace(r_a, axis1=1, axis2=2) - 1) / 2, -1, 1))[mo]
+    h_norm = (np.abs(vw) * 2 * math.sqrt(2) * np.sin(angle_a / 2)
+              + np.sqrt(np.maximum(0.0, 2 - 2 * np.sum(wi * q, axis=1) * vw)))
+    k = (sin_eps * np.minimum(1.0, c_norm + 2.0 * r) + remainder_bound(r)
+         + 2.0 * r * h_norm * np.sqrt(np.maximum(0.0, (1.0 - cr) / 2.0))) / cr
+    use = located.copy()
+    if beta is not None:
+        old = np.sin(np.minimum(eps + gamma_bound(np.arctan2(c_norm, vw), beta[mo], sigma), np.pi / 2))
+        narrower = np.bincount(mo, weights=k < old * c_norm, minlength=len(edges))
+        use &= narrower > 0.5 * np.bincount(mo, minlength=len(edges))
+    column = np.full(len(edges), -1)
+    column[use] = 3 + 3 * np.arange(np.count_nonzero(use))
+    width = 3 + 3 * np.count_nonzero(use)
+    keep = use[mo]
+    sel, mo, c, p, k = sel[keep], mo[keep], c[keep], p[keep], k[keep]
     gm = np.einsum("nab,na->nb", g, axis)  # l = gm . t' + mh per motion
     mh = np.einsum("na,na->n", h, axis)
     gc = np.einsum("ka,kab->kb", c, g[mo])  # c . s = gc . t' + ch
     ch = np.einsum("ka,ka->k", c, h[mo])
-    rows = np.zeros((2, len(sel), width))
-    rhs = np.zeros((2, len(sel)))
-    zcol = column[mo][:, None] + np.arange(3)
-    for n, sign in enumerate((1.0, -1.0)):  # K l - sign (c . s + p . z) >= 0
-        rows[n, :, :3] = k[:, None] * gm[mo] - sign * gc
-        np.put_along_axis(rows[n], zcol, -sign * p, axis=1)
-        rhs[n] = -(k * mh[mo] - sign * ch)
-    fixed_rows, fixed_rhs = [], []
-    for i in localized:
-        box = np.zeros((10, width))  # r l / cos rho -+ z_a >= 0, then s in the pyramid: f . s >= 0
-        box[:6, :3] = r / cos_rho[i] * gm[i]
-        box[:6, column[i]:column[i] + 3] = np.vstack([-np.eye(3), np.eye(3)])
-        faces = pyramid_faces(edges[i])
-        box[6:, :3] = faces @ g[i]
-        fixed_rows.append(box)
-        fixed_rhs.append(np.concatenate([np.full(6, -r / cos_rho[i] * mh[i]), -(faces @ h[i])]))
+    # K l - sign (c . s + p . z_i) >= 0 for sign +1 (first M rows) and -1
+    t_coef = np.concatenate([k[:, None] * gm[mo] - gc, k[:, None] * gm[mo] + gc])
+    z_coef = np.concatenate([-p, p])
+    rhs = np.concatenate([-(k * mh[mo] - ch), -(k * mh[mo] + ch)])
+    used = np.flatnonzero(use)
+    fixed = np.zeros((len(used), 10, width))  # r l / cos rho -+ z_a >= 0, then s in the pyramid: f . s >= 0
+    fixed[:, :6, :3] = (r / cos_rho[used])[:, None, None] * gm[used][:, None, :]
+    faces = pyramid_faces(edges[used])
+    fixed[:, 6:, :3] = faces @ g[used]
+    for n, i in enumerate(used):
+        fixed[n, :6, column[i]:column[i] + 3] = np.vstack([-np.eye(3), np.eye(3)])
+    fixed_rhs = np.concatenate([np.repeat((-r / cos_rho[used] * mh[used])[:, None], 6, axis=1),
+                                -np.einsum("nfa,na->nf", faces, h[used])], axis=1)
     pair = np.full(len(motion), -1)
     pair[sel] = np.arange(len(sel))
-    fixed = (np.vstack(fixed_rows) if fixed_rows else np.zeros((0, width)),
-             np.concatenate(fixed_rhs) if fixed_rhs else np.zeros(0))
-    return rows.reshape(-1, width), rhs.reshape(-1), fixed, pair
+    return FirstOrderRows(t_coef, z_coef, np.tile(column[mo], 2), rhs, fixed.reshape(-1, width),
+                          fixed_rhs.reshape(-1), pair)
 
 
 def solve_rows_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
@@ -165,27 +203,31 @@ def solve_rows_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tu
 def first_order_test(
     highs: highspy.Highs, r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray,
     motion: np.ndarray, edges: np.ndarray, eps: float, sigma: float, rows: np.ndarray, rhs: np.ndarray,
-    t_start: np.ndarray, tolerance: float,
+    t_start: np.ndarray, tolerance: float, beta: np.ndarray | None = None,
 ) -> tuple[bool, np.ndarray | None, int, float]:
     """Whether the rows of :func:`first_order_rows` with Problem 5's ``rows`` t' >= ``rhs`` (F, 3) may be met.
 
     Row generation: it starts from the rows tightest at (t_start, z = 0) and adds the ADD_ROWS
     most violated at each LP solution, ROUNDS times at most.  An LP infeasible on a subset of
     the rows proves the cube infeasible (a subset is a relaxation too); a solution meeting every
-    row, or the last round, keeps it.  Returns (feasible, t' or None, LPs, HiGHS seconds).
+    row, or the last round, keeps it; so does a cube without rows (``beta``: see first_order_rows).
+    Returns (feasible, t' or None, LPs, HiGHS seconds).
     """
-    a, b, (fa, fb), _ = first_order_rows(r_a, g, h, v, w, motion, edges, eps, sigma)
-    base = np.vstack([fa, np.pad(rows, ((0, 0), (0, a.shape[1] - 3)))]), np.concatenate([fb, rhs])
-    norm = np.maximum(np.linalg.norm(a, axis=1), 1e-300)
-    x = np.concatenate([t_start, np.zeros(a.shape[1] - 3)])
-    active = np.zeros(len(a), bool)
+    rows_1 = first_order_rows(r_a, g, h, v, w, motion, edges, eps, sigma, beta)
+    if len(rows_1.rhs) == 0:
+        return True, None, 0, 0.0
+    base = np.vstack([rows_1.fixed, np.pad(rows, ((0, 0), (0, rows_1.width - 3)))]), np.concatenate([rows_1.fixed_rhs, rhs])
+    norm = np.maximum(rows_1.norms(), 1e-300)
+    x = np.concatenate([t_start, np.zeros(rows_1.width - 3)])
+    active = np.zeros(len(norm), bool)
     mu, lps, own_total = math.inf, 0, 0.0
     for _ in range(ROUNDS):
-        slack = (a @ x - b) / norm
+        slack = rows_1.slacks(x) / norm
         if lps and np.min(slack, initial=0.0) >= -tolerance:
             break  # x meets every row
         active[np.argsort(np.where(active, np.inf, slack))[:ADD_ROWS]] = True
-        mu, x, own = solve_rows_lp(highs, np.vstack([base[0], a[active]]), np.concatenate([base[1], b[active]]))
+        idx = np.flatnonzero(active)
+        mu, x, own = solve_rows_lp(highs, np.vstack([base[0], rows_1.dense(idx)]), np.concatenate([base[1], rows_1.rhs[idx]]))
         lps, own_total = lps + 1, own_total + own
         if not math.isfinite(mu) or mu < -tolerance:
             break
