@@ -70,6 +70,7 @@ class LevelStats:
     lps: int
     pretest_rejected: int
     eps_after: float
+    seconds: float = 0.0  # wall time of the level
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,7 @@ def solve_branch_and_bound(
     root_center: np.ndarray | None = None,
     root_half_side: float = math.pi,
     first_order: bool = True,
+    screen: bool = True,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
 
@@ -177,11 +179,12 @@ def solve_branch_and_bound(
     a smaller one is a prior on R_X and the certificate then holds inside it only.
     ``max_seconds`` None is no time limit; bad options are an AutocalError
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
-    first-order LP of first_order.py (for comparison).
+    first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py):
+    both for comparison.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
-    problem = FeasibilityProblem(data, max_constraints, first_order)
+    problem = FeasibilityProblem(data, max_constraints, first_order, screen)
     best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
     if initial is not None:
         r0 = np.asarray(initial, float)[:3, :3]
@@ -234,9 +237,11 @@ def solve_branch_and_bound(
                     if outcome.t_prime is not None and outcome.residual < state["eps"]:
                         state.update(eps=outcome.residual, rotation=rotation_from_vector(centers[k]), t=outcome.t_prime)
 
+            level_start = time.perf_counter()
             tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
             limit = over_limit()
-            levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"]))
+            levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"],
+                                     time.perf_counter() - level_start))
             logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g",
                         sigma, len(centers), feasible.sum(), level_lps, state["eps"])
             if limit is not None:
