@@ -2,7 +2,7 @@
 
     python bench/bench_handeye.py ball    [--fov-levels 0 3 7] [--noise-levels 0 5e-4 1e-3] [--trials 1]
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
-    python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py]
+    python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py] [--no-baseline]
     python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1] [--poses 10]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
@@ -12,7 +12,8 @@ cube of half-side --root-half-side around the best OpenCV estimate (certified
 inside it); --full-domain runs Algorithm 3 over all rotations (minutes per task
 on 2 cores).  timing runs the full search on 9 motions with ~2,800
 correspondences (the paper: 85 s on 8 threads in C++) and prints the time per LP
-beside HiGHS's own time.
+beside HiGHS's own time, beside a baseline in the same run: Problem 5 alone (no screening,
+no first-order LP of handeye/first_order.py), or a saved copy of search.py (--before-module).
 
 ball/planar also print the rotation (deg) and translation (mm) errors of three
 estimates side by side: the certified L-inf optimum ("cert"), its least-squares
@@ -43,6 +44,7 @@ believed grid the poses are then ~1 degree off (systematic, from the bend);
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import os
 import resource
@@ -225,6 +227,9 @@ def timing(args) -> None:
     solvers = {"after": solve_branch_and_bound}
     if args.before_module:
         solvers = {"before": _load_search_copy(args.before_module).solve_branch_and_bound, **solvers}
+    elif not args.no_baseline:
+        # The baseline in the same run: Problem 5 alone on every correspondence (no screening, no first-order LP).
+        solvers = {"before": functools.partial(solve_branch_and_bound, first_order=False, screen=False), **solvers}
     runs = {}
     for name, solver in solvers.items():
         cpu, wall = _cpu_seconds(), time.perf_counter()
@@ -264,19 +269,22 @@ def timing(args) -> None:
           f"{solution_residual(data, scene.cam_from_gripper)[0]:.6g} rad")
     if "before" in runs:
         a, b = runs["before"][0], runs["after"][0]
+        print("before: " + ("the --before-module copy" if args.before_module else "Problem 5 alone (no screening, no first-order LP)")
+              + "; after: this tree")
         print(f"before vs after: residual difference {abs(a.residual_linf_rad - b.residual_linf_rad):.2e} rad, "
               f"solutions {rotation_error_deg(a.cam_from_gripper, b.cam_from_gripper):.2e} deg and "
               f"{np.linalg.norm(a.cam_from_gripper[:3, 3] - b.cam_from_gripper[:3, 3]):.2e} units apart; "
               f"speed-up {runs['before'][1] / runs['after'][1]:.2f} (wall), {runs['before'][2] / runs['after'][2]:.2f} (CPU)")
     levels = {name: {f"{level.sigma:.2e}": level for level in run[0].levels} for name, run in runs.items()}
     sigmas = sorted({s for by_sigma in levels.values() for s in by_sigma}, key=float, reverse=True)
-    print("per level: cubes / feasible / LPs / rejected before an LP" + (" (before | after)" if len(runs) > 1 else ""))
+    print("per level: cubes / feasible / LPs / rejected before an LP / wall s" + (" (before | after)" if len(runs) > 1 else ""))
     for sigma in sigmas:
         cells = []
         for by_sigma in levels.values():
             level = by_sigma.get(sigma)
-            cells.append("-" if level is None else f"{level.cubes:>6} {level.feasible:>6} {level.lps:>6} {level.pretest_rejected:>6}")
-        print(f"  sigma {sigma}: " + " | ".join(f"{cell:>27}" for cell in cells))
+            cells.append("-" if level is None else f"{level.cubes:>6} {level.feasible:>6} {level.lps:>6} {level.pretest_rejected:>6}"
+                         f" {getattr(level, 'seconds', float('nan')):>6.1f}")
+        print(f"  sigma {sigma}: " + " | ".join(f"{cell:>34}" for cell in cells))
 
 
 def _motion_errors(scene, data) -> tuple[float, float]:
@@ -376,6 +384,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--noise", type=float, default=1e-3, help="timing task noise (rad)")
     parser.add_argument("--max-seconds", type=float, default=None)
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="timing: skip the baseline run (Problem 5 alone) beside this tree's search")
     parser.add_argument("--before-module", default=None,
                         help="timing: also run a saved copy of handeye/search.py (a file path) on the same task, side by side")
     parser.add_argument("--deformation", type=float, default=GRID_DEFORMATION,
