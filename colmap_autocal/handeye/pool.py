@@ -23,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from colmap_autocal.handeye.algorithms import FeasibilityProblem, NodeOutcome
 
-MAX_BATCH = 64  # cubes per vectorized feasibility call: larger ones amortize numpy's per-call cost, smaller ones keep time limits
+MAX_BATCH = 256  # cubes per vectorized feasibility call (larger batches amortize numpy's per-call cost)
 
 _WORKER_PROBLEM: FeasibilityProblem | None = None
 
