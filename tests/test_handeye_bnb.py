@@ -8,7 +8,7 @@ from colmap_autocal.handeye.baselines import opencv_baselines, solution_residual
 from colmap_autocal.handeye.calibrate import calibrate_hand_eye
 from colmap_autocal.handeye.geometry import rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.handeye.search import solve_branch_and_bound
+from colmap_autocal.handeye.search import projected_seconds_left, solve_branch_and_bound
 from colmap_autocal.testing.handeye_scenes import MOTION_OFFSET, ball_scene
 
 
@@ -233,3 +233,32 @@ def test_narrow_fov_fan_end_bases_add_constraints_and_keep_the_true_rotation():
         offsets = rng.uniform(-sigma, sigma, size=(16, 3))
         outcomes = problem.test_batch(alpha + offsets, sigma, eps * (1 + 1e-9), np.full((16, 3), np.nan))
         assert all(o.feasible for o in outcomes), sigma
+
+
+def test_progress_follows_each_level_and_its_projection_ends_at_zero():
+    """The progress callback sees every level in order, every cube of it, a non-increasing eps; at the last
+    cube of the last level the projected time left is 0."""
+    scene = ball_scene(0, 5e-4, n_points=30, n_poses=5, seed=31)
+    data = _data(scene)
+    states = []
+    result = solve_branch_and_bound(data, initial=_best_baseline(data), sigma_min=0.3, workers=1, lower_bound=False,
+                                    progress=states.append)
+    last_of_level = {}
+    for state in states:
+        last_of_level[state.sigma] = state
+    assert list(last_of_level) == [level.sigma for level in result.levels]
+    assert [s.level_done for s in last_of_level.values()] == [level.cubes for level in result.levels]
+    assert all(s.level_cubes == level.cubes for s, level in zip(last_of_level.values(), result.levels))
+    eps = [s.eps for s in states]
+    assert all(a >= b for a, b in zip(eps, eps[1:])) and eps[-1] >= result.residual_linf_rad - 1e-12
+    seconds = [s.seconds for s in states]
+    assert all(a <= b for a, b in zip(seconds, seconds[1:]))
+    assert states[-1].projected_seconds == 0.0
+
+
+def test_projected_time_left_grows_each_level_by_eight_times_the_survival_rate():
+    # 10 of 20 cubes in 2 s (0.2 s each), half feasible: 10 cubes left (2 s), then 80 cubes at half-side 0.5
+    # (16 s), 320 at 0.25 (64 s); 0.125 is below sigma_min 0.2, not tested.
+    assert projected_seconds_left(2.0, 10, 20, 5, 1.0, 0.2) == pytest.approx(82.0)
+    assert projected_seconds_left(2.0, 20, 20, 0, 1.0, 0.2) == 0.0
+    assert projected_seconds_left(0.0, 0, 20, 0, 1.0, 0.2) == float("inf")

@@ -9,7 +9,8 @@ import sys
 import pytest
 
 from colmap_autocal.bnb.search import Progress
-from colmap_autocal_cli.progress import GapProgress
+from colmap_autocal.handeye.search import SearchProgress
+from colmap_autocal_cli.progress import GapProgress, SearchLevelProgress, search_postfix
 from colmap_autocal_cli.run import ConsoleProgress
 
 
@@ -71,3 +72,27 @@ def test_nothing_is_drawn_when_not_a_terminal(enabled):
             progress.search("affine", state)
         progress.step("extract features", 2, 2)
     assert stream.getvalue() == ""
+
+
+def _search_state(sigma, done, cubes, seconds, left, limit=60.0):
+    return SearchProgress(sigma=sigma, level_done=done, level_cubes=cubes, eps=1.5e-3, seconds=seconds,
+                          projected_seconds=left, max_seconds=limit)
+
+
+def test_hand_eye_search_draws_one_line_per_level_with_eps_time_and_estimate():
+    stream = io.StringIO()
+    levels = SearchLevelProgress(stream=stream, enabled=True)
+    levels(_search_state(0.5, 4, 8, 1.0, 3.0))
+    levels(_search_state(0.5, 8, 8, 2.0, 10.0))
+    levels(_search_state(0.25, 30, 40, 5.0, 90.0))
+    levels.close()
+    lines = [_shown(line) for line in stream.getvalue().split("\n")]
+    assert len(lines) == 3 and lines[-1] == ""
+    assert "5.00e-01" in lines[0] and " 8/8 cubes" in lines[0] and "about 10 s left" in lines[0]
+    assert "eps 1.500e-03 rad" in lines[0] and "2.0 s" in lines[0]
+    assert "2.50e-01" in lines[1] and " 30/40 cubes" in lines[1] and "past the 60 s limit" in lines[1]
+
+
+def test_hand_eye_estimate_without_a_limit_or_a_rate():
+    assert "about 100 s left" in search_postfix(_search_state(0.5, 1, 8, 1.0, 100.0, limit=None))
+    assert "no estimate yet" in search_postfix(_search_state(0.5, 0, 8, 0.0, float("inf"), limit=None))

@@ -19,6 +19,7 @@ from colmap_autocal.handeye.time_offset import SyncedLog, read_synchronized_log
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import read_model
 from colmap_autocal.reporting.json_report import write_json_atomic
+from colmap_autocal_cli.progress import SearchLevelProgress
 from colmap_autocal_cli.upgrade import failed_checks
 
 DESCRIPTION = "globally optimal hand-eye calibration from a metric model and a robot log"
@@ -149,10 +150,15 @@ def run_command(args: argparse.Namespace) -> int:
     data = handeye_data_from_model(
         observations, log, skip_unknown=args.skip_missing, max_correspondences=args.max_correspondences
     )
-    result = calibrate_hand_eye(
-        data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers, max_seconds=args.max_seconds,
-        refine_intrinsics=args.refine_intrinsics, on_search_start=announce_search,
-    )
+    search_progress = SearchLevelProgress()
+    try:
+        result = calibrate_hand_eye(
+            data, baselines=args.baselines, sigma_min=args.sigma_min, workers=args.workers,
+            max_seconds=args.max_seconds, refine_intrinsics=args.refine_intrinsics, on_search_start=announce_search,
+            on_search_progress=search_progress,
+        )
+    finally:
+        search_progress.close()
     flags = handeye_checks(result)
     if args.report:
         write_json_atomic(args.report, {

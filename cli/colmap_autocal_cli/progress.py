@@ -1,8 +1,10 @@
 """Progress bars of the CLI (tqdm, stderr): a branch and bound's gap closing, one bar per stage.
 
 The gap bar fills on a log scale, from the first finite gap of the stage down to its
-tolerance, since gaps close over orders of magnitude.  Nothing is drawn when the
-stream is not a terminal (logs, pipes, tests).
+tolerance, since gaps close over orders of magnitude.  The hand-eye search, breadth first,
+has one bar per level of cubes instead, with the best residual, the time so far and a
+projection of the time left.  Nothing is drawn when the stream is not a terminal (logs,
+pipes, tests).
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from colmap_autocal.bnb.search import Progress
+from colmap_autocal.handeye.search import SearchProgress
 
 REFRESH_SECONDS = 0.1
 GAP_STEPS = 1000  # resolution of the log-scale gap bar
 GAP_FORMAT = "{desc} |{bar}| {percentage:3.0f}%{postfix}"  # n/1000 and a rate would mean nothing here
+LEVEL_FORMAT = "{desc} |{bar}| {n_fmt}/{total_fmt} cubes{postfix}"
 
 
 class Bar(tqdm):
@@ -109,3 +113,40 @@ class GapProgress:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def search_postfix(state: SearchProgress) -> str:
+    """The hand-eye search's state after its bar: eps, elapsed, the projected time left against the limit."""
+    left = state.projected_seconds
+    if state.max_seconds is not None and state.seconds + left > state.max_seconds:
+        estimate = f"projected past the {state.max_seconds:g} s limit"
+    elif math.isfinite(left):
+        estimate = f"about {left:.0f} s left"
+    else:
+        estimate = "no estimate yet"
+    return f"eps {state.eps:.3e} rad  {state.seconds:6.1f} s  {estimate}"
+
+
+class SearchLevelProgress:
+    """``progress(state)`` callback of the hand-eye search: one bar per level of cubes, on ``stream``."""
+
+    def __init__(self, stream: TextIO | None = None, enabled: bool | None = None) -> None:
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.sigma: float | None = None
+        self.bar: Bar | None = None
+
+    def __call__(self, state: SearchProgress) -> None:
+        if not self.enabled:
+            return
+        if state.sigma != self.sigma:
+            self.close()
+            self.sigma = state.sigma
+            self.bar = new_bar(f"hand-eye half-side {state.sigma:.2e}", state.level_cubes, self.stream, LEVEL_FORMAT)
+        self.bar.set_postfix_str(search_postfix(state), refresh=False)
+        self.bar.update(state.level_done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None

@@ -18,6 +18,7 @@ from colmap_autocal.bnb.search import Progress
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.handeye.rosbag_log import extract_images
+from colmap_autocal.handeye.search import SearchProgress
 from colmap_autocal.handeye.time_offset import RobotLogOptions
 from colmap_autocal.io.undistort import check_undistort_output, undistort_model
 from colmap_autocal.pipeline.scene import (
@@ -30,7 +31,7 @@ from colmap_autocal.pipeline.scene import (
 )
 from colmap_autocal.stratified.upgrade import UpgradeOptions
 from colmap_autocal_cli.handeye import add_robot_log_arguments, bag_topics, certificate_lines
-from colmap_autocal_cli.progress import Bar, GapProgress, new_bar
+from colmap_autocal_cli.progress import Bar, GapProgress, SearchLevelProgress, new_bar
 from colmap_autocal_cli.upgrade import (
     EPILOG,
     add_camera_arguments,
@@ -107,6 +108,7 @@ class ConsoleProgress(SceneProgress):
         self.gap = gap
         self.stream = sys.stderr if stream is None else stream
         self.enabled = self.stream.isatty() if enabled is None else enabled
+        self.levels = SearchLevelProgress(self.stream, self.enabled)
         self.stage: str | None = None
         self.bar: Bar | None = None
         # By stage: a step interrupted by a search keeps its clock on its new bar (tqdm's would restart).
@@ -118,6 +120,7 @@ class ConsoleProgress(SceneProgress):
         if stage != self.stage:
             self._end_line()
             self.gap.break_line()
+            self.levels.close()
             self.stage = stage
         now = time.monotonic()
         elapsed = f"{now - self.started.setdefault(stage, now):.1f} s"
@@ -138,6 +141,10 @@ class ConsoleProgress(SceneProgress):
     def search(self, stage: str, state: Progress | None) -> None:
         self._end_line()
         self.gap(stage, state)
+
+    def handeye(self, state: SearchProgress) -> None:
+        self._end_line()
+        self.levels(state)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:

@@ -156,6 +156,7 @@ def calibrate_hand_eye(
     refine_intrinsics: bool = False,
     budget_if_motions_certified: float | None = None,
     on_search_start=None,
+    on_search_progress=None,
 ) -> CalibrationResult:
     """The globally optimal X = cam_from_gripper (robot units), started from the best OpenCV method,
     and (``refine``) the recommended least-squares X in ``refined`` (recommend.py).
@@ -174,7 +175,8 @@ def calibrate_hand_eye(
     and its result is then not certified.  ``workers`` (default: one per
     CPU) is capped at the CPU count.  Bad options are an AutocalError, raised
     before any work.  ``on_search_start(limit_seconds, motion)`` is called just before the search (the CLI
-    says how long it may take).
+    says how long it may take); ``on_search_progress(state)`` with the search's
+    :class:`~colmap_autocal.handeye.search.SearchProgress` as it goes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     classical: tuple[BaselineResult, ...] = ()
@@ -200,7 +202,8 @@ def calibrate_hand_eye(
     if on_search_start is not None:
         on_search_start(budget, motion)
     result = solve_branch_and_bound(
-        data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=budget, max_nodes=max_nodes
+        data, initial=initial, sigma_min=sigma_min, workers=workers, max_seconds=budget, max_nodes=max_nodes,
+        progress=on_search_progress,
     )
     recommendation = None
     if refine:

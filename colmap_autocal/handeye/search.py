@@ -25,6 +25,7 @@ import numbers
 import operator
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,6 +72,39 @@ class LevelStats:
     pretest_rejected: int
     eps_after: float
     seconds: float = 0.0  # wall time of the level
+
+
+@dataclass(frozen=True)
+class SearchProgress:
+    """Where the search is, for a display: the level being tested and a projection of the time left."""
+
+    sigma: float  # half-side of the level's cubes
+    level_done: int  # cubes of this level tested so far
+    level_cubes: int
+    eps: float  # best residual so far (rad)
+    seconds: float  # since the search started
+    projected_seconds: float  # time left for the levels down to sigma_min (projected_seconds_left), lower bound not included
+    max_seconds: float | None  # the search's time limit
+
+
+def projected_seconds_left(level_seconds: float, done: int, cubes: int, feasible: int, sigma: float,
+                           sigma_min: float) -> float:
+    """Seconds the search needs for the rest of this level and the levels after it, down to ``sigma_min``.
+
+    A projection, not a bound: each later level is 8x the survivors of the one before, at this
+    level's survival rate ``feasible / done`` and its time per cube.  The lower bound's
+    subdivision (lower_bound.py) comes after and is not included.
+    """
+    if done <= 0:
+        return math.inf
+    per_cube = level_seconds / done
+    left = (cubes - done) * per_cube
+    survivors = cubes * feasible / done
+    while sigma / 2 > sigma_min:
+        sigma /= 2
+        left += 8 * survivors * per_cube
+        survivors *= 8 * feasible / done
+    return left
 
 
 @dataclass(frozen=True)
@@ -169,6 +203,7 @@ def solve_branch_and_bound(
     root_half_side: float = math.pi,
     first_order: bool = True,
     screen: bool = True,
+    progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
 
@@ -180,7 +215,8 @@ def solve_branch_and_bound(
     ``max_seconds`` None is no time limit; bad options are an AutocalError
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
     first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py):
-    both for comparison.
+    both for comparison.  ``progress`` (if given) is called with a :class:`SearchProgress` after
+    each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
@@ -219,10 +255,10 @@ def solve_branch_and_bound(
         while True:
             feasible = np.zeros(len(centers), bool)
             solutions = np.full((len(centers), 3), np.nan)
-            level_lps = level_pre = 0
+            level_lps = level_pre = level_done = 0
 
             def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-                nonlocal level_lps, level_pre
+                nonlocal level_lps, level_pre, level_done
                 for k, outcome in zip(range(sl.start, sl.stop), outcomes):
                     feasible[k] = outcome.feasible
                     if outcome.t_prime is not None:
@@ -236,6 +272,14 @@ def solve_branch_and_bound(
                     level_pre += outcome.pretest_rejected
                     if outcome.t_prime is not None and outcome.residual < state["eps"]:
                         state.update(eps=outcome.residual, rotation=rotation_from_vector(centers[k]), t=outcome.t_prime)
+                level_done += len(outcomes)
+                if progress is not None:
+                    now = time.perf_counter()
+                    progress(SearchProgress(
+                        sigma, level_done, len(centers), state["eps"], now - start_time,
+                        projected_seconds_left(now - level_start, level_done, len(centers), int(feasible.sum()), sigma,
+                                               sigma_min),
+                        max_seconds))
 
             level_start = time.perf_counter()
             tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)

@@ -51,6 +51,7 @@ from colmap_autocal.handeye import report as handeye_report
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.search import SearchProgress
 from colmap_autocal.handeye.time_offset import RobotLogOptions, read_synchronized_log, sync_report
 from colmap_autocal.io.files import check_outputs_apart, folder_lock
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
@@ -78,7 +79,7 @@ class SceneProgress:
     ``step(stage, done, total)`` for counted steps (features, matching, mapping, hand-eye),
     called with done = 0 at the start and done = total at the end; ``search(stage,
     state)`` for the branch and bounds of the upgrade (the upgrade's StageProgress:
-    state None once the stage is over).
+    state None once the stage is over); ``handeye(state)`` for the hand-eye search.
     """
 
     def step(self, stage: str, done: int, total: int) -> None:
@@ -86,6 +87,9 @@ class SceneProgress:
 
     def search(self, stage: str, state: Progress | None) -> None:
         """A branch and bound moved (state None: it is over)."""
+
+    def handeye(self, state: SearchProgress) -> None:
+        """The hand-eye search moved."""
 
 
 @dataclass(frozen=True)
@@ -300,7 +304,7 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         data = handeye_data_from_model(metric, synced.log, skip_unknown=options.skip_missing_poses)
         handeye = calibrate_hand_eye(
             data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds,
-            budget_if_motions_certified=options.handeye_budget_if_certified,
+            budget_if_motions_certified=options.handeye_budget_if_certified, on_search_progress=progress.handeye,
         )
         progress.step("hand-eye branch and bound", 1, 1)
         stage_seconds["handeye"] = time.perf_counter() - clock
