@@ -83,7 +83,15 @@ from colmap_autocal.stratified.modulus import (
     scale_views,
 )
 from colmap_autocal.stratified.modulus_relaxation import ModulusRelaxation, TermBounds
-from colmap_autocal.stratified.polytope import box_planes, chebyshev_centre, d_sign, facet_rows, linear_bounds
+from colmap_autocal.stratified.polytope import (
+    bounds_at_vertices,
+    box_planes,
+    chebyshev_centre,
+    d_sign,
+    facet_rows,
+    region_vertices,
+)
+from colmap_autocal.stratified.residual_relaxation import ResidualBox, ResidualRelaxation
 
 logger = logging.getLogger(__name__)
 
@@ -93,6 +101,9 @@ _REFINE_FACTOR = 2.0  # refine a box's point only if within this factor of the b
 # at most this fraction; at most _TIGHTEN_ROUNDS rounds per node.
 _TIGHTEN_VOLUME = 0.5
 _TIGHTEN_ROUNDS = 4
+# "residual": each modulus residual relaxed as a whole (stratified/residual_relaxation.py), (21) where that
+# relaxation does not exist; "paper": (21) everywhere, Chandraker et al.'s relaxation.
+RELAXATIONS = ("residual", "paper")
 
 
 @dataclass(frozen=True)
@@ -134,6 +145,7 @@ class AffineResult:
     view_scaling: str = "determinant"  # the weighting of the views in (13), see affine_upgrade
     view_reference: np.ndarray | None = None  # (3,) the p at which "determinant" scaled the views
     passes: int = 1  # searches run, each reweighted at the previous one's plane (stratified.upgrade)
+    relaxation: str = "residual"  # the nodes' lower bounds (RELAXATIONS)
 
     @property
     def gap(self) -> float:
@@ -158,6 +170,7 @@ class AffineResult:
             "stop_reason": self.stop_reason,
             "epsilon": self.epsilon,
             "view_scaling": self.view_scaling,
+            "relaxation": self.relaxation,
         }
 
 
@@ -171,6 +184,7 @@ class FrameProblem:
         refine: bool,
         tighten: bool = True,
         tolerance: float = 0.0,
+        relaxation: str = "residual",
     ) -> None:
         self.frame = frame
         self.forms = frame_forms(coefficients, frame.H_qa)
@@ -185,13 +199,19 @@ class FrameProblem:
         self.tolerance = tolerance
         self.cap_relaxation = ModulusRelaxation(self.forms, self.facets, cap=True)
         self.d_sign = d_sign(self.forms.d, self.facets, self.lower, self.upper)
+        if relaxation not in RELAXATIONS:
+            raise AutocalError(f"relaxation must be one of {RELAXATIONS}, got {relaxation!r}")
+        self.residual, self.residual_cap = None, None
+        if relaxation == "residual":
+            self.residual = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign)
+            self.residual_cap = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign, cap=True)
         self.best_value = math.inf  # best objective seen by bound(), to decide when to refine
 
-    def bounds(self, lower: np.ndarray, upper: np.ndarray) -> TermBounds | None:
-        result = linear_bounds(self.forms.W, self.facets, lower, upper)
-        if result is None:
+    def _term_bounds(self, vertices: np.ndarray | None) -> TermBounds | None:
+        """Bounds of a_j, b_j, c_j, d over the region with these vertices (None: empty region)."""
+        if vertices is None:
             return None
-        low, high = result
+        low, high = bounds_at_vertices(self.forms.W, vertices)
         # d keeps the root's sign on the polytope; on a box only the closure can reach 0
         if self.d_sign > 0:
             low[-1] = max(low[-1], 0.0)
@@ -200,6 +220,55 @@ class FrameProblem:
         if low[-1] >= high[-1]:
             return None
         return TermBounds(low, high)
+
+    def bounds(self, lower: np.ndarray, upper: np.ndarray) -> TermBounds | None:
+        """Bounds of a_j, b_j, c_j, d over the box intersected with the polytope (None: they miss)."""
+        return self._term_bounds(region_vertices(self.facets, lower, upper))
+
+    def _relax(self, lower: np.ndarray, upper: np.ndarray):
+        """One relaxation of the box: (lower bound, the minimiser's v or None, solver seconds, its data).
+
+        The whole-residual relaxation where it exists (the region keeps d away from 0),
+        else (21); the data (a ResidualBox or TermBounds) is what bounds tightening
+        needs, None for an empty region (bound +inf).
+        """
+        vertices = region_vertices(self.facets, lower, upper)
+        if vertices is None:
+            return math.inf, None, 0.0, None
+        if self.residual is not None:
+            box = self.residual.prepare(vertices, lower, upper)
+            if box is not None:
+                bound, p, seconds = self.residual.solve(box)
+                if not math.isnan(bound):  # a failed solve (conditioning) falls back to (21)
+                    v = None if p is None else self.frame.plane_in_frame(np.append(p, 1.0))
+                    return bound, v, seconds, box
+        bounds = self._term_bounds(vertices)
+        if bounds is None:
+            return math.inf, None, 0.0, None
+        solution = self.relaxation.solve(lower, upper, bounds)
+        return solution.lower_bound, solution.v, solution.solver_seconds, bounds
+
+    def _tighten(self, lower: np.ndarray, upper: np.ndarray, data, cap: float):
+        """A box around {v in the box: the relaxation of ``data`` holds with objective <= cap}, or None if empty.
+
+        Returns (lower, upper, solver seconds).
+        """
+        if not isinstance(data, ResidualBox):
+            return self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
+        result = self.residual_cap.tighten(data, cap)
+        if result is None:
+            return None
+        v_low, v_high, seconds = result
+        new_lower, new_upper = np.maximum(lower, v_low), np.minimum(upper, v_high)
+        return new_lower, np.maximum(new_upper, new_lower), seconds
+
+    @property
+    def solves(self) -> int:
+        """Conic programs solved so far, bounds tightening included."""
+        counts = [self.relaxation.solves, self.cap_relaxation.solves]
+        if self.residual is not None:
+            counts += [self.residual.solves, self.residual_cap.solves]
+        return sum(counts)
 
     def feasible(self, v: np.ndarray) -> bool:
         return bool(np.all(self.facets[:, :3] @ v + self.facets[:, 3] > 0.0))
@@ -283,22 +352,17 @@ class FrameProblem:
         seen (the incumbent), so the lower bound returned holds for min(objective,
         incumbent) over the whole box, which is what the search needs.
         """
-        bounds = self.bounds(lower, upper)
-        if bounds is None:
-            return NodeBound(lower_bound=math.inf)
-        solution = self.relaxation.solve(lower, upper, bounds)
-        seconds = solution.solver_seconds
-        if solution.v is None:
-            return NodeBound(lower_bound=solution.lower_bound, solver_seconds=seconds)
-        best_point, best_value = self.candidate(solution.v, lower, upper)
-        lower_bound = solution.lower_bound
+        lower_bound, v, seconds, data = self._relax(lower, upper)
+        if v is None:
+            return NodeBound(lower_bound=lower_bound, solver_seconds=seconds)
+        best_point, best_value = self.candidate(v, lower, upper)
         box_lower, box_upper = lower, upper
         cap = math.inf
         for _ in range(_TIGHTEN_ROUNDS if self.tighten else 0):
             if not (math.isfinite(self.best_value) and lower_bound < self.best_value - self.tolerance):
                 break
             cap = self.best_value
-            tightened = self.cap_relaxation.tighten(box_lower, box_upper, bounds, cap, self.bounds)
+            tightened = self._tighten(box_lower, box_upper, data, cap)
             if tightened is None:
                 lower_bound = max(lower_bound, cap)
                 break
@@ -309,16 +373,15 @@ class FrameProblem:
             box_lower, box_upper = new_lower, new_upper
             if ratio > _TIGHTEN_VOLUME:
                 break  # little gained: the bound of the larger box stands
-            bounds = self.bounds(box_lower, box_upper)
-            if bounds is None:
-                lower_bound = max(lower_bound, cap)
+            new_bound, v, relax_seconds, new_data = self._relax(box_lower, box_upper)
+            seconds += relax_seconds
+            if math.isnan(new_bound):
                 break
-            solution = self.relaxation.solve(box_lower, box_upper, bounds)
-            seconds += solution.solver_seconds
-            if math.isnan(solution.lower_bound):
-                break
-            lower_bound = max(lower_bound, solution.lower_bound)
-            point, value = self.candidate(solution.v, box_lower, box_upper)
+            lower_bound = max(lower_bound, new_bound)
+            if new_data is None:
+                break  # the narrowed box misses the polytope: bound +inf, capped below
+            data = new_data
+            point, value = self.candidate(v, box_lower, box_upper)
             if value < best_value:
                 best_point, best_value = point, value
         return NodeBound(
@@ -365,6 +428,7 @@ def affine_upgrade(
     view_scaling: str = "determinant",
     pairs: np.ndarray | None = None,
     reference: np.ndarray | None = None,
+    relaxation: str = "residual",
 ) -> AffineResult:
     """The globally optimal plane at infinity of (13) over the chirality regions ``frames``.
 
@@ -400,7 +464,10 @@ def affine_upgrade(
     if view_scaling == "determinant":
         view_reference = reference_plane(frames[0])[:3] if reference is None else np.asarray(reference, dtype=float)
         coefficients = scale_views(coefficients, view_reference)
-    problems = [FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon) for frame in frames]
+    problems = [
+        FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon, relaxation=relaxation)
+        for frame in frames
+    ]
     # Search the frame with the best local optimum first, and hand the incumbent on:
     # a later frame then only has to prove that it holds nothing below it.
     # (One frame needs no order; its search finds its own first incumbent.)
@@ -470,9 +537,10 @@ def affine_upgrade(
         epsilon=epsilon,
         rel_gap=rel_gap,
         refine=refine,
-        conic_solves=sum(p.relaxation.solves + p.cap_relaxation.solves for p in problems),
+        conic_solves=sum(p.solves for p in problems),
         history=best.result.history,
         frame_searches=tuple(searches),
         view_scaling=view_scaling,
         view_reference=view_reference,
+        relaxation=relaxation,
     )

@@ -96,36 +96,49 @@ def polytope_vertices(rows: np.ndarray, lower: np.ndarray, upper: np.ndarray) ->
     return hs.intersections
 
 
-def linear_bounds(
-    W: np.ndarray, rows: np.ndarray, lower: np.ndarray, upper: np.ndarray
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """min and max of each W[k] @ (v, 1) over the box intersected with the polytope.
+def _box_corners(lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The eight corners (8, 3) of the box."""
+    return np.array(list(itertools.product(*zip(lower, upper))), dtype=float)
 
-    Equivalent to the 2 len(W) LPs the paper mentions, but shared: chiral planes that
-    cannot cut the box (interval arithmetic) are dropped; if none is left the bounds
-    are in closed form, else the polytope's vertices give all of them at once.
-    Returns None if the box misses the polytope.  The bounds are widened by a tiny
-    margin so that rounding cannot make them invalid.
+
+def region_vertices(rows: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
+    """Vertices (q, 3) of {v in [lower, upper]: rows @ (v, 1) >= 0}; None if that set is empty.
+
+    Chiral planes that cannot cut the box (interval arithmetic) are dropped first; if
+    none is left the vertices are the box's corners.
     """
     centre, half = 0.5 * (lower + upper), 0.5 * (upper - lower)
+    cutting = rows
     if len(rows):
         mid = rows[:, :3] @ centre + rows[:, 3]
         spread = np.abs(rows[:, :3]) @ half
         if np.any(mid + spread <= 0.0):
             return None  # one chiral inequality fails on the whole box
         cutting = rows[mid - spread < 0.0]
-    else:
-        cutting = rows
     if len(cutting) == 0:
-        mid = W[:, :3] @ centre + W[:, 3]
-        spread = np.abs(W[:, :3]) @ half
-        low, high = mid - spread, mid + spread
-    else:
-        vertices = polytope_vertices(cutting, lower, upper)
-        if len(vertices) == 0:
-            return None
-        values = vertices @ W[:, :3].T + W[:, 3]
-        low, high = values.min(axis=0), values.max(axis=0)
+        return _box_corners(lower, upper)
+    vertices = polytope_vertices(cutting, lower, upper)
+    return vertices if len(vertices) else None
+
+
+def linear_bounds(
+    W: np.ndarray, rows: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """min and max of each W[k] @ (v, 1) over the box intersected with the polytope.
+
+    Equivalent to the 2 len(W) LPs the paper mentions, but shared: the extremes of a
+    linear form are at the vertices of :func:`region_vertices`.
+    Returns None if the box misses the polytope.  The bounds are widened by a tiny
+    margin so that rounding cannot make them invalid.
+    """
+    vertices = region_vertices(rows, lower, upper)
+    return None if vertices is None else bounds_at_vertices(W, vertices)
+
+
+def bounds_at_vertices(W: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """min and max of each W[k] @ (v, 1) over the vertices (q, 3), widened against rounding."""
+    values = vertices @ W[:, :3].T + W[:, 3]
+    low, high = values.min(axis=0), values.max(axis=0)
     margin = _BOUND_MARGIN * (1.0 + np.maximum(np.abs(low), np.abs(high)))
     return low - margin, high + margin
 
