@@ -232,6 +232,11 @@ class ResidualRelaxation:
         self._settings = update_settings()
         self._settings.tol_gap_abs = 1e-10
         self._settings.tol_gap_rel = 1e-8
+        if self.cap:
+            # Tightening needs the ends of v to ~1e-7 only and moves each out by the duality gap
+            # (as ModulusRelaxation's): a looser stop saves interior-point iterations, not validity.
+            self._settings.tol_gap_abs = 1e-7
+            self._settings.tol_gap_rel = 1e-5
         self._P = sp.csc_matrix((self.num_vars, self.num_vars))
         self._solver: clarabel.DefaultSolver | None = None
 
@@ -253,7 +258,6 @@ class ResidualRelaxation:
         # Region rows l @ (v, 1) >= 0 in p: l^T H_qa^-T (p, 1) d >= 0, so sign(d) (H_qa^-1 l) @ (p, 1) >= 0.
         rows_v = np.vstack([box_planes(lower, upper), self.facets])
         rows_p = self.d_sign * np.linalg.solve(self.H_qa, rows_v.T).T
-        rows_p = rows_p / np.linalg.norm(rows_p[:, :3], axis=1, keepdims=True)
         scale = np.maximum(np.maximum(-lo_d, hi_d), 1e-300)
         rows_u = np.hstack([rows_p[:, :3] * scale, (rows_p[:, :3] @ p0 + rows_p[:, 3])[:, None]])
         # A row that cannot cut u's box [-1, 1]^3 is redundant (e.g. camera 1's, d >= 0, constant in p):
