@@ -52,7 +52,7 @@ import numpy as np
 
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.reconstruction import projective_reconstruction
-from colmap_autocal.stratified.affine import affine_upgrade
+from colmap_autocal.stratified.affine import RELAXATIONS, affine_upgrade
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
@@ -96,11 +96,13 @@ def plane_in_scene_frame(reconstruction, scene, plane: np.ndarray) -> np.ndarray
     return pi / pi[3]
 
 
-def run_trial(m: int, sigma: float, seed: int, refine: bool, max_seconds: float, tighten: bool = True):
+def run_trial(m: int, sigma: float, seed: int, refine: bool, max_seconds: float, tighten: bool = True,
+              relaxation: str = "residual"):
     scene = random_scene(m, sigma, seed)
     reconstruction = projective_reconstruction(scene.observations)
     frames = quasi_affine_frames(reconstruction)
-    result = affine_upgrade(reconstruction, frames, refine=refine, tighten=tighten, max_seconds=max_seconds)
+    result = affine_upgrade(reconstruction, frames, refine=refine, tighten=tighten, max_seconds=max_seconds,
+                            relaxation=relaxation)
     plane = plane_in_scene_frame(reconstruction, scene, result.plane_at_infinity)
     error = delta_p(plane, scene.plane_at_infinity)
     return result, error, float(np.linalg.norm(plane[:3] - scene.plane_at_infinity[:3]))
@@ -111,7 +113,8 @@ def mean_std(values):
 
 
 def table1(args) -> list:
-    print("Table 1 (affine columns): ours beside the paper's; epsilon = %.0e absolute on (13)" % args.epsilon)
+    print("Table 1 (affine columns): ours beside the paper's; epsilon = %.0e absolute on (13); relaxation %s"
+          % (args.epsilon, args.relaxation))
     print(f"{'sigma%':>6} {'m':>3} | {'dp ours':>9} {'|dp| abs':>9} {'paper':>9} | {'pi(1) iter ours':>17} {'paper':>13} | "
           f"{'pi(2) iter ours':>17} {'paper':>13} | cert  s/trial(pi2) solves(pi2) | objective")
     timings = []
@@ -119,8 +122,8 @@ def table1(args) -> list:
         for m in args.views:
             errors, absolute, it1, it2, certified, seconds, objective, solves = [], [], [], [], 0, [], [], []
             for seed in range(args.trials):
-                r1, _, _ = run_trial(m, sigma, seed, False, args.max_seconds, not args.no_tighten)
-                r2, e2, a2 = run_trial(m, sigma, seed, True, args.max_seconds, not args.no_tighten)
+                r1, _, _ = run_trial(m, sigma, seed, False, args.max_seconds, not args.no_tighten, args.relaxation)
+                r2, e2, a2 = run_trial(m, sigma, seed, True, args.max_seconds, not args.no_tighten, args.relaxation)
                 errors.append(e2)
                 absolute.append(a2)
                 it1.append(r1.iterations)
@@ -229,6 +232,8 @@ def main() -> None:
     parser.add_argument("--fig6-sigmas", type=float, nargs="+", default=[0.1, 0.2, 0.5, 1.0])
     parser.add_argument("--timing", action="store_true", help="only the m = 20 timing (sigma 0.1 %%)")
     parser.add_argument("--no-tighten", action="store_true", help="no bounds tightening (the plain search)")
+    parser.add_argument("--relaxation", choices=RELAXATIONS, default="residual",
+                        help="the nodes' relaxation: each residual as a whole (default) or the paper's (21)")
     parser.add_argument("--scaling-study", action="store_true",
                         help="compare the view scalings of (13) through the certified DIAC (Delta f, Delta uv, Delta s)")
     args = parser.parse_args()
