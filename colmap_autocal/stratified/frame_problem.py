@@ -1,0 +1,268 @@
+"""The modulus problem in one quasi-affine frame: the ``bound`` of the affine stage's search (Sect. 6).
+
+From Chandraker, Agarwal, Kriegman, Belongie, "Globally optimal algorithms for
+stratified autocalibration", IJCV 2010.  Per box: a lower bound of (19) over the box
+and the chirality polytope (the whole-residual relaxation of
+:mod:`colmap_autocal.stratified.residual_relaxation` where the region keeps d off 0,
+else (21) of :mod:`colmap_autocal.stratified.modulus_relaxation`), a feasible point
+improved by projected Levenberg-Marquardt steps (the paper's pi_inf(2)), and
+optimality-based bounds tightening (not in the paper); see
+:mod:`colmap_autocal.stratified.affine` for the search and the reasons.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from colmap_autocal.bnb.search import NodeBound
+from colmap_autocal.errors import AutocalError
+from colmap_autocal.projective.chirality import QuasiAffineFrame
+from colmap_autocal.stratified.modulus import (
+    ModulusCoefficients,
+    frame_forms,
+    frame_jacobian,
+    frame_objective,
+    frame_residuals,
+)
+from colmap_autocal.stratified.modulus_relaxation import ModulusRelaxation, TermBounds
+from colmap_autocal.stratified.polytope import (
+    bounds_at_vertices,
+    box_planes,
+    chebyshev_centre,
+    d_sign,
+    facet_rows,
+    region_vertices,
+)
+from colmap_autocal.stratified.residual_relaxation import ResidualBox, ResidualRelaxation
+
+_REFINE_ITERATIONS = 10
+_REFINE_FACTOR = 2.0  # refine a box's point only if within this factor of the best seen
+# Bounds tightening is repeated on a node while a round shrinks its box's volume to
+# at most this fraction; at most _TIGHTEN_ROUNDS rounds per node.
+_TIGHTEN_VOLUME = 0.5
+_TIGHTEN_ROUNDS = 4
+# "residual": each modulus residual relaxed as a whole (stratified/residual_relaxation.py), (21) where that
+# relaxation does not exist; "paper": (21) everywhere, Chandraker et al.'s relaxation.
+RELAXATIONS = ("residual", "paper")
+
+
+class FrameProblem:
+    """The modulus problem in one quasi-affine frame: the ``bound`` of the search."""
+
+    def __init__(
+        self,
+        coefficients: ModulusCoefficients,
+        frame: QuasiAffineFrame,
+        refine: bool,
+        tighten: bool = True,
+        tolerance: float = 0.0,
+        relaxation: str = "residual",
+    ) -> None:
+        self.frame = frame
+        self.forms = frame_forms(coefficients, frame.H_qa)
+        self.lower = np.asarray(frame.box_lower, dtype=float)
+        self.upper = np.asarray(frame.box_upper, dtype=float)
+        self.facets = facet_rows(frame.inequalities, self.lower, self.upper)
+        self.refine = refine
+        self.relaxation = ModulusRelaxation(self.forms, self.facets)
+        # ``tighten``: optimality-based bounds tightening at every node that the
+        # incumbent does not close; nodes within ``tolerance`` of it are left alone.
+        self.tighten = tighten
+        self.tolerance = tolerance
+        self.cap_relaxation = ModulusRelaxation(self.forms, self.facets, cap=True)
+        self.d_sign = d_sign(self.forms.d, self.facets, self.lower, self.upper)
+        if relaxation not in RELAXATIONS:
+            raise AutocalError(f"relaxation must be one of {RELAXATIONS}, got {relaxation!r}")
+        self.residual, self.residual_cap = None, None
+        if relaxation == "residual":
+            self.residual = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign)
+            self.residual_cap = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign, cap=True)
+        self.best_value = math.inf  # best objective seen by bound(), to decide when to refine
+
+    def _term_bounds(self, vertices: np.ndarray | None) -> TermBounds | None:
+        """Bounds of a_j, b_j, c_j, d over the region with these vertices (None: empty region)."""
+        if vertices is None:
+            return None
+        low, high = bounds_at_vertices(self.forms.W, vertices)
+        # d keeps the root's sign on the polytope; on a box only the closure can reach 0
+        if self.d_sign > 0:
+            low[-1] = max(low[-1], 0.0)
+        else:
+            high[-1] = min(high[-1], 0.0)
+        if low[-1] >= high[-1]:
+            return None
+        return TermBounds(low, high)
+
+    def bounds(self, lower: np.ndarray, upper: np.ndarray) -> TermBounds | None:
+        """Bounds of a_j, b_j, c_j, d over the box intersected with the polytope (None: they miss)."""
+        return self._term_bounds(region_vertices(self.facets, lower, upper))
+
+    def _relax(self, lower: np.ndarray, upper: np.ndarray):
+        """One relaxation of the box: (lower bound, the minimiser's v or None, solver seconds, its data).
+
+        The whole-residual relaxation where it exists (the region keeps d away from 0),
+        else (21); the data (a ResidualBox or TermBounds) is what bounds tightening
+        needs, None for an empty region (bound +inf).
+        """
+        vertices = region_vertices(self.facets, lower, upper)
+        if vertices is None:
+            return math.inf, None, 0.0, None
+        if self.residual is not None:
+            box = self.residual.prepare(vertices, lower, upper)
+            if box is not None:
+                bound, p, seconds = self.residual.solve(box)
+                if not math.isnan(bound):  # a failed solve (conditioning) falls back to (21)
+                    v = None if p is None else self.frame.plane_in_frame(np.append(p, 1.0))
+                    return bound, v, seconds, box
+        bounds = self._term_bounds(vertices)
+        if bounds is None:
+            return math.inf, None, 0.0, None
+        solution = self.relaxation.solve(lower, upper, bounds)
+        return solution.lower_bound, solution.v, solution.solver_seconds, bounds
+
+    def _tighten(self, lower: np.ndarray, upper: np.ndarray, data, cap: float):
+        """A box around {v in the box: the relaxation of ``data`` holds with objective <= cap}, or None if empty.
+
+        Returns (lower, upper, solver seconds).
+        """
+        if not isinstance(data, ResidualBox):
+            return self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
+        result = self.residual_cap.tighten(data, cap)
+        if result is None:
+            return None
+        v_low, v_high, seconds = result
+        new_lower, new_upper = np.maximum(lower, v_low), np.minimum(upper, v_high)
+        return new_lower, np.maximum(new_upper, new_lower), seconds
+
+    @property
+    def solves(self) -> int:
+        """Conic programs solved so far, bounds tightening included."""
+        counts = [self.relaxation.solves, self.cap_relaxation.solves]
+        if self.residual is not None:
+            counts += [self.residual.solves, self.residual_cap.solves]
+        return sum(counts)
+
+    def feasible(self, v: np.ndarray) -> bool:
+        return bool(np.all(self.facets[:, :3] @ v + self.facets[:, 3] > 0.0))
+
+    def local_refine(self, v: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+        """Local least squares on (19) inside the box, from v ("pi_inf(2)").
+
+        A few projected Levenberg-Marquardt steps in the three unknowns: cheaper than a
+        general solver's set-up, and any point of the box it reaches is a valid upper
+        bound (checked against the polytope by the caller).
+        """
+        v = np.clip(v, lower, upper)
+        r = frame_residuals(self.forms, v)
+        cost = float(r @ r)
+        if not math.isfinite(cost):
+            return v
+        damping = 1e-3
+        for _ in range(_REFINE_ITERATIONS):
+            J = frame_jacobian(self.forms, v)
+            if not np.all(np.isfinite(J)):
+                break
+            JtJ, Jtr = J.T @ J, J.T @ r
+            scale = np.diag(JtJ).copy() + 1e-300
+            improved = False
+            for _ in range(8):
+                step = np.linalg.solve(JtJ + damping * np.diag(scale), -Jtr)
+                candidate = np.clip(v + step, lower, upper)
+                r_new = frame_residuals(self.forms, candidate)
+                cost_new = float(r_new @ r_new)
+                if math.isfinite(cost_new) and cost_new < cost:
+                    improved = True
+                    converged = cost - cost_new <= 1e-10 * cost
+                    v, r, cost = candidate, r_new, cost_new
+                    damping = max(damping / 10.0, 1e-12)
+                    break
+                damping *= 10.0
+            if not improved or converged:
+                break
+        return v
+
+    def start_point(self) -> tuple[np.ndarray | None, float]:
+        """A feasible point before the search and its value: local refinement from the Chebyshev centre.
+
+        Used to order the frames' searches (best first); it does not change ``best_value``.
+        """
+        centre, radius = chebyshev_centre(np.vstack([box_planes(self.lower, self.upper), self.facets]))
+        if not radius > 0.0:
+            return None, math.inf
+        point, value = centre, frame_objective(self.forms, centre)
+        refined = self.local_refine(centre, self.lower, self.upper)
+        if self.feasible(refined):
+            refined_value = frame_objective(self.forms, refined)
+            if refined_value < value:
+                point, value = refined, refined_value
+        return point, value
+
+    def candidate(self, v: np.ndarray | None, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """A feasible point of the box from the relaxation's v (refined if asked) and its value."""
+        if v is None:
+            return None, math.inf
+        v = np.clip(v, lower, upper)
+        point, value = None, math.inf
+        if self.feasible(v):
+            point, value = v, frame_objective(self.forms, v)
+        # Refining costs as much as the solve; a point far above the incumbent would
+        # have to improve by more than half to matter, which local steps rarely give.
+        if self.refine and (point is None or value < _REFINE_FACTOR * self.best_value):
+            start = v if point is not None else 0.5 * (lower + upper)
+            refined = self.local_refine(start, lower, upper)
+            if self.feasible(refined):
+                refined_value = frame_objective(self.forms, refined)
+                if refined_value < value:
+                    point, value = refined, refined_value
+        self.best_value = min(self.best_value, value)
+        return point, value
+
+    def bound(self, lower: np.ndarray, upper: np.ndarray) -> NodeBound:
+        """Lower bound (21) of the box, a point of it, and (with ``tighten``) a smaller box.
+
+        Bounds tightening keeps every point whose objective is at most the best value
+        seen (the incumbent), so the lower bound returned holds for min(objective,
+        incumbent) over the whole box, which is what the search needs.
+        """
+        lower_bound, v, seconds, data = self._relax(lower, upper)
+        if v is None:
+            return NodeBound(lower_bound=lower_bound, solver_seconds=seconds)
+        best_point, best_value = self.candidate(v, lower, upper)
+        box_lower, box_upper = lower, upper
+        cap = math.inf
+        for _ in range(_TIGHTEN_ROUNDS if self.tighten else 0):
+            if not (math.isfinite(self.best_value) and lower_bound < self.best_value - self.tolerance):
+                break
+            cap = self.best_value
+            tightened = self._tighten(box_lower, box_upper, data, cap)
+            if tightened is None:
+                lower_bound = max(lower_bound, cap)
+                break
+            new_lower, new_upper, tighten_seconds = tightened
+            seconds += tighten_seconds
+            old_width, new_width = box_upper - box_lower, new_upper - new_lower
+            ratio = float(np.prod(new_width / np.where(old_width > 0, old_width, 1.0)))
+            box_lower, box_upper = new_lower, new_upper
+            if ratio > _TIGHTEN_VOLUME:
+                break  # little gained: the bound of the larger box stands
+            new_bound, v, relax_seconds, new_data = self._relax(box_lower, box_upper)
+            seconds += relax_seconds
+            if math.isnan(new_bound):
+                break
+            lower_bound = max(lower_bound, new_bound)
+            if new_data is None:
+                break  # the narrowed box misses the polytope: bound +inf, capped below
+            data = new_data
+            point, value = self.candidate(v, box_lower, box_upper)
+            if value < best_value:
+                best_point, best_value = point, value
+        return NodeBound(
+            lower_bound=min(lower_bound, cap),
+            point=best_point,
+            value=best_value,
+            solver_seconds=seconds,
+            box_lower=None if cap == math.inf else box_lower,
+            box_upper=None if cap == math.inf else box_upper,
+        )
