@@ -174,6 +174,7 @@ def upgrade_report(result) -> dict:
     affine["view_scaling"] = result.affine.view_scaling
     affine["view_reference"] = jsonable(result.affine.view_reference)
     affine["passes"] = result.affine.passes
+    affine["relaxation"] = result.affine.relaxation
     metric = _stage(result.metric, options.metric_epsilon)
     metric["K_normalized"] = jsonable(result.metric.K_normalized)
     metric["omega"] = jsonable(result.metric.omega)
