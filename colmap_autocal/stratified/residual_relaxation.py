@@ -145,8 +145,10 @@ class ResidualRelaxation:
         exact = x_index == len(forms.W) - 1  # x = d / d = 1: the term is y itself
         self.relaxed = np.flatnonzero(~exact)
         self.x_rows, self.y_rows = self.W_p[x_index[self.relaxed]], self.W_p[y_index[self.relaxed]]
-        self.exact_rows = self.W_p[y_index[exact]]  # beta rows of one camera
         self.exact_terms = np.flatnonzero(exact)
+        # per view: the exact second term's row (zeros when it is relaxed), and which SOC entries exist
+        self._second_rows = np.where(exact[M:, None], self.W_p[y_index[M:]], 0.0)
+        self._soc_mask = np.column_stack([np.ones((M, 4), dtype=bool), ~exact[M:]])
         T = len(self.relaxed)
         self.num_terms = T
         self.num_vars = 10 + 2 * T
@@ -348,20 +350,13 @@ class ResidualRelaxation:
         values[pos : pos + 2] = [-1.0, -1.0]
         pos += 2
         b[self.soc_start : self.soc_start + 2] = [1.0, -1.0]
-        exact = dict(zip(self.exact_terms.tolist(), self.exact_rows))
-        first = {int(k): i for i, k in enumerate(self.relaxed)}
-        for jv in range(M):
-            # s_j = term_j - term_{M+j}; exact terms are y_row @ (p0 + delta, 1)
-            coef_d = np.zeros(3)
-            const = 0.0
-            for t, sign in ((jv, 1.0), (M + jv, -1.0)):
-                if t in exact:
-                    coef_d += sign * exact[t][:3] * box.scale
-                    const += sign * float(exact[t] @ q0)
-            zs = [(-2.0 if t == jv else 2.0) for t in (jv, M + jv) if t in first]
-            values[pos : pos + 3 + len(zs)] = np.concatenate([-2.0 * coef_d, zs])
-            pos += 3 + len(zs)
-            b[self.soc_start + 2 + jv] = 2.0 * const
+        # s_j = term_j - term_{M+j}; an exact second term is beta_j = row @ (p0 + scale u, 1)
+        coef = -self._second_rows[:, :3] * box.scale
+        const = -(self._second_rows @ q0)
+        entries = np.column_stack([-2.0 * coef, np.full(M, -2.0), np.full(M, 2.0)])
+        soc_values = entries[self._soc_mask]
+        values[pos : pos + len(soc_values)] = soc_values
+        b[self.soc_start + 2 : self.soc_start + 2 + M] = 2.0 * const
         return self._pattern.data(values), b
 
     def _solve(self, data: np.ndarray, b: np.ndarray, q: np.ndarray):
