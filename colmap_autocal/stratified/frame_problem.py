@@ -129,12 +129,23 @@ class FrameProblem:
         """
         if not isinstance(data, ResidualBox):
             return self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
-        result = self.residual_cap.tighten(data, cap)
-        if result is None:
-            return None
-        v_low, v_high, seconds = result
-        new_lower, new_upper = np.maximum(lower, v_low), np.minimum(upper, v_high)
-        return new_lower, np.maximum(new_upper, new_lower), seconds
+        # One axis at a time, the relaxation rebuilt on the narrowed box in between (its
+        # ranges and Taylor remainders shrink with it), as (21)'s tightening does.
+        lower, upper, seconds = lower.copy(), upper.copy(), 0.0
+        for axis in range(3):
+            result = self.residual_cap.tighten(data, cap, (axis,))
+            if result is None:
+                return None
+            v_low, v_high, spent = result
+            seconds += spent
+            lower[axis] = min(max(lower[axis], v_low[axis]), upper[axis])
+            upper[axis] = max(min(upper[axis], v_high[axis]), lower[axis])
+            if axis < 2:
+                vertices = region_vertices(self.facets, lower, upper)
+                if vertices is None:
+                    return None
+                data = self.residual_cap.prepare(vertices, lower, upper) or data
+        return lower, upper, seconds
 
     @property
     def solves(self) -> int:

@@ -399,15 +399,17 @@ class ResidualRelaxation:
             self._cc_solver = None
         return self._cc_solver
 
-    def tighten(self, box: ResidualBox, cap: float) -> tuple[np.ndarray, np.ndarray, float] | None:
-        """Bounds (v_low, v_high) of v over {relaxation holds with r <= cap}, and the solver seconds.
+    def tighten(
+        self, box: ResidualBox, cap: float, axes: tuple[int, ...] = (0, 1, 2)
+    ) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Bounds (v_low, v_high) of v_i, i in ``axes``, over {relaxation holds with r <= cap}; solver seconds.
 
         v is linear-fractional in p, (v, 1) = d H_qa^-T (p, 1), so min v_i over the relaxed
         (convex, conic) sublevel set is a conic program after the Charnes-Cooper change
         of variables x' = x tau, tau = d: b - A x in K becomes b tau - A x' in K, with
         the normalization (row 4 of H_qa^-T) . (p, 1) tau = 1 and the objective linear.
-        Each end is moved out by the solver's duality gap; None when no point reaches
-        ``cap``.  Needs ``cap=True`` at construction.
+        Each end is moved out by the solver's duality gap (other axes: +-inf); None when
+        no point reaches ``cap``.  Needs ``cap=True`` at construction.
         """
         if not self.cap:
             raise ValueError("tighten() needs a relaxation built with cap=True")
@@ -426,7 +428,7 @@ class ResidualRelaxation:
         cc_b[0] = 1.0
         low, high = np.full(3, -np.inf), np.full(3, np.inf)
         seconds = 0.0
-        for i in range(3):
+        for i in axes:
             for sign in (1.0, -1.0):
                 q = np.zeros(n + 1)
                 q[:3], q[n] = sign * slopes[i], sign * offsets[i]
