@@ -85,7 +85,11 @@ def test_three_views_certified_far_from_what_the_tracks_allow_is_flagged(tmp_pat
     # Issue 15: 3 views certified 20 % off where the tracks allow about 1 %.
     code, out, err, report = _upgrade(cli, tmp_path, pycolmap_scene(0.5, seed, views=3), "--max-nodes", "200")
     K_written = np.array(report["K"])
-    assert abs(K_written[0, 0] / F_TRUE - 1) > 0.3  # the algebraic optimum is far from the truth
+    # the algebraic optimum is far from the truth (3 views: (13) vanishes on a curve of planes, and which of
+    # them the affine search returns decides whether the focal length or the principal point is off)
+    K_true = true_K()
+    off = max(abs(K_written[0, 0] / F_TRUE - 1), *(abs(K_written[:2, 2] - K_true[:2, 2]) / F_TRUE))
+    assert off > 0.3
     assert code == 3 and "intrinsics" in _check_codes(report), err
     assert any("the tracks contradict the written K" in line and "99 % ranges" in line for line in err.splitlines())
     (camera,) = report["intrinsics_ranges"]["cameras"]
