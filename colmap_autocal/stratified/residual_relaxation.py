@@ -273,7 +273,8 @@ class ResidualRelaxation:
         widen = lambda lo, hi: (_MARGIN * (1.0 + np.maximum(np.abs(lo), np.abs(hi))))  # noqa: E731
         mx, my = widen(x_low, x_high), widen(y_low, y_high)
         constant, gradient, quadratic, remainder = taylor_terms(self.x_rows, self.y_rows, p0, hull)
-        # Taylor rows no tighter than the term's range only cost conditioning.
+        # A remainder as large as the term itself makes its Taylor rows useless (the envelopes hold it):
+        # void them, for the conditioning.
         spread = np.cbrt(np.maximum(np.abs(x_low), np.abs(x_high))) * np.maximum(np.abs(y_low), np.abs(y_high))
         remainder = np.where(remainder < spread, remainder, np.inf)
         return ResidualBox(
@@ -382,7 +383,7 @@ class ResidualRelaxation:
             return math.inf, None, seconds
         return math.nan, None, seconds
 
-    def _homogenized(self) -> clarabel.DefaultSolver | None:
+    def _build_homogenized(self) -> None:
         """The layout of the Charnes-Cooper program of :meth:`tighten` (built on first use)."""
         if not hasattr(self, "_cc_pattern"):
             n, rows = self.num_vars, self._rows
@@ -397,7 +398,6 @@ class ResidualRelaxation:
             )
             self._cc_cones = [clarabel.ZeroConeT(1), clarabel.NonnegativeConeT(self.num_linear + 1)] + self._cones[1:]
             self._cc_solver = None
-        return self._cc_solver
 
     def tighten(
         self, box: ResidualBox, cap: float, axes: tuple[int, ...] = (0, 1, 2)
@@ -415,7 +415,7 @@ class ResidualRelaxation:
             raise ValueError("tighten() needs a relaxation built with cap=True")
         data, b = self.data(box)
         b[self.cap_row] = cap
-        self._homogenized()
+        self._build_homogenized()
         n = self.num_vars
         G = self.d_sign * np.linalg.inv(self.H_qa.T)  # (v, 1) ~ G (p, 1), G[3] . (p, 1) = 1 / |d| > 0
         slopes = G[:, :3] * box.scale  # in u: G (p0 + scale u, 1)
