@@ -45,19 +45,28 @@ def model_residuals(reconstruction: pycolmap.Reconstruction) -> np.ndarray:
     """(k, 2) pixel residuals of every observation of a pycolmap model, through its camera models.
 
     Distortion included; observations of points behind their camera (which the camera
-    model cannot project) are left out.
+    model cannot project) are left out.  Images in pycolmap's order, each image's
+    observations in its keypoint order.  The points are read once into one array and
+    only the keypoints that observe a point are visited, each once (pycolmap's objects
+    cost about 1.5 us each: 0.33 -> 0.15 s on the 88,000 observations of
+    bench/bench_scale.py's 200-image orbit).
     """
+    points = reconstruction.points3D
+    point_ids = np.fromiter(points.keys(), np.int64, len(points))
+    xyz = np.array([p.xyz for p in points.values()], float).reshape(-1, 3)
+    order = np.argsort(point_ids)
+    point_ids, xyz = point_ids[order], xyz[order]
     rows = []
     for image in reconstruction.images.values():
         if not image.has_pose:
             continue
-        observed = [(p.xy, p.point3D_id) for p in image.points2D if p.has_point3D()]
-        if not observed:
+        observed = image.get_observation_points2D()
+        if not len(observed):
             continue
-        xy = np.array([o[0] for o in observed], float)
-        xyz = np.array([reconstruction.points3D[o[1]].xyz for o in observed], float)
+        xy, ids = zip(*[(p.xy, p.point3D_id) for p in observed])  # one pass over pycolmap's objects
+        xy, ids = np.array(xy, float).reshape(-1, 2), np.array(ids, np.int64)
         pose = image.cam_from_world().matrix()
-        in_camera = xyz @ pose[:, :3].T + pose[:, 3]
+        in_camera = xyz[np.searchsorted(point_ids, ids)] @ pose[:, :3].T + pose[:, 3]
         in_front = in_camera[:, 2] > 0
         if not in_front.any():
             continue
