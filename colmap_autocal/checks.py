@@ -20,7 +20,7 @@ figures); no flag means nothing was found, not that the result is true.
     bundled sample scene: 0.2371 px against 0.2367 px, p = 1e-4): lens and pixel-
     convention imperfections that the 11-dof cameras absorb, not a wrong K.  RSS_metric must be the metric least-squares fit, so it
     is taken after bundle adjustment; when none ran, a copy of the model is
-    bundle-adjusted here, for its RSS only (no covariance, FIT_BA_FUNCTION_TOLERANCE)
+    bundle-adjusted here, for its RSS only (no covariance, ranges.FIT_BA_FUNCTION_TOLERANCE)
     (the algebraic optimum of (24) is not a least-squares fit:
     its RMS is several times the noise even on clean data).  A flag means that no
     metric model near the certified K explains the tracks: a wrong plane at infinity,
@@ -33,7 +33,8 @@ figures); no flag means nothing was found, not that the result is true.
     or few points it can be far from every K the image error allows (measured: 3 views
     certified fx 202 px where the tracks' least-squares fit gives 492 +- 3 and the
     truth is 500).  Holding K at the written one and fitting poses and points (a bundle
-    adjustment of a copy, intrinsics fixed) against the fit with fx, fy, cx, cy free
+    adjustment of a copy, intrinsics fixed: the upgrade's ``rms_held``, the start of its
+    free fit, stratified/ranges.held_fit) against the fit with fx, fy, cx, cy free
     are nested least squares again, the fitted intrinsics apart: the same F-test at
     FIT_TEST_LEVEL and the same MATERIAL_MISFIT as ``fit``.  A flag names the ranges the
     tracks allow (stratified/ranges.py); ``--bundle-adjust`` writes the fitted K.  When
@@ -72,12 +73,10 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.handeye.search import HandEyeResult
-from colmap_autocal.reprojection import model_reprojection_rms
-from colmap_autocal.stratified.camera_model import adjust_in_canonical_gauge
+from colmap_autocal.stratified.ranges import FIT_BA_FUNCTION_TOLERANCE
 from colmap_autocal.stratified.upgrade import (
     UpgradeResult,
     bundle_adjust_model,
-    bundle_adjustment_options,
 )
 
 # Level of the fit test: one clean run in a thousand is flagged by chance.
@@ -98,12 +97,6 @@ INTRINSIC_PARAMETERS = {"SIMPLE_PINHOLE": 3, "RADIAL": 5, "PINHOLE": 4, "OPENCV"
 # A hand-eye residual this small is zero to rounding: 1e-6 rad (0.2 arc seconds) is far below
 # any bearing's accuracy (a pixel at f = 5000 px is 2e-4 rad) and above the LPs' 1e-9 tolerance.
 HANDEYE_RESIDUAL_FLOOR_RAD = 1e-6
-# Relative cost change at which the fit test's own bundle adjustment of a copy stops (Ceres'
-# function_tolerance; pycolmap's default 0 runs on to its gradient tolerance).  The test needs
-# RSS_metric to far better than its resolution: a flag needs an excess of a quarter of the RSS
-# (MATERIAL_MISFIT^2), significance about 1e-3 of it with 10^4-10^5 residuals.  Measured on the
-# 100-image orbit of bench/bench_scale.py: the RMS moved by 3e-7 relative, the adjustment took 17 % less.
-FIT_BA_FUNCTION_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -204,13 +197,9 @@ def fit_flags(result: UpgradeResult) -> tuple[Flag, ...]:
 
 def intrinsics_flags(result: UpgradeResult) -> tuple[Flag, ...]:
     """``intrinsics``: the written (certified) K fits the tracks significantly worse than the fitted K."""
-    if result.bundle_adjustment is not None or result.least_squares is None:
+    if result.bundle_adjustment is not None or result.least_squares is None or result.rms_held is None:
         return ()  # the written K is the least-squares one
-    held = pycolmap.Reconstruction(result.reconstruction)
-    options = bundle_adjustment_options(refine_intrinsics=False)
-    options.ceres.solver_options.function_tolerance = FIT_BA_FUNCTION_TOLERANCE  # its RSS only, as the fit test's
-    adjust_in_canonical_gauge(held, options)
-    rms_held, rms_free = model_reprojection_rms(held), result.least_squares.rms_after
+    rms_held, rms_free = result.rms_held, result.least_squares.rms_after
     projective = result.projective
     cameras = len(result.reconstruction.cameras)
     intrinsics = INTRINSIC_PARAMETERS.get(result.least_squares.camera_model, 4) * cameras  # freed in the fit only

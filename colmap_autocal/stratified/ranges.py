@@ -39,7 +39,12 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.stratified.camera_model import BundleAdjustment
+from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.stratified.camera_model import (
+    BundleAdjustment,
+    adjust_in_canonical_gauge,
+    bundle_adjustment_options,
+)
 
 # Confidence of the ranges, jointly for the four intrinsics.
 RANGE_LEVEL = 0.99
@@ -48,6 +53,13 @@ RANGE_LEVEL = 0.99
 # a 99 % range of the image-error fit instead of a 1-sigma figure of (24)).
 MAX_FOCAL_UNCERTAINTY = 0.1
 NAMES = ("fx", "fy", "cx", "cy")
+# Relative cost change at which a bundle adjustment run for its RSS only stops (Ceres'
+# function_tolerance; pycolmap's default 0 runs on to its gradient tolerance): the held fit
+# here and the fit test's copy (checks.py).  The F-tests need the RSS to far better than
+# their resolution: a flag needs an excess of a quarter of the RSS (checks.MATERIAL_MISFIT^2),
+# significance about 1e-3 of it with 10^4-10^5 residuals.  Measured on the 100-image orbit of
+# bench/bench_scale.py: the RMS moved by 3e-7 relative, the adjustment took 17 % less.
+FIT_BA_FUNCTION_TOLERANCE = 1e-6
 
 
 @dataclass(frozen=True)
@@ -129,6 +141,22 @@ def intrinsics_ranges(bundle: BundleAdjustment, fit: str, level: float = RANGE_L
     """
     cameras = tuple(camera_ranges(c.camera_id, c.K_after, c.K_std, level) for c in bundle.cameras)
     return IntrinsicsRanges(cameras, level, fit)
+
+
+def held_fit(reconstruction: pycolmap.Reconstruction) -> float:
+    """Reprojection RMS (pixels) of the tracks fitted with the intrinsics held: poses and points only, in place.
+
+    The smaller of the two nested fits of the ``intrinsics`` check (checks.py: the written K
+    against fx, fy, cx, cy free), for its RSS only (FIT_BA_FUNCTION_TOLERANCE).  The upgrade
+    starts the free fit of the ranges from it: the free fit then converges from poses and
+    points already fitted to the certified K (measured on the 200-image orbit of
+    bench/bench_scale.py, the same minimum to 1e-6 px: the held fit 1.85 s, the free fit from
+    it 2.2 s against 3.5 s from the metric model).
+    """
+    options = bundle_adjustment_options(refine_intrinsics=False)
+    options.ceres.solver_options.function_tolerance = FIT_BA_FUNCTION_TOLERANCE
+    adjust_in_canonical_gauge(reconstruction, options)
+    return model_reprojection_rms(reconstruction)
 
 
 def ranges_warnings(

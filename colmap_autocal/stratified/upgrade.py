@@ -66,7 +66,7 @@ from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
-from colmap_autocal.stratified.ranges import IntrinsicsRanges, intrinsics_ranges, ranges_warnings
+from colmap_autocal.stratified.ranges import IntrinsicsRanges, held_fit, intrinsics_ranges, ranges_warnings
 from colmap_autocal.stratified.restarts import (
     Restart,
     align_to_input,
@@ -187,6 +187,9 @@ class UpgradeResult:
     # a copy's when none ran) and the ranges of the intrinsics it allows (stratified/ranges.py).
     least_squares: BundleAdjustment | None = None
     ranges: IntrinsicsRanges | None = None
+    # Without bundle adjustment: the RMS of the tracks fitted with the written K held (poses and
+    # points; stratified/ranges.held_fit), the intrinsics check's smaller fit.  None with one.
+    rms_held: float | None = None
 
     @property
     def certified(self) -> bool:
@@ -264,27 +267,32 @@ def least_squares_ranges(
     reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, options: UpgradeOptions,
     first_camera_id: int, restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]],
     sizes: dict[int, tuple[int, int]],
-) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None]:
-    """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came from.
+) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
+    """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
+    from, and the RMS of the fit with the written K held (None with ``bundle``).
 
     The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
     started from the written (certified) K in the metric stage's camera model, or the
     better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
-    their start fx); ``reconstruction`` is left as it is then.
+    their start fx); ``reconstruction`` is left as it is then.  The copy is first fitted with
+    its K held (:func:`colmap_autocal.stratified.ranges.held_fit`, which the intrinsics check
+    needs anyway), and the free fit goes on from there.
     """
     if bundle is not None:
-        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None
+        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
     model = metric_camera_model(options.camera_model)
 
     def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
         return copy, bundle_adjust_model(copy, False, model, first_camera_id=first_camera_id, covariance=False)
 
+    held = pycolmap.Reconstruction(reconstruction)
+    rms_held = held_fit(held)
     (copy, fit), restart = best_fit(
-        fitted(pycolmap.Reconstruction(reconstruction)), lambda: [(f, fitted(m)) for f, m in restarts()],
+        fitted(held), lambda: [(f, fitted(m)) for f, m in restarts()],
         lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
     fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
-    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart
+    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart, rms_held
 
 
 def upgrade_observations(
@@ -386,7 +394,7 @@ def upgrade_observations(
         stage_seconds["bundle_adjustment"] = time.perf_counter() - clock
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
     clock = time.perf_counter()
-    least_squares, ranges, copy_restart = least_squares_ranges(
+    least_squares, ranges, copy_restart, rms_held = least_squares_ranges(
         reconstruction, bundle, options, groups[0].camera_id, restart_models, sizes)
     restart = copy_restart or restart  # one of them is None: the copy's fit runs without bundle adjustment only
     if restart is not None and not np.all(ranges.cameras[0].contains(restart.K_certified_start)):  # the start mattered
@@ -427,6 +435,7 @@ def upgrade_observations(
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
         least_squares=least_squares,
         ranges=ranges,
+        rms_held=rms_held,
     )
     logger.info(
         "upgrade: fx %.2f fy %.2f cx %.2f cy %.2f; affine %s, metric %s; %.2f s",
