@@ -180,14 +180,16 @@ class DiacRelaxation:
         self.t_index = 5 + 6 * m  # t = f^2 of the square model (unused otherwise)
         n = 5 + 6 * m + (3 if self.square else 0)
         E = _symmetric_basis()
-        # residual_i = omega - H V_i H^T = M_i x + vec(E33)
-        M = np.zeros((9 * m, n))
-        for i, H in enumerate(self.H):
-            M[9 * i : 9 * i + 9, 0:5] = E[:5].reshape(5, 9).T
-            mapped = H @ E @ H.T  # (6, 3, 3): images of the basis, the last is E33 (lambda_i)
-            M[9 * i : 9 * i + 9, 5 + 6 * i : 11 + 6 * i] = -mapped.reshape(6, 9).T
+        # residual_i = omega - H V_i H^T = M_i x + vec(E33); M is sparse (11 columns a row):
+        # dense, M^T M cost 21 GFlop and 0.6 s of the metric stage at 400 views
+        mapped = np.einsum("iab,kbc,idc->ikad", self.H, E, self.H)  # (m, 6, 3, 3): images of the basis, E33 last
+        M = sp.hstack([
+            sp.csr_matrix(np.tile(E[:5].reshape(5, 9).T, (m, 1))),
+            sp.block_diag(list(-mapped.reshape(m, 6, 9).transpose(0, 2, 1)), format="csr"),
+            sp.csr_matrix((9 * m, n - 5 - 6 * m)),
+        ]).tocsc()
         c = np.tile(E[5].ravel(), m)
-        self._P = sp.triu(sp.csc_matrix(2.0 * M.T @ M)).tocsc()
+        self._P = sp.triu(2.0 * (M.T @ M)).tocsc()
         self._q = 2.0 * M.T @ c
         self._constant = float(c @ c)
         self._M, self._c_res = M, c
@@ -316,7 +318,7 @@ class DiacRelaxation:
             return box_lower, box_upper, seconds
         values, b = self._relaxation_data(lower, upper, L, U, model_box)
         relaxation_A = self._relax_A.matrix(self._relax_A.data(values))
-        A = sp.vstack([relaxation_A, sp.csc_matrix((1, self.n)), sp.csc_matrix(-self._M)]).tocsc()
+        A = sp.vstack([relaxation_A, sp.csc_matrix((1, self.n)), -self._M]).tocsc()
         b = np.concatenate([b, [math.sqrt(value_bound)], self._c_res])
         cones = self._relax_cones + [clarabel.SecondOrderConeT(1 + len(self._c_res))]
         P = sp.csc_matrix((self.n, self.n))
