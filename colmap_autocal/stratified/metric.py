@@ -25,6 +25,14 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   until it stalls, it shrinks the default box (w11 in [0.36, 400]) to a few 1e-3 per
   entry in 6-14 rounds, and the search then closes the gap in 1-2 nodes instead of
   150-450 (the depth of bisection down to the optimum's neighbourhood was the cost).
+* Tightening on growing subsets of the views first (``tightening_ladder``): (24) is a sum
+  of non-negative terms, one per view, so over any subset S of the views f_S <= f, and
+  every omega with f(omega) <= f + epsilon also has f_S(omega) <= f + epsilon: the same
+  tightening over relaxation (28) of S's views alone, capped by the incumbent's value of
+  the whole objective, keeps the global optimum inside, whatever S is.  Its solves cost
+  |S| / m of the full ones; the cap, loose for a part of the sum, stalls them at a wider
+  box, from which the next, larger subset (twice the views) and finally all views go on.  The
+  search and its certificate are over all views.
 * The DIAC box is the bounding box of the DIACs of the K box, a superset.  Each node's
   box is contracted (interval arithmetic, ``contract_diac_box``) to the DIACs of K in
   the ranges, and boxes holding none are dropped; the lower bound over the rest holds
@@ -86,12 +94,17 @@ RANK_TOLERANCE = 1e-7
 # 0.7 %, 2.3 % on 15 px noise that leaves f 16 % off); the ranges the tracks allow
 # (stratified/ranges.py, from the bundle adjustment's covariance) decide a weak calibration.
 FOCAL_UNCERTAINTY_NOTE = 0.1
-# Root bound tightening: at most this many rounds, stopping after a round in which every
+# Root bound tightening: at most this many rounds per stage, stopping after a round in which every
 # edge of the box kept more than this fraction of its width (measured on noisy 10- and
 # 20-view problems: 0.5 sometimes stops after 2 rounds and leaves ~300 nodes to the
 # search, 0.75 and 0.9 leave 2 nodes; 0.75 needs fewer rounds).
 MAX_TIGHTENING_ROUNDS = 30
 TIGHTENING_STALL = 0.75
+# The first subset of the tightening ladder (module docstring); each next one has twice the
+# views, the last all of them.  Measured on the 400-view orbit of bench/bench_scale.py: 25
+# views stall in 5 rounds at 0.07 s each, where their box took 2-3 rounds of all views at
+# 0.8-2 s each.  Subsets only when they are at most half the views.
+TIGHTENING_FIRST_VIEWS = 25
 CAMERA_MODELS = ("square", "free")  # square pixels and zero skew; the paper's general K
 
 
@@ -209,6 +222,21 @@ def _calibration_uncertainty(
     return ratio, float(np.max(np.sqrt(np.maximum(variances, 0.0)) / focals(w)))
 
 
+def tightening_ladder(num_views: int, first: int = TIGHTENING_FIRST_VIEWS) -> list[np.ndarray]:
+    """The views of each stage of root bound tightening (module docstring): subsets of first, 2 first, 4 first, ...
+    views, each at most half of ``num_views``, then all of them.
+
+    Each subset (indices, ascending) is spread evenly over the views' order, the ones a
+    sequence or an orbit visits in turn; the last is every view.  Any choice is valid (it
+    only decides how far a stage shrinks the box).
+    """
+    sizes, size = [], first
+    while 2 * size <= num_views:
+        sizes.append(size)
+        size *= 2
+    return [np.unique(np.linspace(0, num_views - 1, k).round().astype(int)) for k in sizes] + [np.arange(num_views)]
+
+
 def certificate_scope(bounds: IntrinsicsBounds, image_size: tuple[float, float], camera_model: str = "free") -> str:
     """What the certificate covers: (24) over the K of the resolved ranges (pixels; skew as a fraction of fx)."""
     b = bounds.resolved(image_size)
@@ -315,10 +343,11 @@ def metric_upgrade(
             box_lower=box_lower, box_upper=box_upper,
         )
 
-    def tightened(box_lower: np.ndarray, box_upper: np.ndarray, cap: float):
-        """One round of root bound tightening, the result contracted to the ranges (never empty but for rounding)."""
+    def tightened(box_lower: np.ndarray, box_upper: np.ndarray, cap: float, views: DiacRelaxation):
+        """One round of root bound tightening over the relaxation of ``views``, the result contracted to the ranges
+        (never empty but for rounding)."""
         w_lower, w_upper, model_box, _, _ = boxes(box_lower, box_upper)
-        new_lower, new_upper, seconds = relaxation.tighten(w_lower, w_upper, cap, model_box)
+        new_lower, new_upper, seconds = views.tighten(w_lower, w_upper, cap, model_box)
         if square:  # (t, u, v) -> (f, u, v)
             new_lower[0], new_upper[0] = math.sqrt(max(new_lower[0], 0.0)), math.sqrt(max(new_upper[0], 0.0))
             return np.clip(new_lower, box_lower, box_upper), np.clip(new_upper, box_lower, box_upper), seconds
@@ -332,19 +361,23 @@ def metric_upgrade(
         root = bound(lower, upper)
         tightening_seconds, root_nodes = root.solver_seconds, 1
         # Bound tightening at the root: each round shrinks the box to where (24) can
-        # still be within epsilon of the incumbent; rounds stop once they stall.
-        while root.lower_bound < math.inf and best[1] is not None and rounds < MAX_TIGHTENING_ROUNDS:
-            new_lower, new_upper, seconds = tightened(box_lower, box_upper, best[0] + epsilon)
-            tightening_seconds += seconds
-            rounds += 1
-            shrink = (new_upper - new_lower) / np.maximum(box_upper - box_lower, 1e-300)
-            box_lower, box_upper = new_lower, new_upper
-            state = Progress(1, min(root.lower_bound, best[0]), best[0], 1, time.perf_counter() - start)
-            tightening_history.append(state)
-            if progress is not None:
-                progress(state)
-            if shrink.min() > TIGHTENING_STALL:
-                break
+        # still be within epsilon of the incumbent; a stage's rounds stop once they stall.
+        for views in tightening_ladder(len(H), TIGHTENING_FIRST_VIEWS):
+            stage = relaxation if len(views) == len(H) else DiacRelaxation(
+                H[views], eps, lifted_equality=lifted_equality, square=square)
+            stage_rounds = 0
+            while root.lower_bound < math.inf and best[1] is not None and stage_rounds < MAX_TIGHTENING_ROUNDS:
+                new_lower, new_upper, seconds = tightened(box_lower, box_upper, best[0] + epsilon, stage)
+                tightening_seconds += seconds
+                rounds, stage_rounds = rounds + 1, stage_rounds + 1
+                shrink = (new_upper - new_lower) / np.maximum(box_upper - box_lower, 1e-300)
+                box_lower, box_upper = new_lower, new_upper
+                state = Progress(1, min(root.lower_bound, best[0]), best[0], 1, time.perf_counter() - start)
+                tightening_history.append(state)
+                if progress is not None:
+                    progress(state)
+                if shrink.min() > TIGHTENING_STALL:
+                    break
     search: BnBResult = branch_and_bound(
         bound,
         box_lower,
