@@ -13,7 +13,8 @@ bundle-adjusts a copy of the metric model), with its stage times and the peak re
 memory above the run's baseline within each stage (RSS sampled every 5 ms by a thread).
 Beside wall-clock seconds, the process's CPU seconds (all threads: pycolmap's Ceres uses
 every core), the steadier figure on a shared machine.
-``projective_it`` counts the projective BA's Levenberg-Marquardt iterations.  Ratios are
+``projective_it`` counts the projective BA's Levenberg-Marquardt iterations, ``tightening_rounds``
+the metric stage's rounds of root bound tightening (over subsets of the views, then all).  Ratios are
 ours / pycolmap's.
 
     python bench/bench_scale.py                         # 50, 100, 200, 400 images
@@ -55,8 +56,10 @@ class RssTrace:
     samples: list[tuple[float, int]] = field(default_factory=list)
 
     def peak_between(self, t0: float, t1: float) -> int:
+        """Largest sample in [t0, t1]; for a block shorter than the sampling period, the last sample before it."""
         inside = [r for t, r in self.samples if t0 <= t <= t1]
-        return max(inside, default=0)
+        before = [r for t, r in self.samples if t < t0]
+        return max(inside, default=before[-1] if before else self.samples[0][1])
 
 
 @contextmanager
@@ -155,6 +158,7 @@ def run(num_views: int, points_per_view: int, seed: int) -> dict:
         row[f"{stage}_MB"] = (trace.peak_between(clock, clock + seconds) - base) / 1e6
         clock += seconds
     row["projective_it"] = result.projective.ba_iterations
+    row["tightening_rounds"] = result.metric.tightening_rounds
     row["checks_s"], row["checks_MB"] = t1 - t_checks, (trace.peak_between(t_checks, t1) - base) / 1e6
     row["ours_s"], row["ours_MB"] = t1 - t0, (trace.peak_between(t0, t1) - base) / 1e6
     row["ratio_s"] = row["ours_s"] / row["colmap_s"]
