@@ -60,6 +60,13 @@ NAMES = ("fx", "fy", "cx", "cy")
 # significance about 1e-3 of it with 10^4-10^5 residuals.  Measured on the 100-image orbit of
 # bench/bench_scale.py: the RMS moved by 3e-7 relative, the adjustment took 17 % less.
 FIT_BA_FUNCTION_TOLERANCE = 1e-6
+# The free fit of the ranges (of a copy: the written model's own bundle adjustment runs to
+# pycolmap's defaults) stops once a step changes chi^2, the cost in units of the noise variance,
+# by less than this: its parameters are then within about sqrt(2 x 1e-3) = 0.045 sigma of where
+# the steps lead along the last one, far inside the ranges' 3.64 sigma.  Measured on the
+# 200-image orbit of bench/bench_scale.py (88,000 observations, tolerance 5.7e-9): K within 2e-4
+# sigma of the fit run to pycolmap's gradient tolerance, in 0.8x the time.
+FIT_CHI2_RESOLUTION = 1e-3
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,15 @@ def intrinsics_ranges(bundle: BundleAdjustment, fit: str, level: float = RANGE_L
     """
     cameras = tuple(camera_ranges(c.camera_id, c.K_after, c.K_std, level) for c in bundle.cameras)
     return IntrinsicsRanges(cameras, level, fit)
+
+
+def fit_function_tolerance(num_observations: int) -> float:
+    """Ceres' function tolerance (relative cost change) worth FIT_CHI2_RESOLUTION of chi^2 for ``num_observations``.
+
+    The cost is half the sum of squares of 2 coordinates per observation, about
+    num_observations sigma^2 at the optimum, and chi^2 = 2 cost / sigma^2.
+    """
+    return FIT_CHI2_RESOLUTION / (2.0 * max(num_observations, 1))
 
 
 def held_fit(reconstruction: pycolmap.Reconstruction) -> float:

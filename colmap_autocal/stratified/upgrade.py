@@ -66,7 +66,13 @@ from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
-from colmap_autocal.stratified.ranges import IntrinsicsRanges, held_fit, intrinsics_ranges, ranges_warnings
+from colmap_autocal.stratified.ranges import (
+    IntrinsicsRanges,
+    fit_function_tolerance,
+    held_fit,
+    intrinsics_ranges,
+    ranges_warnings,
+)
 from colmap_autocal.stratified.restarts import (
     Restart,
     align_to_input,
@@ -276,14 +282,18 @@ def least_squares_ranges(
     better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
     their start fx); ``reconstruction`` is left as it is then.  The copy is first fitted with
     its K held (:func:`colmap_autocal.stratified.ranges.held_fit`, which the intrinsics check
-    needs anyway), and the free fit goes on from there.
+    needs anyway), and the free fit goes on from there, to a chi^2 resolution
+    (:func:`colmap_autocal.stratified.ranges.fit_function_tolerance`).
     """
     if bundle is not None:
         return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
     model = metric_camera_model(options.camera_model)
 
+    tolerance = fit_function_tolerance(reconstruction.compute_num_observations())
+
     def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
-        return copy, bundle_adjust_model(copy, False, model, first_camera_id=first_camera_id, covariance=False)
+        return copy, bundle_adjust_model(
+            copy, False, model, first_camera_id=first_camera_id, covariance=False, function_tolerance=tolerance)
 
     held = pycolmap.Reconstruction(reconstruction)
     rms_held = held_fit(held)
