@@ -1,4 +1,4 @@
-"""Root bound tightening of the metric stage on subsets of the views (stratified/metric.py, tightening_ladder)."""
+"""Root bound tightening of the metric stage on a subset of the views first (stratified/metric.py, tightening_stages)."""
 
 import numpy as np
 from test_metric import IMAGE, K_TRUE, feasible_samples, homographies, random_box
@@ -13,16 +13,15 @@ from colmap_autocal.stratified.intrinsics import (
     diac_vector,
     normalize_intrinsics,
 )
-from colmap_autocal.stratified.metric import diac_objective, metric_upgrade, normalize_homographies, tightening_ladder
+from colmap_autocal.stratified.metric import diac_objective, metric_upgrade, normalize_homographies, tightening_stages
 
 
-def test_ladder_doubles_up_to_half_the_views_then_takes_them_all():
-    stages = tightening_ladder(400, 25)
-    assert [len(s) for s in stages] == [25, 50, 100, 200, 400]
-    for views in stages:
-        assert np.all(np.diff(views) > 0) and views[0] == 0 and views[-1] == 399
-    assert [len(s) for s in tightening_ladder(49, 25)] == [49]
-    assert [len(s) for s in tightening_ladder(50, 25)] == [25, 50]
+def test_stages_are_a_spread_subset_then_all_views():
+    first, whole = tightening_stages(400, 25)
+    assert len(first) == 25 and np.all(np.diff(first) > 0) and first[0] == 0 and first[-1] == 399
+    assert np.array_equal(whole, np.arange(400))
+    assert [len(s) for s in tightening_stages(49, 25)] == [49]
+    assert [len(s) for s in tightening_stages(50, 25)] == [25, 50]
 
 
 def test_subset_tightening_keeps_every_point_of_the_whole_objective_below_the_cap():
@@ -37,7 +36,7 @@ def test_subset_tightening_keeps_every_point_of_the_whole_objective_below_the_ca
     samples = feasible_samples(rng, lo, hi, eps, 400)
     values = np.array([diac_objective(diac_matrix(w), H) for w in samples])
     cap = np.quantile(values, 0.2)
-    subset = tightening_ladder(40, 8)[0]
+    subset = tightening_stages(40, 8)[0]
     new_lo, new_hi, _ = DiacRelaxation(H[subset], eps).tighten(lo, hi, cap)
     assert np.any(new_hi - new_lo < 0.9 * (hi - lo)), "tightening did nothing"
     kept = samples[values <= cap]
@@ -45,15 +44,15 @@ def test_subset_tightening_keeps_every_point_of_the_whole_objective_below_the_ca
     assert np.all(kept >= new_lo) and np.all(kept <= new_hi)
 
 
-def test_the_ladder_finds_the_same_certified_optimum(monkeypatch):
+def test_the_subset_stage_finds_the_same_certified_optimum(monkeypatch):
     rng = np.random.default_rng(5)
     K = np.array([[1000.0, 0.0, 540.0], [0.0, 1000.0, 370.0], [0.0, 0.0, 1.0]])
     H = homographies(rng, 60, K=K, noise=1e-3)
-    ladder = metric_upgrade(H, IMAGE, max_nodes=50)
+    staged = metric_upgrade(H, IMAGE, max_nodes=50)
     monkeypatch.setattr(metric, "TIGHTENING_FIRST_VIEWS", 10**6)  # every round over all 60 views
     whole = metric_upgrade(H, IMAGE, max_nodes=50)
-    assert ladder.certified and whole.certified
-    assert abs(ladder.upper_bound - whole.upper_bound) <= 1e-5
-    assert ladder.lower_bound <= whole.upper_bound and whole.lower_bound <= ladder.upper_bound
-    np.testing.assert_allclose(ladder.K, whole.K, atol=0.05)
-    assert abs(ladder.K[0, 0] / 1000.0 - 1.0) < 0.01
+    assert staged.certified and whole.certified
+    assert abs(staged.upper_bound - whole.upper_bound) <= 1e-5
+    assert staged.lower_bound <= whole.upper_bound and whole.lower_bound <= staged.upper_bound
+    np.testing.assert_allclose(staged.K, whole.K, atol=0.05)
+    assert abs(staged.K[0, 0] / 1000.0 - 1.0) < 0.01

@@ -25,14 +25,14 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   until it stalls, it shrinks the default box (w11 in [0.36, 400]) to a few 1e-3 per
   entry in 6-14 rounds, and the search then closes the gap in 1-2 nodes instead of
   150-450 (the depth of bisection down to the optimum's neighbourhood was the cost).
-* Tightening on growing subsets of the views first (``tightening_ladder``): (24) is a sum
-  of non-negative terms, one per view, so over any subset S of the views f_S <= f, and
+* Tightening on a subset of the views first (``tightening_stages``): (24) is a sum of
+  non-negative terms, one per view, so over any subset S of the views f_S <= f, and
   every omega with f(omega) <= f + epsilon also has f_S(omega) <= f + epsilon: the same
   tightening over relaxation (28) of S's views alone, capped by the incumbent's value of
   the whole objective, keeps the global optimum inside, whatever S is.  Its solves cost
-  |S| / m of the full ones; the cap, loose for a part of the sum, stalls them at a wider
-  box, from which the next, larger subset (twice the views) and finally all views go on.  The
-  search and its certificate are over all views.
+  about |S| / m of the full ones; the cap, loose for a part of the sum, stalls them at a
+  wider box, from which the rounds over all views go on.  The search and its
+  certificate are over all views.
 * The DIAC box is the bounding box of the DIACs of the K box, a superset.  Each node's
   box is contracted (interval arithmetic, ``contract_diac_box``) to the DIACs of K in
   the ranges, and boxes holding none are dropped; the lower bound over the rest holds
@@ -100,10 +100,11 @@ FOCAL_UNCERTAINTY_NOTE = 0.1
 # search, 0.75 and 0.9 leave 2 nodes; 0.75 needs fewer rounds).
 MAX_TIGHTENING_ROUNDS = 30
 TIGHTENING_STALL = 0.75
-# The first subset of the tightening ladder (module docstring); each next one has twice the
-# views, the last all of them.  Measured on the 400-view orbit of bench/bench_scale.py: 25
-# views stall in 5 rounds at 0.07 s each, where their box took 2-3 rounds of all views at
-# 0.8-2 s each.  Subsets only when they are at most half the views.
+# The views of the first tightening stage (module docstring), when they are at most half of
+# them.  Measured on the 400-view orbit of bench/bench_scale.py: 25 views stall in 5 rounds of
+# 0.07 s, where their box took 2-3 rounds of all views at 0.8-2 s each; stages of 50, 100
+# and 200 views in between (one round each, and one more to stall) took longer than the one
+# more round of all views they saved (12.1-12.7 s against 10.3-10.8 s for the stage).
 TIGHTENING_FIRST_VIEWS = 25
 CAMERA_MODELS = ("square", "free")  # square pixels and zero skew; the paper's general K
 
@@ -115,7 +116,7 @@ class MetricResult:
     K: np.ndarray  # (3, 3) pixels: T^-1 K_normalized
     lower_bound: float
     upper_bound: float
-    nodes: int  # boxes bounded: the full box, then the search over the tightened box
+    nodes: int  # boxes bounded: the full box, the tightening's checks of the gap (all views), then the search
     seconds: float
     solver_seconds: float  # Clarabel's own time (SDPs (26) + relaxations (28))
     certified: bool
@@ -222,19 +223,16 @@ def _calibration_uncertainty(
     return ratio, float(np.max(np.sqrt(np.maximum(variances, 0.0)) / focals(w)))
 
 
-def tightening_ladder(num_views: int, first: int = TIGHTENING_FIRST_VIEWS) -> list[np.ndarray]:
-    """The views of each stage of root bound tightening (module docstring): subsets of first, 2 first, 4 first, ...
-    views, each at most half of ``num_views``, then all of them.
+def tightening_stages(num_views: int, first: int = TIGHTENING_FIRST_VIEWS) -> list[np.ndarray]:
+    """The views of each stage of root bound tightening (module docstring): ``first`` of them when that is at
+    most half of ``num_views``, then all of them.
 
-    Each subset (indices, ascending) is spread evenly over the views' order, the ones a
-    sequence or an orbit visits in turn; the last is every view.  Any choice is valid (it
-    only decides how far a stage shrinks the box).
+    The subset (indices, ascending) is spread evenly over the views' order, the ones a
+    sequence or an orbit visits in turn.  Any choice is valid (it only decides how far
+    its stage shrinks the box).
     """
-    sizes, size = [], first
-    while 2 * size <= num_views:
-        sizes.append(size)
-        size *= 2
-    return [np.unique(np.linspace(0, num_views - 1, k).round().astype(int)) for k in sizes] + [np.arange(num_views)]
+    subsets = [np.unique(np.linspace(0, num_views - 1, first).round().astype(int))] if 2 * first <= num_views else []
+    return subsets + [np.arange(num_views)]
 
 
 def certificate_scope(bounds: IntrinsicsBounds, image_size: tuple[float, float], camera_model: str = "free") -> str:
@@ -361,9 +359,15 @@ def metric_upgrade(
         root = bound(lower, upper)
         tightening_seconds, root_nodes = root.solver_seconds, 1
         # Bound tightening at the root: each round shrinks the box to where (24) can
-        # still be within epsilon of the incumbent; a stage's rounds stop once they stall.
-        for views in tightening_ladder(len(H), TIGHTENING_FIRST_VIEWS):
-            stage = relaxation if len(views) == len(H) else DiacRelaxation(
+        # still be within epsilon of the incumbent; a stage's rounds stop once they stall,
+        # and the last stage's (all views) once relaxation (28) over the box closes the gap:
+        # the search's first node would then certify, and the rounds left only shrink a box
+        # already decided (measured on the 400-view orbit of bench/bench_scale.py: 2 of 6
+        # rounds, 0.56 and 0.97 of the width, for one bound a round).
+        closed = False
+        for views in tightening_stages(len(H), TIGHTENING_FIRST_VIEWS):
+            whole = len(views) == len(H)
+            stage = relaxation if whole else DiacRelaxation(
                 H[views], eps, lifted_equality=lifted_equality, square=square)
             stage_rounds = 0
             while root.lower_bound < math.inf and best[1] is not None and stage_rounds < MAX_TIGHTENING_ROUNDS:
@@ -376,7 +380,11 @@ def metric_upgrade(
                 tightening_history.append(state)
                 if progress is not None:
                     progress(state)
-                if shrink.min() > TIGHTENING_STALL:
+                if whole and max_nodes - root_nodes > 2:  # the search keeps a node to certify in
+                    node = bound(box_lower, box_upper)
+                    tightening_seconds, root_nodes = tightening_seconds + node.solver_seconds, root_nodes + 1
+                    closed = not node.lower_bound < best[0] - epsilon  # inf: no K of the ranges left in the box
+                if closed or shrink.min() > TIGHTENING_STALL:
                     break
     search: BnBResult = branch_and_bound(
         bound,
