@@ -166,7 +166,7 @@ def held_fit(reconstruction: pycolmap.Reconstruction) -> float:
     against fx, fy, cx, cy free), for its RSS only (FIT_BA_FUNCTION_TOLERANCE).  The upgrade
     starts the free fit of the ranges from it: the free fit then converges from poses and
     points already fitted to the certified K (measured on the 200-image orbit of
-    bench/bench_scale.py, the same minimum to 1e-6 px: the held fit 1.85 s, the free fit from
+    bench/bench_scale.py, under load, the same minimum to 1e-6 px: the held fit 1.85 s, the free fit from
     it 2.2 s against 3.5 s from the metric model).
     """
     options = bundle_adjustment_options(refine_intrinsics=False)
