@@ -39,7 +39,6 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.camera_model import (
     BundleAdjustment,
     adjust_in_canonical_gauge,
@@ -159,8 +158,8 @@ def fit_function_tolerance(num_observations: int) -> float:
     return FIT_CHI2_RESOLUTION / (2.0 * max(num_observations, 1))
 
 
-def held_fit(reconstruction: pycolmap.Reconstruction) -> float:
-    """Reprojection RMS (pixels) of the tracks fitted with the intrinsics held: poses and points only, in place.
+def held_fit(reconstruction: pycolmap.Reconstruction) -> None:
+    """The tracks fitted with the intrinsics held: poses and points only, in place.
 
     The smaller of the two nested fits of the ``intrinsics`` check (checks.py: the written K
     against fx, fy, cx, cy free), for its RSS only (FIT_BA_FUNCTION_TOLERANCE).  The upgrade
@@ -172,7 +171,6 @@ def held_fit(reconstruction: pycolmap.Reconstruction) -> float:
     options = bundle_adjustment_options(refine_intrinsics=False)
     options.ceres.solver_options.function_tolerance = FIT_BA_FUNCTION_TOLERANCE
     adjust_in_canonical_gauge(reconstruction, options)
-    return model_reprojection_rms(reconstruction)
 
 
 def ranges_warnings(

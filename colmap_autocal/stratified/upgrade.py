@@ -296,9 +296,11 @@ def least_squares_ranges(
             copy, False, model, first_camera_id=first_camera_id, covariance=False, function_tolerance=tolerance)
 
     held = pycolmap.Reconstruction(reconstruction)
-    rms_held = held_fit(held)
+    held_fit(held)
+    first = fitted(held)
+    rms_held = first[1].rms_before  # the free fit starts at the held fit
     (copy, fit), restart = best_fit(
-        fitted(held), lambda: [(f, fitted(m)) for f, m in restarts()],
+        first, lambda: [(f, fitted(m)) for f, m in restarts()],
         lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
     fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
