@@ -39,7 +39,11 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.stratified.camera_model import BundleAdjustment
+from colmap_autocal.stratified.camera_model import (
+    BundleAdjustment,
+    adjust_in_canonical_gauge,
+    bundle_adjustment_options,
+)
 
 # Confidence of the ranges, jointly for the four intrinsics.
 RANGE_LEVEL = 0.99
@@ -48,6 +52,20 @@ RANGE_LEVEL = 0.99
 # a 99 % range of the image-error fit instead of a 1-sigma figure of (24)).
 MAX_FOCAL_UNCERTAINTY = 0.1
 NAMES = ("fx", "fy", "cx", "cy")
+# Relative cost change at which a bundle adjustment run for its RSS only stops (Ceres'
+# function_tolerance; pycolmap's default 0 runs on to its gradient tolerance): the held fit
+# here and the fit test's copy (checks.py).  The F-tests need the RSS to far better than
+# their resolution: a flag needs an excess of a quarter of the RSS (checks.MATERIAL_MISFIT^2),
+# significance about 1e-3 of it with 10^4-10^5 residuals.  Measured on the 100-image orbit of
+# bench/bench_scale.py: the RMS moved by 3e-7 relative, the adjustment took 17 % less.
+FIT_BA_FUNCTION_TOLERANCE = 1e-6
+# The free fit of the ranges (of a copy: the written model's own bundle adjustment runs to
+# pycolmap's defaults) stops once a step changes chi^2, the cost in units of the noise variance,
+# by less than this: its parameters are then within about sqrt(2 x 1e-3) = 0.045 sigma of where
+# the steps lead along the last one, far inside the ranges' 3.64 sigma.  Measured on the
+# 200-image orbit of bench/bench_scale.py (88,000 observations, tolerance 5.7e-9): K within 2e-4
+# sigma of the fit run to pycolmap's gradient tolerance, in 0.8x the time.
+FIT_CHI2_RESOLUTION = 1e-3
 
 
 @dataclass(frozen=True)
@@ -129,6 +147,30 @@ def intrinsics_ranges(bundle: BundleAdjustment, fit: str, level: float = RANGE_L
     """
     cameras = tuple(camera_ranges(c.camera_id, c.K_after, c.K_std, level) for c in bundle.cameras)
     return IntrinsicsRanges(cameras, level, fit)
+
+
+def fit_function_tolerance(num_observations: int) -> float:
+    """Ceres' function tolerance (relative cost change) worth FIT_CHI2_RESOLUTION of chi^2 for ``num_observations``.
+
+    The cost is half the sum of squares of 2 coordinates per observation, about
+    num_observations sigma^2 at the optimum, and chi^2 = 2 cost / sigma^2.
+    """
+    return FIT_CHI2_RESOLUTION / (2.0 * max(num_observations, 1))
+
+
+def held_fit(reconstruction: pycolmap.Reconstruction) -> None:
+    """The tracks fitted with the intrinsics held: poses and points only, in place.
+
+    The smaller of the two nested fits of the ``intrinsics`` check (checks.py: the written K
+    against fx, fy, cx, cy free), for its RSS only (FIT_BA_FUNCTION_TOLERANCE).  The upgrade
+    starts the free fit of the ranges from it: the free fit then converges from poses and
+    points already fitted to the certified K (measured on the 200-image orbit of
+    bench/bench_scale.py, under load, the same minimum to 1e-6 px: the held fit 1.85 s, the free fit from
+    it 2.2 s against 3.5 s from the metric model).
+    """
+    options = bundle_adjustment_options(refine_intrinsics=False)
+    options.ceres.solver_options.function_tolerance = FIT_BA_FUNCTION_TOLERANCE
+    adjust_in_canonical_gauge(reconstruction, options)
 
 
 def ranges_warnings(
