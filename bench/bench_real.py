@@ -4,12 +4,12 @@
 
 Copies the data set (images/ and truth.json, which the run never reads) to a fresh work
 folder, runs ``colmap-autocal run`` on the copy (the default camera model: square pixels,
-the aspect ratio freed by the likelihood-ratio test), then ``colmap-autocal compare
+the aspect ratio freed by the likelihood-ratio test; two-view tracks dropped), then ``colmap-autocal compare
 --truth --camera-model free`` on the same matches: COLMAP's incremental and global
 mappers' own self-calibration and the free-K model (the paper's five-parameter DIAC, then
 fx, fy apart in the BA) in the same run.  Prints every K against the truth (focal error
 of fx and fy in percent, principal point distance in pixels), the aspect ratio test, the
-affine stage's root lower bound and nodes, the time per stage and the peak memory of
+two-view tracks dropped, the affine stage's root lower bound and nodes, the time per stage and the peak memory of
 each command (max RSS of the child process).  ~4-6 min on 2 shared cores.
 """
 
@@ -112,6 +112,9 @@ def main() -> None:
     print(f"aspect ratio test: F = {test['statistic']:.4g} on ({test['dof']}, {test['dof_residual']}) dof, "
           f"{test['num_residuals']} residuals (RSS {test['rss_square']:.2f} -> {test['rss_free']:.2f} px^2), "
           f"p = {test['p_value']:.3g}: {decision}")
+    tracks = report["tracks"]
+    print(f"tracks: {tracks['points_dropped']} of {tracks['points']} seen in fewer than {tracks['min_track_length']} "
+          f"images dropped ({tracks['observations_dropped']} observations; applied {tracks['applied']})")
     affine, metric = report["affine"], report["metric"]
     root = affine["history"][0] if affine["history"] else [math.nan] * 4
     print(f"affine stage: root lower bound {root[1]:.3g} (upper {root[2]:.3g}), {affine['nodes']} nodes, "

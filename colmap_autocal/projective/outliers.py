@@ -83,18 +83,19 @@ def pixel_scales(observations: Observations) -> np.ndarray:
 
 
 def consistent_subset(
-    inliers: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int
+    inliers: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray, num_images: int, num_points: int,
+    min_track_length: int = MIN_TRACK_LENGTH,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(kept images, kept points, kept observations) indices left by the ``inliers`` mask (k,).
 
-    A track needs MIN_TRACK_LENGTH inlier views, an image MIN_IMAGE_OBSERVATIONS inlier
+    A track needs ``min_track_length`` inlier views, an image MIN_IMAGE_OBSERVATIONS inlier
     observations; dropping one can starve the other, so both are repeated to a fixed point.
     """
     keep = np.asarray(inliers, bool).copy()
     while True:
         track = np.bincount(obs_point[keep], minlength=num_points)
         seen = np.bincount(obs_image[keep], minlength=num_images)
-        starved = keep & ((track[obs_point] < MIN_TRACK_LENGTH) | (seen[obs_image] < MIN_IMAGE_OBSERVATIONS))
+        starved = keep & ((track[obs_point] < min_track_length) | (seen[obs_image] < MIN_IMAGE_OBSERVATIONS))
         if not starved.any():
             return np.flatnonzero(seen > 0), np.flatnonzero(track > 0), np.flatnonzero(keep)
         keep &= ~starved
@@ -121,7 +122,12 @@ def restrict_observations(observations: Observations, rejection: OutlierRejectio
     """The input's tracks without what ``rejection`` dropped, images and points renumbered."""
     if rejection is None or rejection.num_dropped_observations == 0:
         return observations
-    images, points, kept = rejection.kept_images, rejection.kept_points, rejection.kept_observations
+    return subset_observations(observations, rejection.kept_images, rejection.kept_points, rejection.kept_observations)
+
+
+def subset_observations(observations: Observations, images: np.ndarray, points: np.ndarray, kept: np.ndarray
+                        ) -> Observations:
+    """The ``kept`` observations (k',) of the ``images`` (m',) and ``points`` (n',), renumbered."""
     start = observations.projective_start
     return Observations(
         image_ids=observations.image_ids[images],

@@ -97,6 +97,18 @@ def versions() -> dict[str, str]:
     }
 
 
+def _tracks(result) -> dict | None:
+    """The short tracks dropped before the projective stage (projective/tracks.py), None when not recorded."""
+    tracks = result.tracks
+    if tracks is None:
+        return None
+    return {
+        "min_track_length": int(tracks.min_track_length), "points": int(tracks.num_points),
+        "points_dropped": int(tracks.num_points_dropped),
+        "observations_dropped": int(tracks.num_observations_dropped), "applied": bool(tracks.applied),
+    }
+
+
 def _outliers(result) -> dict | None:
     """Counts of the projective stage's outlier rejection (None when it did not run)."""
     rejection = result.outliers
@@ -209,6 +221,7 @@ def upgrade_report(result) -> dict:
         "intrinsics_ranges": ranges_block(result.ranges),
         "observations_behind_cameras": int(result.behind_cameras),
         "outliers": _outliers(result),
+        "tracks": _tracks(result),
         "bundle_adjustment": None
         if bundle is None
         else {

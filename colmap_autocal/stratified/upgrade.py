@@ -20,7 +20,8 @@ track is an outlier).
 Outliers.  The projective stage rejects outlier observations (and the tracks and images
 left too thin by them, :func:`colmap_autocal.projective.outliers.robust_fit`); every
 later stage, and the model written out, uses the tracks it kept.  The result counts
-what was dropped.
+what was dropped.  Before it, tracks seen in two images only are dropped: no residual can
+tell a wrong match along the epipolar line from a right one (projective/tracks.py).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.outliers import OutlierRejection, restrict_observations
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.projective.tracks import MIN_VERIFIED_TRACK_LENGTH, TrackSelection, verified_tracks
 from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
@@ -104,7 +106,9 @@ class UpgradeOptions:
     (the paper's general K in the metric stage, fx and fy in the bundle adjustment).
     ``group_by`` says what the images of one physical camera share
     (:data:`colmap_autocal.stratified.groups.GROUP_BY`; ``single_camera`` makes them all
-    one); ``image_path`` is where the images are, for "exif".
+    one); ``image_path`` is where the images are, for "exif".  Tracks seen in fewer than
+    ``min_track_length`` images are dropped before any stage
+    (:mod:`colmap_autocal.projective.tracks`; 2 keeps every track).
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -127,6 +131,7 @@ class UpgradeOptions:
     camera_model: str = "auto"
     affine_reweight: bool = False  # scale the views at the found plane and search again (_affine_stage)
     strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
+    min_track_length: int = MIN_VERIFIED_TRACK_LENGTH  # shorter tracks cannot be verified (projective/tracks.py)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -141,6 +146,8 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if int(self.min_track_length) < 2:
+            raise AutocalError(f"min_track_length must be at least 2 (a point needs two views), got {self.min_track_length}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,6 +186,7 @@ class UpgradeResult:
     input_path: Path | None = None
     output_path: Path | None = None
     outliers: OutlierRejection | None = None
+    tracks: TrackSelection | None = None  # the unverifiable (short) tracks dropped before the projective stage
     # One per physical camera (COLMAP camera id), the first view's first; ``K`` and
     # ``metric`` above are the first's.  K_written: the written model's K per camera.
     cameras: tuple[GroupCalibration, ...] = ()
@@ -305,10 +313,11 @@ def upgrade_observations(
     for group in camera_groups(observations, options.single_camera, options.group_by, options.image_path):
         options.bounds.resolved(group.image_size)  # impossible ranges for an image fail here, before any numerics
 
+    num_input_observations = len(observations.obs_image)
     clock = time.perf_counter()
+    observations, tracks = verified_tracks(observations, options.min_track_length)
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
-    num_input_observations = len(observations.obs_image)
     rejection = projective.outliers
     if rejection is not None and rejection.num_dropped_observations:
         warnings.append(
@@ -423,6 +432,7 @@ def upgrade_observations(
         warnings=tuple(warnings),
         input_path=observations.source,
         outliers=rejection,
+        tracks=tracks,
         cameras=calibrations,
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
         least_squares=least_squares,
