@@ -1,5 +1,7 @@
 """The final bundle adjustment's camera model: square pixels by default, the aspect ratio freed when the data demand it."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.stats
@@ -107,3 +109,32 @@ def test_affine_reweighting_reaches_a_fixed_point_of_its_own_weights():
     for r in (plain, result):
         assert abs(r.K_certified[0, 0] / 1000 - 1) < 0.01 and np.hypot(*(r.K_certified[:2, 2] - scene.K[:2, 2])) < 10
     assert upgrade_report(result)["affine"]["passes"] == affine.passes
+
+
+def _radially_distorted(observations, K, k1):
+    """``observations`` with the pixels moved by radial distortion x_d = x (1 + k1 |x|^2), x = K^-1 pixel (pinhole)."""
+    focal, centre = np.diag(K)[:2], K[:2, 2]
+    x = (observations.obs_xy - centre) / focal
+    return replace(observations, obs_xy=x * (1.0 + k1 * np.sum(x**2, axis=1, keepdims=True)) * focal + centre)
+
+
+@pytest.mark.parametrize("k1", [-0.02, 0.05])
+def test_radial_distortion_is_not_taken_for_an_aspect_ratio_when_modelled(k1):
+    """Square truth (f 1000, principal point (530, 400)) whose pixels carry radial distortion k1: with the
+    distortion refined (RADIAL against OPENCV, 3 dof) the test keeps square pixels, the fitted k1 is the truth's
+    within 0.01 and the focal within 0.05 %; a fy = 1030 truth with the same distortion is still freed, both
+    focals within 0.15 %.  Without a distortion model the pinhole test is judged against the wrong model: at
+    k1 = -0.02 it freed the aspect ratio of seed 1 (p = 0.006, fx +0.11 %), so the distortion is refined here."""
+    model, scene = wrong_intrinsics_model(VIEWS, 0.1, seed=1, num_points=POINTS, principal_point_true=(530, 400))
+    observations = _radially_distorted(observations_from_reconstruction(model), scene.K, k1)
+    square = upgrade_observations(observations, UpgradeOptions(refine_distortion=True, **FAST))
+    test = square.bundle_adjustment.aspect_test
+    assert test.chosen == "square" and test.dof == 3 and square.bundle_adjustment.camera_model == "RADIAL"
+    assert abs(square.bundle_adjustment.distortion[0] - k1) < 0.01
+    assert _errors(square.K, scene.K)[0] < 5e-4
+    model, scene = wrong_intrinsics_model(VIEWS, 0.1, seed=5, num_points=POINTS, fy_true=1030.0)
+    observations = _radially_distorted(observations_from_reconstruction(model), scene.K, k1)
+    free = upgrade_observations(observations, UpgradeOptions(refine_distortion=True, **FAST))
+    assert free.bundle_adjustment.aspect_test.chosen == "free" and free.bundle_adjustment.camera_model == "OPENCV"
+    e = _errors(free.K, scene.K)
+    assert e[0] < 1.5e-3 and e[1] < 1.5e-3, e
