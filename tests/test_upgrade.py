@@ -14,6 +14,8 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import Observations, observations_from_reconstruction
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.reprojection import model_reprojection_rms
+from colmap_autocal.stratified.groups import modulus_pairs
+from colmap_autocal.stratified.modulus import modulus_residuals, pair_modulus_coefficients
 from colmap_autocal.stratified.upgrade import (
     UpgradeOptions,
     orient_in_front,
@@ -274,3 +276,27 @@ def test_write_json_atomic_writes_strict_json_and_replaces(tmp_path):
     write_json_atomic(path, {"a": 1})
     assert json.loads(path.read_text()) == {"a": 1}
     assert sorted(p.name for p in path.parent.iterdir()) == ["r.json"]
+
+
+def test_every_pair_of_views_in_the_affine_objective_is_certified_and_exact_at_the_true_plane():
+    """UpgradeOptions(modulus_pairs="all"): the affine stage sums (13) over the 45 pairs of 10 views (not the
+    paper's 9 with the first).  Every pair's residual vanishes at the true plane, so noise-free tracks give it
+    and the true K; on 0.1 % noise (seed 5) both stages certify and K is within 0.5 % and 8 px (8 seeds: mean
+    focal 0.17 % against 0.15 % with the paper's pairs, principal point 3.5 against 4.7 px); the report names
+    the pairs; an unknown choice is refused."""
+    model, scene = wrong_intrinsics_model(10, 0.0, seed=5, num_points=150, principal_point_true=(530, 400))
+    result = upgrade_observations(observations_from_reconstruction(model), UpgradeOptions(modulus_pairs="all"))
+    pairs = modulus_pairs((result.cameras[0].group,), "all")
+    assert pairs.shape == (45, 2) and np.all(pairs[:, 0] < pairs[:, 1])
+    coefficients = pair_modulus_coefficients(result.projective.cameras, pairs)
+    p = result.affine.plane_at_infinity[:3] / result.affine.plane_at_infinity[3]
+    assert np.max(np.abs(modulus_residuals(coefficients, p))) < 1e-6
+    np.testing.assert_allclose(result.K_certified, scene.K, atol=1e-3 * 1000)
+    model, scene = wrong_intrinsics_model(10, 0.1, seed=5, num_points=150, principal_point_true=(530, 400))
+    result = upgrade_observations(observations_from_reconstruction(model), UpgradeOptions(modulus_pairs="all"))
+    assert result.affine.certified and result.metric.certified
+    K = result.K_certified
+    assert abs(K[0, 0] / scene.K[0, 0] - 1) < 5e-3 and np.hypot(*(K[:2, 2] - scene.K[:2, 2])) < 8.0
+    assert upgrade_report(result)["affine"]["modulus_pairs"] == "all"
+    with pytest.raises(AutocalError, match="modulus_pairs"):
+        UpgradeOptions(modulus_pairs="some")

@@ -181,6 +181,7 @@ def upgrade_report(result) -> dict:
     """The JSON-ready report of an :class:`~colmap_autocal.stratified.upgrade.UpgradeResult`."""
     options = result.options
     affine = _stage(result.affine, options.affine_epsilon)
+    affine["modulus_pairs"] = options.modulus_pairs  # the view pairs of the objective its certificate is for
     affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
     affine["frames_searched"] = len(result.affine.frame_searches)
     affine["view_scaling"] = result.affine.view_scaling

@@ -45,6 +45,7 @@ MIN_GROUP_VIEWS = 3
 # What images of one physical camera share (``group_by``): the COLMAP camera id, the image name's folder,
 # the image size, or the EXIF camera (make, model, focal length) and size.
 GROUP_BY = ("camera", "folder", "size", "exif")
+MODULUS_PAIRS = ("first", "all")  # the view pairs of the affine stage's objective (modulus_pairs)
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,11 +144,22 @@ def camera_groups(
     return tuple(groups)
 
 
-def modulus_pairs(groups: tuple[CameraGroup, ...]) -> np.ndarray | None:
-    """(M, 2) pairs (r_g, j) of views within each group, j != r_g; None for one group (the paper's (13))."""
-    if len(groups) == 1:
+def modulus_pairs(groups: tuple[CameraGroup, ...], which: str = "first") -> np.ndarray | None:
+    """(M, 2) pairs of views of one group whose modulus constraints (13) the affine stage sums.
+
+    ``which`` "first": (r_g, j) for each group's first view r_g and j != r_g, None for one
+    group (the paper's (13), every view against the first); "all": every pair (i, j), i < j,
+    within each group, M = sum m_g (m_g - 1) / 2 (the constraint holds for any two views of
+    one camera, H_j H_i^-1 ~ K R_j R_i^T K^-1; no view's noise enters every residual).
+    """
+    if which not in MODULUS_PAIRS:
+        raise AutocalError(f"modulus pairs must be one of {', '.join(MODULUS_PAIRS)}, got {which!r}")
+    if which == "all":
+        pairs = [(int(i), int(j)) for g in groups for a, i in enumerate(g.views) for j in g.views[a + 1:]]
+    elif len(groups) == 1:
         return None
-    pairs = [(int(g.views[0]), int(j)) for g in groups for j in g.views[1:]]
+    else:
+        pairs = [(int(g.views[0]), int(j)) for g in groups for j in g.views[1:]]
     if len(pairs) < 3:
         raise AutocalError(
             f"the affine upgrade needs at least 3 pairs of views of one camera (3 modulus constraints for the "

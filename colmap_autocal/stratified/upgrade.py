@@ -56,6 +56,7 @@ from colmap_autocal.stratified.camera_model import (
 from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
 from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
 from colmap_autocal.stratified.groups import (
+    MODULUS_PAIRS,
     GroupCalibration,
     calibrate_groups,
     camera_groups,
@@ -108,7 +109,11 @@ class UpgradeOptions:
     (:data:`colmap_autocal.stratified.groups.GROUP_BY`; ``single_camera`` makes them all
     one); ``image_path`` is where the images are, for "exif".  Tracks seen in fewer than
     ``min_track_length`` images are dropped before any stage
-    (:mod:`colmap_autocal.projective.tracks`; 2 keeps every track).
+    (:mod:`colmap_autocal.projective.tracks`; 2 keeps every track).  ``modulus_pairs``
+    "all" sums the affine stage's modulus constraints over every pair of views of one
+    camera instead of the paper's pairs with the first view
+    (:func:`colmap_autocal.stratified.groups.modulus_pairs`); the certificate is then for
+    that objective.
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -132,6 +137,7 @@ class UpgradeOptions:
     affine_reweight: bool = False  # scale the views at the found plane and search again (_affine_stage)
     strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
     min_track_length: int = MIN_VERIFIED_TRACK_LENGTH  # shorter tracks cannot be verified (projective/tracks.py)
+    modulus_pairs: str = "first"  # the affine objective's view pairs: the paper's, or "all" (groups.modulus_pairs)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -146,6 +152,8 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.modulus_pairs not in MODULUS_PAIRS:
+            raise AutocalError(f"modulus_pairs must be one of {', '.join(MODULUS_PAIRS)}, got {self.modulus_pairs!r}")
         if int(self.min_track_length) < 2:
             raise AutocalError(f"min_track_length must be at least 2 (a point needs two views), got {self.min_track_length}")
 
@@ -333,7 +341,7 @@ def upgrade_observations(
     frames = _chirality_frames(projective, options)
     stage_seconds["chirality"] = time.perf_counter() - clock
 
-    affine = _affine_stage(projective, frames, options, modulus_pairs(groups), progress)
+    affine = _affine_stage(projective, frames, options, modulus_pairs(groups, options.modulus_pairs), progress)
     stage_seconds["affine"] = affine.seconds
     if not affine.certified:  # affine_upgrade has logged it already
         warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
