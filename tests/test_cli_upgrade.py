@@ -161,3 +161,16 @@ def test_progress_is_silent_when_not_a_terminal():
         progress("affine", state)
     progress.close()
     assert stream.getvalue() == ""
+
+
+def test_modulus_pairs_all_from_the_command_line(scene_folder, capsys):
+    """--modulus-pairs all: the affine objective over every pair of the 10 views, certified, the true K (noise-free
+    tracks: every pair's residual vanishes at the true plane), and the report names the pairs."""
+    root, binary, _, scene = scene_folder
+    output, report_path = root / "pairs" / "sparse", root / "pairs" / "report.json"
+    code = main(["upgrade", str(binary), str(output), "--report", str(report_path), "--modulus-pairs", "all"])
+    assert code == 0, capsys.readouterr().err
+    report = json.loads(report_path.read_text())
+    assert report["affine"]["modulus_pairs"] == "all" and report["options"]["modulus_pairs"] == "all"
+    assert report["affine"]["certified"] and report["metric"]["certified"]
+    assert np.max(np.abs(np.array(report["K"]) - scene.K)) / scene.K[0, 0] < 1e-5

@@ -15,7 +15,7 @@ from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.camera_model import CAMERA_MODELS
-from colmap_autocal.stratified.groups import GROUP_BY
+from colmap_autocal.stratified.groups import GROUP_BY, MODULUS_PAIRS
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, RANGE_LEVEL
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
@@ -85,6 +85,11 @@ def add_search_arguments(parser: argparse.ArgumentParser) -> None:
         "--camera-model", choices=CAMERA_MODELS, default="auto",
         help="auto (default): square pixels and zero skew, the aspect ratio freed in the bundle adjustment when a "
         "likelihood-ratio test demands it; square: never freed; free: fx, fy, cx, cy and skew (the paper's K)",
+    )
+    parser.add_argument(
+        "--modulus-pairs", choices=MODULUS_PAIRS, default="first",
+        help="the affine stage's objective (13) over each view against the first (default, the paper's) or over "
+        "every pair of views of one camera (all: more accurate planes on real photos, pairs grow as views^2)",
     )
     parser.add_argument("--max-nodes", type=int, metavar="N", help="node limit of each stage (default 20000)")
     parser.add_argument("--max-seconds", type=float, metavar="S", help="time limit of each stage (default 120)")
@@ -167,6 +172,7 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
         image_path=Path(args.image_path) if getattr(args, "image_path", None) else None,
         text=args.text,
         camera_model=args.camera_model,
+        modulus_pairs=args.modulus_pairs,
         strict=getattr(args, "strict", False),  # compare has no --strict: it reports, it writes no model
         **limits,
     )
