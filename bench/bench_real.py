@@ -4,13 +4,14 @@
 
 Copies the data set (images/ and truth.json, which the run never reads) to a fresh work
 folder, runs ``colmap-autocal run`` on the copy (the default camera model: square pixels,
-the aspect ratio freed by the likelihood-ratio test; two-view tracks dropped), then ``colmap-autocal compare
+the aspect ratio freed by the likelihood-ratio test; two-view tracks dropped), ``colmap-autocal
+upgrade --modulus-pairs all`` on the COLMAP model that run made, then ``colmap-autocal compare
 --truth --camera-model free`` on the same matches: COLMAP's incremental and global
 mappers' own self-calibration and the free-K model (the paper's five-parameter DIAC, then
 fx, fy apart in the BA) in the same run.  Prints every K against the truth (focal error
 of fx and fy in percent, principal point distance in pixels), the aspect ratio test, the
 two-view tracks dropped, the affine stage's root lower bound and nodes, the time per stage and the peak memory of
-each command (max RSS of the child process).  ~4-6 min on 2 shared cores.
+each command (max RSS of the child process).  ~6-10 min on 2 shared cores.
 """
 
 from __future__ import annotations
@@ -82,6 +83,12 @@ def main() -> None:
 
     run_seconds, run_memory = command(["run", str(scene)], work / "run.log")
     report = json.loads((scene / "autocal" / "report.json").read_text())
+    # The same COLMAP model with the affine objective over every pair of views (--modulus-pairs all).
+    colmap_model = scene / "autocal" / "colmap" / "incremental" / "sparse" / "0"
+    pairs_report_path = work / "all_pairs.json"
+    pairs_seconds, _ = command(["upgrade", str(colmap_model), str(work / "all_pairs"), "--bundle-adjust",
+                                "--modulus-pairs", "all", "--report", str(pairs_report_path)], work / "all_pairs.log")
+    pairs_report = json.loads(pairs_report_path.read_text())
     compare_seconds, peak_memory = command(
         ["compare", str(scene), "--truth", str(truth_path), "--camera-model", "free"], work / "compare.log"
     )
@@ -96,6 +103,8 @@ def main() -> None:
         (f"auto (default), final ({bundle['camera_model']})", report["K"], "final"),
         ("square pixels, final (SIMPLE_PINHOLE)", test["K_square"], "final"),
         ("free, final (PINHOLE)", test["K_free"], "final"),
+        ("all view pairs, certified, before BA", pairs_report["K_certified"], "certified"),
+        ("all view pairs, final", pairs_report["K"], "final"),
     ]
     for method, label, kind in (("colmap_autocal_certified", "free K, certified, before BA", "certified"),
                                 ("colmap_autocal", "free K, final (compare run)", "final"),
@@ -121,6 +130,10 @@ def main() -> None:
           f"{affine['seconds']:.2f} s, certified {affine['certified']}, gap {affine['gap']:.3g}")
     print(f"metric stage ({metric.get('camera_model', '?')}): {metric['nodes']} nodes, {metric['seconds']:.2f} s, "
           f"certified {metric['certified']}; scope: {metric['scope']}")
+    pairs_affine = pairs_report["affine"]
+    print(f"all view pairs: affine stage {pairs_affine['nodes']} nodes, {pairs_affine['seconds']:.2f} s ("
+          f"{pairs_affine['seconds'] / max(affine['seconds'], 1e-9):.2f}x the paper's pairs), certified "
+          f"{pairs_affine['certified']}, metric certified {pairs_report['metric']['certified']}; upgrade {pairs_seconds:.1f} s")
     stages = ", ".join(f"{k} {v:.1f}" for k, v in report["stage_seconds"].items())
     scene_stages = ", ".join(f"{k} {v:.1f}" for k, v in report.get("scene_stage_seconds", {}).items())
     print(f"time: run {run_seconds:.1f} s ({scene_stages}; upgrade stages: {stages}); compare {compare_seconds:.1f} s")
