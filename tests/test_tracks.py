@@ -48,6 +48,9 @@ def test_an_image_that_only_two_view_tracks_hold_keeps_them():
     thin = replace(obs, obs_image=obs.obs_image[~drop], obs_point=obs.obs_point[~drop], obs_xy=obs.obs_xy[~drop])
     kept, selection = verified_tracks(thin)
     assert kept is thin and not selection.applied and selection.num_points_dropped == 0
+    result = upgrade_observations(thin, UpgradeOptions(affine_max_seconds=10.0, metric_max_seconds=5.0))
+    assert not result.tracks.applied and result.num_points == 40
+    assert any("cannot be verified" in w for w in result.warnings)
     with pytest.raises(AutocalError, match="min_track_length"):
         UpgradeOptions(min_track_length=1)
 

@@ -324,6 +324,9 @@ def upgrade_observations(
     num_input_observations = len(observations.obs_image)
     clock = time.perf_counter()
     observations, tracks = verified_tracks(observations, options.min_track_length)
+    if not tracks.applied:  # verified_tracks has logged it already
+        warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
+                        "verified): without them an image would lose its pose")
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
     rejection = projective.outliers
