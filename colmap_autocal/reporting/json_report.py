@@ -97,6 +97,18 @@ def versions() -> dict[str, str]:
     }
 
 
+def _tracks(result) -> dict | None:
+    """The short tracks dropped before the projective stage (projective/tracks.py), None when not recorded."""
+    tracks = result.tracks
+    if tracks is None:
+        return None
+    return {
+        "min_track_length": int(tracks.min_track_length), "points": int(tracks.num_points),
+        "points_dropped": int(tracks.num_points_dropped),
+        "observations_dropped": int(tracks.num_observations_dropped), "applied": bool(tracks.applied),
+    }
+
+
 def _outliers(result) -> dict | None:
     """Counts of the projective stage's outlier rejection (None when it did not run)."""
     rejection = result.outliers
@@ -169,6 +181,7 @@ def upgrade_report(result) -> dict:
     """The JSON-ready report of an :class:`~colmap_autocal.stratified.upgrade.UpgradeResult`."""
     options = result.options
     affine = _stage(result.affine, options.affine_epsilon)
+    affine["modulus_pairs"] = options.modulus_pairs  # the view pairs of the objective its certificate is for
     affine["plane_at_infinity_projective"] = jsonable(result.plane_at_infinity_projective)
     affine["frames_searched"] = len(result.affine.frame_searches)
     affine["view_scaling"] = result.affine.view_scaling
@@ -210,6 +223,7 @@ def upgrade_report(result) -> dict:
         "intrinsics_ranges": ranges_block(result.ranges),
         "observations_behind_cameras": int(result.behind_cameras),
         "outliers": _outliers(result),
+        "tracks": _tracks(result),
         "bundle_adjustment": None
         if bundle is None
         else {

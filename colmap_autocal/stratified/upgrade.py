@@ -20,7 +20,8 @@ track is an outlier).
 Outliers.  The projective stage rejects outlier observations (and the tracks and images
 left too thin by them, :func:`colmap_autocal.projective.outliers.robust_fit`); every
 later stage, and the model written out, uses the tracks it kept.  The result counts
-what was dropped.
+what was dropped.  Before it, tracks seen in two images only are dropped: no residual can
+tell a wrong match along the epipolar line from a right one (projective/tracks.py).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.projective.outliers import OutlierRejection, restrict_observations
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
+from colmap_autocal.projective.tracks import MIN_VERIFIED_TRACK_LENGTH, TrackSelection, verified_tracks
 from colmap_autocal.reporting.json_report import model_files
 from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
@@ -54,6 +56,7 @@ from colmap_autocal.stratified.camera_model import (
 from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
 from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
 from colmap_autocal.stratified.groups import (
+    MODULUS_PAIRS,
     GroupCalibration,
     calibrate_groups,
     camera_groups,
@@ -110,7 +113,13 @@ class UpgradeOptions:
     (the paper's general K in the metric stage, fx and fy in the bundle adjustment).
     ``group_by`` says what the images of one physical camera share
     (:data:`colmap_autocal.stratified.groups.GROUP_BY`; ``single_camera`` makes them all
-    one); ``image_path`` is where the images are, for "exif".
+    one); ``image_path`` is where the images are, for "exif".  Tracks seen in fewer than
+    ``min_track_length`` images are dropped before any stage
+    (:mod:`colmap_autocal.projective.tracks`; 2 keeps every track).  ``modulus_pairs``
+    "all" sums the affine stage's modulus constraints over every pair of views of one
+    camera instead of the paper's pairs with the first view
+    (:func:`colmap_autocal.stratified.groups.modulus_pairs`); the certificate is then for
+    that objective.
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -133,6 +142,8 @@ class UpgradeOptions:
     camera_model: str = "auto"
     affine_reweight: bool = False  # scale the views at the found plane and search again (_affine_stage)
     strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
+    min_track_length: int = MIN_VERIFIED_TRACK_LENGTH  # shorter tracks cannot be verified (projective/tracks.py)
+    modulus_pairs: str = "first"  # the affine objective's view pairs: the paper's, or "all" (groups.modulus_pairs)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -147,6 +158,10 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.modulus_pairs not in MODULUS_PAIRS:
+            raise AutocalError(f"modulus_pairs must be one of {', '.join(MODULUS_PAIRS)}, got {self.modulus_pairs!r}")
+        if int(self.min_track_length) < 2:
+            raise AutocalError(f"min_track_length must be at least 2 (a point needs two views), got {self.min_track_length}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,6 +200,7 @@ class UpgradeResult:
     input_path: Path | None = None
     output_path: Path | None = None
     outliers: OutlierRejection | None = None
+    tracks: TrackSelection | None = None  # the unverifiable (short) tracks dropped before the projective stage
     # One per physical camera (COLMAP camera id), the first view's first; ``K`` and
     # ``metric`` above are the first's.  K_written: the written model's K per camera.
     cameras: tuple[GroupCalibration, ...] = ()
@@ -325,10 +341,14 @@ def upgrade_observations(
     for group in camera_groups(observations, options.single_camera, options.group_by, options.image_path):
         options.bounds.resolved(group.image_size)  # impossible ranges for an image fail here, before any numerics
 
+    num_input_observations = len(observations.obs_image)
     clock = time.perf_counter()
+    observations, tracks = verified_tracks(observations, options.min_track_length)
+    if not tracks.applied:  # verified_tracks has logged it already
+        warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
+                        "verified): without them an image would lose its pose")
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
-    num_input_observations = len(observations.obs_image)
     rejection = projective.outliers
     if rejection is not None and rejection.num_dropped_observations:
         warnings.append(
@@ -344,7 +364,7 @@ def upgrade_observations(
     frames = _chirality_frames(projective, options)
     stage_seconds["chirality"] = time.perf_counter() - clock
 
-    affine = _affine_stage(projective, frames, options, modulus_pairs(groups), progress)
+    affine = _affine_stage(projective, frames, options, modulus_pairs(groups, options.modulus_pairs), progress)
     stage_seconds["affine"] = affine.seconds
     if not affine.certified:  # affine_upgrade has logged it already
         warnings.append(f"affine stage not certified ({affine.stop_reason}): gap {affine.gap:.3g}")
@@ -443,6 +463,7 @@ def upgrade_observations(
         warnings=tuple(warnings),
         input_path=observations.source,
         outliers=rejection,
+        tracks=tracks,
         cameras=calibrations,
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
         least_squares=least_squares,
