@@ -26,11 +26,15 @@ Weak calibration.  When the focal range is wider than +-MAX_FOCAL_UNCERTAINTY of
 focal length (or the covariance is singular: no finite range), the tracks do not fix
 K; the upgrade writes its best model with these ranges and a warning
 (``UpgradeOptions.strict``: an error instead).
+
+The fit itself (:func:`least_squares_ranges`): the written model's bundle adjustment when
+it ran, else one of a copy, held then free, or the better fit of a restart.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,8 +46,12 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.stratified.camera_model import (
     BundleAdjustment,
     adjust_in_canonical_gauge,
+    bundle_adjust_model,
     bundle_adjustment_options,
+    with_uncertainty,
 )
+from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.restarts import Restart, best_fit, fit_rms, inside_bounds
 
 # Confidence of the ranges, jointly for the four intrinsics.
 RANGE_LEVEL = 0.99
@@ -195,3 +203,40 @@ def ranges_warnings(
             + "; ".join(c.text() for c in outside) + "): --bundle-adjust writes the fitted K"
         )
     return lines
+
+
+def least_squares_ranges(
+    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, model: str,
+    bounds: IntrinsicsBounds | None, first_camera_id: int,
+    restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]], sizes: dict[int, tuple[int, int]],
+) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
+    """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
+    from, and the RMS of the fit with the written K held (None with ``bundle``).
+
+    The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
+    started from the written (certified) K in the metric stage's camera ``model`` ("square" or
+    "free"), kept inside ``bounds`` (the search region, IntrinsicsBounds), or the
+    better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
+    their start fx); ``reconstruction`` is left as it is then.  The copy is first fitted with
+    its K held (:func:`held_fit`, which the intrinsics check
+    needs anyway), and the free fit goes on from there, to a chi^2 resolution
+    (:func:`fit_function_tolerance`).
+    """
+    if bundle is not None:
+        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
+    tolerance = fit_function_tolerance(reconstruction.compute_num_observations())
+
+    def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
+        return copy, bundle_adjust_model(
+            copy, False, model, first_camera_id=first_camera_id, covariance=False, function_tolerance=tolerance)
+
+    held = pycolmap.Reconstruction(reconstruction)
+    held_fit(held)
+    first = fitted(held)
+    rms_held = first[1].rms_before  # the free fit starts at the held fit
+    (copy, fit), restart = best_fit(
+        first, lambda: [(f, fitted(m)) for f, m in restarts()],
+        lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], bounds, sizes), lambda fit: fit[1].K_after)
+    fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
+    start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
+    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart, rms_held

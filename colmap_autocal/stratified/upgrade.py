@@ -51,7 +51,6 @@ from colmap_autocal.stratified.camera_model import (
     CAMERA_MODELS,
     BundleAdjustment,
     final_bundle_adjustment,
-    with_uncertainty,
 )
 from colmap_autocal.stratified.camera_model import bundle_adjust_model as bundle_adjust_model  # re-exported
 from colmap_autocal.stratified.camera_model import bundle_adjustment_options as bundle_adjustment_options
@@ -69,15 +68,8 @@ from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
-from colmap_autocal.stratified.ranges import (
-    IntrinsicsRanges,
-    fit_function_tolerance,
-    held_fit,
-    intrinsics_ranges,
-    ranges_warnings,
-)
+from colmap_autocal.stratified.ranges import IntrinsicsRanges, least_squares_ranges, ranges_warnings
 from colmap_autocal.stratified.restarts import (
-    Restart,
     align_to_input,
     best_fit,
     fit_rms,
@@ -285,44 +277,6 @@ def metric_camera_model(camera_model: str) -> str:
     return "free" if camera_model == "free" else "square"
 
 
-def least_squares_ranges(
-    reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, options: UpgradeOptions,
-    first_camera_id: int, restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]],
-    sizes: dict[int, tuple[int, int]],
-) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
-    """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
-    from, and the RMS of the fit with the written K held (None with ``bundle``).
-
-    The written model's own bundle adjustment when it ran (``bundle``), else one of a copy
-    started from the written (certified) K in the metric stage's camera model, or the
-    better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
-    their start fx); ``reconstruction`` is left as it is then.  The copy is first fitted with
-    its K held (:func:`colmap_autocal.stratified.ranges.held_fit`, which the intrinsics check
-    needs anyway), and the free fit goes on from there, to a chi^2 resolution
-    (:func:`colmap_autocal.stratified.ranges.fit_function_tolerance`).
-    """
-    if bundle is not None:
-        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
-    model = metric_camera_model(options.camera_model)
-
-    tolerance = fit_function_tolerance(reconstruction.compute_num_observations())
-
-    def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
-        return copy, bundle_adjust_model(
-            copy, False, model, first_camera_id=first_camera_id, covariance=False, function_tolerance=tolerance)
-
-    held = pycolmap.Reconstruction(reconstruction)
-    held_fit(held)
-    first = fitted(held)
-    rms_held = first[1].rms_before  # the free fit starts at the held fit
-    (copy, fit), restart = best_fit(
-        first, lambda: [(f, fitted(m)) for f, m in restarts()],
-        lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], options.bounds, sizes), lambda fit: fit[1].K_after)
-    fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
-    start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
-    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart, rms_held
-
-
 def upgrade_observations(
     observations: Observations,
     options: UpgradeOptions = UpgradeOptions(),
@@ -427,7 +381,8 @@ def upgrade_observations(
     K_final = reconstruction.camera(groups[0].camera_id).calibration_matrix()
     clock = time.perf_counter()
     least_squares, ranges, copy_restart, rms_held = least_squares_ranges(
-        reconstruction, bundle, options, groups[0].camera_id, restart_models, sizes)
+        reconstruction, bundle, metric_camera_model(options.camera_model), options.bounds, groups[0].camera_id,
+        restart_models, sizes)
     restart = copy_restart or restart  # one of them is None: the copy's fit runs without bundle adjustment only
     if restart is not None and not np.all(ranges.cameras[0].contains(restart.K_certified_start)):  # the start mattered
         warnings.append(restart.message(written=bundle is not None))
