@@ -48,6 +48,12 @@ _TIGHTEN_ROUNDS = 4
 RELAXATIONS = ("residual", "paper")
 
 
+def _volume_ratio(lower: np.ndarray, upper: np.ndarray, new_lower: np.ndarray, new_upper: np.ndarray) -> float:
+    """Volume of the box (new_lower, new_upper) over that of (lower, upper) (3,); flat edges count 1."""
+    old_width = upper - lower
+    return float(np.prod((new_upper - new_lower) / np.where(old_width > 0, old_width, 1.0)))
+
+
 class FrameProblem:
     """The modulus problem in one quasi-affine frame: the ``bound`` of the search."""
 
@@ -80,6 +86,7 @@ class FrameProblem:
             self.residual = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign)
             self.residual_cap = ResidualRelaxation(self.forms, frame.H_qa, self.facets, self.d_sign, cap=True)
         self.best_value = math.inf  # best objective seen by bound(), to decide when to refine
+        self._fallback_boxes: list[tuple[np.ndarray, np.ndarray, int]] = []  # see _may_fall_back
 
     def _term_bounds(self, vertices: np.ndarray | None) -> TermBounds | None:
         """Bounds of a_j, b_j, c_j, d over the region with these vertices (None: empty region)."""
@@ -122,13 +129,55 @@ class FrameProblem:
         solution = self.relaxation.solve(lower, upper, bounds)
         return solution.lower_bound, solution.v, solution.solver_seconds, bounds
 
-    def _tighten(self, lower: np.ndarray, upper: np.ndarray, data, cap: float):
+    def _tighten(self, lower: np.ndarray, upper: np.ndarray, data, cap: float, fall_back: bool = False):
         """A box around {v in the box: the relaxation of ``data`` holds with objective <= cap}, or None if empty.
 
-        Returns (lower, upper, solver seconds).
+        Returns (lower, upper, solver seconds, whether (21)'s tightening followed and paid).
+        With ``fall_back``, a whole-residual round that gains little (volume ratio above
+        ``_TIGHTEN_VOLUME``) is followed by (21)'s tightening of the box it left: on wide
+        boxes whose Taylor remainders void most of its rows (21) narrows far more (the
+        400-view orbit's root: volume 0.94 against 0.26).  Each box keeps every point of
+        objective <= cap, so the nested result does too.
         """
         if not isinstance(data, ResidualBox):
-            return self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
+            result = self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
+            return None if result is None else (*result, False)
+        result = self._tighten_residual(lower, upper, data, cap)
+        if result is None or not fall_back or _volume_ratio(lower, upper, result[0], result[1]) <= _TIGHTEN_VOLUME:
+            return None if result is None else (*result, False)
+        new_lower, new_upper, seconds = result
+        bounds = self.bounds(new_lower, new_upper)
+        if bounds is None:
+            return None
+        result = self.cap_relaxation.tighten(new_lower, new_upper, bounds, cap, self.bounds)
+        if result is None:
+            return None
+        paid = _volume_ratio(new_lower, new_upper, result[0], result[1]) <= _TIGHTEN_VOLUME
+        return result[0], result[1], seconds + result[2], paid
+
+    def _may_fall_back(self, lower: np.ndarray, upper: np.ndarray) -> bool:
+        """Whether this node tries (21)'s tightening after a whole-residual round that gains little.
+
+        At the root, and at the children of every node where that fallback paid: those
+        nodes' boxes are kept in ``_fallback_boxes`` with the count of their children
+        (the search bisects each kept box once, into two children evaluated before any
+        grandchild).  Where the residual relaxation's tightening beats (21)'s (narrow
+        lenses: 108 of 109 rounds on robot_arm's model) the fallback costs 6 solves a
+        node for nothing, so a branch stops trying it once it did not pay.
+        """
+        if np.array_equal(lower, self.lower) and np.array_equal(upper, self.upper):
+            return True
+        for k, (lo, up, children) in enumerate(self._fallback_boxes):
+            if np.all(lower >= lo) and np.all(upper <= up):
+                if children == 1:
+                    del self._fallback_boxes[k]
+                else:
+                    self._fallback_boxes[k] = (lo, up, children - 1)
+                return True
+        return False
+
+    def _tighten_residual(self, lower: np.ndarray, upper: np.ndarray, data: ResidualBox, cap: float):
+        """The whole-residual relaxation's tightening: (lower, upper, solver seconds) or None if empty."""
         # One axis at a time, the relaxation rebuilt on the narrowed box in between (its
         # ranges and Taylor remainders shrink with it), as (21)'s tightening does.
         lower, upper, seconds = lower.copy(), upper.copy(), 0.0
@@ -243,18 +292,19 @@ class FrameProblem:
         best_point, best_value = self.candidate(v, lower, upper)
         box_lower, box_upper = lower, upper
         cap = math.inf
+        fall_back, paid = self.residual is not None and self._may_fall_back(lower, upper), False
         for _ in range(_TIGHTEN_ROUNDS if self.tighten else 0):
             if not (math.isfinite(self.best_value) and lower_bound < self.best_value - self.tolerance):
                 break
             cap = self.best_value
-            tightened = self._tighten(box_lower, box_upper, data, cap)
+            tightened = self._tighten(box_lower, box_upper, data, cap, fall_back)
             if tightened is None:
                 lower_bound = max(lower_bound, cap)
                 break
-            new_lower, new_upper, tighten_seconds = tightened
+            new_lower, new_upper, tighten_seconds, fell_back = tightened
+            paid = paid or fell_back
             seconds += tighten_seconds
-            old_width, new_width = box_upper - box_lower, new_upper - new_lower
-            ratio = float(np.prod(new_width / np.where(old_width > 0, old_width, 1.0)))
+            ratio = _volume_ratio(box_lower, box_upper, new_lower, new_upper)
             box_lower, box_upper = new_lower, new_upper
             if ratio > _TIGHTEN_VOLUME:
                 break  # little gained: the bound of the larger box stands
@@ -269,6 +319,8 @@ class FrameProblem:
             point, value = self.candidate(v, box_lower, box_upper)
             if value < best_value:
                 best_point, best_value = point, value
+        if paid:
+            self._fallback_boxes.append((box_lower.copy(), box_upper.copy(), 2))
         return NodeBound(
             lower_bound=min(lower_bound, cap),
             point=best_point,
