@@ -19,6 +19,7 @@ from colmap_autocal.projective.reconstruction import projective_reconstruction
 from colmap_autocal.stratified import affine as AF
 from colmap_autocal.stratified import modulus as MO
 from colmap_autocal.stratified import residual_relaxation as RR
+from colmap_autocal.stratified.frame_problem import _volume_ratio
 from colmap_autocal.stratified.polytope import region_vertices
 from colmap_autocal.testing.sample_models import sample_scene_model
 from colmap_autocal.testing.synthetic import random_scene
@@ -171,3 +172,29 @@ def test_it_lifts_where_the_papers_relaxation_stays_at_zero(narrow):
     assert residual <= value + 1e-12
     assert residual >= 0.5 * value
     assert paper <= 0.1 * value
+
+
+def test_the_fallback_to_papers_tightening_keeps_every_point_below_the_cap(wide):
+    """A whole-residual round that gains little, followed by (21)'s tightening: the nested box still holds the sublevel set."""
+    problem = wide
+    rng = np.random.default_rng(1)
+    narrowed = 0
+    for fraction in (0.1, 0.3):
+        for _ in range(4):
+            lower, upper = _box_around(problem, rng.uniform(problem.lower, problem.upper), fraction)
+            vertices = region_vertices(problem.facets, lower, upper)
+            box = None if vertices is None else problem.residual_cap.prepare(vertices, lower, upper)
+            if box is None:
+                continue
+            _, feasible, values = _sampled_minimum(problem, lower, upper, rng, count=2000)
+            if len(values) == 0:
+                continue
+            cap = float(np.quantile(values, 0.2))
+            plain = problem._tighten(lower, upper, box, cap)
+            nested = problem._tighten(lower, upper, box, cap, fall_back=True)
+            assert plain is not None and nested is not None
+            kept = feasible[values <= cap]
+            assert np.all(kept >= nested[0] - 1e-12) and np.all(kept <= nested[1] + 1e-12)
+            assert np.all(nested[0] >= plain[0]) and np.all(nested[1] <= plain[1])
+            narrowed += _volume_ratio(lower, upper, *nested[:2]) < _volume_ratio(lower, upper, *plain[:2])
+    assert narrowed >= 1  # the fallback ran on a round the residual relaxation left wide, and narrowed it
