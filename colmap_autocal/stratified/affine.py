@@ -152,15 +152,17 @@ class AffineResult:
         }
 
 
-def reference_plane(frame: QuasiAffineFrame) -> np.ndarray:
+def reference_plane(frame: QuasiAffineFrame, facets: np.ndarray | None = None) -> np.ndarray:
     """(p, 1) of the Chebyshev centre of the frame's chirality polytope (in its box).
 
     A plane deep inside the region, known before the search (for :func:`scale_views`).
     The frame is checked first as :class:`FrameProblem` does (non-empty polytope, d of
-    one sign), so a bad frame gets the same message.
+    one sign), so a bad frame gets the same message.  ``facets``: the frame's
+    :func:`facet_rows` when the caller has them (0.5 s at 400 views, 32,400 rows).
     """
     lower, upper = np.asarray(frame.box_lower, float), np.asarray(frame.box_upper, float)
-    facets = facet_rows(frame.inequalities, lower, upper)
+    if facets is None:
+        facets = facet_rows(frame.inequalities, lower, upper)
     d_sign(np.asarray(frame.H_qa, float)[:, 3], facets, lower, upper)
     centre, _ = chebyshev_centre(np.vstack([box_planes(lower, upper), facets]))
     return plane_from_v(frame.H_qa, centre)
@@ -218,13 +220,18 @@ def affine_upgrade(
         coefficients = modulus_coefficients(reconstruction.cameras)
     else:
         coefficients = pair_modulus_coefficients(reconstruction.cameras, pairs)
+    facets = [facet_rows(frame.inequalities, np.asarray(frame.box_lower, float), np.asarray(frame.box_upper, float))
+              for frame in frames]
     view_reference = None
     if view_scaling == "determinant":
-        view_reference = reference_plane(frames[0])[:3] if reference is None else np.asarray(reference, dtype=float)
+        view_reference = (
+            reference_plane(frames[0], facets[0])[:3] if reference is None else np.asarray(reference, dtype=float)
+        )
         coefficients = scale_views(coefficients, view_reference)
     problems = [
-        FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon, relaxation=relaxation)
-        for frame in frames
+        FrameProblem(coefficients, frame, refine, tighten=tighten, tolerance=epsilon, relaxation=relaxation,
+                     facets=frame_facets)
+        for frame, frame_facets in zip(frames, facets)
     ]
     # Search the frame with the best local optimum first, and hand the incumbent on:
     # a later frame then only has to prove that it holds nothing below it.

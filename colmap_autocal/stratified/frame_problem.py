@@ -65,12 +65,14 @@ class FrameProblem:
         tighten: bool = True,
         tolerance: float = 0.0,
         relaxation: str = "residual",
+        facets: np.ndarray | None = None,
     ) -> None:
         self.frame = frame
         self.forms = frame_forms(coefficients, frame.H_qa)
         self.lower = np.asarray(frame.box_lower, dtype=float)
         self.upper = np.asarray(frame.box_upper, dtype=float)
-        self.facets = facet_rows(frame.inequalities, self.lower, self.upper)
+        # ``facets``: the frame's facet_rows, when the caller computed them already
+        self.facets = facet_rows(frame.inequalities, self.lower, self.upper) if facets is None else facets
         self.refine = refine
         self.relaxation = ModulusRelaxation(self.forms, self.facets)
         # ``tighten``: optimality-based bounds tightening at every node that the
