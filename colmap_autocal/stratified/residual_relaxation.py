@@ -62,6 +62,11 @@ _MARGIN = 1e-9
 # The entries (k, l), k <= l, of the lifted delta delta^T, in the order of its variables.
 _PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
 _MCCORMICK_ROWS = 4
+# Interior-point iterations of a tightening solve.  Converged ones take 22-50 (the 400-view
+# orbit); on a sublevel set that is nearly empty (a box whose bound is just below the cap) they
+# stall at 100-200 and end AlmostSolved, a third of that stage's solver time.  An end whose solve
+# stops here is not moved (valid); the search then bisects instead.
+_TIGHTEN_MAX_ITER = 60
 
 
 @dataclass(frozen=True)
@@ -239,6 +244,7 @@ class ResidualRelaxation:
             # (as ModulusRelaxation's): a looser stop saves interior-point iterations, not validity.
             self._settings.tol_gap_abs = 1e-7
             self._settings.tol_gap_rel = 1e-5
+            self._settings.max_iter = _TIGHTEN_MAX_ITER
         self._P = sp.csc_matrix((self.num_vars, self.num_vars))
         self._solver: clarabel.DefaultSolver | None = None
 
