@@ -175,7 +175,7 @@ def test_it_lifts_where_the_papers_relaxation_stays_at_zero(narrow):
 
 
 def test_the_fallback_to_papers_tightening_keeps_every_point_below_the_cap(wide):
-    """A whole-residual round that gains little, followed by (21)'s tightening: the nested box still holds the sublevel set."""
+    """(21)'s tightening after a residual round that gains little (or instead of one without Taylor rows) keeps the sublevel set."""
     problem = wide
     rng = np.random.default_rng(1)
     narrowed = 0
@@ -195,6 +195,5 @@ def test_the_fallback_to_papers_tightening_keeps_every_point_below_the_cap(wide)
             assert plain is not None and nested is not None
             kept = feasible[values <= cap]
             assert np.all(kept >= nested[0] - 1e-12) and np.all(kept <= nested[1] + 1e-12)
-            assert np.all(nested[0] >= plain[0]) and np.all(nested[1] <= plain[1])
             narrowed += _volume_ratio(lower, upper, *nested[:2]) < _volume_ratio(lower, upper, *plain[:2])
     assert narrowed >= 1  # the fallback ran on a round the residual relaxation left wide, and narrowed it

@@ -138,12 +138,20 @@ class FrameProblem:
         With ``fall_back``, a whole-residual round that gains little (volume ratio above
         ``_TIGHTEN_VOLUME``) is followed by (21)'s tightening of the box it left: on wide
         boxes whose Taylor remainders void most of its rows (21) narrows far more (the
-        400-view orbit's root: volume 0.94 against 0.26).  Each box keeps every point of
+        400-view orbit's root: volume 0.94 against 0.26); where no Taylor row holds at
+        all, (21)'s tightening replaces the residual round.  Each box keeps every point of
         objective <= cap, so the nested result does too.
         """
         if not isinstance(data, ResidualBox):
             result = self.cap_relaxation.tighten(lower, upper, data, cap, self.bounds)
             return None if result is None else (*result, False)
+        if fall_back and not np.isfinite(data.remainder).any():
+            # no Taylor row holds: the residual relaxation is its envelopes alone, (21)'s kind
+            bounds = self.bounds(lower, upper)
+            result = None if bounds is None else self.cap_relaxation.tighten(lower, upper, bounds, cap, self.bounds)
+            if result is None:
+                return None
+            return (*result, _volume_ratio(lower, upper, result[0], result[1]) <= _TIGHTEN_VOLUME)
         result = self._tighten_residual(lower, upper, data, cap)
         if result is None or not fall_back or _volume_ratio(lower, upper, result[0], result[1]) <= _TIGHTEN_VOLUME:
             return None if result is None else (*result, False)
