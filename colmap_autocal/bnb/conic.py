@@ -20,6 +20,16 @@ import scipy.sparse as sp
 SOLVED = (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved)
 
 
+def safe_minimum(solution, margin: float) -> float:
+    """A value no larger than the minimum of a program that ``solution`` (a SOLVED Clarabel solution) solved.
+
+    The lower of the primal and dual objectives, less their gap and ``margin`` x (1 + |primal|):
+    the solver's tolerances never move a bound tightened with it past a feasible point.
+    """
+    primal, dual = float(solution.obj_val), float(solution.obj_val_dual)
+    return min(primal, dual) - abs(primal - dual) - margin * (1.0 + abs(primal))
+
+
 class FixedPattern:
     """The CSC layout of a sparse (rows x cols) matrix whose values are listed in construction order.
 

@@ -27,7 +27,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from colmap_autocal.bnb.conic import SOLVED, FixedPattern, update_settings
+from colmap_autocal.bnb.conic import SOLVED, FixedPattern, safe_minimum, update_settings
 from colmap_autocal.bnb.envelopes import (
     CBRT_TIMES_ROWS,
     CBRT_TIMES_VARS,
@@ -261,8 +261,7 @@ class ModulusRelaxation:
                 return None
             if solution.status not in SOLVED:
                 continue
-            primal, dual = float(solution.obj_val), float(solution.obj_val_dual)
-            end = min(primal, dual) - abs(primal - dual) - _TIGHTEN_MARGIN * (1.0 + abs(primal))
+            end = safe_minimum(solution, _TIGHTEN_MARGIN)
             if sign > 0:
                 lower[i] = min(max(lower[i], end), upper[i])
             else:

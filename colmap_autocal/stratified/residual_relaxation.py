@@ -49,7 +49,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from colmap_autocal.bnb.conic import SOLVED, FixedPattern, update_settings
+from colmap_autocal.bnb.conic import SOLVED, FixedPattern, safe_minimum, update_settings
 from colmap_autocal.bnb.envelopes import LIFTED_ROWS, cbrt_times_rows
 from colmap_autocal.stratified.modulus import FrameForms
 from colmap_autocal.stratified.polytope import box_planes
@@ -453,8 +453,7 @@ class ResidualRelaxation:
                     return None
                 if solution.status not in SOLVED:
                     continue
-                primal, dual = float(solution.obj_val), float(solution.obj_val_dual)
-                end = min(primal, dual) - abs(primal - dual) - _MARGIN * (1.0 + abs(primal))
+                end = safe_minimum(solution, _MARGIN)
                 if sign > 0:
                     low[i] = end
                 else:
