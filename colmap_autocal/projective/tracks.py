@@ -8,7 +8,7 @@ view transfers the point and exposes the wrong match; this is why COLMAP's two-v
 verification is followed by track building, and why the database SfM of this project
 (:mod:`colmap_autocal.projective.incremental`) keeps only tracks verified in 3 views.
 
-Measured on the castle-P19 photos (docs/design.md 5.11): a COLMAP model keeps 872 two-view
+Measured on the castle-P19 photos (docs/design.md 5.12): a COLMAP model keeps 872 two-view
 tracks of 11,068 (8 %).  With them the modulus objective (13) at its optimum is 1.0e-3 and
 the final fit's fy is -0.33 % off, with an aspect ratio the wrong side of 1; without them
 1.5e-5, and fy -0.01 % (five COLMAP models: -0.02 to 0.00 %).  Dropping them is the default (``min_track_length`` 3); it is
