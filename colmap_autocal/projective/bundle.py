@@ -55,7 +55,15 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.projective.schur import CAMERA_DOF, POINT_DOF, CameraPairs, solve_reduced
+from colmap_autocal.projective.schur import (
+    CAMERA_DOF,
+    POINT_DOF,
+    CameraPairs,
+    group_by,
+    solve_reduced,
+    sum_by,
+    sum_rows,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -205,31 +213,6 @@ def _retract(origin: np.ndarray, bases: np.ndarray, delta: np.ndarray) -> np.nda
     return q / np.linalg.norm(q, axis=1, keepdims=True)
 
 
-def _group(index: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Order, starts of the non-empty segments and mask of the seen ids, to sum blocks by ``index``."""
-    order = np.argsort(index, kind="stable")
-    starts = np.searchsorted(index[order], np.arange(count))
-    present = np.diff(np.append(starts, len(order))) > 0
-    return order, starts[present], present
-
-
-def _sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray, np.ndarray], count: int) -> np.ndarray:
-    """(count, ...) sums of the per-observation ``blocks`` per camera or point (zeros if unseen)."""
-    order, starts, present = grouping
-    out = np.zeros((count,) + blocks.shape[1:])
-    out[present] = np.add.reduceat(blocks[order], starts, axis=0)
-    return out
-
-
-def _sum_rows(blocks: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(len(rows) - 1, ...) sums of the contiguous segments rows[c]:rows[c+1] of ``blocks``, raveled."""
-    out = np.zeros((len(rows) - 1,) + blocks.shape[1:])
-    present = np.diff(rows) > 0
-    if present.any():
-        out[present] = np.add.reduceat(blocks, rows[:-1][present], axis=0)
-    return out.ravel()
-
-
 def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per camera c of the camera-sorted observations rows[c]:rows[c+1]: (J^T J, J^T r), one GEMM each."""
     m = len(rows) - 1
@@ -311,12 +294,12 @@ def projective_bundle_adjustment(
     if robust_scale is not None and np.ndim(robust_scale) > 0:
         robust_scale = np.asarray(robust_scale, float)[sort]
     rows = np.searchsorted(obs_image, np.arange(m + 1))
-    by_point = _group(obs_point, n)
+    by_point = group_by(obs_point, n)
     free = slice(rows[1], None)
     free_point = obs_point[free]
     free_rows = rows[1:] - rows[1]  # camera c + 1's free observations at free_rows[c]:free_rows[c + 1]
     free_camera = obs_image[free] - 1
-    free_by_point = _group(free_point, n)
+    free_by_point = group_by(free_point, n)
     pairs = CameraPairs.of(free_camera, free_point, m - 1, n)
 
     def linearize(cameras: np.ndarray, points: np.ndarray) -> _Linearization:
@@ -338,8 +321,8 @@ def projective_bundle_adjustment(
         Jp_t = Jp.transpose(0, 2, 1)
         U, g_cam = _camera_gram(Jc, r, rows[1:])
         g_cam = g_cam.ravel()
-        V = _sum_by(Jp_t @ Jp, by_point, n)
-        g_pt = _sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
+        V = sum_by(Jp_t @ Jp, by_point, n)
+        g_pt = sum_by((Jp_t @ r[:, :, None])[:, :, 0], by_point, n).ravel()
         W_t = Jp_t[free] @ Jc[free]  # (k', 3, 11) blocks W^T, contiguous for the pair products' gathers
         U_diag = np.maximum(np.einsum("mii->mi", U), 1e-12 * max(1.0, float(np.max(U, initial=0.0))))
         V_diag = np.maximum(np.einsum("nii->ni", V), 1e-12)
@@ -359,7 +342,7 @@ def projective_bundle_adjustment(
         Y_t = V_inv[free_point] @ W_t  # (k', 3, 11) blocks (W V^-1)^T
         Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
         S = pairs.reduced_matrix(Ud, pairs.products(Y_t, W_t))
-        rhs = -g_cam + _sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt.reshape(n, POINT_DOF)[free_point]), free_rows)
+        rhs = -g_cam + sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt.reshape(n, POINT_DOF)[free_point]), free_rows)
         try:
             d_cam = solve_reduced(S, rhs)
         except np.linalg.LinAlgError:
@@ -367,7 +350,7 @@ def projective_bundle_adjustment(
             growth *= 2.0
             continue
         W_t_d = np.einsum("kij,kj->ki", W_t, d_cam.reshape(m - 1, CAMERA_DOF)[free_camera])
-        d_pt = (V_inv @ (-g_pt.reshape(n, POINT_DOF) - _sum_by(W_t_d, free_by_point, n))[:, :, None])[:, :, 0]
+        d_pt = (V_inv @ (-g_pt.reshape(n, POINT_DOF) - sum_by(W_t_d, free_by_point, n))[:, :, None])[:, :, 0]
         step = np.concatenate([d_cam, d_pt.ravel()])
 
         new_cameras = cameras.copy()

@@ -9,6 +9,7 @@ factors it (dense Cholesky while small, SuperLU on its symmetric pattern above).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,34 +80,73 @@ class CameraPairs:
         )
 
     def products(self, Y_t: np.ndarray, W_t: np.ndarray) -> np.ndarray:
-        """(nb, 11, 11) sum over common points of Y_aj W_bj^T per upper block; Y^T, W^T (k', 3, 11) contiguous."""
-        blocks = np.empty((len(self.block_row), CAMERA_DOF, CAMERA_DOF))
+        """(nb, d, d) sum over common points of Y_aj W_bj^T per upper block; Y^T, W^T (k', 3, d) contiguous.
+
+        d is the camera's unknowns: 11 for a projective camera, 6 for a metric pose
+        (stratified/least_squares.py).
+        """
+        dof = Y_t.shape[-1]
+        blocks = np.empty((len(self.block_row), dof, dof))
         # Gathered block by block: the copies stay in cache (a chunked gather of 10^5 pairs
         # at once was slower, bound by memory traffic), and no (pairs, 3, 11) copy is held.
         for t, (s0, s1) in enumerate(zip(self.starts[:-1], self.starts[1:])):
-            A = Y_t[self.first[s0:s1]].reshape(-1, CAMERA_DOF)  # (3 c, 11)
-            np.dot(A.T, W_t[self.second[s0:s1]].reshape(-1, CAMERA_DOF), out=blocks[t])
+            A = Y_t[self.first[s0:s1]].reshape(-1, dof)  # (3 c, d)
+            np.dot(A.T, W_t[self.second[s0:s1]].reshape(-1, dof), out=blocks[t])
         return blocks
 
     def reduced_matrix(self, U: np.ndarray, blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
-        """(11 m', 11 m') BSR matrix U - (the upper blocks, mirrored below the diagonal); U (m', 11, 11)."""
+        """(d m', d m') BSR matrix U - (the upper blocks, mirrored below the diagonal); U (m', d, d)."""
         S = -blocks
         diagonal = self.block_row == self.block_col
         S[diagonal] += U[self.block_row[diagonal]]
         full = np.concatenate([S, S[~diagonal].transpose(0, 2, 1)])[self.full_order]
-        shape = (CAMERA_DOF * self.num_cameras,) * 2
+        shape = (blocks.shape[-1] * self.num_cameras,) * 2
         return scipy.sparse.bsr_matrix((full, self.full_indices, self.full_indptr), shape=shape)
 
 
-def solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
-    """S^-1 rhs for the (symmetric positive definite) reduced camera system; LinAlgError if singular."""
+def factorize_reduced(S: scipy.sparse.spmatrix) -> Callable[[np.ndarray], np.ndarray]:
+    """rhs -> S^-1 rhs (rhs (s,) or (s, r)) for a symmetric positive definite reduced system, factored once.
+
+    LinAlgError if S is singular (dense: not positive definite).
+    """
     if S.shape[0] == 0:
-        return np.zeros(0)
+        return lambda rhs: np.zeros_like(rhs)
     if S.shape[0] <= DENSE_SOLVE_LIMIT:
-        return scipy.linalg.cho_solve(scipy.linalg.cho_factor(S.toarray()), rhs)
+        cholesky = scipy.linalg.cho_factor(S.toarray())
+        return lambda rhs: scipy.linalg.cho_solve(cholesky, rhs)
     try:
         # Minimum degree on S's (symmetric) pattern: little fill for banded or clustered views.
         factor = scipy.sparse.linalg.splu(S.tocsc(), permc_spec="MMD_AT_PLUS_A")
     except RuntimeError as error:  # SuperLU: "Factor is exactly singular"
         raise np.linalg.LinAlgError(str(error)) from error
-    return factor.solve(rhs)
+    return factor.solve
+
+
+def solve_reduced(S: scipy.sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
+    """S^-1 rhs for the (symmetric positive definite) reduced camera system; LinAlgError if singular."""
+    return factorize_reduced(S)(rhs)
+
+
+def group_by(index: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Order, starts of the non-empty segments and mask of the seen ids, to sum blocks by ``index``."""
+    order = np.argsort(index, kind="stable")
+    starts = np.searchsorted(index[order], np.arange(count))
+    present = np.diff(np.append(starts, len(order))) > 0
+    return order, starts[present], present
+
+
+def sum_by(blocks: np.ndarray, grouping: tuple[np.ndarray, np.ndarray, np.ndarray], count: int) -> np.ndarray:
+    """(count, ...) sums of the per-observation ``blocks`` per camera or point (zeros if unseen)."""
+    order, starts, present = grouping
+    out = np.zeros((count,) + blocks.shape[1:])
+    out[present] = np.add.reduceat(blocks[order], starts, axis=0)
+    return out
+
+
+def sum_rows(blocks: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(len(rows) - 1, ...) sums of the contiguous segments rows[c]:rows[c+1] of ``blocks``, raveled."""
+    out = np.zeros((len(rows) - 1,) + blocks.shape[1:])
+    present = np.diff(rows) > 0
+    if present.any():
+        out[present] = np.add.reduceat(blocks, rows[:-1][present], axis=0)
+    return out.ravel()

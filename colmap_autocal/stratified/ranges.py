@@ -43,6 +43,7 @@ import pycolmap
 import scipy.stats
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.model import Observations
 from colmap_autocal.stratified.camera_model import (
     BundleAdjustment,
     adjust_in_canonical_gauge,
@@ -51,6 +52,7 @@ from colmap_autocal.stratified.camera_model import (
     with_uncertainty,
 )
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.least_squares import continued_free_fit
 from colmap_autocal.stratified.restarts import Restart, best_fit, fit_rms, inside_bounds
 
 # Confidence of the ranges, jointly for the four intrinsics.
@@ -209,6 +211,7 @@ def least_squares_ranges(
     reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, model: str,
     bounds: IntrinsicsBounds | None, first_camera_id: int,
     restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]], sizes: dict[int, tuple[int, int]],
+    observations: Observations | None = None,
 ) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
     """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
     from, and the RMS of the fit with the written K held (None with ``bundle``).
@@ -219,8 +222,10 @@ def least_squares_ranges(
     better fit of a restart's model (stratified/restarts.py; ``restarts`` gives them, with
     their start fx); ``reconstruction`` is left as it is then.  The copy is first fitted with
     its K held (:func:`held_fit`, which the intrinsics check
-    needs anyway), and the free fit goes on from there, to a chi^2 resolution
-    (:func:`fit_function_tolerance`).
+    needs anyway), and the free fit goes on from there, to a chi^2 resolution: by Gauss-Newton
+    with its covariance (stratified/least_squares.py) when ``reconstruction`` is the model of
+    ``observations``' tracks, else (or when those steps fail) by pycolmap's bundle adjustment
+    (:func:`fit_function_tolerance`) and covariance.
     """
     if bundle is not None:
         return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
@@ -232,11 +237,15 @@ def least_squares_ranges(
 
     held = pycolmap.Reconstruction(reconstruction)
     held_fit(held)
-    first = fitted(held)
+    continued = None if observations is None else continued_free_fit(
+        held, observations, model, first_camera_id, FIT_CHI2_RESOLUTION)
+    # The continued fit leaves ``held`` at the held fit: every observation is in front there (fit_rms).
+    first = (held, continued) if continued is not None else fitted(held)
     rms_held = first[1].rms_before  # the free fit starts at the held fit
     (copy, fit), restart = best_fit(
         first, lambda: [(f, fitted(m)) for f, m in restarts()],
         lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], bounds, sizes), lambda fit: fit[1].K_after)
-    fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
+    if fit is not continued:
+        fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
     return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart, rms_held

@@ -382,7 +382,7 @@ def upgrade_observations(
     clock = time.perf_counter()
     least_squares, ranges, copy_restart, rms_held = least_squares_ranges(
         reconstruction, bundle, metric_camera_model(options.camera_model), options.bounds, groups[0].camera_id,
-        restart_models, sizes)
+        restart_models, sizes, observations)
     restart = copy_restart or restart  # one of them is None: the copy's fit runs without bundle adjustment only
     if restart is not None and not np.all(ranges.cameras[0].contains(restart.K_certified_start)):  # the start mattered
         warnings.append(restart.message(written=bundle is not None))
