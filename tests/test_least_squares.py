@@ -17,6 +17,7 @@ from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.camera_model import bundle_adjust_model, set_camera_model
 from colmap_autocal.stratified.least_squares import continued_free_fit
 from colmap_autocal.stratified.ranges import FIT_CHI2_RESOLUTION, held_fit
+from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.first_order import first_order_std
 from colmap_autocal.testing.multi_camera import multi_camera_model
 
@@ -77,3 +78,12 @@ def test_a_point_behind_its_camera_leaves_the_fit_to_pycolmap():
     centre = -pose[:, :3].T @ pose[:, 3]
     held.point3D(point_id).xyz = 2 * centre - held.point3D(point_id).xyz  # mirrored through the camera centre
     assert continued_free_fit(held, observations, "square", 1, FIT_CHI2_RESOLUTION) is None
+
+
+def test_the_metric_models_rms_from_the_arrays_is_pycolmaps():
+    """restarts.metric_model reads the RMS off its arrays (skew dropped, observations in front): the written
+    model without bundle adjustment (the metric model moved by a similarity) has that RMS through pycolmap."""
+    model = multi_camera_model([K_A, K_B], 6, 0.5, seed=2, K_start=K_A, image_size=SIZE, num_points=60)
+    result = upgrade_observations(observations_from_reconstruction(model), UpgradeOptions(metric_max_seconds=5.0))
+    assert result.bundle_adjustment is None
+    assert result.rms_metric == pytest.approx(model_reprojection_rms(result.reconstruction), rel=1e-9)

@@ -29,7 +29,7 @@ import pycolmap
 from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.projective.normalization import image_normalization
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction
-from colmap_autocal.reprojection import model_residuals
+from colmap_autocal.reprojection import model_residuals, residuals, rms
 from colmap_autocal.stratified.camera_model import BundleAdjustment
 from colmap_autocal.stratified.groups import (
     CameraGroup,
@@ -119,24 +119,35 @@ def best_fit(
 def metric_model(
     observations: Observations, projective: ProjectiveReconstruction, p: np.ndarray, H_inf: np.ndarray,
     groups: Sequence[CameraGroup], calibrations: Sequence[GroupCalibration],
-) -> tuple[pycolmap.Reconstruction, int]:
-    """(metric model, observations behind their camera) of eq. (4) with the groups' ``calibrations``, in its gauge.
+) -> tuple[pycolmap.Reconstruction, int, float]:
+    """(metric model, observations behind their camera, its reprojection RMS in px) of eq. (4) with the groups'
+    ``calibrations``, in its gauge.
 
     ``p`` (3,) the plane at infinity of the projective frame, ``H_inf`` (m, 3, 3) the infinite
     homographies.  Eq. (4)'s gauge (first camera at the origin, the scene about unit size)
     is the one the bundle adjustment converges in (measured, docs/design.md 5.10): the
-    model is moved onto the input only afterwards (:func:`align_to_input`).
+    model is moved onto the input only afterwards (:func:`align_to_input`).  The RMS is the
+    written PINHOLE model's (skew dropped) over the observations in front, as
+    :func:`colmap_autocal.reprojection.model_residuals` counts them, from the arrays (at 400
+    images reading them back through pycolmap's objects cost about 0.3 s).
     """
     H = metric_upgrade_transform(first_view_calibration(tuple(calibrations), H_inf), p)
     poses = group_metric_poses(projective.cameras, H, tuple(calibrations))
     poses, points, behind = orient_in_front(poses, metric_points(projective.points, H), observations.obs_image,
                                             observations.obs_point)
+    image_camera = image_groups(tuple(groups), observations.num_images)
     reconstruction = build_reconstruction(
         observations, np.array([c.K for c in calibrations]), poses, points, skew_warning_tol=math.inf,
-        image_camera=image_groups(tuple(groups), observations.num_images),
-        camera_ids=tuple(g.camera_id for g in groups),
+        image_camera=image_camera, camera_ids=tuple(g.camera_id for g in groups),
     )
-    return reconstruction, behind
+    written = np.array([c.K / c.K[2, 2] for c in calibrations])
+    written[:, 0, 1] = 0.0  # a PINHOLE camera has no skew
+    in_camera = np.einsum("kij,kj->ki", poses[observations.obs_image, :, :3], points[observations.obs_point])
+    in_front = in_camera[:, 2] + poses[observations.obs_image, 2, 3] > 0
+    cameras = written[image_camera] @ poses
+    rms_pixels = rms(residuals(cameras, points, observations.obs_image[in_front], observations.obs_point[in_front],
+                               observations.obs_xy[in_front]))
+    return reconstruction, behind, rms_pixels
 
 
 def align_to_input(reconstruction: pycolmap.Reconstruction, observations: Observations) -> str:

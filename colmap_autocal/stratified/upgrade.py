@@ -45,7 +45,6 @@ from colmap_autocal.projective.outliers import OutlierRejection, restrict_observ
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
 from colmap_autocal.projective.tracks import MIN_VERIFIED_TRACK_LENGTH, TrackSelection, verified_tracks
 from colmap_autocal.reporting.json_report import model_files
-from colmap_autocal.reprojection import model_reprojection_rms
 from colmap_autocal.stratified.affine import AffineResult, affine_upgrade
 from colmap_autocal.stratified.camera_model import (
     CAMERA_MODELS,
@@ -336,7 +335,7 @@ def upgrade_observations(
     stage_warnings = len(warnings)
 
     clock = time.perf_counter()
-    reconstruction, behind = metric_model(observations, projective, p, H_inf, groups, calibrations)
+    reconstruction, behind, rms_metric = metric_model(observations, projective, p, H_inf, groups, calibrations)
     if behind:
         warnings.append(
             f"{behind} of {len(observations.obs_image)} observations lie behind their camera in the metric model "
@@ -356,7 +355,6 @@ def upgrade_observations(
                 f"{camera_label(c, calibrations)}skew {c.K[0, 1]:.3g} px ({c.K[0, 1] / c.K[0, 0]:.2g} of fx) is "
                 "dropped: a COLMAP PINHOLE camera has none"
             )
-    rms_metric = model_reprojection_rms(reconstruction)
     stage_seconds["metric_model"] = time.perf_counter() - clock
 
     def restart_models() -> list[tuple[float, pycolmap.Reconstruction]]:
