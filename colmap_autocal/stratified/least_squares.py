@@ -53,10 +53,13 @@ logger = logging.getLogger(__name__)
 # Intrinsic unknowns per camera and the pycolmap model of each camera model of the fit.
 INTRINSICS = {"square": 3, "free": 4}
 PYCOLMAP_MODELS = {"square": "SIMPLE_PINHOLE", "free": "PINHOLE"}
-# Gauss-Newton steps before giving up to pycolmap's free fit.  From the held fit one step
-# reaches the chi^2 resolution on the bench's orbits (the second linearization only confirms
-# it); a start that needs more is far from the fit, where pycolmap's trust region is safer.
-MAX_STEPS = 3
+# Gauss-Newton steps before giving up to pycolmap's free fit.  From the held fit two steps reach
+# the chi^2 resolution on the orbits of bench/bench_scale.py (quadratic convergence: 24, 6.4,
+# then 1e-7 chi^2 left); the weak scenes of bench/bench_ranges.py, whose certified K is 2-25 %
+# off, take 3-7 with halved steps, or do not converge (15 px noise), and go to pycolmap.
+MAX_STEPS = 8
+# Halvings of a Gauss-Newton step that does not lower the RSS before giving up (_descent).
+HALVINGS = 4
 
 
 @dataclass(frozen=True)
@@ -246,6 +249,21 @@ def stepped(state: PoseState, step: tuple[np.ndarray, np.ndarray, np.ndarray, np
     )
 
 
+def _descent(tracks: Tracks, state: PoseState, linear: GaussNewton, model: str) -> PoseState | None:
+    """``state`` moved along the Gauss-Newton step, halved until the RSS falls (at most HALVINGS times); None if it never does.
+
+    A start far from the fit (the certified K of a weak scene, 2-25 % off) overshoots with the
+    full step; along its direction the RSS still falls (damped Gauss-Newton).
+    """
+    for halving in range(HALVINGS + 1):
+        fraction = 0.5**halving
+        candidate = stepped(state, tuple(fraction * d for d in linear.step))
+        r, depth = residuals(tracks, candidate, model)
+        if np.all(depth > 0) and float(np.sum(r**2)) < linear.rss:
+            return candidate
+    return None
+
+
 def read_state(
     reconstruction: pycolmap.Reconstruction, observations: Observations, camera_ids: tuple[int, ...], model: str
 ) -> PoseState | None:
@@ -311,9 +329,8 @@ def continued_free_fit(
             break
         if steps == MAX_STEPS:
             return None
-        candidate = stepped(state, linear.step)
-        r, _ = residuals(tracks, candidate, model)
-        if not float(np.sum(r**2)) < linear.rss:
+        candidate = _descent(tracks, state, linear, model)
+        if candidate is None:
             return None
         state, linear = candidate, linearized(candidate)
         if linear is None:
