@@ -19,6 +19,7 @@ ours / pycolmap's.
 
     python bench/bench_scale.py                         # 50, 100, 200, 400 images
     python bench/bench_scale.py --views 50 100 --points-per-view 80
+    python bench/bench_scale.py --views 100 --points-per-view 100 --track-lengths 20 37   # long tracks (issue 16)
 """
 
 from __future__ import annotations
@@ -91,8 +92,11 @@ def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.hstack([R, -(R @ centre)[:, None]])
 
 
-def orbit_model(num_views: int, points_per_view: int, seed: int) -> pycolmap.Reconstruction:
-    """The user's model of the module's docstring: orbit, tracks of 3-8 views, wrong K, BA'd by pycolmap."""
+def orbit_model(
+    num_views: int, points_per_view: int, seed: int, track_lengths: tuple[int, int] = TRACK_LENGTHS
+) -> pycolmap.Reconstruction:
+    """The user's model of the module's docstring: orbit, tracks of ``track_lengths`` (3-8) consecutive views,
+    wrong K, BA'd by pycolmap."""
     rng = np.random.default_rng(seed)
     angles = 2.0 * np.pi * np.arange(num_views) / num_views
     heights = rng.uniform(-1.0, 1.0, num_views)
@@ -101,7 +105,7 @@ def orbit_model(num_views: int, points_per_view: int, seed: int) -> pycolmap.Rec
     n = num_views * points_per_view
     direction = rng.normal(size=(n, 3))
     points = direction / np.linalg.norm(direction, axis=1, keepdims=True) * SCENE_RADIUS * rng.uniform(0, 1, (n, 1)) ** (1 / 3)
-    lengths = rng.integers(TRACK_LENGTHS[0], TRACK_LENGTHS[1] + 1, n)
+    lengths = rng.integers(track_lengths[0], min(track_lengths[1], num_views) + 1, n)
     first = rng.integers(0, num_views, n)
     obs_point = np.repeat(np.arange(n), lengths)
     obs_image = (np.repeat(first, lengths) + np.arange(len(obs_point)) - np.repeat(np.cumsum(lengths) - lengths, lengths)) % num_views
@@ -132,9 +136,9 @@ def orbit_model(num_views: int, points_per_view: int, seed: int) -> pycolmap.Rec
     return model
 
 
-def run(num_views: int, points_per_view: int, seed: int) -> dict:
+def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[int, int] = TRACK_LENGTHS) -> dict:
     """Time and peak RSS (MB above the start) of pycolmap's BA and of each stage of the upgrade."""
-    model = orbit_model(num_views, points_per_view, seed)
+    model = orbit_model(num_views, points_per_view, seed, track_lengths)
     observations = observations_from_reconstruction(model)
     row = {"views": num_views, "points": observations.num_points, "obs": len(observations.obs_image)}
     base = _rss_bytes()
@@ -175,11 +179,13 @@ def main() -> None:
     parser.add_argument("--views", type=int, nargs="+", default=[50, 100, 200, 400])
     parser.add_argument("--points-per-view", type=int, default=80)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--track-lengths", type=int, nargs=2, default=TRACK_LENGTHS, metavar=("MIN", "MAX"),
+                        help="each point is seen by a run of MIN-MAX consecutive views (uniform)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     header = None
     for views in args.views:
-        row = run(views, args.points_per_view, args.seed)
+        row = run(views, args.points_per_view, args.seed, tuple(args.track_lengths))
         if header is None:
             header = list(row)
             print("  ".join(f"{c:>14}" for c in header))

@@ -28,7 +28,10 @@ K; the upgrade writes its best model with these ranges and a warning
 (``UpgradeOptions.strict``: an error instead).
 
 The fit itself (:func:`least_squares_ranges`): the written model's bundle adjustment when
-it ran, else one of a copy, held then free, or the better fit of a restart.
+it ran, else one of a copy, held then free, or the better fit of a restart.  The free fit of
+the copy goes on from the held one by Gauss-Newton, whose factorization also gives the
+covariance (:mod:`colmap_autocal.stratified.least_squares`; pycolmap's adjustment and
+covariance estimator where those steps fail).
 """
 
 from __future__ import annotations
