@@ -17,6 +17,7 @@ overall sign of pi, fixed by the normalization v_4 = 1 below.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,6 +34,10 @@ logger = logging.getLogger(__name__)
 # A chiral LP whose best margin (on unit rows, |v|_inf <= 1) is below this is
 # treated as infeasible: the inequalities then hold only up to rounding.
 MARGIN_TOLERANCE = 1e-9
+# Constraint generation of the chirality LPs (generated_rows): rows solved first and added a
+# round; a violation below the tolerance counts as none (HiGHS' own feasibility tolerance is 1e-7).
+FIRST_ROWS = 256
+VIOLATION_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -154,20 +159,53 @@ def chiral_rows(
     return centres, X
 
 
+def generated_rows(solve: Callable[[np.ndarray], np.ndarray | None], violation: Callable[[np.ndarray], np.ndarray],
+                   num_rows: int) -> np.ndarray:
+    """The solution of an LP over ``num_rows`` inequalities, by constraint generation.
+
+    ``solve(rows)`` solves the LP over a subset (indices) of the inequalities; ``violation(x)``
+    gives (num_rows,) the amount by which x violates each.  ``solve`` returns None when the LP
+    over a subset is unbounded (too few rows to bound it): it is then solved over all rows.  The LP is solved over FIRST_ROWS
+    spread rows, then again with the (at most FIRST_ROWS) most violated added, until x violates
+    none by more than VIOLATION_TOLERANCE: x then satisfies every inequality and optimizes the
+    LP over a subset of them, so it optimizes the whole LP (Dantzig-Wolfe's cutting planes).  A
+    chirality LP holds one inequality per point, nearly all redundant (the region is bounded by
+    the few extreme points): on the 400-image orbit of bench/bench_scale.py, 32,000 rows.
+    """
+    active = np.unique(np.linspace(0, num_rows - 1, min(num_rows, FIRST_ROWS)).astype(np.int64))
+    while True:
+        x = solve(active)
+        if x is None:
+            active = np.arange(num_rows)
+            continue
+        excess = violation(x)
+        excess[active] = 0.0
+        violated = np.flatnonzero(excess > VIOLATION_TOLERANCE)
+        if not len(violated):
+            return x
+        worst = violated[np.argsort(excess[violated])[::-1][:FIRST_ROWS]]
+        active = np.union1d(active, worst)
+
+
 def chiral_margin(rows: np.ndarray) -> tuple[float, np.ndarray]:
     """max tau s.t. rows @ v >= tau, |v|_inf <= 1 (HiGHS): the chiral LP of Hartley (1998).
 
     Returns (tau, v); tau > 0 iff the strict inequalities rows @ v > 0 are feasible.
+    Solved by constraint generation (:func:`generated_rows`).
     """
-    k = len(rows)
     c = np.zeros(5)
     c[4] = -1.0
-    A_ub = np.hstack([-rows, np.ones((k, 1))])
     bounds = [(-1.0, 1.0)] * 4 + [(None, 1.0)]
-    res = linprog(c, A_ub=A_ub, b_ub=np.zeros(k), bounds=bounds, method="highs")
-    if res.status != 0:
-        raise AutocalError(f"the chiral inequalities LP failed: {res.message}")
-    return float(res.x[4]), res.x[:4]
+
+    def solve(active: np.ndarray) -> np.ndarray:
+        A_ub = np.hstack([-rows[active], np.ones((len(active), 1))])
+        res = linprog(c, A_ub=A_ub, b_ub=np.zeros(len(active)), bounds=bounds, method="highs")
+        if res.status != 0:
+            raise AutocalError(f"the chiral inequalities LP failed: {res.message}")
+        return res.x
+
+    x = generated_rows(solve, lambda x: x[4] - rows @ x[:4], len(rows))
+    return float(x[4]), x[:4]
 
 
 def quasi_affine_transform(v0: np.ndarray) -> np.ndarray:
@@ -203,25 +241,36 @@ def chirality_box(inequalities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     The six are independent, so they are solved as one block-diagonal LP in six
     copies of v whose objective is the sum of the six (one HiGHS call instead of
-    six; the optimum of a separable LP is the optimum of each block).
+    six; the optimum of a separable LP is the optimum of each block), over the
+    inequalities by constraint generation (:func:`generated_rows`: a row joins when one
+    copy violates it).
     """
     k = len(inequalities)
-    block = scipy.sparse.csr_matrix(-inequalities[:, :3])
-    A_ub = scipy.sparse.block_diag([block] * 6, format="csr")
-    b_ub = np.tile(inequalities[:, 3], 6)
     c = np.zeros(18)
     for i in range(3):
         c[6 * i + i] = 1.0  # copy 2i minimizes v_i
         c[6 * i + 3 + i] = -1.0  # copy 2i+1 maximizes v_i
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 18, method="highs")
-    if res.status == 3:
-        raise AutocalError(
-            "the chirality bounds on the plane at infinity are unbounded: too few points and camera "
-            "centres constrain it (use more points, or more views)"
-        )
-    if res.status != 0:
-        raise AutocalError(f"the chirality bound LPs failed: {res.message} ({k} inequalities)")
-    copies = res.x.reshape(6, 3)
+
+    def solve(active: np.ndarray) -> np.ndarray | None:
+        block = scipy.sparse.csr_matrix(-inequalities[active, :3])
+        A_ub = scipy.sparse.block_diag([block] * 6, format="csr")
+        res = linprog(c, A_ub=A_ub, b_ub=np.tile(inequalities[active, 3], 6), bounds=[(None, None)] * 18,
+                      method="highs")
+        if res.status == 3 and len(active) < k:
+            return None  # the rows so far do not bound it: all of them next
+        if res.status == 3:
+            raise AutocalError(
+                "the chirality bounds on the plane at infinity are unbounded: too few points and camera "
+                "centres constrain it (use more points, or more views)"
+            )
+        if res.status != 0:
+            raise AutocalError(f"the chirality bound LPs failed: {res.message} ({k} inequalities)")
+        return res.x
+
+    def violation(x: np.ndarray) -> np.ndarray:
+        return np.max(-(x.reshape(6, 3) @ inequalities[:, :3].T + inequalities[:, 3]), axis=0)
+
+    copies = generated_rows(solve, violation, k).reshape(6, 3)
     lower = np.array([copies[2 * i, i] for i in range(3)])
     upper = np.array([copies[2 * i + 1, i] for i in range(3)])
     return lower, upper
