@@ -123,13 +123,6 @@ def pixel_intrinsics(intrinsics: np.ndarray, model: str) -> np.ndarray:
     return np.asarray(intrinsics, float)
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(k, 3, 3) [v]x of (k, 3) vectors."""
-    S = np.zeros(v.shape[:-1] + (3, 3))
-    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    return S - np.swapaxes(S, -1, -2)
-
-
 def residuals(tracks: Tracks, state: PoseState, model: str) -> tuple[np.ndarray, np.ndarray]:
     """((k, 2) residuals pix - xy in pixels, (k,) depths) of ``state``."""
     cam = np.einsum("kij,kj->ki", state.rotations[tracks.obs_image], state.points[tracks.obs_point])
@@ -167,13 +160,23 @@ def gauss_newton(tracks: Tracks, state: PoseState, model: str) -> GaussNewton:
     D = np.zeros((k, 2, 3))  # d pix / d cam
     D[:, 0, 0], D[:, 0, 2] = K[:, 0] / z, -K[:, 0] * u / z
     D[:, 1, 1], D[:, 1, 2] = K[:, 1] / z, -K[:, 1] * v / z
-    Jc = np.concatenate([D @ -_skew(RX), D], axis=2)  # (k, 2, 6): d cam / d w = -[R X]x, d cam / d t = I
-    Jp = D @ R
+    # (k, 2, 6): d cam / d w = -[R X]x, whose rows against D are (R X) x D_a; d cam / d t = I
+    Jc = np.concatenate([np.cross(RX[:, None, :], D), D], axis=2)
+    Jp = np.stack([D[:, 0, 0, None] * R[:, 0] + D[:, 0, 2, None] * R[:, 2],
+                   D[:, 1, 1, None] * R[:, 1] + D[:, 1, 2, None] * R[:, 2]], axis=1)  # D R, D's zeros skipped
     Jk = np.zeros((k, 2, q))
     if model == "square":
         Jk[:, 0, 0], Jk[:, 1, 0], Jk[:, 0, 1], Jk[:, 1, 2] = u, v, 1.0, 1.0
     else:
         Jk[:, 0, 0], Jk[:, 1, 1], Jk[:, 0, 2], Jk[:, 1, 3] = u, v, 1.0, 1.0
+
+    def times_intrinsics(J: np.ndarray) -> np.ndarray:
+        """(k, d, q) J^T Jk of (k, 2, d) J, from Jk's few non-zero entries (u, v, ones)."""
+        first, second = J[:, 0], J[:, 1]
+        if model == "square":
+            return np.stack([first * u[:, None] + second * v[:, None], first, second], axis=2)
+        return np.stack([first * u[:, None], second * v[:, None], first, second], axis=2)
+
     Jp_t = Jp.transpose(0, 2, 1)
     rows, free = tracks.rows, slice(tracks.rows[1], None)
     free_rows = rows[1:] - rows[1]
@@ -194,14 +197,19 @@ def gauss_newton(tracks: Tracks, state: PoseState, model: str) -> GaussNewton:
     Z = np.zeros((n, 3, G * q))  # sum over a point's observations of Jp^T Jk, by camera
     H_KK, g_K = np.zeros((G * q, G * q)), np.zeros(G * q)
     A_cK = np.zeros((k, POSE_DOF, G * q))  # Jc^T Jk per observation, in its camera's columns
+    point_side, pose_side = times_intrinsics(Jp), times_intrinsics(Jc)  # (k, 3, q), (k, 6, q)
     for g in range(G):
-        mine = tracks.obs_camera == g
+        mine = None if G == 1 else tracks.obs_camera == g  # one camera: every observation, no copies
         cols = slice(g * q, (g + 1) * q)
-        Jk_g = np.where(mine[:, None, None], Jk, 0.0)
-        Z[:, :, cols] = sum_by(Jp_t @ Jk_g, tracks.by_point, n)
+
+        def of_camera(blocks: np.ndarray, mine: np.ndarray | None = mine) -> np.ndarray:
+            return blocks if mine is None else np.where(mine.reshape((-1,) + (1,) * (blocks.ndim - 1)), blocks, 0.0)
+
+        Jk_g = of_camera(Jk)
+        Z[:, :, cols] = sum_by(of_camera(point_side), tracks.by_point, n)
         H_KK[cols, cols] = np.einsum("kai,kaj->ij", Jk_g, Jk_g)
         g_K[cols] = np.einsum("kai,ka->i", Jk_g, r)
-        A_cK[:, :, cols] = Jc.transpose(0, 2, 1) @ Jk_g
+        A_cK[:, :, cols] = of_camera(pose_side)
     V_inv_Z = V_inv @ Z  # (n, 3, G q)
     S_cK = sum_rows(A_cK[free] - Y_t.transpose(0, 2, 1) @ Z[op[free]], free_rows).reshape(m - 1, POSE_DOF, G * q)
     S_KK = H_KK - np.einsum("nai,naj->ij", Z, V_inv_Z)
