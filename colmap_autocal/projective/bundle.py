@@ -67,6 +67,22 @@ from colmap_autocal.projective.schur import (
 
 logger = logging.getLogger(__name__)
 
+# The least-squares fits of the tracks stop once an accepted step changes chi^2 (the cost in
+# units of the noise variance) by less than this: the parameters are then within about
+# sqrt(2 x 1e-3) = 0.045 sigma of where the steps lead (stratified/ranges.py's free fit uses
+# the same resolution).  Measured on the orbits of bench/bench_scale.py: the last step the
+# former ftol of 1e-10 took changed the cost by 5.6e-13 relative (50 images), a chi^2 of 2.5e-8.
+CHI2_RESOLUTION = 1e-3
+
+
+def chi2_ftol(num_observations: int) -> float:
+    """The relative cost reduction worth CHI2_RESOLUTION of chi^2 over ``num_observations`` (2 residuals each).
+
+    The cost, half the sum of squares, is about num_observations sigma^2 at the optimum, and
+    chi^2 = 2 cost / sigma^2.
+    """
+    return CHI2_RESOLUTION / (2.0 * max(num_observations, 1))
+
 # A projective frame (15 dof) is fixed by 5 points; fewer than 4 cannot fix the 4 gauge
 # directions of :func:`realign_gauge`.
 MIN_POINTS = 4

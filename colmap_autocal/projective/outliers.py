@@ -29,6 +29,7 @@ from colmap_autocal.io.model import MIN_IMAGES, MIN_TRACK_LENGTH, Observations
 from colmap_autocal.projective.bundle import (
     CAUCHY_EFFICIENCY_SCALE,
     BundleResult,
+    chi2_ftol,
     inlier_threshold,
     projective_bundle_adjustment,
     reprojection_residuals,
@@ -226,7 +227,7 @@ def robust_fit(
     if unexplained.any():
         return _without(unexplained, cameras, points, observations, xy, max_iterations)
     least_squares = projective_bundle_adjustment(
-        cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations
+        cameras, points, obs_image, obs_point, xy, max_iterations=max_iterations, ftol=chi2_ftol(k)
     )
     norms, sigma, threshold = _pixel_noise(least_squares.cameras, least_squares.points, observations, xy, every)
     # Whether outliers are there at all: against the heavy tail of real keypoints, so a clean
@@ -274,7 +275,7 @@ def robust_fit(
             )
         refit = projective_bundle_adjustment(
             cameras[images], points[kept_points], *_kept_indices(observations, images, kept_points, kept), xy[kept],
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, ftol=chi2_ftol(len(kept)),
         )
         iterations += refit.iterations
         cameras[images], points[kept_points] = refit.cameras, refit.points
