@@ -196,7 +196,7 @@ def gauss_newton(tracks: Tracks, state: PoseState, model: str) -> GaussNewton:
     # Intrinsic columns: each camera's q unknowns are shared by its images.
     Z = np.zeros((n, 3, G * q))  # sum over a point's observations of Jp^T Jk, by camera
     H_KK, g_K = np.zeros((G * q, G * q)), np.zeros(G * q)
-    A_cK = np.zeros((k, POSE_DOF, G * q))  # Jc^T Jk per observation, in its camera's columns
+    A_cK = np.zeros((m - 1, POSE_DOF, G * q))  # per free image, the sum of its Jc^T Jk in its camera's columns
     point_side, pose_side = times_intrinsics(Jp), times_intrinsics(Jc)  # (k, 3, q), (k, 6, q)
     for g in range(G):
         mine = None if G == 1 else tracks.obs_camera == g  # one camera: every observation, no copies
@@ -209,9 +209,9 @@ def gauss_newton(tracks: Tracks, state: PoseState, model: str) -> GaussNewton:
         Z[:, :, cols] = sum_by(of_camera(point_side), tracks.by_point, n)
         H_KK[cols, cols] = np.einsum("kai,kaj->ij", Jk_g, Jk_g)
         g_K[cols] = np.einsum("kai,ka->i", Jk_g, r)
-        A_cK[:, :, cols] = of_camera(pose_side)
+        A_cK[:, :, cols] = sum_rows(of_camera(pose_side)[free], free_rows).reshape(m - 1, POSE_DOF, q)
     V_inv_Z = V_inv @ Z  # (n, 3, G q)
-    S_cK = sum_rows(A_cK[free] - Y_t.transpose(0, 2, 1) @ Z[op[free]], free_rows).reshape(m - 1, POSE_DOF, G * q)
+    S_cK = A_cK - sum_rows(Y_t.transpose(0, 2, 1) @ Z[op[free]], free_rows).reshape(m - 1, POSE_DOF, G * q)
     S_KK = H_KK - np.einsum("nai,naj->ij", Z, V_inv_Z)
     V_inv_g = (V_inv @ g_p[:, :, None])[:, :, 0]
     rhs_c = -g_c.ravel() + sum_rows(np.einsum("kji,kj->ki", Y_t, g_p[op[free]]), free_rows)
