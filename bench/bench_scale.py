@@ -13,6 +13,8 @@ bundle-adjusts a copy of the metric model), with its stage times and the peak re
 memory above the run's baseline within each stage (RSS sampled every 5 ms by a thread).
 Beside wall-clock seconds, the process's CPU seconds (all threads: pycolmap's Ceres uses
 every core), the steadier figure on a shared machine.
+``free_fit`` says how the ranges' free fit ran (Gauss-Newton from the held fit, or pycolmap's
+adjustment where those steps failed: stratified/least_squares.py).
 ``projective_it`` counts the projective BA's Levenberg-Marquardt iterations, ``tightening_rounds``
 the metric stage's rounds of root bound tightening (over subsets of the views, then all).  Ratios are
 ours / pycolmap's.
@@ -170,6 +172,7 @@ def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[in
     row["ratio_cpu"] = row["ours_cpu_s"] / row["colmap_cpu_s"]
     row["fx_%"] = 100.0 * (result.K_certified[0, 0] / F_TRUE - 1.0)
     row["certified"] = f"{'y' if result.affine.certified else 'n'}/{'y' if result.metric.certified else 'n'}"
+    row["free_fit"] = "gauss-newton" if "Gauss-Newton" in result.ranges.fit else "pycolmap"  # stratified/ranges.py
     row["flags"] = ",".join(flag.code for flag in flags) or "-"
     return row
 

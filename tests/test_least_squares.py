@@ -87,3 +87,6 @@ def test_the_metric_models_rms_from_the_arrays_is_pycolmaps():
     result = upgrade_observations(observations_from_reconstruction(model), UpgradeOptions(metric_max_seconds=5.0))
     assert result.bundle_adjustment is None
     assert result.rms_metric == pytest.approx(model_reprojection_rms(result.reconstruction), rel=1e-9)
+    # the ranges came from the continued fit, and say so (the report's intrinsics_ranges.fit)
+    assert "Gauss-Newton" in result.ranges.fit
+    assert result.least_squares.sigma_pixels == pytest.approx(0.5, rel=0.15)  # the noise the model was made with

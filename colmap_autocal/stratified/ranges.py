@@ -251,4 +251,6 @@ def least_squares_ranges(
     if fit is not continued:
         fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
-    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start}"), restart, rms_held
+    how = "K held, then free by Gauss-Newton" if fit is continued else "by pycolmap"
+    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start} ({how})"), \
+        restart, rms_held
