@@ -77,7 +77,9 @@ FIT_BA_FUNCTION_TOLERANCE = 1e-6
 # by less than this: its parameters are then within about sqrt(2 x 1e-3) = 0.045 sigma of where
 # the steps lead along the last one, far inside the ranges' 3.64 sigma.  Measured on the
 # 200-image orbit of bench/bench_scale.py (88,000 observations, tolerance 5.7e-9): K within 2e-4
-# sigma of the fit run to pycolmap's gradient tolerance, in 0.8x the time.
+# sigma of the fit run to pycolmap's gradient tolerance, in 0.8x the time.  The Gauss-Newton
+# free fit (stratified/least_squares.py) stops when the next step's predicted chi^2 decrease is
+# below it: on the 50-image orbit K within 1e-4 sigma of pycolmap's fit to its gradient tolerance.
 FIT_CHI2_RESOLUTION = 1e-3
 
 
