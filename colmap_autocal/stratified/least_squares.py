@@ -55,11 +55,18 @@ INTRINSICS = {"square": 3, "free": 4}
 PYCOLMAP_MODELS = {"square": "SIMPLE_PINHOLE", "free": "PINHOLE"}
 # Gauss-Newton steps before giving up to pycolmap's free fit.  From the held fit two steps reach
 # the chi^2 resolution on the orbits of bench/bench_scale.py (quadratic convergence: 24, 6.4,
-# then 1e-7 chi^2 left); the weak scenes of bench/bench_ranges.py, whose certified K is 2-25 %
-# off, take 3-7 with halved steps, or do not converge (15 px noise), and go to pycolmap.
+# then 1e-7 chi^2 left); weak scenes whose certified K is 2-25 % off take 3-7 with halved
+# steps, or do not converge (15 px noise), and go to pycolmap.
 MAX_STEPS = 8
 # Halvings of a Gauss-Newton step that does not lower the RSS before giving up (_descent).
 HALVINGS = 4
+# Two steps in a row after which the predicted decrease stays above this fraction of the one
+# before give up too: the steps are then mostly wasted (ill-conditioned directions) and
+# pycolmap's trust region gets there sooner.  Measured, predicted chi^2 decreases: the orbits of
+# bench/bench_scale.py 24 -> 6.4 -> 1e-7 (50 images) and 126 -> 84 -> 6e-6 (100: one slow step,
+# then converged); the castle photos' near-critical walk 960 -> 238 -> 159 -> 128 -> 107 ...,
+# ten steps for a tenth of the way (given up after three).
+SLOW = 0.5
 
 
 @dataclass(frozen=True)
@@ -330,6 +337,7 @@ def continued_free_fit(
     if linear is None:
         return None
     rss_held = linear.rss
+    slow = 0  # consecutive steps after which the predicted decrease fell by less than SLOW
     for steps in range(MAX_STEPS + 1):
         if not (linear.min_depth > 0 and np.isfinite(linear.decrease) and dof > 0):
             return None
@@ -340,9 +348,13 @@ def continued_free_fit(
         candidate = _descent(tracks, state, linear, model)
         if candidate is None:
             return None
+        previous = linear.decrease
         state, linear = candidate, linearized(candidate)
         if linear is None:
             return None
+        slow = slow + 1 if linear.decrease > SLOW * previous else 0
+        if linear.decrease > resolution * linear.rss / dof and slow == 2:
+            return None  # not converged, and two steps in a row converged too slowly
     sigma = float(np.sqrt(linear.rss / dof))
     pixel = pixel_intrinsics(state.intrinsics, model)
     variances = np.diag(linear.covariance).reshape(len(camera_ids), q)
