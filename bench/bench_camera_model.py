@@ -30,7 +30,7 @@ from colmap_autocal.io.model import observations_from_reconstruction
 from colmap_autocal.stratified.metric import metric_upgrade
 from colmap_autocal.stratified.upgrade import UpgradeOptions, upgrade_observations
 from colmap_autocal.testing.synthetic import wrong_intrinsics_model
-from colmap_autocal_cli.run import native_stderr_silenced
+from colmap_autocal_cli.console import native_stderr_silenced
 
 MODELS = ("auto", "square", "free")
 # (views, seed, noise relative to each H's RMS entry) of the metric-stage section

@@ -24,7 +24,7 @@ import pycolmap
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.pipeline.compare import Comparison, compare_scene, comparison_dict, format_table, intrinsics_errors
 from colmap_autocal.testing.datasets import SYNTHETIC_CASES, compare_synthetic
-from colmap_autocal_cli.run import native_stderr_silenced
+from colmap_autocal_cli.console import native_stderr_silenced
 
 HERE = Path(__file__).resolve().parent
 SAMPLES = HERE.parent / "sample_scenes"

@@ -11,8 +11,9 @@ from pathlib import Path
 from colmap_autocal.handeye.calibrate import RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.pipeline.batch import SUMMARY_CSV, SUMMARY_HTML, BatchOptions, SceneRow, run_batch, summary_text
 from colmap_autocal.pipeline.scene import SceneOptions
+from colmap_autocal_cli.console import native_stderr_silenced
 from colmap_autocal_cli.progress import new_bar
-from colmap_autocal_cli.run import add_scene_arguments, native_stderr_silenced, scene_upgrade_options
+from colmap_autocal_cli.run import add_scene_arguments, scene_upgrade_options
 
 DESCRIPTION = "run `run` on many scene folders at once, on a Dask cluster (local by default)"
 

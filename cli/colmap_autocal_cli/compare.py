@@ -6,8 +6,9 @@ import argparse
 
 from colmap_autocal.pipeline.compare import compare_scene, format_table
 from colmap_autocal.pipeline.scene import scene_paths
+from colmap_autocal_cli.console import native_stderr_silenced
 from colmap_autocal_cli.progress import GapProgress
-from colmap_autocal_cli.run import ConsoleProgress, native_stderr_silenced
+from colmap_autocal_cli.run import ConsoleProgress
 from colmap_autocal_cli.upgrade import EPILOG, add_search_arguments, options_from_args
 
 DESCRIPTION = "compare with COLMAP's own self-calibration on a scene folder"

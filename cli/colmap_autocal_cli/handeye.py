@@ -19,6 +19,7 @@ from colmap_autocal.handeye.time_offset import SyncedLog, read_synchronized_log
 from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import read_model
 from colmap_autocal.reporting.json_report import write_json_atomic
+from colmap_autocal_cli.console import native_stderr_silenced
 from colmap_autocal_cli.progress import SearchLevelProgress
 from colmap_autocal_cli.upgrade import failed_checks
 
@@ -134,6 +135,11 @@ def announce_search(limit_seconds: float | None, motion) -> None:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    with native_stderr_silenced(not args.verbose):  # pycolmap's bundle adjustment log lines only with -v
+        return _handeye(args)
+
+
+def _handeye(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise AutocalError(f"--workers must be at least 1, got {args.workers}")
     if args.report:

@@ -12,7 +12,8 @@ import numpy as np
 from colmap_autocal.checks import Flag, flags_report, upgrade_checks
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_writable
-from colmap_autocal.io.undistort import Undistorted, check_undistort_output, undistort_model
+from colmap_autocal.io.model import check_model_output
+from colmap_autocal.io.undistort import Undistorted, check_image_folder, check_undistort_output, undistort_model
 from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
 from colmap_autocal.stratified.camera_model import CAMERA_MODELS
 from colmap_autocal.stratified.groups import GROUP_BY, MODULUS_PAIRS
@@ -20,6 +21,7 @@ from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
 from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, RANGE_LEVEL
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
+from colmap_autocal_cli.console import native_stderr_silenced
 from colmap_autocal_cli.progress import GapProgress
 
 DESCRIPTION = "upgrade an uncalibrated COLMAP model to metric with certified intrinsics"
@@ -274,6 +276,11 @@ def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:
 
 
 def run_command(args: argparse.Namespace) -> int:
+    with native_stderr_silenced(not args.verbose):  # pycolmap's bundle adjustment log lines only with -v
+        return _upgrade(args)
+
+
+def _upgrade(args: argparse.Namespace) -> int:
     options = options_from_args(args)
     if options.group_by == "exif" and options.image_path is None:
         raise AutocalError("--group-by exif needs the model's images: --image-path DIR")
@@ -286,7 +293,11 @@ def run_command(args: argparse.Namespace) -> int:
         check_undistort_output(
             args.undistort_to, {"input": args.input, "output model": args.output, "images": args.image_path}
         )
-    if submodel_folders(args.input):
+        check_image_folder(args.image_path)
+    submodels = submodel_folders(args.input)
+    for output in [Path(args.output) / sub.name for sub in submodels] or [args.output]:
+        check_model_output(output, args.input)  # an output folder of foreign files is refused before the work
+    if submodels:
         return _run_submodels(args, options)
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
         result = upgrade_model(args.input, args.output, options, progress=progress)

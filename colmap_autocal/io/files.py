@@ -15,7 +15,9 @@ import fcntl
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
@@ -197,6 +199,34 @@ def folder_lock(folder: str | Path, *, wait: bool = True, busy_message: str = "b
     finally:
         del _HELD_LOCKS[key]
         os.close(fd)  # closing the only descriptor releases the flock
+
+
+# What a user sends to stop a run: Ctrl-C, kill, a closed terminal.
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold Ctrl-C, SIGTERM and SIGHUP back until the block ends, then act on the first that came.
+
+    For the few renames that put a set of outputs in place: stopped between two, a scene
+    folder would hold a new model beside the previous run's report.  The signal's own
+    handler runs when the block ends (KeyboardInterrupt, the CLI's Terminated, or the
+    default action).  Python handles signals in the main thread only, so elsewhere (a
+    Dask worker's thread) this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {signum: signal.signal(signum, lambda signum, _frame: pending.append(signum)) for signum in DEFERRED_SIGNALS}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if pending:
+            signal.raise_signal(pending[0])
 
 
 def _staging_prefix(name: str, kind: str) -> str:

@@ -239,7 +239,11 @@ MODEL_FILES = frozenset(
 ) | {MODEL_METADATA_FILE}
 
 
-def _check_output(output_dir: Path, source: Path | None) -> None:
+def check_model_output(output_dir: str | Path, source: str | Path | None) -> None:
+    """AutocalError when the model folder ``output_dir`` is, holds or lies in ``source``, or holds foreign files.
+
+    Called by the writers and, before any work, by the CLI.
+    """
     check_outputs_apart({"output model": output_dir}, {"input model": source}, folders=frozenset({"output model"}))
     check_replaceable(output_dir, MODEL_FILES, "a COLMAP model")
 
@@ -259,7 +263,7 @@ def write_metric_model(
     See :func:`write_reconstruction` for the rules on the output folder. Binary
     unless ``text``. Returns the written reconstruction.
     """
-    _check_output(Path(output_dir), observations.source)
+    check_model_output(output_dir, observations.source)
     reconstruction = build_reconstruction(
         observations, K, cam_from_world, points_xyz, skew_warning_tol=skew_warning_tol
     )
@@ -285,7 +289,7 @@ def write_reconstruction(
     Binary unless ``text``. Returns ``reconstruction``.
     """
     output_dir = Path(output_dir)
-    _check_output(output_dir, source)
+    check_model_output(output_dir, source)
 
     def fill(staging: Path) -> None:
         if text:

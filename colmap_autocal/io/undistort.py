@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping
 
+import cv2
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
@@ -39,6 +40,12 @@ class Undistorted:
     path: Path
     num_images: int
     cameras: tuple[tuple[int, str, int, int, tuple[float, ...]], ...]  # (id, model, width, height, params)
+
+
+def check_image_folder(image_dir: str | Path) -> None:
+    """AutocalError unless ``image_dir`` (the model's images, for --undistort-to) is a folder."""
+    if not Path(image_dir).is_dir():
+        raise AutocalError("no such image folder (the images of the model, for --undistort-to)", image_dir)
 
 
 def check_undistort_output(output_dir: str | Path, inputs: Mapping[str, str | Path | None]) -> None:
@@ -66,14 +73,17 @@ def undistort_model(
     """
     model_dir, image_dir, output_dir = Path(model_dir), Path(image_dir), Path(output_dir)
     check_undistort_output(output_dir, {"model": model_dir, "images": image_dir})
-    if not image_dir.is_dir():
-        raise AutocalError("no such image folder (the images of the model, for --undistort-to)", image_dir)
+    check_image_folder(image_dir)
     names = [image.name for image in pycolmap.Reconstruction(str(model_dir)).images.values()]
     missing = [name for name in names if not (image_dir / name).is_file()]
     if missing:
         raise AutocalError(
             f"{len(missing)} image(s) of the model are not in the image folder, e.g. {missing[0]}", image_dir
         )
+    # COLMAP copies the images of a camera without distortion as they are, whatever they hold.
+    for name in names:
+        if not cv2.haveImageReader(str(image_dir / name)):
+            raise AutocalError("not an image file (no decoder reads it)", image_dir / name)
 
     def fill(staging: Path) -> None:
         pycolmap.undistort_images(str(staging), str(model_dir), str(image_dir), output_type="COLMAP")

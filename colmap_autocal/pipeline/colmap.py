@@ -145,6 +145,10 @@ def _reset_cameras_to_default_prior(database_path: Path, camera_model: str) -> N
         db.close()
 
 
+PARTIAL_DATABASE = ".database.db.partial"
+DATABASE_COMPANIONS = ("-wal", "-shm", "-journal")
+
+
 def build_database(
     image_dir: str | Path,
     work_dir: str | Path,
@@ -179,10 +183,34 @@ def build_database(
     check_images(image_dir, names, single_camera=single_camera)
     _check_work_dir(image_dir, work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
-    database_path = work_dir / "database.db"
-    database_path.unlink(missing_ok=True)
-    progress = progress or (lambda stage, done, total: None)
+    final = work_dir / "database.db"
+    # Built under another name and renamed when complete: a run killed while matching must not
+    # leave a database.db that a later compare takes for the previous run's whole matches.
+    database_path = work_dir / PARTIAL_DATABASE
+    _remove_database(database_path)
+    try:
+        _fill_database(database_path, image_dir, names, matcher, single_camera, camera_model,
+                       progress or (lambda stage, done, total: None))
+        _remove_database(final)
+        for suffix in DATABASE_COMPANIONS:  # a -wal still holds committed pages when a connection was not closed
+            if Path(f"{database_path}{suffix}").exists():
+                Path(f"{database_path}{suffix}").replace(f"{final}{suffix}")
+        database_path.replace(final)
+    finally:
+        _remove_database(database_path)
+    return final
 
+
+def _remove_database(path: Path) -> None:
+    for suffix in ("", *DATABASE_COMPANIONS):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+
+
+def _fill_database(
+    database_path: Path, image_dir: Path, names: list[str], matcher: str, single_camera: bool, camera_model: str,
+    progress: ProgressCallback,
+) -> None:
+    """Features and matches of ``names`` into the new database ``database_path`` (build_database's work)."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
     reader.default_focal_length_factor = DEFAULT_FOCAL_FACTOR
@@ -222,7 +250,6 @@ def build_database(
     else:
         pycolmap.match_sequential(database_path)
     progress("match features", 1, 1)
-    return database_path
 
 
 def _private_copy(database_path: Path, output_dir: Path) -> Path:

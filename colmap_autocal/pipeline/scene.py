@@ -53,7 +53,7 @@ from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.search import SearchProgress
 from colmap_autocal.handeye.time_offset import RobotLogOptions, read_synchronized_log, sync_report
-from colmap_autocal.io.files import check_outputs_apart, folder_lock
+from colmap_autocal.io.files import check_outputs_apart, folder_lock, signals_deferred
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
 from colmap_autocal.io.ply import export_ply, model_arrays
 from colmap_autocal.pipeline import colmap as sfm
@@ -285,11 +285,6 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
     progress.step("stratified upgrade", 1, 1)
     stage_seconds["upgrade"] = upgrade.seconds
     upgrade = replace(upgrade, input_path=input_path, output_path=paths["sparse"])
-    write_reconstruction(
-        upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text,
-        extra_files=model_files(upgrade),
-    )
-
     errors_before = _projective_errors(upgrade) if source == "database.db" else _model_errors(input_path)
     errors_after = model_reprojection_errors(upgrade.reconstruction)
 
@@ -337,32 +332,38 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         + [submodel_entry(sub) for sub in submodels] if source != "database.db" else [],
     })
 
-    clock = time.perf_counter()
-    export_ply(upgrade.reconstruction, paths["points_ply"], paths["cameras_ply"])
-    stage_seconds["export"] = time.perf_counter() - clock
-    files = {key: paths[key] for key in ("sparse", "report_json", "report_html", "points_ply", "cameras_ply")}
-    report["files"] = {key: str(path) for key, path in files.items()}
-    stage_seconds["total"] = time.perf_counter() - start
-    report["scene_stage_seconds"] = dict(stage_seconds)
-    report["seconds"] = stage_seconds["total"]
-
     points, _, poses, _, _ = model_arrays(upgrade.reconstruction)
     residuals = None if handeye is None else handeye_residuals(data, handeye.cam_from_gripper)
     motion_names = () if data is None or not data.pose_names else tuple(
         f"{Path(data.pose_names[p]).stem}→{Path(data.pose_names[q]).stem}" for p, q in data.pairs
     )
-    write_report(paths["report_html"], ReportData(
-        report=jsonable(report),
-        errors_before=errors_before,
-        errors_before_label="projective reconstruction" if source == "database.db" else "input model (COLMAP's K)",
-        errors_after=errors_after,
-        points=points,
-        cam_from_world=poses,
-        handeye_residuals_rad=residuals,
-        handeye_motion=None if data is None else data.motion,
-        handeye_motion_names=motion_names,
-    ))
-    write_json_atomic(paths["report_json"], report)
+    files = {key: paths[key] for key in ("sparse", "report_json", "report_html", "points_ply", "cameras_ply")}
+    report["files"] = {key: str(path) for key, path in files.items()}
+    # The outputs are written together at the end, with Ctrl-C and SIGTERM held back: a run stopped
+    # earlier (in the long hand-eye search, say) leaves the previous run's set whole.
+    with signals_deferred():
+        clock = time.perf_counter()
+        write_reconstruction(
+            upgrade.reconstruction, paths["sparse"], source=input_path, text=options.upgrade.text,
+            extra_files=model_files(upgrade),
+        )
+        export_ply(upgrade.reconstruction, paths["points_ply"], paths["cameras_ply"])
+        stage_seconds["export"] = time.perf_counter() - clock
+        stage_seconds["total"] = time.perf_counter() - start
+        report["scene_stage_seconds"] = dict(stage_seconds)
+        report["seconds"] = stage_seconds["total"]
+        write_report(paths["report_html"], ReportData(
+            report=jsonable(report),
+            errors_before=errors_before,
+            errors_before_label="projective reconstruction" if source == "database.db" else "input model (COLMAP's K)",
+            errors_after=errors_after,
+            points=points,
+            cam_from_world=poses,
+            handeye_residuals_rad=residuals,
+            handeye_motion=None if data is None else data.motion,
+            handeye_motion_names=motion_names,
+        ))
+        write_json_atomic(paths["report_json"], report)
     return SceneResult(
         scene_dir=scene, output_dir=paths["output"], source=source, input_path=input_path, upgrade=upgrade,
         handeye=handeye, handeye_data=data, errors_before=errors_before, errors_after=errors_after, report=report,
