@@ -136,7 +136,7 @@ def test_a_bad_text_model_names_its_file(tmp_path, cli, one_line_error):
     lines[first] = lines[first].replace(" ", " x", 1)
     (model / "images.txt").write_text("\n".join(lines) + "\n")
     code, _, err = cli("upgrade", model, tmp_path / "out")
-    one_line_error(code, err, "images.txt: cannot read a COLMAP model here")
+    one_line_error(code, err, f"images.txt: cannot read a COLMAP model file: line {first + 1}: image 1: expected numbers")
 
 
 # ---------------------------------------------------------------- 2. cameras

@@ -115,7 +115,7 @@ def test_missing_folder_file_and_database_give_one_line_errors(tmp_path):
 def test_unreadable_folders(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(AutocalError, match="cannot read a COLMAP model") as error:
+    with pytest.raises(AutocalError, match="no COLMAP model here: none of cameras, images, points3D") as error:
         read_model(empty)
     assert str(empty) in str(error.value) and "\n" not in str(error.value)
     garbage = tmp_path / "garbage"

@@ -11,7 +11,14 @@ import pycolmap
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.files import check_outputs_apart, check_replaceable, replace_folder
-from colmap_autocal.io.validate import cameras_file, check_binary_model, check_camera, text_model_culprit
+from colmap_autocal.io.validate import (
+    cameras_file,
+    check_camera,
+    check_model_files,
+    missing_model_files,
+    model_format,
+    text_model_culprit,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +97,52 @@ def check_cameras(cameras: dict[int, pycolmap.Camera], source: str | Path | None
             )
 
 
+def _model_file(source: str | Path | None, stem: str) -> Path | None:
+    """``source/stem.bin`` or ``.txt`` (the one read) for a model folder; ``source`` itself otherwise."""
+    if source is None or not Path(source).is_dir():
+        return None if source is None else Path(source)
+    return Path(source) / f"{stem}.{model_format(Path(source)) or 'bin'}"
+
+
+def check_finite(
+    cam_from_world: np.ndarray,
+    points_xyz: np.ndarray,
+    obs_xy: np.ndarray,
+    images: list,
+    point_ids: np.ndarray,
+    obs_image: np.ndarray,
+    source: str | Path | None,
+) -> None:
+    """AutocalError naming the file and the first image or point whose pose, position or keypoint is NaN or infinite.
+
+    ``cam_from_world`` (m, 3, 4), ``points_xyz`` (n, 3), ``obs_xy`` (k, 2) with ``obs_image``
+    (k,) its image index; ``images`` the m pycolmap images, ``point_ids`` the n point ids.
+    A NaN would otherwise surface later as a misleading geometric complaint.
+    """
+    bad_poses = np.flatnonzero(~np.isfinite(cam_from_world).all(axis=(1, 2)))
+    if bad_poses.size:
+        image = images[bad_poses[0]]
+        pose_file = _model_file(source, "frames")  # COLMAP >= 3.12 keeps the poses there
+        if pose_file is not None and not pose_file.is_file():
+            pose_file = _model_file(source, "images")
+        raise AutocalError(
+            f"image {image.image_id} ({image.name}) has a non-finite pose ({bad_poses.size} image(s) in all)", pose_file
+        )
+    bad_points = np.flatnonzero(~np.isfinite(points_xyz).all(axis=1))
+    if bad_points.size:
+        raise AutocalError(
+            f"point {point_ids[bad_points[0]]} has a non-finite position ({bad_points.size} point(s) in all)",
+            _model_file(source, "points3D"),
+        )
+    bad_keypoints = np.flatnonzero(~np.isfinite(obs_xy).all(axis=1))
+    if bad_keypoints.size:
+        image = images[obs_image[bad_keypoints[0]]]
+        raise AutocalError(
+            f"image {image.image_id} ({image.name}) has a non-finite keypoint ({bad_keypoints.size} observation(s) in all)",
+            _model_file(source, "images"),
+        )
+
+
 def observations_from_reconstruction(
     reconstruction: pycolmap.Reconstruction,
     *,
@@ -130,6 +183,10 @@ def observations_from_reconstruction(
                 obs_point.append(index_of_point[int(p2d.point3D_id)])
                 obs_xy.append(np.asarray(p2d.xy, float))
 
+    cam_from_world = np.array([im.cam_from_world().matrix() for im in images])
+    points_xyz = np.array([reconstruction.point3D(int(p)).xyz for p in point_ids]).reshape(-1, 3)
+    obs_xy = np.array(obs_xy, dtype=float).reshape(-1, 2)
+    check_finite(cam_from_world, points_xyz, obs_xy, images, point_ids, np.array(obs_image, dtype=np.int64), source)
     return Observations(
         image_ids=image_ids,
         image_names=tuple(im.name for im in images),
@@ -138,10 +195,10 @@ def observations_from_reconstruction(
         point_ids=point_ids,
         obs_image=np.array(obs_image, dtype=np.int64),
         obs_point=np.array(obs_point, dtype=np.int64),
-        obs_xy=np.array(obs_xy, dtype=float).reshape(-1, 2),
-        cam_from_world=np.array([im.cam_from_world().matrix() for im in images]),
+        obs_xy=obs_xy,
+        cam_from_world=cam_from_world,
         K=np.array([cameras[int(im.camera_id)].calibration_matrix() for im in images]),
-        points_xyz=np.array([reconstruction.point3D(int(p)).xyz for p in point_ids]).reshape(-1, 3),
+        points_xyz=points_xyz,
         source=None if source is None else Path(source),
     )
 
@@ -157,7 +214,9 @@ def read_model(path: str | Path, *, single_camera: bool = False) -> Observations
         raise AutocalError("no such model folder", path)
     if not path.is_dir():
         raise AutocalError("not a folder; expected a COLMAP model folder (cameras, images, points3D)", path)
-    check_binary_model(path)  # before pycolmap, which trusts the files' counts (io/validate.py)
+    if model_format(path) is None:
+        raise AutocalError(f"no COLMAP model here: {missing_model_files(path)}", path)
+    check_model_files(path)  # before pycolmap, which trusts the files' counts (io/validate.py)
     try:
         reconstruction = pycolmap.Reconstruction(str(path))
     except Exception as error:  # pycolmap raises ValueError/RuntimeError with C++ file:line prefixes

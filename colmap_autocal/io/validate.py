@@ -59,6 +59,14 @@ def model_format(folder: Path) -> str | None:
     return None
 
 
+def missing_model_files(folder: Path) -> str:
+    """What keeps ``folder`` from being a model (:func:`model_format` None), in words."""
+    found = sorted(p.name for p in folder.iterdir() if p.stem in MODEL_STEMS and p.suffix in (".bin", ".txt"))
+    if not found:
+        return "none of cameras, images, points3D (.bin or .txt)"
+    return (f"a model needs cameras, images and points3D, all .bin or all .txt; found only {', '.join(found)}")
+
+
 class _Walk:
     """A cursor over one binary model file; every read is checked against the file's end."""
 
@@ -205,6 +213,149 @@ def _check_binary_path(path: Path, stem: str) -> None:
                 check_binary_file(data, path, stem)
     except OSError as error:
         raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+
+
+class _TextWalk:
+    """The data lines of one text model file, with their numbers; every problem names the file and the line."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            text = path.read_bytes().decode("utf-8")
+        except OSError as error:
+            raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+        except UnicodeDecodeError as error:
+            raise AutocalError(f"cannot read a COLMAP model file: not UTF-8 text (byte {error.start})", path) from None
+        self.lines = text.split("\n")
+        # COLMAP ends every line with a newline: a file that stops inside a line was cut.
+        self.cut = bool(self.lines[-1].strip())
+        self.index = 0
+
+    def fail(self, problem: str) -> AutocalError:
+        return AutocalError(f"cannot read a COLMAP model file: line {self.index}: {problem}", self.path)
+
+    def empty(self) -> bool:
+        """No data line at all (only comments and blanks)."""
+        return not any(line.strip() and not line.strip().startswith("#") for line in self.lines)
+
+    def next_data(self) -> list[str] | None:
+        """The fields of the next line that is neither blank nor a comment; None at the end."""
+        while self.index < len(self.lines):
+            line = self.lines[self.index].strip()
+            self.index += 1
+            if line and not line.startswith("#"):
+                return self._fields(line)
+        return None
+
+    def next_raw(self) -> list[str]:
+        """The fields of the very next line, blank or not (an image's points2D line)."""
+        if self.index >= len(self.lines):
+            raise AutocalError(
+                f"cannot read a COLMAP model file: the file ends after line {self.index}, before the points2D line "
+                "of its last image: truncated?", self.path,
+            )
+        line = self.lines[self.index].strip()
+        self.index += 1
+        return self._fields(line)
+
+    def _fields(self, line: str) -> list[str]:
+        if self.cut and self.index == len(self.lines):
+            raise self.fail("the file ends inside this line (no newline after it): truncated?")
+        return line.split()
+
+    def numbers(self, fields: list[str], what: str) -> np.ndarray:
+        try:
+            values = np.array(fields, dtype=float)
+        except ValueError:
+            raise self.fail(f"{what}: expected numbers, got {' '.join(fields)[:80]!r}") from None
+        if not np.all(np.isfinite(values)):
+            raise self.fail(f"{what}: non-finite value in {' '.join(fields)[:80]!r}")
+        return values
+
+
+_NUM_PARAMS_BY_NAME = {
+    model.name: NUM_PARAMS[int(model)] for model in pycolmap.CameraModelId.__members__.values() if model.name != "INVALID"
+}
+
+
+def _text_cameras(walk: _TextWalk) -> None:
+    if walk.empty():
+        raise AutocalError("cannot read a COLMAP model file: the file holds no cameras", walk.path)
+    while (fields := walk.next_data()) is not None:
+        if len(fields) < 4:
+            raise walk.fail(f"expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {len(fields)} field(s)")
+        model = fields[1]
+        if model not in _NUM_PARAMS_BY_NAME:
+            raise walk.fail(f"unknown camera model {model[:40]!r}")
+        expected = 4 + _NUM_PARAMS_BY_NAME[model]
+        if len(fields) != expected:
+            raise walk.fail(f"a {model} camera has {expected - 4} parameters, this line {len(fields) - 4}")
+        walk.numbers([fields[0], *fields[2:]], "camera")
+
+
+def _text_frames(walk: _TextWalk) -> None:
+    while (fields := walk.next_data()) is not None:
+        if len(fields) < 10:
+            raise walk.fail(f"expected FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS DATA_IDS..., got {len(fields)} field(s)")
+        walk.numbers(fields[:10], f"frame {fields[0][:20]}")
+        if not fields[9].isdigit() or len(fields) != 10 + 3 * int(fields[9]):
+            raise walk.fail(f"frame {fields[0][:20]} says {fields[9][:20]} data ids (SENSOR_TYPE SENSOR_ID DATA_ID each) "
+                            f"but the line holds {len(fields) - 10} fields after it")
+
+
+def _text_images(walk: _TextWalk) -> None:
+    if walk.empty():
+        raise AutocalError("cannot read a COLMAP model file: the file holds no images", walk.path)
+    while (fields := walk.next_data()) is not None:
+        if len(fields) < 10:
+            raise walk.fail(f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(fields)} field(s)")
+        walk.numbers(fields[:9], f"image {fields[0][:20]}")
+        points = walk.next_raw()
+        if len(points) % 3:
+            raise walk.fail(f"the points2D of image {fields[0][:20]} are X Y POINT3D_ID triples, "
+                            f"but the line holds {len(points)} fields")
+        walk.numbers(points, f"points2D of image {fields[0][:20]}")
+
+
+def _text_points(walk: _TextWalk) -> None:
+    while (fields := walk.next_data()) is not None:
+        if len(fields) < 8 or (len(fields) - 8) % 2:
+            raise walk.fail(f"expected POINT3D_ID X Y Z R G B ERROR and (IMAGE_ID, POINT2D_IDX) pairs, "
+                            f"got {len(fields)} field(s)")
+        walk.numbers(fields, f"point {fields[0][:20]}")
+
+
+_TEXT_LAYOUTS: dict[str, Callable[[_TextWalk], None]] = {
+    "cameras": _text_cameras, "frames": _text_frames, "images": _text_images, "points3D": _text_points,
+}
+
+
+def check_text_model(folder: Path) -> None:
+    """Check the fields of each line of a text model's cameras, frames, images and points3D (nothing to do for binary).
+
+    pycolmap stops a malformed text file with a C++ check message, skips a NaN keypoint's
+    line and accepts a file cut inside its last line; here each names its line.
+    """
+    if model_format(folder) != "txt":
+        return
+    for stem, check in _TEXT_LAYOUTS.items():
+        path = folder / f"{stem}.txt"
+        if stem in MODEL_STEMS or path.is_file():
+            check(_TextWalk(path))
+
+
+def check_model_files(folder: Path) -> None:
+    """Everything checked before pycolmap reads the model folder ``folder`` (binary or text)."""
+    ext = model_format(folder)
+    present = [stem for stem in ("rigs", "frames") if (folder / f"{stem}.{ext}").is_file()]
+    if len(present) == 1:  # pycolmap then fails on a missing id ("unordered_map::at")
+        other = "frames" if present == ["rigs"] else "rigs"
+        raise AutocalError(
+            f"{present[0]}.{ext} is here without {other}.{ext} (COLMAP 3.12 and later write both, older versions neither)",
+            folder,
+        )
+    check_binary_model(folder)
+    check_text_model(folder)
 
 
 def check_binary_model(folder: Path) -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 import pycolmap
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.io.validate import check_model_files
 from colmap_autocal.stratified.upgrade import StageProgress, UpgradeOptions, UpgradeResult, upgrade_model
 
 logger = logging.getLogger(__name__)
@@ -51,6 +52,7 @@ class SubmodelResult:
 
 def registered_images(path: Path) -> int:
     """Registered images of the model at ``path`` (AutocalError when pycolmap cannot read it)."""
+    check_model_files(path)  # a forged count would make pycolmap allocate without bound (io/validate.py)
     try:
         return int(pycolmap.Reconstruction(str(path)).num_reg_images())
     except Exception as error:  # pycolmap raises ValueError/RuntimeError with C++ prefixes
