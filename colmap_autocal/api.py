@@ -16,6 +16,7 @@ import pycolmap
 
 from colmap_autocal.handeye import CalibrationResult, RobotLog, handeye_data_from_model, read_robot_log
 from colmap_autocal.handeye import calibrate_hand_eye as _calibrate_hand_eye_data
+from colmap_autocal.handeye.log_values import check_transform
 from colmap_autocal.io.model import Observations, observations_from_reconstruction
 from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult
 from colmap_autocal.pipeline.scene import run_scene as _run_scene
@@ -51,8 +52,10 @@ def _robot_log(robot_log: RobotPoses, image_names: tuple[str, ...]) -> RobotLog:
         return robot_log
     if isinstance(robot_log, Mapping):
         names = tuple(robot_log)
-        poses = np.array([np.asarray(robot_log[name], float).reshape(4, 4) for name in names]).reshape(-1, 4, 4)
-        return RobotLog(image_names=names, base_from_gripper=poses, where=tuple(f"entry {n!r}" for n in names))
+        where = tuple(f"entry {n!r}" for n in names)
+        # The checks of a log file (4x4, finite, a rotation block, last row 0 0 0 1): one clear error each.
+        poses = np.array([check_transform(robot_log[n], None, w) for n, w in zip(names, where)]).reshape(-1, 4, 4)
+        return RobotLog(image_names=names, base_from_gripper=poses, where=where)
     return read_robot_log(robot_log, image_names=image_names)
 
 

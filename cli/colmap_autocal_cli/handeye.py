@@ -16,9 +16,9 @@ from colmap_autocal.handeye.motions import MAX_CORRESPONDENCES
 from colmap_autocal.handeye.rosbag_log import BagTopics
 from colmap_autocal.handeye.search import SIGMA_MIN
 from colmap_autocal.handeye.time_offset import SyncedLog, read_synchronized_log
-from colmap_autocal.io.files import check_outputs_apart, check_writable
+from colmap_autocal.io.files import check_outputs_apart, check_replaceable_json, check_writable
 from colmap_autocal.io.model import read_model
-from colmap_autocal.reporting.json_report import write_json_atomic
+from colmap_autocal.reporting.json_report import REPORT_MARKERS, write_json_atomic
 from colmap_autocal_cli.console import native_stderr_silenced
 from colmap_autocal_cli.progress import SearchLevelProgress
 from colmap_autocal_cli.upgrade import failed_checks
@@ -146,6 +146,7 @@ def _handeye(args: argparse.Namespace) -> int:
         inputs = {"model": args.model, "robot log": args.robot_log, "timestamps file": args.timestamps}
         check_outputs_apart({"report": args.report}, inputs)
         check_writable(args.report, "report")
+        check_replaceable_json(args.report, "report", REPORT_MARKERS)
     observations = read_model(args.model)
     timestamps = read_timestamps(args.timestamps) if args.timestamps else None
     synced = read_synchronized_log(

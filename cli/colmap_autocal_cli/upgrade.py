@@ -11,10 +11,10 @@ import numpy as np
 
 from colmap_autocal.checks import Flag, flags_report, upgrade_checks
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.files import check_outputs_apart, check_writable
+from colmap_autocal.io.files import check_outputs_apart, check_replaceable_json, check_writable
 from colmap_autocal.io.model import check_model_output
 from colmap_autocal.io.undistort import Undistorted, check_image_folder, check_undistort_output, undistort_model
-from colmap_autocal.reporting.json_report import upgrade_report, write_json_atomic
+from colmap_autocal.reporting.json_report import REPORT_MARKERS, upgrade_report, write_json_atomic
 from colmap_autocal.stratified.camera_model import CAMERA_MODELS
 from colmap_autocal.stratified.groups import GROUP_BY, MODULUS_PAIRS
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
@@ -184,6 +184,7 @@ def check_report_path(report: str, input_path: str, output_path: str) -> None:
     """The report goes neither over nor into the input nor the output model folder, and can be written."""
     check_outputs_apart({"report": report}, {"input": input_path, "output model folder": output_path})
     check_writable(report, "report")
+    check_replaceable_json(report, "report", REPORT_MARKERS)
 
 
 def _stage_line(name: str, stage, epsilon: float) -> str:

@@ -114,13 +114,18 @@ def handeye_data_from_model(
         observations.obs_point[keep],
         observations.obs_xy[keep],
     )
-    data = build_handeye_data(
-        log.base_from_gripper[rows],
-        observations.cam_from_world[images],
-        *track_args,
-        pose_names=tuple(observations.image_names[k] for k in images),
-        **options,
-    )
+    try:
+        data = build_handeye_data(
+            log.base_from_gripper[rows],
+            observations.cam_from_world[images],
+            *track_args,
+            pose_names=tuple(observations.image_names[k] for k in images),
+            **options,
+        )
+    except AutocalError as error:  # degenerate motions: the log's poses are what the user can change
+        if error.path is not None or log.source is None:
+            raise
+        raise AutocalError(error.problem, log.source) from None
     fields = {f.name: getattr(data, f.name) for f in dataclasses.fields(data)}
     return ModelHandEyeData(**fields, tracks=tracks_from_observations(*track_args))
 

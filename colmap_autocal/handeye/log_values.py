@@ -45,7 +45,7 @@ def rotation_from_quaternion(q_wxyz: np.ndarray, path: Path, where: str) -> np.n
     return Rotation.from_quat([x, y, z, w]).as_matrix()
 
 
-def check_transform(matrix: object, path: Path, where: str) -> np.ndarray:
+def check_transform(matrix: object, path: Path | None, where: str) -> np.ndarray:
     try:
         m = np.asarray(matrix, dtype=float)
     except (TypeError, ValueError, OverflowError):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import json
 import logging
 import os
 import shutil
@@ -122,6 +123,29 @@ def check_replaceable(folder: str | Path, expected: frozenset[str], holds: str) 
             f"the output folder holds files that are not {holds} ({', '.join(foreign[:3])}); refusing to replace it",
             folder,
         )
+
+
+MAX_REPLACED_JSON_BYTES = 256 * 2**20  # larger than any report; a bigger file is not one of ours
+
+
+def check_replaceable_json(path: str | Path, what: str, markers: frozenset[str]) -> None:
+    """AutocalError when ``path`` exists and is not a JSON object holding one of ``markers`` (keys of our reports).
+
+    The file rule of :func:`check_replaceable`: an existing report is replaced, anything
+    else a user points ``--report`` at by mistake (notes, a config, a robot log) is kept.
+    """
+    target = resolved(path)
+    if not target.is_file():
+        return
+    refusal = f"the {what} exists and is not a colmap-autocal JSON report; refusing to replace it (move it, or choose another path)"
+    if target.stat().st_size > MAX_REPLACED_JSON_BYTES:
+        raise AutocalError(refusal, path)
+    try:
+        data = json.loads(target.read_bytes())
+    except (OSError, ValueError):  # ValueError: not JSON, or not UTF-8
+        raise AutocalError(refusal, path) from None
+    if not isinstance(data, dict) or not markers & data.keys():
+        raise AutocalError(refusal, path)
 
 
 def _user_permissions(path: Path, folder: bool) -> None:

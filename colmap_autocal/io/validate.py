@@ -61,7 +61,11 @@ def model_format(folder: Path) -> str | None:
 
 def missing_model_files(folder: Path) -> str:
     """What keeps ``folder`` from being a model (:func:`model_format` None), in words."""
-    found = sorted(p.name for p in folder.iterdir() if p.stem in MODEL_STEMS and p.suffix in (".bin", ".txt"))
+    entries = [folder / f"{stem}.{ext}" for stem in MODEL_STEMS for ext in ("bin", "txt")]
+    odd = [p.name for p in entries if p.exists() and not p.is_file()]
+    if odd:  # a folder, a FIFO (reading one would wait forever), a device
+        return f"{', '.join(odd)} {'is' if len(odd) == 1 else 'are'} not a regular file"
+    found = [p.name for p in entries if p.is_file()]
     if not found:
         return "none of cameras, images, points3D (.bin or .txt)"
     return (f"a model needs cameras, images and points3D, all .bin or all .txt; found only {', '.join(found)}")

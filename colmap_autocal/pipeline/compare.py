@@ -90,11 +90,16 @@ def read_truth(path: str | Path) -> Intrinsics:
     try:
         if "K" in data:
             K = np.asarray(data["K"], float).reshape(3, 3)
-            return Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], skew=K[0, 1])
-        fx, fy, cx, cy = (float(v) for v in data["params"])
-        return Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy)
+            truth = Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], skew=K[0, 1])
+        else:
+            fx, fy, cx, cy = (float(v) for v in data["params"])
+            truth = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy)
     except (KeyError, TypeError, ValueError):
         raise AutocalError("expected 'K' (3x3) or 'params' [fx, fy, cx, cy] in the ground truth", path) from None
+    values = (truth.fx, truth.fy, truth.cx, truth.cy, truth.skew)
+    if not all(math.isfinite(v) for v in values) or truth.fx <= 0 or truth.fy <= 0:
+        raise AutocalError(f"the ground truth's fx, fy, cx, cy, skew {values} are not finite with fx, fy > 0", path)
+    return truth
 
 
 def _failed(method: str, error: AutocalError, num_images: int) -> MethodRow:

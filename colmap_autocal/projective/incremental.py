@@ -432,4 +432,6 @@ def read_input(path: str | Path, *, single_camera: bool = False) -> Observations
     path = Path(path)
     if is_database(path):
         return observations_from_database(path, single_camera=single_camera)
+    if path.is_file():
+        raise AutocalError("neither a COLMAP model folder (cameras, images, points3D) nor an SQLite database", path)
     return read_model(path, single_camera=single_camera)

@@ -257,6 +257,10 @@ def json_text(data: Any) -> str:
     return _NUMBER_LIST.sub(lambda match: "[" + re.sub(r"\s*,\s*", ", ", match.group(1)) + "]", text) + "\n"
 
 
+# Keys one of our reports always holds (upgrade, sub-models, hand-eye): an existing file with none is not replaced.
+REPORT_MARKERS = frozenset({"K", "submodels", "cam_from_gripper"})
+
+
 def write_json_atomic(path: str | Path, data: Any) -> None:
     """Write ``data`` as strict JSON (:func:`json_text`) to ``path`` atomically."""
     write_text_atomic(path, json_text(data))
