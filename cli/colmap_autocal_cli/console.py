@@ -21,7 +21,8 @@ def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
     again.  ``stderrthreshold = 3``, ``logtostderr = False`` and ``verbose_level = -1``
     leave every INFO line on fd 2; ``logtostdout`` moves them to stdout, the summary's.
     So the descriptor itself is redirected; Python's stderr (progress bars, log records,
-    error messages) keeps the original terminal through a duplicate of it.
+    error messages) keeps the original terminal through a duplicate of it.  A Python stderr
+    that does not write to fd 2 (pytest's capture, a caller's StringIO) is left as it is.
     """
     if not enabled:
         yield
@@ -30,6 +31,15 @@ def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
     saved = os.dup(2)
     devnull = os.open(os.devnull, os.O_WRONLY)
     original = sys.stderr
+    if not _writes_to_fd2(original):
+        try:
+            os.dup2(devnull, 2)
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            os.close(devnull)
+        return
     python_stderr = os.fdopen(os.dup(saved), "w", buffering=1)
     handlers = [h for h in logging.getLogger().handlers if isinstance(h, logging.StreamHandler) and h.stream is original]
     try:
@@ -47,3 +57,10 @@ def native_stderr_silenced(enabled: bool = True) -> Iterator[None]:
         python_stderr.close()
         os.close(saved)
         os.close(devnull)
+
+
+def _writes_to_fd2(stream) -> bool:
+    try:
+        return stream.fileno() == 2
+    except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation: no descriptor behind it
+        return False
