@@ -8,6 +8,7 @@ where a file descriptor or a signal is what is tested.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 import signal
@@ -376,3 +377,13 @@ def test_the_library_checks_robot_poses_given_as_a_mapping(tmp_path, matrix, mes
     model, _ = _handeye_scene(tmp_path)
     with pytest.raises(AutocalError, match=message.replace("(", r"\(").replace(")", r"\)")):
         colmap_autocal.calibrate_hand_eye(model, {"000000.png": matrix})
+
+
+def test_a_stopped_batch_hides_only_the_nannys_kill_notices():
+    from colmap_autocal_cli.batch import _no_kill_notices
+
+    def record(message: str) -> logging.LogRecord:
+        return logging.LogRecord("distributed.nanny", logging.WARNING, __file__, 1, message, (), None)
+
+    assert not _no_kill_notices(record("Worker process still alive after 4.0 seconds, killing"))
+    assert _no_kill_notices(record("Worker exceeded 95% memory budget. Restarting..."))

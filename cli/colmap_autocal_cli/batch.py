@@ -73,6 +73,12 @@ class SceneBar:
             self.bar.close()
 
 
+def _no_kill_notices(record: logging.LogRecord) -> bool:
+    """False for the nanny's notice that it kills a busy worker: after Ctrl-C or SIGTERM that is
+    the shutdown asked for (a worker inside a C++ call does not stop by itself), not news."""
+    return "still alive after" not in record.getMessage()
+
+
 def scene_options(args: argparse.Namespace) -> SceneOptions:
     return SceneOptions(upgrade=scene_upgrade_options(args), matcher=args.matcher, seed=args.seed,
                         skip_missing_poses=args.skip_missing, handeye_workers=1,
@@ -90,6 +96,7 @@ def batch_command(args: argparse.Namespace) -> int:
         import distributed  # noqa: F401 - deferred: a heavy import only this command needs
 
         logging.getLogger("distributed").setLevel(logging.WARNING)
+        logging.getLogger("distributed.nanny").addFilter(_no_kill_notices)
     with native_stderr_silenced(not args.verbose):
         bar = SceneBar(len(args.scenes))
         try:
