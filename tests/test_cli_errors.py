@@ -387,3 +387,13 @@ def test_a_stopped_batch_hides_only_the_nannys_kill_notices():
 
     assert not _no_kill_notices(record("Worker process still alive after 4.0 seconds, killing"))
     assert _no_kill_notices(record("Worker exceeded 95% memory budget. Restarting..."))
+
+
+def test_a_problem_found_deep_in_the_upgrade_names_the_input(tmp_path, cli, one_line_error):
+    from colmap_autocal.testing.multi_camera import multi_camera_model
+
+    K = [np.array([[950.0, 0, 512], [0, 950, 384], [0, 0, 1]]), np.array([[1400.0, 0, 530], [0, 1400, 370], [0, 0, 1]])]
+    start = np.array([[1100.0, 0, 512], [0, 1100, 384], [0, 0, 1]])
+    model = _model(tmp_path / "model", reconstruction=multi_camera_model(K, 2, 0.5, 3, start))  # two views per camera
+    code, _, err = cli("upgrade", model, tmp_path / "out")
+    one_line_error(code, err, f"error: {model}: the affine upgrade needs at least 3 pairs of views of one camera")

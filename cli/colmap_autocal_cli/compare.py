@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from colmap_autocal.errors import naming
 from colmap_autocal.pipeline.compare import compare_scene, format_table
 from colmap_autocal.pipeline.scene import scene_paths
 from colmap_autocal_cli.console import native_stderr_silenced
@@ -44,8 +45,9 @@ def run_command(args: argparse.Namespace) -> int:
     options = options_from_args(args)
     with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
         with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as gap:
-            comparison = compare_scene(args.scene, truth_path=args.truth, options=options, matcher=args.matcher,
-                                       seed=args.seed, progress=ConsoleProgress(gap))
+            with naming(args.scene):
+                comparison = compare_scene(args.scene, truth_path=args.truth, options=options, matcher=args.matcher,
+                                           seed=args.seed, progress=ConsoleProgress(gap))
     print(format_table([comparison]))
     print(f"table: {scene_paths(args.scene)['compare_json']}")
     return 0

@@ -11,7 +11,7 @@ from typing import TextIO
 import numpy as np
 
 from colmap_autocal.bnb.search import Progress
-from colmap_autocal.errors import AutocalError
+from colmap_autocal.errors import AutocalError, naming
 from colmap_autocal.handeye.calibrate import DEFAULT_MAX_SECONDS, RUN_SEARCH_BUDGET_SECONDS
 from colmap_autocal.handeye.rosbag_log import extract_images
 from colmap_autocal.handeye.search import SearchProgress
@@ -237,7 +237,8 @@ def run_command(args: argparse.Namespace) -> int:
         })
     with native_stderr_silenced(not args.verbose):  # COLMAP's own log lines only with -v
         with GapProgress({"affine": options.upgrade.affine_epsilon, "metric": options.upgrade.metric_epsilon}) as gap:
-            result = run_scene(args.scene, options, progress=ConsoleProgress(gap))
+            with naming(args.scene):
+                result = run_scene(args.scene, options, progress=ConsoleProgress(gap))
     print(summary(result))
     if args.undistort_to is not None:
         print(undistorted_line(undistort_model(paths["sparse"], paths["images"], args.undistort_to)))

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from colmap_autocal.checks import Flag, flags_report, upgrade_checks
-from colmap_autocal.errors import AutocalError
+from colmap_autocal.errors import AutocalError, naming
 from colmap_autocal.io.files import check_outputs_apart, check_replaceable_json, check_writable
 from colmap_autocal.io.model import check_model_output
 from colmap_autocal.io.undistort import Undistorted, check_image_folder, check_undistort_output, undistort_model
@@ -301,7 +301,8 @@ def _upgrade(args: argparse.Namespace) -> int:
     if submodels:
         return _run_submodels(args, options)
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
-        result = upgrade_model(args.input, args.output, options, progress=progress)
+        with naming(args.input):
+            result = upgrade_model(args.input, args.output, options, progress=progress)
     flags = upgrade_checks(result)
     if args.report is not None:
         write_json_atomic(args.report, {**upgrade_report(result), "checks": flags_report(flags)})
@@ -321,7 +322,8 @@ def undistorted_line(undistorted: Undistorted) -> str:
 def _run_submodels(args: argparse.Namespace, options: UpgradeOptions) -> int:
     """A folder of sub-models: each (or the largest) into OUTPUT/<name>, one report listing them."""
     with GapProgress({"affine": options.affine_epsilon, "metric": options.metric_epsilon}) as progress:
-        submodels = upgrade_submodels(args.input, args.output, options, largest=args.largest, progress=progress)
+        with naming(args.input):
+            submodels = upgrade_submodels(args.input, args.output, options, largest=args.largest, progress=progress)
     entries, flags = [], ()
     for sub in submodels:
         entry = {"name": sub.name, "input": str(sub.input_path), "registered_images": sub.num_images}
