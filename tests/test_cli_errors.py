@@ -142,6 +142,30 @@ def test_a_model_folder_that_cannot_be_entered(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+def test_a_scene_whose_results_cannot_be_written_is_refused_before_the_work(model_scene):
+    scene, names = model_scene(6)
+    (scene / "autocal").mkdir()
+    (scene / "autocal").chmod(0o555)
+    try:
+        done = subprocess.run([*_as_user_without_root_powers(), *CLI, "run", str(scene)], env=CHILD_ENV,
+                              capture_output=True, text=True, timeout=120)
+        (scene / "autocal").chmod(0o755)
+        (scene / "images" / names[0]).chmod(0)
+        unreadable = subprocess.run([*_as_user_without_root_powers(), *CLI, "run", str(scene)], env=CHILD_ENV,
+                                    capture_output=True, text=True, timeout=120)
+    finally:
+        (scene / "autocal").chmod(0o755)
+        (scene / "images" / names[0]).chmod(0o644)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.splitlines() == [f"colmap-autocal run: error: {scene}/autocal: cannot write the results here "
+                                        "(Permission denied)"]  # it came after the whole run
+    assert unreadable.returncode == 2, unreadable.stderr
+    assert unreadable.stderr.splitlines() == [
+        f"colmap-autocal run: error: {scene}/images/{names[0]}: cannot read this image (Permission denied)"
+    ]
+    assert list((scene / "autocal").iterdir()) == []
+
+
 def test_upgrade_keeps_pycolmaps_log_lines_off_stderr(tmp_path):
     model = _model(tmp_path / "model")
     done = subprocess.run([*CLI, "upgrade", str(model), str(tmp_path / "out")], env=CHILD_ENV, capture_output=True,

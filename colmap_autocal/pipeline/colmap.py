@@ -107,6 +107,10 @@ def check_images(image_dir: str | Path, names: list[str], *, single_camera: bool
     image_dir = Path(image_dir)
     sizes = {}
     for name in names:
+        try:  # cv2 says None for an unreadable file as for a corrupt one
+            (image_dir / name).open("rb").close()
+        except OSError as error:
+            raise AutocalError(f"cannot read this image ({error.strerror})", image_dir / name) from None
         image = cv2.imread(str(image_dir / name), cv2.IMREAD_UNCHANGED)
         if image is None or image.size == 0:
             raise AutocalError("cannot read this image (corrupt or not an image)", image_dir / name)

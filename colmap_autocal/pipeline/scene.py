@@ -53,7 +53,7 @@ from colmap_autocal.handeye.geometry import epipolar_residuals
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.search import SearchProgress
 from colmap_autocal.handeye.time_offset import RobotLogOptions, read_synchronized_log, sync_report
-from colmap_autocal.io.files import check_outputs_apart, folder_lock, signals_deferred
+from colmap_autocal.io.files import check_outputs_apart, check_writable, folder_lock, signals_deferred
 from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model, write_reconstruction
 from colmap_autocal.io.ply import export_ply, model_arrays
 from colmap_autocal.pipeline import colmap as sfm
@@ -244,6 +244,10 @@ def claimed_scene(scene_dir: str | Path) -> Iterator[list[str]]:
     outputs = {key.replace("_", " "): path for key, path in paths.items() if key not in SCENE_INPUTS}
     inputs = {key.replace("_", " "): paths[key] for key in SCENE_INPUTS if paths[key].exists()}
     check_outputs_apart(outputs, inputs, folders=SCENE_OUTPUT_FOLDERS)
+    try:  # a file inside SCENE/autocal/ is probed: every result goes there; found now, not after the work
+        check_writable(paths["report_json"], "results")
+    except AutocalError as error:
+        raise AutocalError(error.problem, paths["output"]) from None
     with folder_lock(scene, wait=False, busy_message=SCENE_BUSY):
         yield names
 
