@@ -12,10 +12,12 @@ need no such guard; :func:`text_model_culprit` only names the file a failure cam
 from __future__ import annotations
 
 import mmap
+import re
 import struct
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 import pycolmap
@@ -219,62 +221,63 @@ def _check_binary_path(path: Path, stem: str) -> None:
         raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
 
 
-class _TextWalk:
-    """The data lines of one text model file, with their numbers; every problem names the file and the line."""
+# Characters of lines of numbers only: such a line is checked by one regular-expression match
+# (a model's points2D lines hold millions of fields); any other is parsed field by field for its message.
+_NUMBERS_ONLY = re.compile(r"[-+0-9.eE \t]*")
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        try:
-            text = path.read_bytes().decode("utf-8")
-        except OSError as error:
-            raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
-        except UnicodeDecodeError as error:
-            raise AutocalError(f"cannot read a COLMAP model file: not UTF-8 text (byte {error.start})", path) from None
-        self.lines = text.split("\n")
-        # COLMAP ends every line with a newline: a file that stops inside a line was cut.
-        self.cut = bool(self.lines[-1].strip())
-        self.index = 0
+
+class _TextWalk:
+    """The data lines of one text model file, read as a stream; every problem names the file and the line."""
+
+    def __init__(self, stream: TextIO, path: Path) -> None:
+        self.stream, self.path = stream, path
+        self.index = 0  # the number of the line last read
 
     def fail(self, problem: str) -> AutocalError:
         return AutocalError(f"cannot read a COLMAP model file: line {self.index}: {problem}", self.path)
 
-    def empty(self) -> bool:
-        """No data line at all (only comments and blanks)."""
-        return not any(line.strip() and not line.strip().startswith("#") for line in self.lines)
-
-    def next_data(self) -> list[str] | None:
-        """The fields of the next line that is neither blank nor a comment; None at the end."""
-        while self.index < len(self.lines):
-            line = self.lines[self.index].strip()
+    def _line(self) -> str | None:
+        try:
+            line = self.stream.readline()
+        except UnicodeDecodeError:
             self.index += 1
+            raise self.fail("not UTF-8 text") from None
+        except OSError as error:
+            raise AutocalError(f"cannot read ({error.strerror or error})", self.path) from None
+        if not line:
+            return None
+        self.index += 1
+        if not line.endswith("\n") and line.strip():  # COLMAP ends every line with a newline
+            raise self.fail("the file ends inside this line (no newline after it): truncated?")
+        return line.strip()
+
+    def next_data(self) -> tuple[str, list[str]] | None:
+        """The next line that is neither blank nor a comment, and its fields; None at the end."""
+        while (line := self._line()) is not None:
             if line and not line.startswith("#"):
-                return self._fields(line)
+                return line, line.split()
         return None
 
-    def next_raw(self) -> list[str]:
-        """The fields of the very next line, blank or not (an image's points2D line)."""
-        if self.index >= len(self.lines):
+    def next_raw(self) -> tuple[str, list[str]]:
+        """The very next line, blank or not (an image's points2D line), and its fields."""
+        line = self._line()
+        if line is None:
             raise AutocalError(
                 f"cannot read a COLMAP model file: the file ends after line {self.index}, before the points2D line "
                 "of its last image: truncated?", self.path,
             )
-        line = self.lines[self.index].strip()
-        self.index += 1
-        return self._fields(line)
+        return line, line.split()
 
-    def _fields(self, line: str) -> list[str]:
-        if self.cut and self.index == len(self.lines):
-            raise self.fail("the file ends inside this line (no newline after it): truncated?")
-        return line.split()
-
-    def numbers(self, fields: list[str], what: str) -> np.ndarray:
+    def numbers(self, fields: list[str], what: str, text: str | None = None) -> None:
+        """Every field a finite number (``text``: the fields as one string, when at hand)."""
+        if _NUMBERS_ONLY.fullmatch(" ".join(fields) if text is None else text):
+            return  # no letter: no NaN, no inf, no word (a malformed number is left to pycolmap)
         try:
             values = np.array(fields, dtype=float)
         except ValueError:
             raise self.fail(f"{what}: expected numbers, got {' '.join(fields)[:80]!r}") from None
         if not np.all(np.isfinite(values)):
             raise self.fail(f"{what}: non-finite value in {' '.join(fields)[:80]!r}")
-        return values
 
 
 _NUM_PARAMS_BY_NAME = {
@@ -283,9 +286,10 @@ _NUM_PARAMS_BY_NAME = {
 
 
 def _text_cameras(walk: _TextWalk) -> None:
-    if walk.empty():
-        raise AutocalError("cannot read a COLMAP model file: the file holds no cameras", walk.path)
-    while (fields := walk.next_data()) is not None:
+    count = 0
+    while (data := walk.next_data()) is not None:
+        _, fields = data
+        count += 1
         if len(fields) < 4:
             raise walk.fail(f"expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {len(fields)} field(s)")
         model = fields[1]
@@ -295,10 +299,13 @@ def _text_cameras(walk: _TextWalk) -> None:
         if len(fields) != expected:
             raise walk.fail(f"a {model} camera has {expected - 4} parameters, this line {len(fields) - 4}")
         walk.numbers([fields[0], *fields[2:]], "camera")
+    if count == 0:
+        raise AutocalError("cannot read a COLMAP model file: the file holds no cameras", walk.path)
 
 
 def _text_frames(walk: _TextWalk) -> None:
-    while (fields := walk.next_data()) is not None:
+    while (data := walk.next_data()) is not None:
+        _, fields = data
         if len(fields) < 10:
             raise walk.fail(f"expected FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS DATA_IDS..., got {len(fields)} field(s)")
         walk.numbers(fields[:10], f"frame {fields[0][:20]}")
@@ -308,25 +315,29 @@ def _text_frames(walk: _TextWalk) -> None:
 
 
 def _text_images(walk: _TextWalk) -> None:
-    if walk.empty():
-        raise AutocalError("cannot read a COLMAP model file: the file holds no images", walk.path)
-    while (fields := walk.next_data()) is not None:
+    count = 0
+    while (data := walk.next_data()) is not None:
+        _, fields = data
+        count += 1
         if len(fields) < 10:
             raise walk.fail(f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(fields)} field(s)")
         walk.numbers(fields[:9], f"image {fields[0][:20]}")
-        points = walk.next_raw()
+        line, points = walk.next_raw()
         if len(points) % 3:
             raise walk.fail(f"the points2D of image {fields[0][:20]} are X Y POINT3D_ID triples, "
                             f"but the line holds {len(points)} fields")
-        walk.numbers(points, f"points2D of image {fields[0][:20]}")
+        walk.numbers(points, f"points2D of image {fields[0][:20]}", line)
+    if count == 0:
+        raise AutocalError("cannot read a COLMAP model file: the file holds no images", walk.path)
 
 
 def _text_points(walk: _TextWalk) -> None:
-    while (fields := walk.next_data()) is not None:
+    while (data := walk.next_data()) is not None:
+        line, fields = data
         if len(fields) < 8 or (len(fields) - 8) % 2:
             raise walk.fail(f"expected POINT3D_ID X Y Z R G B ERROR and (IMAGE_ID, POINT2D_IDX) pairs, "
                             f"got {len(fields)} field(s)")
-        walk.numbers(fields, f"point {fields[0][:20]}")
+        walk.numbers(fields, f"point {fields[0][:20]}", line)
 
 
 _TEXT_LAYOUTS: dict[str, Callable[[_TextWalk], None]] = {
@@ -344,8 +355,14 @@ def check_text_model(folder: Path) -> None:
         return
     for stem, check in _TEXT_LAYOUTS.items():
         path = folder / f"{stem}.txt"
-        if stem in MODEL_STEMS or path.is_file():
-            check(_TextWalk(path))
+        if stem not in MODEL_STEMS and not path.is_file():
+            continue
+        try:
+            stream = open(path, encoding="utf-8-sig")  # noqa: SIM115 - closed below, errors named
+        except OSError as error:
+            raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+        with stream:
+            check(_TextWalk(stream, path))
 
 
 def check_model_files(folder: Path) -> None:
