@@ -421,3 +421,12 @@ def test_a_problem_found_deep_in_the_upgrade_names_the_input(tmp_path, cli, one_
     model = _model(tmp_path / "model", reconstruction=multi_camera_model(K, 2, 0.5, 3, start))  # two views per camera
     code, _, err = cli("upgrade", model, tmp_path / "out")
     one_line_error(code, err, f"error: {model}: the affine upgrade needs at least 3 pairs of views of one camera")
+
+
+def test_an_atomic_write_removes_what_a_killed_write_of_that_file_left(tmp_path):
+    from colmap_autocal.io.files import write_text_atomic
+
+    (tmp_path / ".report.json.k1ll3d.tmp").write_text("half a report")  # SIGKILL between write and rename
+    (tmp_path / ".other.json.k1ll3d.tmp").write_text("another file's")
+    write_text_atomic(tmp_path / "report.json", "{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.k1ll3d.tmp", "report.json"]

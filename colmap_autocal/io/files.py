@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -160,27 +161,36 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path``, renamed onto ``path`` when the block succeeds.
 
     The rename replaces ``path`` itself (a symlink there is replaced, never followed),
-    and the temporary file is removed whatever happens.
+    and the temporary file is removed whatever happens.  The write holds a lock on the
+    folder, so the temporary files of ``path`` found there belong to killed writers and
+    are removed first.
     """
     path = Path(path)
     folder = Path(os.path.abspath(path)).parent
+    prefix = f".{path.name}."
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        os.close(handle)
     except OSError as error:
         raise AutocalError(f"cannot create the file ({error.strerror})", path) from error
-    temporary = Path(name)
-    try:
-        yield temporary
-        with open(temporary, "rb") as stream:
-            os.fsync(stream.fileno())
-        _user_permissions(temporary, folder=False)
-        os.replace(temporary, folder / path.name)
-    except OSError as error:
-        raise AutocalError(f"cannot write the file ({error.strerror})", path) from error
-    finally:
-        temporary.unlink(missing_ok=True)
+    with folder_lock(folder):
+        for stale in folder.glob(glob.escape(prefix) + "*.tmp"):
+            stale.unlink(missing_ok=True)
+        try:
+            handle, name = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=folder)
+            os.close(handle)
+        except OSError as error:
+            raise AutocalError(f"cannot create the file ({error.strerror})", path) from error
+        temporary = Path(name)
+        try:
+            yield temporary
+            with open(temporary, "rb") as stream:
+                os.fsync(stream.fileno())
+            _user_permissions(temporary, folder=False)
+            os.replace(temporary, folder / path.name)
+        except OSError as error:
+            raise AutocalError(f"cannot write the file ({error.strerror})", path) from error
+        finally:
+            temporary.unlink(missing_ok=True)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
