@@ -12,10 +12,14 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import glob
+import json
 import logging
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
@@ -122,6 +126,29 @@ def check_replaceable(folder: str | Path, expected: frozenset[str], holds: str) 
         )
 
 
+MAX_REPLACED_JSON_BYTES = 256 * 2**20  # larger than any report; a bigger file is not one of ours
+
+
+def check_replaceable_json(path: str | Path, what: str, markers: frozenset[str]) -> None:
+    """AutocalError when ``path`` exists and is not a JSON object holding one of ``markers`` (keys of our reports).
+
+    The file rule of :func:`check_replaceable`: an existing report is replaced, anything
+    else a user points ``--report`` at by mistake (notes, a config, a robot log) is kept.
+    """
+    target = resolved(path)
+    if not target.is_file():
+        return
+    refusal = f"the {what} exists and is not a colmap-autocal JSON report; refusing to replace it (move it, or choose another path)"
+    if target.stat().st_size > MAX_REPLACED_JSON_BYTES:
+        raise AutocalError(refusal, path)
+    try:
+        data = json.loads(target.read_bytes())
+    except (OSError, ValueError):  # ValueError: not JSON, or not UTF-8
+        raise AutocalError(refusal, path) from None
+    if not isinstance(data, dict) or not markers & data.keys():
+        raise AutocalError(refusal, path)
+
+
 def _user_permissions(path: Path, folder: bool) -> None:
     # mkstemp and mkdtemp create private entries; results get the user's usual permissions.
     umask = os.umask(0)
@@ -134,27 +161,36 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     """A temporary path beside ``path``, renamed onto ``path`` when the block succeeds.
 
     The rename replaces ``path`` itself (a symlink there is replaced, never followed),
-    and the temporary file is removed whatever happens.
+    and the temporary file is removed whatever happens.  The write holds a lock on the
+    folder, so the temporary files of ``path`` found there belong to killed writers and
+    are removed first.
     """
     path = Path(path)
     folder = Path(os.path.abspath(path)).parent
+    prefix = f".{path.name}."
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        handle, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        os.close(handle)
     except OSError as error:
         raise AutocalError(f"cannot create the file ({error.strerror})", path) from error
-    temporary = Path(name)
-    try:
-        yield temporary
-        with open(temporary, "rb") as stream:
-            os.fsync(stream.fileno())
-        _user_permissions(temporary, folder=False)
-        os.replace(temporary, folder / path.name)
-    except OSError as error:
-        raise AutocalError(f"cannot write the file ({error.strerror})", path) from error
-    finally:
-        temporary.unlink(missing_ok=True)
+    with folder_lock(folder):
+        for stale in folder.glob(glob.escape(prefix) + "*.tmp"):
+            stale.unlink(missing_ok=True)
+        try:
+            handle, name = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=folder)
+            os.close(handle)
+        except OSError as error:
+            raise AutocalError(f"cannot create the file ({error.strerror})", path) from error
+        temporary = Path(name)
+        try:
+            yield temporary
+            with open(temporary, "rb") as stream:
+                os.fsync(stream.fileno())
+            _user_permissions(temporary, folder=False)
+            os.replace(temporary, folder / path.name)
+        except OSError as error:
+            raise AutocalError(f"cannot write the file ({error.strerror})", path) from error
+        finally:
+            temporary.unlink(missing_ok=True)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -197,6 +233,34 @@ def folder_lock(folder: str | Path, *, wait: bool = True, busy_message: str = "b
     finally:
         del _HELD_LOCKS[key]
         os.close(fd)  # closing the only descriptor releases the flock
+
+
+# What a user sends to stop a run: Ctrl-C, kill, a closed terminal.
+DEFERRED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Hold Ctrl-C, SIGTERM and SIGHUP back until the block ends, then act on the first that came.
+
+    For the few renames that put a set of outputs in place: stopped between two, a scene
+    folder would hold a new model beside the previous run's report.  The signal's own
+    handler runs when the block ends (KeyboardInterrupt, the CLI's Terminated, or the
+    default action).  Python handles signals in the main thread only, so elsewhere (a
+    Dask worker's thread) this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {signum: signal.signal(signum, lambda signum, _frame: pending.append(signum)) for signum in DEFERRED_SIGNALS}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        if pending:
+            signal.raise_signal(pending[0])
 
 
 def _staging_prefix(name: str, kind: str) -> str:

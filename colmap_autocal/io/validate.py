@@ -12,10 +12,12 @@ need no such guard; :func:`text_model_culprit` only names the file a failure cam
 from __future__ import annotations
 
 import mmap
+import re
 import struct
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 import pycolmap
@@ -57,6 +59,18 @@ def model_format(folder: Path) -> str | None:
         if all((folder / f"{stem}.{ext}").is_file() for stem in MODEL_STEMS):
             return ext
     return None
+
+
+def missing_model_files(folder: Path) -> str:
+    """What keeps ``folder`` from being a model (:func:`model_format` None), in words."""
+    entries = [folder / f"{stem}.{ext}" for stem in MODEL_STEMS for ext in ("bin", "txt")]
+    odd = [p.name for p in entries if p.exists() and not p.is_file()]
+    if odd:  # a folder, a FIFO (reading one would wait forever), a device
+        return f"{', '.join(odd)} {'is' if len(odd) == 1 else 'are'} not a regular file"
+    found = [p.name for p in entries if p.is_file()]
+    if not found:
+        return "none of cameras, images, points3D (.bin or .txt)"
+    return (f"a model needs cameras, images and points3D, all .bin or all .txt; found only {', '.join(found)}")
 
 
 class _Walk:
@@ -205,6 +219,164 @@ def _check_binary_path(path: Path, stem: str) -> None:
                 check_binary_file(data, path, stem)
     except OSError as error:
         raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+
+
+# Characters of lines of numbers only: such a line is checked by one regular-expression match
+# (a model's points2D lines hold millions of fields); any other is parsed field by field for its message.
+_NUMBERS_ONLY = re.compile(r"[-+0-9.eE \t]*")
+
+
+class _TextWalk:
+    """The data lines of one text model file, read as a stream; every problem names the file and the line."""
+
+    def __init__(self, stream: TextIO, path: Path) -> None:
+        self.stream, self.path = stream, path
+        self.index = 0  # the number of the line last read
+
+    def fail(self, problem: str) -> AutocalError:
+        return AutocalError(f"cannot read a COLMAP model file: line {self.index}: {problem}", self.path)
+
+    def _line(self) -> str | None:
+        try:
+            line = self.stream.readline()
+        except UnicodeDecodeError:
+            self.index += 1
+            raise self.fail("not UTF-8 text") from None
+        except OSError as error:
+            raise AutocalError(f"cannot read ({error.strerror or error})", self.path) from None
+        if not line:
+            return None
+        self.index += 1
+        if not line.endswith("\n") and line.strip():  # COLMAP ends every line with a newline
+            raise self.fail("the file ends inside this line (no newline after it): truncated?")
+        return line.strip()
+
+    def next_data(self) -> tuple[str, list[str]] | None:
+        """The next line that is neither blank nor a comment, and its fields; None at the end."""
+        while (line := self._line()) is not None:
+            if line and not line.startswith("#"):
+                return line, line.split()
+        return None
+
+    def next_raw(self) -> tuple[str, list[str]]:
+        """The very next line, blank or not (an image's points2D line), and its fields."""
+        line = self._line()
+        if line is None:
+            raise AutocalError(
+                f"cannot read a COLMAP model file: the file ends after line {self.index}, before the points2D line "
+                "of its last image: truncated?", self.path,
+            )
+        return line, line.split()
+
+    def numbers(self, fields: list[str], what: str, text: str | None = None) -> None:
+        """Every field a finite number (``text``: the fields as one string, when at hand)."""
+        if _NUMBERS_ONLY.fullmatch(" ".join(fields) if text is None else text):
+            return  # no letter: no NaN, no inf, no word (a malformed number is left to pycolmap)
+        try:
+            values = np.array(fields, dtype=float)
+        except ValueError:
+            raise self.fail(f"{what}: expected numbers, got {' '.join(fields)[:80]!r}") from None
+        if not np.all(np.isfinite(values)):
+            raise self.fail(f"{what}: non-finite value in {' '.join(fields)[:80]!r}")
+
+
+_NUM_PARAMS_BY_NAME = {
+    model.name: NUM_PARAMS[int(model)] for model in pycolmap.CameraModelId.__members__.values() if model.name != "INVALID"
+}
+
+
+def _text_cameras(walk: _TextWalk) -> None:
+    count = 0
+    while (data := walk.next_data()) is not None:
+        _, fields = data
+        count += 1
+        if len(fields) < 4:
+            raise walk.fail(f"expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., got {len(fields)} field(s)")
+        model = fields[1]
+        if model not in _NUM_PARAMS_BY_NAME:
+            raise walk.fail(f"unknown camera model {model[:40]!r}")
+        expected = 4 + _NUM_PARAMS_BY_NAME[model]
+        if len(fields) != expected:
+            raise walk.fail(f"a {model} camera has {expected - 4} parameters, this line {len(fields) - 4}")
+        walk.numbers([fields[0], *fields[2:]], "camera")
+    if count == 0:
+        raise AutocalError("cannot read a COLMAP model file: the file holds no cameras", walk.path)
+
+
+def _text_frames(walk: _TextWalk) -> None:
+    while (data := walk.next_data()) is not None:
+        _, fields = data
+        if len(fields) < 10:
+            raise walk.fail(f"expected FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS DATA_IDS..., got {len(fields)} field(s)")
+        walk.numbers(fields[:10], f"frame {fields[0][:20]}")
+        if not fields[9].isdigit() or len(fields) != 10 + 3 * int(fields[9]):
+            raise walk.fail(f"frame {fields[0][:20]} says {fields[9][:20]} data ids (SENSOR_TYPE SENSOR_ID DATA_ID each) "
+                            f"but the line holds {len(fields) - 10} fields after it")
+
+
+def _text_images(walk: _TextWalk) -> None:
+    count = 0
+    while (data := walk.next_data()) is not None:
+        _, fields = data
+        count += 1
+        if len(fields) < 10:
+            raise walk.fail(f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(fields)} field(s)")
+        walk.numbers(fields[:9], f"image {fields[0][:20]}")
+        line, points = walk.next_raw()
+        if len(points) % 3:
+            raise walk.fail(f"the points2D of image {fields[0][:20]} are X Y POINT3D_ID triples, "
+                            f"but the line holds {len(points)} fields")
+        walk.numbers(points, f"points2D of image {fields[0][:20]}", line)
+    if count == 0:
+        raise AutocalError("cannot read a COLMAP model file: the file holds no images", walk.path)
+
+
+def _text_points(walk: _TextWalk) -> None:
+    while (data := walk.next_data()) is not None:
+        line, fields = data
+        if len(fields) < 8 or (len(fields) - 8) % 2:
+            raise walk.fail(f"expected POINT3D_ID X Y Z R G B ERROR and (IMAGE_ID, POINT2D_IDX) pairs, "
+                            f"got {len(fields)} field(s)")
+        walk.numbers(fields, f"point {fields[0][:20]}", line)
+
+
+_TEXT_LAYOUTS: dict[str, Callable[[_TextWalk], None]] = {
+    "cameras": _text_cameras, "frames": _text_frames, "images": _text_images, "points3D": _text_points,
+}
+
+
+def check_text_model(folder: Path) -> None:
+    """Check the fields of each line of a text model's cameras, frames, images and points3D (nothing to do for binary).
+
+    pycolmap stops a malformed text file with a C++ check message, skips a NaN keypoint's
+    line and accepts a file cut inside its last line; here each names its line.
+    """
+    if model_format(folder) != "txt":
+        return
+    for stem, check in _TEXT_LAYOUTS.items():
+        path = folder / f"{stem}.txt"
+        if stem not in MODEL_STEMS and not path.is_file():
+            continue
+        try:
+            stream = open(path, encoding="utf-8-sig")  # noqa: SIM115 - closed below, errors named
+        except OSError as error:
+            raise AutocalError(f"cannot read ({error.strerror or error})", path) from None
+        with stream:
+            check(_TextWalk(stream, path))
+
+
+def check_model_files(folder: Path) -> None:
+    """Everything checked before pycolmap reads the model folder ``folder`` (binary or text)."""
+    ext = model_format(folder)
+    present = [stem for stem in ("rigs", "frames") if (folder / f"{stem}.{ext}").is_file()]
+    if len(present) == 1:  # pycolmap then fails on a missing id ("unordered_map::at")
+        other = "frames" if present == ["rigs"] else "rigs"
+        raise AutocalError(
+            f"{present[0]}.{ext} is here without {other}.{ext} (COLMAP 3.12 and later write both, older versions neither)",
+            folder,
+        )
+    check_binary_model(folder)
+    check_text_model(folder)
 
 
 def check_binary_model(folder: Path) -> None:
