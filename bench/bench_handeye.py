@@ -232,7 +232,7 @@ def timing(args) -> None:
         solvers = {"before": _load_search_copy(args.before_module).solve_branch_and_bound, **solvers}
     elif not args.no_baseline:
         # The baseline in the same run: Problem 5 alone on every correspondence (no screening, no first-order LP).
-        solvers = {"before": functools.partial(solve_branch_and_bound, first_order=False, screen=False), **solvers}
+        solvers = {"before": functools.partial(solve_branch_and_bound, first_order=False, screen=False, coupled=False), **solvers}
     runs = {}
     for name, solver in solvers.items():
         cpu, wall = _cpu_seconds(), time.perf_counter()

@@ -11,8 +11,10 @@ of D can have a residual below eps_min (Algorithm 2):
   than the widest-aperture one.
 * The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the
   first-order LP of first_order.py (ours: bands widened by second-order terms only, once a
-  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes.  A
-  feasible cube's t' is refined by Problem 6 (problem6.py) and gives a candidate.
+  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes, then to
+  coupled.py's (ours: the same rotation perturbation for every motion, lifted with a McCormick
+  envelope), which closes the bands at second order near the optimum.  A feasible cube's t' is
+  refined by Problem 6 (problem6.py) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -37,6 +39,7 @@ from dataclasses import dataclass, replace
 import highspy
 import numpy as np
 
+from colmap_autocal.handeye.coupled import coupled_test
 from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
@@ -76,6 +79,12 @@ class NodeOutcome:
     highs_seconds: float  # CPU time inside HiGHS's run()
     pretest_rejected: bool  # infeasibility decided before any LP (2D pre-test or chirality)
     first_order_lps: int = 0  # LPs of first_order.py (their time is in lp_seconds and highs_seconds)
+    coupled_lps: int = 0  # LPs of coupled.py, its t' boxes included (time as above)
+
+    @property
+    def lps(self) -> int:
+        """All LPs of the cube's test."""
+        return int(self.lp_solved) + self.first_order_lps + self.coupled_lps
 
 
 
@@ -83,7 +92,8 @@ class FeasibilityProblem:
     """Problem 5 and 6 for the data of one calibration; picklable, sent once to each worker."""
 
     def __init__(
-        self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True
+        self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
+        coupled: bool = True,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -101,6 +111,8 @@ class FeasibilityProblem:
         self._cross_maps = [cross_map(u, v) for u, v in zip(self._u_t, self._v_t)]
         self.max_constraints = max_constraints
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
+        # and coupled.py's on the cubes both keep; first_order False is Problem 5 alone, without either
+        self.coupled = coupled and first_order
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
         sizes = np.diff(self.bounds)
@@ -109,7 +121,7 @@ class FeasibilityProblem:
             pick = np.concatenate([np.arange(a, b, max(1, -(-(b - a) // SCREEN_SIZE)))
                                    for a, b in zip(self.bounds[:-1], self.bounds[1:])])
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False)
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -246,6 +258,9 @@ class FeasibilityProblem:
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
                 self._first_order(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
                                   outcomes, stats, found)
+            if self.coupled and (outcomes[k] is None or outcomes[k].feasible):
+                self._coupled(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
+                              outcomes, stats, found)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
@@ -266,6 +281,22 @@ class FeasibilityProblem:
         elif np.all(np.isfinite(found[k])) or t_prime is not None:
             found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
             stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, lps)
+
+    def _coupled(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
+        """coupled.py's LP of cube k with Problem 5's rows: prunes the cube or gives it a t' when it has none."""
+        start = time.thread_time()
+        t0 = found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]
+        w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
+        feasible, t_prime, lps, own = coupled_test(self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps,
+                                                   sigma, rows, rhs, t0, LP_TOLERANCE)
+        seconds = time.thread_time() - start
+        count, solved, lp_s, highs_s, first = (stats.pop(int(k), (len(rows), False, 0.0, 0.0)) + (0,))[:5]
+        if not feasible:
+            outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + seconds, highs_s + own, False,
+                                      first, lps)
+        elif np.all(np.isfinite(found[k])) or t_prime is not None:
+            found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
+            stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, first, lps)
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""

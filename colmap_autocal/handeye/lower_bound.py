@@ -140,7 +140,7 @@ def refined_lower_bound(
             def on_done(sl: slice, outcomes: list[NodeOutcome], group=group, feasible=feasible, solutions=solutions) -> None:
                 for n, outcome in zip(range(sl.start, sl.stop), outcomes):
                     counts["tests"] += 1
-                    counts["lps"] += outcome.lp_solved + outcome.first_order_lps
+                    counts["lps"] += outcome.lps
                     feasible[n] = outcome.feasible
                     if outcome.t_prime is not None:
                         solutions[n] = outcome.t_prime
