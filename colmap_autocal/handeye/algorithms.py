@@ -26,20 +26,18 @@ vectorized over all correspondences of a motion (v x R_A u as one matrix product
 bands without trigonometry, components as separate arrays); an LP is skipped when a
 known t' (the parent's, or any LP solution of the batch) satisfies all its rows,
 which only ever proves feasibility.
-
-One job (the test of a batch of cubes and its vectorized geometry), hence the length.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import highspy
 import numpy as np
 
-from colmap_autocal.handeye.coupled import coupled_test
+from colmap_autocal.handeye.coupled import chained_tests, coupled_test
 from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
@@ -56,6 +54,7 @@ from colmap_autocal.handeye.geometry import (
 )
 from colmap_autocal.handeye.lp import margin_lp_highs, solve_margin_lp
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.outcome import NodeOutcome
 from colmap_autocal.handeye.problem6 import refine_translations
 
 MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
@@ -64,28 +63,6 @@ LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP c
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
 SCREEN_SIZE = 48  # correspondences per motion of the screening test (speed only: both tests are valid relaxations)
-
-
-@dataclass(frozen=True)
-class NodeOutcome:
-    """What Algorithm 2 found for one cube."""
-
-    feasible: bool
-    residual: float  # L-inf residual of the candidate (inf when there is none)
-    t_prime: np.ndarray | None  # candidate t' (normalized units)
-    constraints: int  # rows of the LP (0: no constraint, feasible by default)
-    lp_solved: bool  # False when the cube's hint already satisfied the constraints
-    lp_seconds: float  # CPU time of building and solving the LP
-    highs_seconds: float  # CPU time inside HiGHS's run()
-    pretest_rejected: bool  # infeasibility decided before any LP (2D pre-test or chirality)
-    first_order_lps: int = 0  # LPs of first_order.py (their time is in lp_seconds and highs_seconds)
-    coupled_lps: int = 0  # LPs of coupled.py, its t' boxes included (time as above)
-
-    @property
-    def lps(self) -> int:
-        """All LPs of the cube's test."""
-        return int(self.lp_solved) + self.first_order_lps + self.coupled_lps
-
 
 
 class FeasibilityProblem:
@@ -256,47 +233,30 @@ class FeasibilityProblem:
                     pending = accept(pending, t_prime)
         for k in np.flatnonzero(~rejected & np.any(np.isfinite(pyramids[:, :, 0, 0]), axis=1)):
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
-                self._first_order(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
+                self._relaxations(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
                                   outcomes, stats, found)
-            if self.coupled and (outcomes[k] is None or outcomes[k].feasible):
-                self._coupled(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
-                              outcomes, stats, found)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
                 outcomes[k] = outcome
         return outcomes
 
-    def _first_order(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
-        """first_order.py's LP of cube k with Problem 5's rows: prunes the cube or gives it a t' when it has none."""
+    def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
+        """first_order.py's LP, then coupled.py's, of cube k with Problem 5's rows (coupled.chained_tests)."""
         start = time.thread_time()
-        t0 = found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
-        feasible, t_prime, lps, own = first_order_test(self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids,
-                                                       eps, sigma, rows, rhs, t0, LP_TOLERANCE, self.beta)
-        seconds = time.thread_time() - start
+        t0 = found[k] if np.all(np.isfinite(found[k])) else None
+        args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
+        tests = [lambda t: first_order_test(*args, t, LP_TOLERANCE, self.beta)]
+        tests += [lambda t: coupled_test(*args, t, LP_TOLERANCE)] if self.coupled else []
+        feasible, t_prime, lps, own = chained_tests(tests, t0, lambda: self._least_squares_t(r_a[None], g[None], h[None])[0])
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
+        lp_s, highs_s = lp_s + time.thread_time() - start, highs_s + own
         if not feasible:
-            outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + seconds, highs_s + own, False, lps)
-        elif np.all(np.isfinite(found[k])) or t_prime is not None:
-            found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
-            stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, lps)
-
-    def _coupled(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
-        """coupled.py's LP of cube k with Problem 5's rows: prunes the cube or gives it a t' when it has none."""
-        start = time.thread_time()
-        t0 = found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]
-        w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
-        feasible, t_prime, lps, own = coupled_test(self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps,
-                                                   sigma, rows, rhs, t0, LP_TOLERANCE)
-        seconds = time.thread_time() - start
-        count, solved, lp_s, highs_s, first = (stats.pop(int(k), (len(rows), False, 0.0, 0.0)) + (0,))[:5]
-        if not feasible:
-            outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + seconds, highs_s + own, False,
-                                      first, lps)
-        elif np.all(np.isfinite(found[k])) or t_prime is not None:
-            found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
-            stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, first, lps)
+            outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s, highs_s, False, *lps)
+        elif t_prime is not None:
+            found[k] = t_prime
+            stats[int(k)] = (count, solved, lp_s, highs_s, *lps)
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""

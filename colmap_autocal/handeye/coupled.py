@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import highspy
@@ -212,6 +213,25 @@ def coupled_test(
     if mu < -tolerance:
         return False, None, lps, own_total
     return True, (x[:3] if math.isfinite(mu) else None), lps, own_total
+
+
+def chained_tests(
+    tests: list[Callable[[np.ndarray], tuple]], t_known: np.ndarray | None, t_fallback: Callable[[], np.ndarray]
+) -> tuple[bool, np.ndarray | None, list[int], float]:
+    """Runs the relaxation tests of one cube in turn (first_order_test, coupled_test) until one rejects it.
+
+    Each test is called with the best t' known so far (``t_known``, else the first t' a test
+    returned, else ``t_fallback()``) and returns (feasible, t' or None, LPs, HiGHS seconds).
+    Returns (feasible, the known t' or a test's, LPs of each test, HiGHS seconds).
+    """
+    lps, own_total = [0] * len(tests), 0.0
+    for n, test in enumerate(tests):
+        feasible, t_prime, lps[n], own = test(t_known if t_known is not None else t_fallback())
+        own_total += own
+        if not feasible:
+            return False, None, lps, own_total
+        t_known = t_known if t_known is not None else t_prime
+    return True, t_known, lps, own_total
 
 
 def _unit(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
