@@ -9,12 +9,12 @@ of D can have a residual below eps_min (Algorithm 2):
   from :func:`geometry.widened_bands`, our derivation), the constraints selected
   and pre-tested in 2D, with one addition for narrow fields of view: other bases
   than the widest-aperture one.
-* The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the
-  first-order LP of first_order.py (ours: bands widened by second-order terms only, once a
-  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes, then to
-  coupled.py's (ours: the same rotation perturbation for every motion, lifted with a McCormick
-  envelope), which closes the bands at second order near the optimum.  A feasible cube's t' is
-  refined by Problem 6 (problem6.py) and gives a candidate.
+* The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the LP of
+  coupled.py (ours: one rotation perturbation for every motion, lifted with a McCormick envelope,
+  bands closed at second order near the optimum), then to the first-order LP of first_order.py
+  (ours: each motion its own perturbation; bands widened by second-order terms only, once a
+  pyramid of Sect. 5.2 localizes a motion's t_A).  A feasible cube's t' is refined by Problem 6
+  (problem6.py) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -242,14 +242,16 @@ class FeasibilityProblem:
         return outcomes
 
     def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
-        """first_order.py's LP, then coupled.py's, of cube k with Problem 5's rows (coupled.chained_tests)."""
+        """coupled.py's LP, then first_order.py's, of cube k with Problem 5's rows (coupled.chained_tests)."""
         start = time.thread_time()
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
         t0 = found[k] if np.all(np.isfinite(found[k])) else None
         args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
-        tests = [lambda t: first_order_test(*args, t, LP_TOLERANCE, self.beta)]
-        tests += [lambda t: coupled_test(*args, t, LP_TOLERANCE)] if self.coupled else []
+        # coupled.py's LP first: on the timing task it rejected every cube first_order.py's did, and more.
+        tests = [lambda t: coupled_test(*args, t, LP_TOLERANCE)] if self.coupled else []
+        tests += [lambda t: first_order_test(*args, t, LP_TOLERANCE, self.beta)]
         feasible, t_prime, lps, own = chained_tests(tests, t0, lambda: self._least_squares_t(r_a[None], g[None], h[None])[0])
+        lps = lps[::-1] if self.coupled else lps  # NodeOutcome's order: first_order_lps, coupled_lps
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
         lp_s, highs_s = lp_s + time.thread_time() - start, highs_s + own
         if not feasible:

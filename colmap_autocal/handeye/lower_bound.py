@@ -14,7 +14,10 @@ the eps each was refuted at bounds the residual of every rotation from below.
 
 Why it is fast: near a sharp L-inf minimum f*, the cubes of half-side sigma not refuted
 at f* - Delta lie where f <= f* - Delta + gamma(sigma); the region shrinks with sigma and
-is empty once gamma(sigma) < Delta, so the leaves stay few, level after level.
+is empty once gamma(sigma) < Delta, so the leaves stay few, level after level.  With
+coupled.py's relaxation the widening is second order in sigma near the optimum: on the timing
+task most survivors of the search are refuted at the final target (1 % below the residual) as
+they are, so the bound tries that target first, on every cube once, before its schedule.
 """
 
 from __future__ import annotations
@@ -33,7 +36,6 @@ from colmap_autocal.handeye.pool import Tester
 logger = logging.getLogger(__name__)
 
 SIGMA_FLOOR = 1e-9  # rad: finer cubes are below the LPs' 1e-9 tolerance; a leaf feasible here ends the bound
-BISECTION_STEPS = 8  # of the first, subdivision-free bound (_bisect_at_one_size)
 MAX_LEAVES = 2_000_000  # memory guard: a bound that needs more leaves stops at the last proven value
 
 
@@ -62,34 +64,6 @@ def next_target(lower: float, residual: float, tolerance: float) -> float:
     return min(lower + step, residual - tolerance * (1 - 1e-9))
 
 
-def _bisect_at_one_size(
-    tester: Tester, centers: np.ndarray, hints: np.ndarray, sigma: float, upper: float, deadline: float
-) -> float:
-    """Largest eps (BISECTION_STEPS steps below ``upper``) refuting every cube as it is, without subdividing.
-
-    Cheap where the cubes are already small enough: a step ends at its first feasible cube, and
-    ``centers`` come nearest to the incumbent first, where the feasible ones cluster.  A step cut
-    short by the deadline does not raise the value, so it is always proven.
-    """
-    lo, hi = 0.0, upper
-    for _ in range(BISECTION_STEPS):
-        mid = (lo + hi) / 2
-        found, tested = [False], [0]
-
-        def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
-            tested[0] += len(outcomes)
-            found[0] |= any(outcome.feasible for outcome in outcomes)
-
-        tester.run(centers, hints, sigma, lambda: mid, on_done, lambda: found[0] or time.perf_counter() > deadline)
-        if found[0]:
-            hi = mid
-        elif tested[0] == len(centers):
-            lo = mid
-        else:
-            break
-    return lo
-
-
 def refined_lower_bound(
     tester: Tester,
     cubes: np.ndarray,
@@ -102,28 +76,52 @@ def refined_lower_bound(
 ) -> LowerBound:
     """Largest proven eps at which every point of the surviving ``cubes`` (half-side sigma) is refuted.
 
-    Targets from :func:`next_target`; for each, the leaves not yet refuted at it are tested
-    at it, the largest first; a leaf found feasible is replaced by its 8 children (hint: its
-    t'), which inherit its proven bound.  When all leaves are refuted at the target, the
-    bound becomes the target and the next one is tried, until residual - bound <=
-    ``tolerance_of(residual)``, ``budget_seconds``, SIGMA_FLOOR or MAX_LEAVES.  A
-    candidate better than ``residual`` lowers the residual (and the targets).  The bound starts
-    from :func:`_bisect_at_one_size` on half the budget (cubes sorted by distance to the
-    ``incumbent`` rotation vector), which is what a search whose cubes are already fine needs.
+    First a probe: every cube is tested once at the final target, residual - ``tolerance_of(residual)``;
+    the cubes it refutes are done (with coupled.py's LP, most of them near the optimum).  Then targets
+    from :func:`next_target`; for each, the leaves not yet refuted at it are tested at it, the largest
+    first; a leaf found feasible is replaced by its 8 children (hint: its t'), which inherit its proven
+    bound.  When all leaves are refuted at the target, the bound becomes the target and the next one
+    is tried, until residual - bound <= ``tolerance_of(residual)``, ``budget_seconds``, SIGMA_FLOOR or
+    MAX_LEAVES.  A candidate better than ``residual`` lowers the residual (and the targets).  Leaves
+    are taken nearest to the ``incumbent`` rotation vector first, where the feasible ones cluster.
     """
     deadline = time.perf_counter() + budget_seconds
     centers, leaf_hints = np.asarray(cubes, float), np.asarray(hints, float)
     if incumbent is not None and len(centers):
         order = np.argsort(np.linalg.norm(centers - incumbent, axis=1), kind="stable")
         centers, leaf_hints = centers[order], leaf_hints[order]
-    lower = _bisect_at_one_size(tester, centers, leaf_hints, sigma, residual,
-                                time.perf_counter() + budget_seconds / 2) if len(centers) else 0.0
     sigmas = np.full(len(centers), float(sigma))
-    refuted = np.full(len(centers), lower)  # largest eps at which each leaf was refuted
+    refuted = np.zeros(len(centers))  # largest eps at which each leaf was refuted
     best = dict(residual=residual, rotation=None, t=None)
     counts = dict(lps=0, tests=0)
+
+    def test(group: np.ndarray, s: float, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tested, feasible, t' or NaN) of the leaves ``group`` (half-side s) at eps = target, until the deadline."""
+        tested, feasible = np.zeros(len(group), bool), np.zeros(len(group), bool)
+        solutions = np.full((len(group), 3), np.nan)
+
+        def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
+            for n, outcome in zip(range(sl.start, sl.stop), outcomes):
+                counts["tests"] += 1
+                counts["lps"] += outcome.lps
+                tested[n], feasible[n] = True, outcome.feasible
+                if outcome.t_prime is not None:
+                    solutions[n] = outcome.t_prime
+                    if outcome.residual < best["residual"]:
+                        best.update(residual=outcome.residual, rotation=rotation_from_vector(centers[group[n]]),
+                                    t=outcome.t_prime)
+
+        tester.run(centers[group], leaf_hints[group], s, lambda: target, on_done, lambda: time.perf_counter() > deadline)
+        return tested, feasible, solutions
+
+    if len(centers):
+        final = residual - tolerance_of(residual) * (1 - 1e-9)
+        tested, feasible, solutions = test(np.arange(len(centers)), float(sigma), final)
+        refuted[tested & ~feasible] = final
+        leaf_hints = np.where(np.isnan(solutions), leaf_hints, solutions)
+    lower = float(np.min(refuted, initial=residual))
     finest = float(sigma)
-    while residual - lower > tolerance_of(residual):
+    while residual - lower > tolerance_of(residual) and time.perf_counter() <= deadline:
         target = next_target(lower, residual, tolerance_of(residual))
         if target <= lower:
             break  # no progress left in floating point
@@ -134,27 +132,12 @@ def refined_lower_bound(
                 break
             s = float(np.max(sigmas[todo]))
             group = todo[sigmas[todo] == s]
-            feasible = np.zeros(len(group), bool)
-            solutions = np.full((len(group), 3), np.nan)
-
-            def on_done(sl: slice, outcomes: list[NodeOutcome], group=group, feasible=feasible, solutions=solutions) -> None:
-                for n, outcome in zip(range(sl.start, sl.stop), outcomes):
-                    counts["tests"] += 1
-                    counts["lps"] += outcome.lps
-                    feasible[n] = outcome.feasible
-                    if outcome.t_prime is not None:
-                        solutions[n] = outcome.t_prime
-                        if outcome.residual < best["residual"]:
-                            best.update(residual=outcome.residual, rotation=rotation_from_vector(centers[group[n]]),
-                                        t=outcome.t_prime)
-
-            tester.run(centers[group], leaf_hints[group], s, lambda: target, on_done,
-                       lambda: time.perf_counter() > deadline)
+            _, feasible, solutions = test(group, s, target)
             if time.perf_counter() > deadline:
                 reached = False
                 logger.info("lower bound stopped by its time budget at %.6g (target %.6g)", lower, target)
                 break
-            refuted[group[~feasible]] = target
+            refuted[group[~feasible]] = np.maximum(refuted[group[~feasible]], target)
             split = group[feasible]
             if len(split) == 0:
                 continue
@@ -178,7 +161,7 @@ def refined_lower_bound(
         if not reached:
             break
         if np.all(refuted >= target):
-            lower = target
+            lower = float(np.min(refuted))
             logger.debug("lower bound %.6g proven on %d leaves (finest half-side %.3g)", lower, len(centers), finest)
     return LowerBound(min(lower, residual), counts["lps"], counts["tests"], finest,
                       best["residual"] if best["rotation"] is not None else math.inf, best["rotation"], best["t"])
