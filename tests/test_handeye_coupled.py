@@ -13,6 +13,7 @@ from colmap_autocal.handeye.geometry import (
     vector_from_rotation,
 )
 from colmap_autocal.handeye.motions import build_handeye_data
+from colmap_autocal.handeye.outcome import hint_of, no_hints
 from colmap_autocal.handeye.search import _polish
 from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
 
@@ -111,7 +112,7 @@ def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
     rng = np.random.default_rng(9)
     alpha = vector_from_rotation(truth[:3, :3])
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
-    ran = 0
+    ran = boxed = 0
     for sigma in (3e-3, 1e-3, 3e-4):
         for _ in range(6):
             point = alpha + rng.normal(0, 2 * sigma, 3)
@@ -123,7 +124,12 @@ def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
             outcome = problem.test(center, sigma, eps * (1 + 1e-9))
             assert outcome.feasible, (sigma, eps)
             ran += outcome.coupled_lps > 0
-    assert ran >= 6  # the coupled LP ran
+            # Its child holding the point, with the box the parent leaves it (outcome.hint_of), at eps.
+            child = center + sigma / 2 * np.where(point >= center, 1.0, -1.0)
+            hint = hint_of(outcome, no_hints(1)[0])
+            boxed += outcome.box is not None
+            assert problem.test(child, sigma / 2, eps * (1 + 1e-9), hint).feasible, (sigma, eps)
+    assert ran >= 6 and boxed >= 6  # the coupled LP ran, and left boxes to the children
 
 
 def test_coupled_proves_near_the_optimum_where_first_order_alone_cannot():

@@ -37,7 +37,7 @@ from dataclasses import replace
 import highspy
 import numpy as np
 
-from colmap_autocal.handeye.coupled import chained_tests, coupled_test
+from colmap_autocal.handeye.coupled import coupled_test
 from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
@@ -54,7 +54,7 @@ from colmap_autocal.handeye.geometry import (
 )
 from colmap_autocal.handeye.lp import margin_lp_highs, solve_margin_lp
 from colmap_autocal.handeye.motions import HandEyeData
-from colmap_autocal.handeye.outcome import NodeOutcome
+from colmap_autocal.handeye.outcome import HINT_WIDTH, NodeOutcome
 from colmap_autocal.handeye.problem6 import refine_translations
 
 MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
@@ -123,10 +123,6 @@ class FeasibilityProblem:
             self._highs = margin_lp_highs()
         return self._highs
 
-    def _solve_lp(self, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
-        """:func:`lp.solve_margin_lp` on this process's HiGHS instance."""
-        return solve_margin_lp(self._highs_of(), rows, rhs)
-
     def test(self, center: np.ndarray, sigma: float, eps: float, hint: np.ndarray | None = None) -> NodeOutcome:
         """Algorithm 2 for one cube of half-side sigma around ``center`` at eps_min = eps."""
         hints = None if hint is None else np.asarray(hint, float)[None]
@@ -137,23 +133,26 @@ class FeasibilityProblem:
     ) -> list[NodeOutcome]:
         """Algorithm 2 for K cubes of half-side sigma at eps_min = eps, vectorized over the cubes.
 
-        ``hints`` (K, 3), NaN for none: a t' per cube (the parent's solution).  Any t'
-        that satisfies a cube's constraints proves its LP feasible, and the LP is then
-        not solved: the cube's hint is tried first, then the solution of every LP solved
-        in the batch (siblings and neighbours share most of their feasible sets).
+        ``hints`` (K, 3) or (K, HINT_WIDTH) (outcome.hint_of), NaN for none: a t' per cube (the
+        parent's solution), and a t' box for coupled.py.  Any t' that satisfies a cube's constraints
+        proves its LP feasible, and the LP is then not solved: the cube's hint is tried first, then
+        the solution of every LP solved in the batch (siblings and neighbours share most of their
+        feasible sets).
         """
+        raw = np.empty((len(centers), 0)) if hints is None else np.asarray(hints, float)
+        hints = np.pad(raw, ((0, 0), (0, HINT_WIDTH - raw.shape[1])), constant_values=np.nan)
         if self.screen is not None and eps < np.pi / 2:
             # Cubes the subset's test rejects are rejected (fewer rows: a relaxation); the others get the full test.
             outcomes = self.screen.test_batch(centers, sigma, eps, hints)
             kept = np.flatnonzero([o.feasible for o in outcomes])
             if len(kept):
-                full = self._test(centers[kept], sigma, eps, None if hints is None else np.asarray(hints)[kept])
+                full = self._test(centers[kept], sigma, eps, hints[kept])
                 for k, outcome in zip(kept, full):
                     outcomes[k] = outcome
             return outcomes
         return self._test(centers, sigma, eps, hints)
 
-    def _test(self, centers: np.ndarray, sigma: float, eps: float, hints: np.ndarray | None) -> list[NodeOutcome]:
+    def _test(self, centers: np.ndarray, sigma: float, eps: float, hints: np.ndarray) -> list[NodeOutcome]:
         """:meth:`test_batch` on every correspondence."""
         k_cubes = len(centers)
         no_incumbent = eps >= np.pi / 2
@@ -215,12 +214,12 @@ class FeasibilityProblem:
                 stats[int(idx[n])] = (int(counts[idx[n]]), False, 0.0, 0.0)
             return idx[~ok]
 
-        if hints is not None and len(pending):
-            pending = accept(pending, np.asarray(hints, float)[pending])
+        if len(pending):
+            pending = accept(pending, hints[pending, :3])
         while len(pending):
             k, pending = pending[0], pending[1:]
             start = time.thread_time()
-            s, t_prime, own = self._solve_lp(rows[k][use[k]], rhs[k][use[k]])
+            s, t_prime, own = solve_margin_lp(self._highs_of(), rows[k][use[k]], rhs[k][use[k]])
             seconds = time.thread_time() - start
             if s < -LP_TOLERANCE:
                 outcomes[k] = NodeOutcome(False, math.inf, None, int(counts[k]), True, seconds, own, False)
@@ -234,31 +233,36 @@ class FeasibilityProblem:
         for k in np.flatnonzero(~rejected & np.any(np.isfinite(pyramids[:, :, 0, 0]), axis=1)):
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
                 self._relaxations(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
-                                  outcomes, stats, found)
+                                  hints[k], outcomes, stats, found)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
                 outcomes[k] = outcome
         return outcomes
 
-    def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, outcomes, stats, found) -> None:
-        """coupled.py's LP, then first_order.py's, of cube k with Problem 5's rows (coupled.chained_tests)."""
+    def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, hint, outcomes, stats, found) -> None:
+        """coupled.py's LP (with the box of ``hint`` when it holds at eps), then first_order.py's, of cube k."""
         start = time.thread_time()
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
-        t0 = found[k] if np.all(np.isfinite(found[k])) else None
         args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
+        t_of = lambda: found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]  # noqa: E731
         # coupled.py's LP first: on the timing task it rejected every cube first_order.py's did, and more.
-        tests = [lambda t: coupled_test(*args, t, LP_TOLERANCE)] if self.coupled else []
-        tests += [lambda t: first_order_test(*args, t, LP_TOLERANCE, self.beta)]
-        feasible, t_prime, lps, own = chained_tests(tests, t0, lambda: self._least_squares_t(r_a[None], g[None], h[None])[0])
-        lps = lps[::-1] if self.coupled else lps  # NodeOutcome's order: first_order_lps, coupled_lps
+        feasible, t_prime, lps, own, box = True, None, [0, 0], 0.0, None
+        if self.coupled:
+            known = hint[3:9] if np.all(np.isfinite(hint[3:])) and hint[9] >= eps else None
+            feasible, t_prime, lps[1], own, box = coupled_test(*args, t_of(), LP_TOLERANCE, known)
+            found[k] = t_prime if t_prime is not None and not np.all(np.isfinite(found[k])) else found[k]
+        if feasible:
+            feasible, t_prime, lps[0], own_first = first_order_test(*args, t_of(), LP_TOLERANCE, self.beta)
+            own += own_first
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
         lp_s, highs_s = lp_s + time.thread_time() - start, highs_s + own
         if not feasible:
             outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s, highs_s, False, *lps)
-        elif t_prime is not None:
-            found[k] = t_prime
-            stats[int(k)] = (count, solved, lp_s, highs_s, *lps)
+            return
+        found[k] = t_prime if t_prime is not None and not np.all(np.isfinite(found[k])) else found[k]
+        if np.all(np.isfinite(found[k])):
+            stats[int(k)] = (count, solved, lp_s, highs_s, *lps, None if box is None else np.r_[box, eps])
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""

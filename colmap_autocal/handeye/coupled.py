@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import highspy
@@ -174,32 +173,57 @@ def solve_coupled_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray, r:
 def coupled_test(
     highs: highspy.Highs, r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray,
     motion: np.ndarray, edges: np.ndarray, eps: float, sigma: float, rows: np.ndarray, rhs: np.ndarray,
-    t_start: np.ndarray, tolerance: float,
-) -> tuple[bool, np.ndarray | None, int, float]:
+    t_start: np.ndarray, tolerance: float, known_box: np.ndarray | None = None,
+) -> tuple[bool, np.ndarray | None, int, float, np.ndarray | None]:
     """Whether the rows of :func:`coupled_rows` with Problem 5's ``rows`` t' >= ``rhs`` (F, 3) may be met.
 
-    The t' box first (:func:`t_prime_box`), then row generation as in first_order.first_order_test:
-    the ADD_ROWS rows tightest at (t_start, d = 0, Y = 0), then the most violated at each solution,
-    ROUNDS times at most.  Infeasible on a subset proves the cube infeasible; a solution meeting
-    every row, the last round, an unbounded box or a solver failure keeps it.
-    Returns (feasible, t' or None, LPs, HiGHS seconds).
+    ``known_box`` (6,): (lower, upper) of a t' box valid for this cube at this eps (a parent cube's,
+    proven at an eps at least this one: the cube is inside it, so its feasible t' are too).  The cube
+    is first tested with that box; only a cube it keeps pays for its own (:func:`t_prime_box`, six
+    LPs), intersected with the known one, and is tested again.  Each test is row generation as in
+    first_order.first_order_test: the ADD_ROWS rows tightest at (t_start, d = 0, Y = 0), then the most
+    violated at each solution, ROUNDS times at most; infeasible on a subset proves the cube infeasible;
+    a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
+    Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
     coupled = coupled_rows(r_a, g, h, v, w, motion, edges, eps, sigma)
     if len(coupled.rhs) == 0:
-        return True, None, 0, 0.0
+        return True, None, 0, 0.0, None
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
-    status, lower, upper, lps, own_total = t_prime_box(highs, t_rows, t_rhs)
-    if status == "infeasible":
-        return False, None, lps, own_total
-    if status != "bounded":
-        return True, None, lps, own_total
     r = cube_rotation_radius(sigma)
+    lps, own_total, t_prime = 0, 0.0, None
+    if known_box is not None:
+        feasible, t_prime, n, own = _row_generation(highs, coupled, t_rows, t_rhs, known_box[:3], known_box[3:], r,
+                                                    t_start, tolerance)
+        lps, own_total = lps + n, own_total + own
+        if not feasible:
+            return False, None, lps, own_total, None
+    status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
+    lps, own_total = lps + n, own_total + own
+    if status != "bounded":
+        return True, t_prime, lps, own_total, None
+    if known_box is not None:
+        lower, upper = np.maximum(lower, known_box[:3]), np.minimum(upper, known_box[3:])
+    feasible, t_found, n, own = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r, t_start, tolerance)
+    lps, own_total = lps + n, own_total + own
+    if not feasible:
+        return False, None, lps, own_total, None
+    return True, (t_found if t_found is not None else t_prime), lps, own_total, np.concatenate([lower, upper])
+
+
+def _row_generation(
+    highs: highspy.Highs, coupled: CoupledRows, t_rows: np.ndarray, t_rhs: np.ndarray, lower: np.ndarray,
+    upper: np.ndarray, r: float, t_start: np.ndarray, tolerance: float,
+) -> tuple[bool, np.ndarray | None, int, float]:
+    """One test of :func:`coupled_test` with the t' box [lower, upper]: (feasible, t' or None, LPs, HiGHS seconds)."""
+    if np.any(lower > upper):
+        return False, None, 0, 0.0  # no t' in the box: proven, as the box holds every feasible t'
     envelope, envelope_rhs = mccormick_rows(lower, upper, r)
     base = np.vstack([np.pad(t_rows, ((0, 0), (0, COLUMNS - 3))), envelope])
     base_rhs = np.concatenate([t_rhs, envelope_rhs])
     x = np.concatenate([np.clip(t_start, lower, upper), np.zeros(COLUMNS - 3)])
     active = np.zeros(len(coupled.rhs), bool)
-    mu = math.inf
+    mu, lps, own_total = math.inf, 0, 0.0
     for round_ in range(ROUNDS):
         slack = coupled.rows @ x - coupled.rhs
         if round_ and np.min(slack) >= -tolerance:
@@ -213,25 +237,6 @@ def coupled_test(
     if mu < -tolerance:
         return False, None, lps, own_total
     return True, (x[:3] if math.isfinite(mu) else None), lps, own_total
-
-
-def chained_tests(
-    tests: list[Callable[[np.ndarray], tuple]], t_known: np.ndarray | None, t_fallback: Callable[[], np.ndarray]
-) -> tuple[bool, np.ndarray | None, list[int], float]:
-    """Runs the relaxation tests of one cube in turn (first_order_test, coupled_test) until one rejects it.
-
-    Each test is called with the best t' known so far (``t_known``, else the first t' a test
-    returned, else ``t_fallback()``) and returns (feasible, t' or None, LPs, HiGHS seconds).
-    Returns (feasible, the known t' or a test's, LPs of each test, HiGHS seconds).
-    """
-    lps, own_total = [0] * len(tests), 0.0
-    for n, test in enumerate(tests):
-        feasible, t_prime, lps[n], own = test(t_known if t_known is not None else t_fallback())
-        own_total += own
-        if not feasible:
-            return False, None, lps, own_total
-        t_known = t_known if t_known is not None else t_prime
-    return True, t_known, lps, own_total
 
 
 def _unit(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

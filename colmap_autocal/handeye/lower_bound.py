@@ -31,6 +31,7 @@ import numpy as np
 
 from colmap_autocal.handeye.algorithms import NodeOutcome
 from colmap_autocal.handeye.geometry import rotation_from_vector, subdivide
+from colmap_autocal.handeye.outcome import hint_of
 from colmap_autocal.handeye.pool import Tester
 
 logger = logging.getLogger(__name__)
@@ -98,15 +99,17 @@ def refined_lower_bound(
     def test(group: np.ndarray, s: float, target: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(tested, feasible, t' or NaN) of the leaves ``group`` (half-side s) at eps = target, until the deadline."""
         tested, feasible = np.zeros(len(group), bool), np.zeros(len(group), bool)
-        solutions = np.full((len(group), 3), np.nan)
+        solutions = leaf_hints[group].copy()  # t' (the leaf's own when the test gives none) and box (hint_of)
 
         def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
             for n, outcome in zip(range(sl.start, sl.stop), outcomes):
                 counts["tests"] += 1
                 counts["lps"] += outcome.lps
                 tested[n], feasible[n] = True, outcome.feasible
+                solutions[n] = hint_of(outcome, solutions[n])
+                if np.isnan(solutions[n, 0]):
+                    solutions[n, :3] = leaf_hints[group[n], :3]
                 if outcome.t_prime is not None:
-                    solutions[n] = outcome.t_prime
                     if outcome.residual < best["residual"]:
                         best.update(residual=outcome.residual, rotation=rotation_from_vector(centers[group[n]]),
                                     t=outcome.t_prime)
@@ -118,7 +121,7 @@ def refined_lower_bound(
         final = residual - tolerance_of(residual) * (1 - 1e-9)
         tested, feasible, solutions = test(np.arange(len(centers)), float(sigma), final)
         refuted[tested & ~feasible] = final
-        leaf_hints = np.where(np.isnan(solutions), leaf_hints, solutions)
+        leaf_hints = solutions
     lower = float(np.min(refuted, initial=residual))
     finest = float(sigma)
     while residual - lower > tolerance_of(residual) and time.perf_counter() <= deadline:
@@ -146,7 +149,7 @@ def refined_lower_bound(
                 logger.info("lower bound stopped at %.6g: %d leaves of half-side %.3g feasible at %.6g",
                             lower, len(split), s, target)
                 break
-            known = np.where(np.isnan(solutions[feasible]), leaf_hints[split], solutions[feasible])
+            known = solutions[feasible]
             keep = np.ones(len(centers), bool)
             keep[split] = False
             centers = np.concatenate([centers[keep], subdivide(centers[split], s)])

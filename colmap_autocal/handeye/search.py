@@ -44,6 +44,7 @@ from colmap_autocal.handeye.geometry import (
 from colmap_autocal.handeye.lower_bound import refined_lower_bound
 from colmap_autocal.handeye.lp import quiet_highs, solve_minimax_step
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.outcome import hint_of, no_hints
 from colmap_autocal.handeye.pool import Tester
 
 logger = logging.getLogger(__name__)
@@ -248,22 +249,21 @@ def solve_branch_and_bound(
 
     centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
     sigma = float(root_half_side)
-    hints = np.full((1, 3), np.nan)
+    hints = no_hints(1)
     levels: list[LevelStats] = []
     survivors = centers
     tester = Tester(problem, workers)
     try:
         while True:
             feasible = np.zeros(len(centers), bool)
-            solutions = np.full((len(centers), 3), np.nan)
+            solutions = hints.copy()  # each cube's t' and t' box for its children (outcome.hint_of)
             level_lps = level_pre = level_done = 0
 
             def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
                 nonlocal level_lps, level_pre, level_done
                 for k, outcome in zip(range(sl.start, sl.stop), outcomes):
                     feasible[k] = outcome.feasible
-                    if outcome.t_prime is not None:
-                        solutions[k] = outcome.t_prime
+                    solutions[k] = hint_of(outcome, hints[k])
                     state["nodes"] += 1
                     if outcome.lps:
                         level_lps += outcome.lps
@@ -295,7 +295,7 @@ def solve_branch_and_bound(
             survivors = centers[feasible]
             # Children are first tried with their parent's t', else with the incumbent's.
             known = solutions[feasible]
-            known[np.isnan(known[:, 0])] = state["t"]
+            known[np.isnan(known[:, 0]), :3] = state["t"]
             if len(survivors) == 0:
                 stopped_by = "no_cube_left"
                 break
