@@ -79,17 +79,20 @@ def coupled_rows(
     mo, vi, wi = motion[sel], v[sel], w[sel]
     c = np.cross(vi, wi)
     vw = np.einsum("ka,ka->k", vi, wi)
-    r_at = r_a[mo].transpose(0, 2, 1)
-    hmat = (vw[:, None, None] * (np.eye(3) - r_at) - wi[:, :, None] * vi[:, None, :]
-            + np.einsum("kab,kb->ka", r_at, vi)[:, :, None] * wi[:, None, :])
-    hg = (hmat @ g[mo]).reshape(-1, 9)  # <H G, Y> with Y_ab at 3 a + b
-    hh = np.einsum("kab,kb->ka", hmat, h[mo])
+    # H G = (v.w)(G - R_A^T G) - w (G^T v)^T + (R_A^T v)(G^T w)^T and H h likewise: outer products, no (M, 3, 3) matmul.
+    r_at = r_a.transpose(0, 2, 1)
+    g_m, h_m = g[mo], h[mo]
+    q = np.einsum("kba,kb->ka", r_a[mo], vi)  # R_A^T v
+    hg = (vw[:, None, None] * (g - r_at @ g)[mo] - wi[:, :, None] * np.einsum("ka,kab->kb", vi, g_m)[:, None, :]
+          + q[:, :, None] * np.einsum("ka,kab->kb", wi, g_m)[:, None, :]).reshape(-1, 9)  # <H G, Y>, Y_ab at 3 a + b
+    hh = (vw[:, None] * (h - np.einsum("nab,nb->na", r_at, h))[mo] - wi * np.einsum("ka,ka->k", vi, h_m)[:, None]
+          + q * np.einsum("ka,ka->k", wi, h_m)[:, None])
     k = (math.sin(min(eps, math.pi / 2)) * np.minimum(1.0, np.linalg.norm(c, axis=1) + 2.0 * r)
          + remainder_bound(r)) / cos_rho[mo]
     lg = np.einsum("na,nab->nb", axis, g)[mo]  # l = lg . t' + lh
     lh = np.einsum("na,na->n", axis, h)[mo]
-    cg = np.einsum("ka,kab->kb", c, g[mo])  # c . s = cg . t' + ch
-    ch = np.einsum("ka,ka->k", c, h[mo])
+    cg = np.einsum("ka,kab->kb", c, g_m)  # c . s = cg . t' + ch
+    ch = np.einsum("ka,ka->k", c, h_m)
     # k l - sign (c . s + <HG, Y> + Hh . d) >= 0, sign +1 then -1
     kl = k[:, None] * lg
     rows = np.vstack([np.hstack([kl - cg, -hh, -hg]), np.hstack([kl + cg, hh, hg])])
