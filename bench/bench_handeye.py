@@ -242,7 +242,7 @@ def timing(args) -> None:
     rows = [
         ("seconds (wall)", lambda r, w, c: f"{r.seconds:.1f}"),
         ("CPU seconds, all processes", lambda r, w, c: f"{c:.1f}"),
-        ("  of which lower-bound bisection (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
+        ("  of which lower bound (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
         ("certified", lambda r, w, c: f"{r.certified} ({r.stopped_by})"),
         ("nodes (cubes tested)", lambda r, w, c: f"{r.nodes}"),
         ("LPs (search)", lambda r, w, c: f"{r.lps}"),
