@@ -5,13 +5,14 @@ import pytest
 
 from colmap_autocal.handeye.algorithms import FeasibilityProblem
 from colmap_autocal.handeye.baselines import solution_residual
-from colmap_autocal.handeye.coupled import coupled_rows, mccormick_rows
+from colmap_autocal.handeye.coupled import coupled_rows, mccormick_rows, t_prime_box
 from colmap_autocal.handeye.geometry import (
     cube_rotation_radius,
     plane_angles,
     rotation_from_vector,
     vector_from_rotation,
 )
+from colmap_autocal.handeye.lp import quiet_highs
 from colmap_autocal.handeye.motions import build_handeye_data
 from colmap_autocal.handeye.outcome import hint_of, no_hints
 from colmap_autocal.handeye.search import _polish
@@ -91,6 +92,23 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
             tightest = min(tightest, float(np.min(slack)))
             checked += 1
     assert checked == 200 and tightest < 1e-3  # some rows come close: the sampling probes the bound
+
+
+def test_t_prime_box_holds_every_point_of_the_polytope_and_is_tight():
+    """A simplex {t : t >= -1, sum t <= 1} among redundant rows: box [-1, 3] per axis, and every sampled point inside."""
+    rng = np.random.default_rng(4)
+    rows = np.vstack([np.eye(3), -np.ones((1, 3)) / np.sqrt(3)])
+    rhs = np.r_[-np.ones(3), -1 / np.sqrt(3)]
+    extra = rng.normal(size=(40, 3))
+    extra /= np.linalg.norm(extra, axis=1, keepdims=True)
+    # redundant rows: each at least 0.1 below its minimum over the simplex (the minimum of a linear form is at a vertex)
+    vertices = np.array([[-1, -1, -1], [3, -1, -1], [-1, 3, -1], [-1, -1, 3]], float)
+    rows, rhs = np.vstack([rows, extra]), np.r_[rhs, (extra @ vertices.T).min(axis=1) - 0.1]
+    status, lower, upper, lps, _ = t_prime_box(quiet_highs(), rows, rhs)
+    assert status == "bounded" and lps == 6
+    assert np.allclose(lower, -1, atol=1e-9) and np.allclose(upper, 3, atol=1e-9)
+    points = rng.dirichlet(np.ones(4), 500) @ vertices
+    assert np.all(points >= lower) and np.all(points <= upper)
 
 
 def test_envelope_fails_outside_its_box():

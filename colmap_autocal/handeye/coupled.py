@@ -42,7 +42,7 @@ from colmap_autocal.handeye.geometry import cube_rotation_radius
 COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
-BOX_MARGIN = 1e-7  # widening of the t' box (relative to 1 + |bound|): HiGHS's primal feasibility tolerance
+BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
 _INF = highspy.kHighsInf
 _COLWISE = int(highspy.MatrixFormat.kColwise)
 _MINIMIZE = int(highspy.ObjSense.kMinimize)
@@ -139,13 +139,26 @@ def t_prime_box(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tupl
                 return "infeasible", lower, upper, lps, own
             if status != highspy.HighsModelStatus.kOptimal:
                 return "unknown", lower, upper, lps, own
-            value = sign * highs.getInfo().objective_function_value
+            value = sign * _dual_bound(highs, rows, rhs, np.where(np.arange(3) == col, sign, 0.0))
             margin = BOX_MARGIN * (1.0 + abs(value))
             if sign > 0:
                 lower[col] = value - margin
             else:
                 upper[col] = value + margin
     return "bounded", lower, upper, lps, own
+
+
+def _dual_bound(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray, cost: np.ndarray) -> float:
+    """A lower bound of min cost . t' subject to rows t' >= rhs from HiGHS's duals y, whatever its tolerances.
+
+    For every feasible t', cost . t' = y . (rows t') + (cost - rows^T y) . t' >= y . rhs - |cost - rows^T y|_1
+    |t'|_inf with y >= 0; |t'|_inf is taken at the LP's solution plus 1 (t' is in units of the median robot
+    translation), and the dual residual is at rounding level, so that term only covers it.
+    """
+    solution = highs.getSolution()
+    y = np.maximum(np.asarray(solution.row_dual), 0.0)
+    residual = float(np.abs(cost - rows.T @ y).sum())
+    return float(rhs @ y) - residual * (1.0 + float(np.max(np.abs(solution.col_value))))
 
 
 def solve_coupled_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray, r: float) -> tuple[float, np.ndarray, float]:
