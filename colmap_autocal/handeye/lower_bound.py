@@ -31,7 +31,7 @@ import numpy as np
 
 from colmap_autocal.handeye.algorithms import NodeOutcome
 from colmap_autocal.handeye.geometry import rotation_from_vector, subdivide
-from colmap_autocal.handeye.outcome import hint_of
+from colmap_autocal.handeye.outcome import HINT_WIDTH, hint_of
 from colmap_autocal.handeye.pool import Tester
 
 logger = logging.getLogger(__name__)
@@ -88,6 +88,7 @@ def refined_lower_bound(
     """
     deadline = time.perf_counter() + budget_seconds
     centers, leaf_hints = np.asarray(cubes, float), np.asarray(hints, float)
+    leaf_hints = np.pad(leaf_hints, ((0, 0), (0, HINT_WIDTH - leaf_hints.shape[1])), constant_values=np.nan)
     if incumbent is not None and len(centers):
         order = np.argsort(np.linalg.norm(centers - incumbent, axis=1), kind="stable")
         centers, leaf_hints = centers[order], leaf_hints[order]
