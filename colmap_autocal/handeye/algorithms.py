@@ -37,6 +37,7 @@ from dataclasses import dataclass, replace
 import highspy
 import numpy as np
 
+from colmap_autocal.handeye.dilated import dilated_rows
 from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
@@ -60,6 +61,11 @@ CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAI
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
+# The turned pyramids (dilated.py) cost a second Algorithm 1 per motion; at a half-side where they refute under
+# DILATED_MIN_YIELD of the first DILATED_TRIAL cubes this process tested (robot_arm at 0.098: 20 of 19,544, where
+# they tripled the level's time) the rest of that level goes without them.  Speed only: skipping a valid test is valid.
+DILATED_TRIAL = 256
+DILATED_MIN_YIELD = 0.01
 SCREEN_SIZE = 48  # correspondences per motion of the screening test (speed only: both tests are valid relaxations)
 
 
@@ -83,7 +89,8 @@ class FeasibilityProblem:
     """Problem 5 and 6 for the data of one calibration; picklable, sent once to each worker."""
 
     def __init__(
-        self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True
+        self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
+        dilated: bool = True,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -101,6 +108,8 @@ class FeasibilityProblem:
         self._cross_maps = [cross_map(u, v) for u, v in zip(self._u_t, self._v_t)]
         self.max_constraints = max_constraints
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
+        self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
+        self._dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
         sizes = np.diff(self.bounds)
@@ -109,7 +118,10 @@ class FeasibilityProblem:
             pick = np.concatenate([np.arange(a, b, max(1, -(-(b - a) // SCREEN_SIZE)))
                                    for a, b in zip(self.bounds[:-1], self.bounds[1:])])
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False)
+            # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
+            # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, dilated=dilated)
+            self.dilated = False
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -189,7 +201,7 @@ class FeasibilityProblem:
             alive = np.flatnonzero(~rejected)
             if len(alive) == 0:
                 break
-            infeasible, normals, use, located = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
+            infeasible, normals, use, located, _ = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
             rejected[alive[infeasible]] = True
             if located is not None:
                 pyramids[alive, i] = located
@@ -242,6 +254,8 @@ class FeasibilityProblem:
                 stats[int(k)] = (int(counts[k]), True, seconds, own)
                 if len(pending):
                     pending = accept(pending, t_prime)
+        if self.dilated:
+            self._dilated(r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found)
         for k in np.flatnonzero(~rejected & np.any(np.isfinite(pyramids[:, :, 0, 0]), axis=1)):
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
                 self._first_order(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
@@ -266,6 +280,59 @@ class FeasibilityProblem:
         elif np.all(np.isfinite(found[k])) or t_prime is not None:
             found[k] = found[k] if np.all(np.isfinite(found[k])) else t_prime
             stats[int(k)] = (count, solved, lp_s + seconds, highs_s + own, lps)
+
+    def _dilated(self, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found) -> None:
+        """dilated.py's test of the cubes still kept: pyramids of the true t_A (``_select`` without the turn of
+        t_A, sigma 0 in its bands and margins; its infeasibility proofs hold for the true t_A too), turned by
+        r = sqrt(3) sigma once per motion, as rows on t' beside Problem 5's in one LP."""
+        alive = np.array([k for k in range(len(r_a)) if outcomes[k] is None or outcomes[k].feasible], dtype=int)
+        tried = self._dilated_yield.setdefault(float(sigma), [0, 0])
+        if len(alive) == 0 or (tried[0] >= DILATED_TRIAL and tried[1] < DILATED_MIN_YIELD * tried[0]):
+            return
+        tried[0] += len(alive)
+        start = time.thread_time()
+        n = len(self.rotation_b)
+        dead = np.zeros(len(alive), bool)
+        on_t, on_h = [], []
+        for i in range(n):
+            infeasible, normals, use_i, _, region = self._select(r_a[alive, i], i, 0.0, eps, float(psi[i]))
+            dead |= infeasible
+            if region is None:
+                continue
+            faces = np.where(use_i[..., None], normals, 0.0)
+            turned, valid = dilated_rows(*region, faces, cube_rotation_radius(sigma))  # (A, F + 4, 3) on x = G t' + h
+            turned = np.where(valid[:, None, None], turned, np.nan)
+            on_t.append(turned @ g[alive, i])
+            on_h.append(-np.einsum("afc,ac->af", turned, h[alive, i]))
+        on_t = np.concatenate(on_t, axis=1) if on_t else np.zeros((len(alive), 0, 3))
+        on_h = np.concatenate(on_h, axis=1) if on_h else np.zeros((len(alive), 0))
+        valid = np.isfinite(on_h)
+        geometry_seconds = (time.thread_time() - start) / len(alive)
+        for a, k in enumerate(alive):
+            count, solved, lp_s, highs_s = stats.pop(int(k), (int(counts[k]), False, 0.0, 0.0))[:4]
+            if dead[a]:
+                outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + geometry_seconds, highs_s, True)
+                tried[1] += 1
+                continue
+            extra_rows, extra_rhs = on_t[a][valid[a]].reshape(-1, 3), on_h[a][valid[a]].reshape(-1)
+            known = found[k]
+            if len(extra_rhs) == 0 or (np.all(np.isfinite(known)) and np.all(extra_rows @ known - extra_rhs >= 0)):
+                if np.all(np.isfinite(known)):
+                    stats[int(k)] = (count, solved, lp_s + geometry_seconds, highs_s)
+                continue
+            lp_start = time.thread_time()
+            s, t_prime, own = self._solve_lp(np.vstack([rows[k][use[k]], extra_rows]),
+                                             np.concatenate([rhs[k][use[k]], extra_rhs]))
+            seconds = lp_s + geometry_seconds + time.thread_time() - lp_start
+            if s < -LP_TOLERANCE:
+                outcomes[k] = NodeOutcome(False, math.inf, None, count + len(extra_rhs), True, seconds, highs_s + own,
+                                          False)
+                tried[1] += 1
+            elif math.isfinite(s):
+                found[k] = t_prime
+                stats[int(k)] = (count + len(extra_rhs), True, seconds, highs_s + own)
+            elif np.all(np.isfinite(known)):
+                stats[int(k)] = (count, solved, seconds, highs_s + own)
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""
@@ -360,10 +427,15 @@ class FeasibilityProblem:
 
     def _select(
         self, r_a: np.ndarray, i: int, sigma: float, eps: float, psi: float
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray | None, tuple | None]:
         """Algorithm 1 for motion i and K cubes with centre rotations R_A (K, 3, 3).
 
-        Returns (infeasible (K,), face normals (K, F, 3) or None, which faces to use (K, F)).
+        Returns (infeasible (K,), face normals (K, F, 3) or None, which faces to use (K, F), the narrowest kept
+        pyramid's edges (K, 4, 3) (NaN: none; first_order.py), and a cone (axis (K, 3), cos rho (K,); -1: none) holding
+        every direction the kept pyramids leave: the narrower of that pyramid's and the one around the 2D pre-test's
+        interval in the base plane (base-plane angles in [low, high], within delta_j of it: cos rho = cos delta_j
+        cos((high - low) / 2)); dilated.py).  With ``sigma`` 0 the bands and chirality margins leave out the turn
+        of t_A (the turn of R_A u is in ``psi``): then everything holds for the true t_A (dilated.py).
         The base j has the widest aperture, or is an end of the fan of normals when that one has
         fewer than ``max_constraints`` partners (narrow fields of view); pairs (j, k) meeting Inequalities 2 and 3 are
         taken by increasing |c_j . c_k|; a pair counts when its pyramid lies robustly on the
@@ -373,7 +445,7 @@ class FeasibilityProblem:
         intersection of the pyramids' projections onto the base plane (the 2D pre-test).
         """
         k_cubes, m = len(r_a), self._u_t[i].shape[1]
-        none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool), None)
+        none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool), None, None)
         if m < 2:
             return none
         c = (r_a.reshape(-1, 9) @ self._cross_maps[i]).reshape(k_cubes, 3, m)
@@ -469,6 +541,13 @@ class FeasibilityProblem:
         low = np.max(np.where(keep, np.minimum.reduce(angles), -np.inf), axis=1)
         high = np.min(np.where(keep, np.maximum.reduce(angles), np.inf), axis=1)
         infeasible |= keep.any(axis=1) & (low > high)
+        # What the pyramids leave of t_A's directions: base-plane angles in [low, high] and within delta_j of the
+        # base plane, inside the circular cone around the middle direction with cos rho = cos delta_j cos((high-low)/2).
+        region = keep.any(axis=1) & (low <= high)
+        low, high = np.where(region, low, 0.0), np.where(region, high, 0.0)
+        region_axis = (np.cos((low + high) / 2)[:, None] * np.concatenate(e1, axis=1)
+                       + np.sin((low + high) / 2)[:, None] * np.concatenate(e2, axis=1))
+        region_cos = np.where(region, cos_d[ar, j] * np.cos((high - low) / 2), -1.0)
 
         # Faces on the bands of k, (l4, l1) and (l2, l3), for every pair; those of the base once.
         inside = tuple(sum(edge[x] for edge in edges) for x in range(3))
@@ -494,7 +573,12 @@ class FeasibilityProblem:
             col += f
         # The kept pyramid with the narrowest cone around its axis localizes s for first_order.py.
         stack = np.stack([np.stack(edge, axis=-1) for edge in edges], axis=2)  # (K, W, 4, 3)
-        best = np.argmax(np.where(keep, pyramid_axis(stack)[1], -np.inf), axis=1)
+        cones = pyramid_axis(stack)
+        best = np.argmax(np.where(keep, cones[1], -np.inf), axis=1)
         located = np.where(has[:, :, None], stack[ar, best], np.nan)
-        return infeasible, normals, np.concatenate(use, axis=1), located
+        # For dilated.py, the narrower of that pyramid's cone and the region's.
+        narrower = has[:, 0] & (cones[1][ar, best] > region_cos)
+        region_axis = np.where(narrower[:, None], cones[0][ar, best], region_axis)
+        region_cos = np.where(narrower, cones[1][ar, best], region_cos)
+        return infeasible, normals, np.concatenate(use, axis=1), located, (region_axis, region_cos)
 
