@@ -114,7 +114,7 @@ def test_first_order_prunes_where_problem_5_cannot():
     eps = 0.5 * solution_residual(data, truth)[0]
     alpha = vector_from_rotation(truth[:3, :3])
     centers = alpha + np.random.default_rng(1).uniform(-3e-3, 3e-3, (8, 3))
-    alone = FeasibilityProblem(data, first_order=False).test_batch(centers, 3e-3, eps)
+    alone = FeasibilityProblem(data, first_order=False, dilated=False).test_batch(centers, 3e-3, eps)
     both = FeasibilityProblem(data).test_batch(centers, 3e-3, eps)
     assert all(o.feasible for o in alone)
     assert not any(o.feasible for o in both)

@@ -37,8 +37,9 @@ from dataclasses import dataclass, replace
 import highspy
 import numpy as np
 
+from colmap_autocal.handeye.common_turn import COLUMNS, common_turn_rows
 from colmap_autocal.handeye.dilated import dilated_rows
-from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
+from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis, solve_rows_lp
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
     chirality_margin,
@@ -64,6 +65,7 @@ REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowes
 # The turned pyramids (dilated.py) cost a second Algorithm 1 per motion; at a half-side where they refute under
 # DILATED_MIN_YIELD of the first DILATED_TRIAL cubes this process tested (robot_arm at 0.098: 20 of 19,544, where
 # they tripled the level's time) the rest of that level goes without them.  Speed only: skipping a valid test is valid.
+COMMON_TURN_PER_MOTION = 8  # correspondences per motion in common_turn.py's rows (planar, half-side 0.098: 64 of 100 refuted, 68 at 20)
 DILATED_TRIAL = 256
 DILATED_MIN_YIELD = 0.01
 SCREEN_SIZE = 48  # correspondences per motion of the screening test (speed only: both tests are valid relaxations)
@@ -90,7 +92,7 @@ class FeasibilityProblem:
 
     def __init__(
         self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
-        dilated: bool = True,
+        dilated: bool = True, common_turn: bool = True,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -109,6 +111,7 @@ class FeasibilityProblem:
         self.max_constraints = max_constraints
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
         self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
+        self.common_turn = common_turn  # and, on the cubes those keep, common_turn.py's (one turn for all motions)
         self._dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
@@ -120,7 +123,8 @@ class FeasibilityProblem:
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
             # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
             # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, dilated=dilated)
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, dilated=dilated,
+                                             common_turn=common_turn)
             self.dilated = False
 
     def __getstate__(self) -> dict:
@@ -254,12 +258,14 @@ class FeasibilityProblem:
                 stats[int(k)] = (int(counts[k]), True, seconds, own)
                 if len(pending):
                     pending = accept(pending, t_prime)
-        if self.dilated:
-            self._dilated(r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found)
         for k in np.flatnonzero(~rejected & np.any(np.isfinite(pyramids[:, :, 0, 0]), axis=1)):
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
                 self._first_order(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
                                   outcomes, stats, found)
+        if self.dilated:
+            # After the first-order LP: on small cubes it refutes most of what Problem 5 keeps, and the turned
+            # pyramids' yield gate then sees only what it leaves.
+            self._dilated(r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
@@ -294,12 +300,15 @@ class FeasibilityProblem:
         n = len(self.rotation_b)
         dead = np.zeros(len(alive), bool)
         on_t, on_h = [], []
+        cones = np.zeros((len(alive), n, 3)), np.full((len(alive), n), -1.0)
+        all_faces = [np.zeros((len(alive), 0, 3))] * n
         for i in range(n):
             infeasible, normals, use_i, _, region = self._select(r_a[alive, i], i, 0.0, eps, float(psi[i]))
             dead |= infeasible
             if region is None:
                 continue
             faces = np.where(use_i[..., None], normals, 0.0)
+            cones[0][:, i], cones[1][:, i], all_faces[i] = region[0], region[1], faces
             turned, valid = dilated_rows(*region, faces, cube_rotation_radius(sigma))  # (A, F + 4, 3) on x = G t' + h
             turned = np.where(valid[:, None, None], turned, np.nan)
             on_t.append(turned @ g[alive, i])
@@ -309,30 +318,53 @@ class FeasibilityProblem:
         valid = np.isfinite(on_h)
         geometry_seconds = (time.thread_time() - start) / len(alive)
         for a, k in enumerate(alive):
-            count, solved, lp_s, highs_s = stats.pop(int(k), (int(counts[k]), False, 0.0, 0.0))[:4]
+            kept = stats.pop(int(k), (int(counts[k]), False, 0.0, 0.0))
+            (count, solved, lp_s, highs_s), first_order_lps = kept[:4], kept[4:]  # (first-order LPs, when it ran)
             if dead[a]:
-                outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + geometry_seconds, highs_s, True)
+                outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + geometry_seconds, highs_s, True,
+                                          *first_order_lps)
                 tried[1] += 1
                 continue
             extra_rows, extra_rhs = on_t[a][valid[a]].reshape(-1, 3), on_h[a][valid[a]].reshape(-1)
             known = found[k]
-            if len(extra_rhs) == 0 or (np.all(np.isfinite(known)) and np.all(extra_rows @ known - extra_rhs >= 0)):
+            if len(extra_rhs) == 0:
                 if np.all(np.isfinite(known)):
-                    stats[int(k)] = (count, solved, lp_s + geometry_seconds, highs_s)
+                    stats[int(k)] = (count, solved, lp_s + geometry_seconds, highs_s, *first_order_lps)
                 continue
             lp_start = time.thread_time()
-            s, t_prime, own = self._solve_lp(np.vstack([rows[k][use[k]], extra_rows]),
-                                             np.concatenate([rhs[k][use[k]], extra_rhs]))
+            if np.all(np.isfinite(known)) and np.all(extra_rows @ known - extra_rhs >= 0):
+                s, t_prime, own = 0.0, known, 0.0
+            else:
+                s, t_prime, own = self._solve_lp(np.vstack([rows[k][use[k]], extra_rows]),
+                                                 np.concatenate([rhs[k][use[k]], extra_rhs]))
+            if self.common_turn and s >= -LP_TOLERANCE:
+                lifted, lifted_rhs = self._common_turn_rows(r_a[k], g[k], h[k], cones[0][a], cones[1][a], eps, sigma)
+                base = np.vstack([rows[k][use[k]], extra_rows])
+                mu, _, own_l = solve_rows_lp(self._highs_of(), np.vstack([np.pad(base, ((0, 0), (0, COLUMNS - 3))), lifted]),
+                                             np.concatenate([rhs[k][use[k]], extra_rhs, lifted_rhs]))
+                own += own_l
+                if mu < -LP_TOLERANCE:
+                    s = -math.inf
             seconds = lp_s + geometry_seconds + time.thread_time() - lp_start
             if s < -LP_TOLERANCE:
                 outcomes[k] = NodeOutcome(False, math.inf, None, count + len(extra_rhs), True, seconds, highs_s + own,
-                                          False)
+                                          False, *first_order_lps)
                 tried[1] += 1
             elif math.isfinite(s):
                 found[k] = t_prime
-                stats[int(k)] = (count + len(extra_rhs), True, seconds, highs_s + own)
+                stats[int(k)] = (count + len(extra_rhs), True, seconds, highs_s + own, *first_order_lps)
             elif np.all(np.isfinite(known)):
-                stats[int(k)] = (count, solved, seconds, highs_s + own)
+                stats[int(k)] = (count, solved, seconds, highs_s + own, *first_order_lps)
+
+    def _common_turn_rows(self, r_a, g, h, axis, cos_rho, eps, sigma) -> tuple[np.ndarray, np.ndarray]:
+        """common_turn.py's rows of one cube, from the COMMON_TURN_PER_MOTION correspondences of each motion with the
+        largest |v x R_A u| (the bands its remainder widens least; a subset is a relaxation too)."""
+        w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
+        strength = np.linalg.norm(np.cross(self.v, w), axis=1)
+        pick = np.concatenate([a + np.argsort(-strength[a:b])[:COMMON_TURN_PER_MOTION]
+                               for a, b in zip(self.bounds[:-1], self.bounds[1:]) if b > a])
+        return common_turn_rows(r_a, g, h, self.v[pick], w[pick], self.motion[pick], axis, cos_rho, eps,
+                                cube_rotation_radius(sigma))
 
     def _least_squares_t(self, r_a: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """t' minimizing sum (c_hat . t_A)^2 at each centre rotation (linearized epipolar constraint)."""

@@ -43,12 +43,18 @@ def dilated_rows(axis: np.ndarray, cos_rho: np.ndarray, faces: np.ndarray, turn:
     axis = np.where(valid[..., None], axis, 0.0)
     alpha = np.where(valid, alpha, 0.0)
     open_faces = np.where(valid[..., None, None], faces, 0.0) + (np.sin(turn) / np.cos(alpha))[..., None, None] * axis[..., None, :]
-    # Two unit vectors orthogonal to the axis: the tangent planes of the cone at +-e1, +-e2.
+    tangent = tangent_planes(axis, alpha)
+    rows = np.concatenate([open_faces, tangent], axis=-2)
+    return np.where(valid[..., None, None], rows, 0.0), valid
+
+
+def tangent_planes(axis: np.ndarray, alpha) -> np.ndarray:
+    """Unit inward normals (..., 4, 3) of four planes tangent to the circular cone (axis (..., 3), half-angle alpha (...))."""
+    axis = np.asarray(axis, float)
+    alpha = np.asarray(alpha, float)
     helper = np.where(np.abs(axis[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
     e1 = np.cross(axis, helper)
     e1 = e1 / np.maximum(np.linalg.norm(e1, axis=-1, keepdims=True), 1e-300)
     e2 = np.cross(axis, e1)
     around = np.stack([e1, -e1, e2, -e2], axis=-2)
-    tangent = (np.sin(alpha)[..., None, None] * axis[..., None, :] - np.cos(alpha)[..., None, None] * around)
-    rows = np.concatenate([open_faces, tangent], axis=-2)
-    return np.where(valid[..., None, None], rows, 0.0), valid
+    return np.sin(alpha)[..., None, None] * axis[..., None, :] - np.cos(alpha)[..., None, None] * around

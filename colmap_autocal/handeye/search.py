@@ -203,6 +203,8 @@ def solve_branch_and_bound(
     root_half_side: float = math.pi,
     first_order: bool = True,
     screen: bool = True,
+    dilated: bool = True,
+    common_turn: bool = True,
     progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
@@ -214,13 +216,14 @@ def solve_branch_and_bound(
     a smaller one is a prior on R_X and the certificate then holds inside it only.
     ``max_seconds`` None is no time limit; bad options are an AutocalError
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
-    first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py):
-    both for comparison.  ``progress`` (if given) is called with a :class:`SearchProgress` after
+    first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py), ``dilated``
+    False without the turned pyramids of dilated.py, ``common_turn`` False without common_turn.py's rows: all for
+    comparison.  ``progress`` (if given) is called with a :class:`SearchProgress` after
     each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
-    problem = FeasibilityProblem(data, max_constraints, first_order, screen)
+    problem = FeasibilityProblem(data, max_constraints, first_order, screen, dilated, common_turn)
     best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
     if initial is not None:
         r0 = np.asarray(initial, float)[:3, :3]
