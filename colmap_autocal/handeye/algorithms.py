@@ -11,8 +11,11 @@ of D can have a residual below eps_min (Algorithm 2):
   than the widest-aperture one.
 * The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the
   first-order LP of first_order.py (ours: bands widened by second-order terms only, once a
-  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes.  A
-  feasible cube's t' is refined by Problem 6 (problem6.py) and gives a candidate.
+  pyramid of Sect. 5.2 localizes a motion's t_A), which prunes far more on small cubes; then the rows of
+  dilated.py (Algorithm 1 again for the true t_A, without the turn of t_A in its bands, then that turn once
+  per motion: ours, for coarse cubes) and, on the cubes those keep, common_turn.py's (one turn for every
+  motion, first order, lifted).  A feasible cube's t' is refined by Problem 6 (problem6.py) and gives a
+  candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -65,9 +68,9 @@ REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowes
 # The turned pyramids (dilated.py) cost a second Algorithm 1 per motion; at a half-side where they refute under
 # DILATED_MIN_YIELD of the first DILATED_TRIAL cubes this process tested (robot_arm at 0.098: 20 of 19,544, where
 # they tripled the level's time) the rest of that level goes without them.  Speed only: skipping a valid test is valid.
-COMMON_TURN_PER_MOTION = 8  # correspondences per motion in common_turn.py's rows (planar, half-side 0.098: 64 of 100 refuted, 68 at 20)
 DILATED_TRIAL = 256
 DILATED_MIN_YIELD = 0.01
+COMMON_TURN_PER_MOTION = 8  # rows of common_turn.py per motion (planar, half-side 0.098: 64 of 100 refuted; 68 with 20)
 SCREEN_SIZE = 48  # correspondences per motion of the screening test (speed only: both tests are valid relaxations)
 
 
