@@ -83,7 +83,7 @@ def test_rows_need_an_axis_and_room_for_the_turn():
 
 @pytest.mark.parametrize("case", [_planar, _narrow_ball])
 def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case):
-    """With the turned pyramids, the cube test never rejects a cube (half-side 0.1 to 0.01) holding a chiral
+    """With the turned pyramids, the cube test never rejects a cube (half-side 0.1 to 0.003) holding a chiral
     (R, t') at eps = its own residual; points off the optimum, where the bands bind differently."""
     data, truth = case()
     problem = FeasibilityProblem(data)
@@ -91,17 +91,17 @@ def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case):
     alpha = vector_from_rotation(truth[:3, :3])
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
     tested = 0
-    for sigma in (0.1, 0.05, 0.02, 0.01):
+    for sigma in (0.1, 0.05, 0.02, 0.01, 0.003):
         for _ in range(6):
             point = alpha + rng.normal(0, sigma, 3)
-            t_prime = t_true + rng.normal(0, 0.02, 3)
+            t_prime = t_true + rng.normal(0, 0.2 * sigma, 3)  # near the optimum: tight bands probe the cones
             eps, chiral = problem.residuals(rotation_from_vector(point), t_prime)
             if not chiral or eps > 0.3:
                 continue
             center = point + sigma * rng.choice([-1.0, 1.0], 3) * rng.uniform(0.9, 1.0, 3)  # the point near a corner
             assert problem.test(center, sigma, eps * (1 + 1e-9)).feasible, (sigma, eps)
             tested += 1
-    assert tested >= 12
+    assert tested >= 15
 
 
 def test_turned_pyramids_prune_coarse_cubes_problem_5_keeps():
