@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from colmap_autocal.handeye.algorithms import FeasibilityProblem
-from colmap_autocal.handeye.common_turn import common_turn_rows
+from colmap_autocal.handeye.common_turn import common_turn_rows, expansion_norms, second_order, third_order_bound
 from colmap_autocal.handeye.geometry import plane_angles, rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.motions import build_handeye_data
 from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
@@ -64,3 +64,32 @@ def test_rows_hold_at_sampled_rotations_of_coarse_cubes(case):
                                                     residuals, 0.0)
         broken += np.min(zero_turn_rows[: 2 * len(residuals)] @ z - zero_rhs[: 2 * len(residuals)]) < -1e-12
     assert tightest < 1e-3 and broken >= 10
+
+
+def test_expansion_bounds_hold_on_the_sphere_of_turns():
+    """F(d) = (Q^T v) x R (Q^T u), Q = exp([d]), |d| = r: its first- and second-order terms and the bounds of
+    common_turn.py (||F1|| r, h2 r^2, the third-order tail) hold, and the second-order bound comes within 2x of
+    the largest sampled value (it is not loose by orders)."""
+    rng = np.random.default_rng(3)
+    worst_ratio = 0.0
+    for _ in range(60):
+        v = rng.normal(size=3)
+        v /= np.linalg.norm(v)
+        rot = rotation_from_vector(rng.normal(size=3) * rng.uniform(0.05, 1.5))
+        w = rotation_from_vector(rng.normal(size=3) * 0.1) @ v  # a bearing near v, as with small parallax
+        u = rot.T @ w
+        r = 10 ** rng.uniform(-3, np.log10(0.3))
+        first, second = expansion_norms(v[None], w[None], rot[None])
+        c = np.cross(v, w)
+        for _ in range(40):
+            d = rng.normal(size=3)
+            d *= r / np.linalg.norm(d)
+            q = rotation_from_vector(d)
+            f = np.cross(q.T @ v, rot @ (q.T @ u))
+            f1 = -np.cross(np.cross(d, v), w) - np.cross(v, np.cross(rot @ d, w))
+            h2 = second_order(d[None], v[None], w[None], rot[None])[0]
+            assert np.linalg.norm(f1) <= first[0] * r * (1 + 1e-9)
+            assert np.linalg.norm(h2) <= second[0] * r**2 * (1 + 1e-9)
+            assert np.linalg.norm(f - c - f1 - h2) <= third_order_bound(r) + 1e-15
+            worst_ratio = max(worst_ratio, np.linalg.norm(h2) / (second[0] * r**2))
+    assert worst_ratio > 0.5

@@ -5,19 +5,21 @@ motion (first_order.py) turn on its own; here one rotation serves every motion, 
 camera frame of the cube's centre R_c, with x_i = g_i t' + h_i (the centre's t_A, g_i = R_c (R_B_i - I),
 h_i = R_c t_B_i) and Q = R R_c^T = exp([d]), |d| <= r = sqrt(3) sigma, the same for all motions:
 
-* the true t_A_i = Q x_i = x_i + d x x_i + e, |e| <= q(r) |x_i| (q of first_order.remainder_bound);
-* the true R_A u = Q R Q^T u (R = R_A at the centre): Q R Q^T - R = [d - R d] R + E1 (R - I) + (R - I) E2 +
-  D (R - I) D^T with D = Q - I, E1 = D - [d], E2 = D^T + [d] (from Q Q^T = I: D + D^T + D D^T = 0), so
-  R_A u = w + (d - R d) x w + dw2, |dw2| <= s (2 q + c^2), s = |R - I| = 2 sin(beta/2), c = 2 sin(r/2);
-* hence the numerator n . t_A = c_bar . x + d^T B x + rest, with c_bar = v x w and
-  B = -[c_bar]_x + (v . w)(I - R)^T - (I - R)^T v w^T, and |rest| <= (|c_bar| q + s (2 q + c^2 + r c)) |x|;
-  |n| <= |c_bar| + s (r + 2 q + c^2).
+* the numerator is exactly n . t_A = (v x Q R Q^T u) . (Q x) = x . F(d), F(d) = (Q^T v) x R (Q^T u) (R = R_A at
+  the centre, w = R u), a rotation-free form;
+* expanding Q^T = exp(-[d]) in each bearing, F(d) = c_bar + F1 d + H2(d) + F3 with c_bar = v x w,
+  F1 d = -(d x v) x w - v x (R d x w), H2(d) = (d x (d x v)) x w / 2 + v x (R d x (R d x w)) / 2
+  + (d x v) x (R d x w) (second_order), and |F3| <= the products of order 3 and more with the series' tail
+  e^r - 1 - r - r^2/2 (third_order_bound); |H2(d)| <= h2 |d|^2 with h2 = sqrt(sum_c rho(A_c)^2) over the
+  symmetric matrices of H2's components (expansion_norms), where the crude bounds (every term by its norms)
+  are several times larger: v and w are close, and the terms of H2 nearly cancel;
+* x . F1 d = d^T B x with B = -[c_bar]_x + (v . w)(I - R)^T - (I - R)^T v w^T, and |n| = |F(d)|.
 
 The bilinear d^T B x = <B g, W> + (B h) . d with W = d t'^T lifted; |x_i| <= m_i . x_i / cos alpha_i from a cone
 (m_i, rho_i) holding the true t_A_i (dilated.py's, alpha = rho + r), which also bounds W: y_i = (m_i . x_i) d
 = W g_i^T m_i + (m_i . h_i) d has |y_i|_inf <= r m_i . x_i.  So e_ij <= eps implies two rows linear in
 z = (t', d, W):  |c_bar . x + <B g, W> + (B h) . d| <= K (m . x) / cos alpha,
-K = sin(eps) (|c_bar| + s (r + 2 q + c^2)) + |c_bar| q + s (2 q + c^2 + r c).  The motions' translations are then
+K = sin(eps) (|c_bar| + r ||F1|| + rest) + rest, rest = r^2 h2 + |F3|.  The motions' translations are then
 coupled through t' and their turns through d, which Problem 5 cannot.  Valid for every rotation of the cube;
 tested by sampling in tests/test_handeye_common_turn.py.
 """
@@ -31,6 +33,39 @@ import numpy as np
 COLUMNS = 15  # t' (3), d (3), W (9, row-major: W_ab = d_a t'_b)
 
 
+def second_order(d: np.ndarray, v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> np.ndarray:
+    """H2(d) (M, 3), the second-order term of F(d) = (Q^T v) x R (Q^T u) for Q = exp([d]) (module doc), w = R u:
+    (d x (d x v)) x w / 2 + v x (R d x (R d x w)) / 2 + (d x v) x (R d x w)."""
+    rd = np.einsum("kab,kb->ka", r_a, d)
+    return (np.cross(np.cross(d, np.cross(d, v)), w) / 2 + np.cross(v, np.cross(rd, np.cross(rd, w))) / 2
+            + np.cross(np.cross(d, v), np.cross(rd, w)))
+
+
+def expansion_norms(v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(||F1||, h2) per correspondence (M,): the operator norm of the first-order term of F (its matrix) and a bound
+    of |H2(d)| / |d|^2, sqrt(sum_c rho(A_c)^2) with A_c the symmetric matrices of H2's components."""
+    m = len(v)
+    eye = np.broadcast_to(np.eye(3), (m, 3, 3))
+    rd = [np.einsum("kab,kb->ka", r_a, eye[:, a]) for a in range(3)]
+    f1 = np.stack([-np.cross(np.cross(eye[:, a], v), w) - np.cross(v, np.cross(rd[a], w)) for a in range(3)], axis=2)
+    diag = [second_order(eye[:, a], v, w, r_a) for a in range(3)]
+    forms = np.zeros((m, 3, 3, 3))  # (M, component, a, b)
+    for a in range(3):
+        forms[:, :, a, a] = diag[a]
+        for b in range(a + 1, 3):
+            forms[:, :, a, b] = forms[:, :, b, a] = (second_order(eye[:, a] + eye[:, b], v, w, r_a) - diag[a] - diag[b]) / 2
+    spectral = np.max(np.abs(np.linalg.eigvalsh(forms)), axis=2)  # (M, 3)
+    return np.linalg.norm(f1, ord=2, axis=(1, 2)), np.sqrt(np.sum(spectral**2, axis=1))
+
+
+def third_order_bound(r: float) -> float:
+    """Bound of |F(d) - c - F1 d - H2(d)| for |d| <= r: the exponential series' tail tau = e^r - 1 - r - r^2/2 in
+    each bearing and the products of order 3 and more (module doc)."""
+    tau = math.expm1(r) - r - r * r / 2
+    low = 1 + r + r * r / 2
+    return tau * (low + tau) + low * tau + r**3 + r**4 / 4
+
+
 def common_turn_rows(
     r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray, motion: np.ndarray,
     axis: np.ndarray, cos_rho: np.ndarray, eps, turn: float,
@@ -41,8 +76,6 @@ def common_turn_rows(
     the centre), motion (M,); axis (n, 3), cos_rho (n,) the cones holding each motion's true t_A (-1: none, its
     correspondences give no row); eps a scalar or (M,).  Returns A (R, 15), b (R,).
     """
-    q = math.hypot(1.0 - math.cos(turn), turn - math.sin(turn))
-    chord = 2.0 * math.sin(turn / 2.0)
     alpha = np.arccos(np.clip(cos_rho, -1.0, 1.0)) + turn
     located = (cos_rho > 0) & (alpha < np.pi / 2 - 1e-6)
     sel = np.flatnonzero(located[motion])
@@ -51,9 +84,9 @@ def common_turn_rows(
     c = np.cross(vi, wi)
     c_norm = np.linalg.norm(c, axis=1)
     i_minus_r = np.eye(3) - r_a  # (n, 3, 3)
-    s = np.linalg.norm(i_minus_r, ord=2, axis=(1, 2))[mo]  # |R - I| = 2 sin(beta / 2)
-    k = (np.sin(np.minimum(eps, np.pi / 2)) * (c_norm + s * (turn + 2 * q + chord**2)) + c_norm * q
-         + s * (2 * q + chord**2 + turn * chord)) / np.cos(alpha[mo])
+    first, second = expansion_norms(vi, wi, r_a[mo])
+    rest = turn**2 * second + third_order_bound(turn)  # |F(d) - c - F1 d|
+    k = (np.sin(np.minimum(eps, np.pi / 2)) * (c_norm + turn * first + rest) + rest) / np.cos(alpha[mo])
     skew = np.zeros((len(sel), 3, 3))
     skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -c[:, 2], c[:, 1], -c[:, 0]
     skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = c[:, 2], -c[:, 1], c[:, 0]
