@@ -33,29 +33,38 @@ import numpy as np
 COLUMNS = 15  # t' (3), d (3), W (9, row-major: W_ab = d_a t'_b)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcast); np.cross's axis handling costs more than the products here."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
 def second_order(d: np.ndarray, v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> np.ndarray:
-    """H2(d) (M, 3), the second-order term of F(d) = (Q^T v) x R (Q^T u) for Q = exp([d]) (module doc), w = R u:
-    (d x (d x v)) x w / 2 + v x (R d x (R d x w)) / 2 + (d x v) x (R d x w)."""
-    rd = np.einsum("kab,kb->ka", r_a, d)
-    return (np.cross(np.cross(d, np.cross(d, v)), w) / 2 + np.cross(v, np.cross(rd, np.cross(rd, w))) / 2
-            + np.cross(np.cross(d, v), np.cross(rd, w)))
+    """H2(d) (..., M, 3), the second-order term of F(d) = (Q^T v) x R (Q^T u) for Q = exp([d]) (module doc), w = R u:
+    (d x (d x v)) x w / 2 + v x (R d x (R d x w)) / 2 + (d x v) x (R d x w).  d (..., M, 3); v, w (M, 3); r_a (M, 3, 3)."""
+    rd = np.einsum("mab,...mb->...ma", r_a, d)
+    dv = _cross(d, v)
+    return _cross(_cross(d, dv), w) / 2 + _cross(v, _cross(rd, _cross(rd, w))) / 2 + _cross(dv, _cross(rd, w))
 
 
 def expansion_norms(v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(||F1||, h2) per correspondence (M,): the operator norm of the first-order term of F (its matrix) and a bound
     of |H2(d)| / |d|^2, sqrt(sum_c rho(A_c)^2) with A_c the symmetric matrices of H2's components."""
     m = len(v)
-    eye = np.broadcast_to(np.eye(3), (m, 3, 3))
-    rd = [np.einsum("kab,kb->ka", r_a, eye[:, a]) for a in range(3)]
-    f1 = np.stack([-np.cross(np.cross(eye[:, a], v), w) - np.cross(v, np.cross(rd[a], w)) for a in range(3)], axis=2)
-    diag = [second_order(eye[:, a], v, w, r_a) for a in range(3)]
+    eye = np.eye(3)
+    basis = np.broadcast_to(eye[:, None, :], (3, m, 3))  # e_a for every correspondence
+    rd = np.einsum("mab,jmb->jma", r_a, basis)
+    f1 = -_cross(_cross(basis, v), w) - _cross(v, _cross(rd, w))  # (3, M, 3): column a of F1
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    both = np.broadcast_to(np.array([eye[a] + eye[b] for a, b in pairs])[:, None, :], (3, m, 3))
+    diag, off = second_order(basis, v, w, r_a), second_order(both, v, w, r_a)
     forms = np.zeros((m, 3, 3, 3))  # (M, component, a, b)
     for a in range(3):
         forms[:, :, a, a] = diag[a]
-        for b in range(a + 1, 3):
-            forms[:, :, a, b] = forms[:, :, b, a] = (second_order(eye[:, a] + eye[:, b], v, w, r_a) - diag[a] - diag[b]) / 2
+    for n, (a, b) in enumerate(pairs):
+        forms[:, :, a, b] = forms[:, :, b, a] = (off[n] - diag[a] - diag[b]) / 2
     spectral = np.max(np.abs(np.linalg.eigvalsh(forms)), axis=2)  # (M, 3)
-    return np.linalg.norm(f1, ord=2, axis=(1, 2)), np.sqrt(np.sum(spectral**2, axis=1))
+    return np.linalg.norm(f1.transpose(1, 2, 0), ord=2, axis=(1, 2)), np.sqrt(np.sum(spectral**2, axis=1))
 
 
 def third_order_bound(r: float) -> float:
