@@ -13,7 +13,10 @@ of D can have a residual below eps_min (Algorithm 2):
   coupled.py (ours: one rotation perturbation for every motion, lifted with a McCormick envelope,
   bands closed at second order near the optimum), then to the first-order LP of first_order.py
   (ours: each motion its own perturbation; bands widened by second-order terms only, once a
-  pyramid of Sect. 5.2 localizes a motion's t_A).  A feasible cube's t' is refined by Problem 6
+  pyramid of Sect. 5.2 localizes a motion's t_A).  On the screening subset (coarse cubes) the
+  rows of dilated.py follow (Algorithm 1 again for the true t_A, without the turn of t_A in its
+  bands, then that turn once per motion) and, on the cubes those keep, common_turn.py's (one turn
+  for every motion, first order, lifted; ours).  A feasible cube's t' is refined by Problem 6
   (problem6.py) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
@@ -37,20 +40,18 @@ from dataclasses import replace
 import highspy
 import numpy as np
 
+from colmap_autocal.handeye.algorithm1 import select_constraints
 from colmap_autocal.handeye.coupled import coupled_test
-from colmap_autocal.handeye.first_order import first_order_test, pyramid_axis
+from colmap_autocal.handeye.dilated import dilated_test
+from colmap_autocal.handeye.first_order import first_order_test
 from colmap_autocal.handeye.geometry import (
     EpipolarTerms,
-    chirality_margin,
-    cross3,
     cross_map,
     cube_rotation_radius,
-    dot3,
     epipolar_terms,
     motion_axis_perturbation,
     residual_and_chirality,
     rotation_from_vector,
-    widened_bands,
 )
 from colmap_autocal.handeye.lp import margin_lp_highs, solve_margin_lp
 from colmap_autocal.handeye.motions import HandEyeData
@@ -58,7 +59,6 @@ from colmap_autocal.handeye.outcome import HINT_WIDTH, NodeOutcome
 from colmap_autocal.handeye.problem6 import refine_translations
 
 MAX_CONSTRAINTS = 20  # s of Algorithm 1 (the paper's value)
-CANDIDATE_FACTOR = 2  # pairs examined per motion: up to this times MAX_CONSTRAINTS
 LP_TOLERANCE = 1e-9  # margin (normalized translation units) below which an LP counts as infeasible
 REFINE_FACTOR = 2.0  # Problem 6 runs from starting points with a residual below this times eps_min
 REFINE_PER_BATCH = 8  # and from at most this many per batch of cubes, the lowest residuals first
@@ -70,7 +70,7 @@ class FeasibilityProblem:
 
     def __init__(
         self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
-        coupled: bool = True,
+        coupled: bool = True, dilated: bool = True, common_turn: bool = True,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -90,6 +90,9 @@ class FeasibilityProblem:
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
         # and coupled.py's on the cubes both keep; first_order False is Problem 5 alone, without either
         self.coupled = coupled and first_order
+        self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
+        self.common_turn = common_turn  # and, on the cubes those keep, common_turn.py's (one turn for all motions)
+        self.dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
         sizes = np.diff(self.bounds)
@@ -98,7 +101,11 @@ class FeasibilityProblem:
             pick = np.concatenate([np.arange(a, b, max(1, -(-(b - a) // SCREEN_SIZE)))
                                    for a, b in zip(self.bounds[:-1], self.bounds[1:])])
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False)
+            # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
+            # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False,
+                                             dilated=dilated, common_turn=common_turn)
+            self.dilated = False
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -177,7 +184,7 @@ class FeasibilityProblem:
             alive = np.flatnonzero(~rejected)
             if len(alive) == 0:
                 break
-            infeasible, normals, use, located = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
+            infeasible, normals, use, located, _ = self._select(r_a[alive, i], i, sigma, eps, float(psi[i]))
             rejected[alive[infeasible]] = True
             if located is not None:
                 pyramids[alive, i] = located
@@ -234,6 +241,10 @@ class FeasibilityProblem:
             if self.first_order and (outcomes[k] is None or outcomes[k].feasible):
                 self._relaxations(k, r_a[k], g[k], h[k], pyramids[k], eps, sigma, rows[k][use[k]], rhs[k][use[k]],
                                   hints[k], outcomes, stats, found)
+        if self.dilated:
+            # After the first-order LPs: on small cubes they refute most of what Problem 5 keeps, and the turned
+            # pyramids' yield gate then sees only what they leave.
+            dilated_test(self, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found, LP_TOLERANCE)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):
@@ -357,141 +368,7 @@ class FeasibilityProblem:
 
     def _select(
         self, r_a: np.ndarray, i: int, sigma: float, eps: float, psi: float
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Algorithm 1 for motion i and K cubes with centre rotations R_A (K, 3, 3).
-
-        Returns (infeasible (K,), face normals (K, F, 3) or None, which faces to use (K, F)).
-        The base j has the widest aperture, or is an end of the fan of normals when that one has
-        fewer than ``max_constraints`` partners (narrow fields of view); pairs (j, k) meeting Inequalities 2 and 3 are
-        taken by increasing |c_j . c_k|; a pair counts when its pyramid lies robustly on the
-        positive side of v_j - w_j over the whole cube (then the mirror pyramid is excluded
-        by the chirality of j), up to ``max_constraints`` pairs.  A pair whose pyramid is
-        robustly on the negative side of v_k - w_k proves infeasibility, and so does an empty
-        intersection of the pyramids' projections onto the base plane (the 2D pre-test).
-        """
-        k_cubes, m = len(r_a), self._u_t[i].shape[1]
-        none = (np.zeros(k_cubes, bool), None, np.zeros((k_cubes, 0), bool), None)
-        if m < 2:
-            return none
-        c = (r_a.reshape(-1, 9) @ self._cross_maps[i]).reshape(k_cubes, 3, m)
-        sin_phi = np.sqrt(np.einsum("kcm,kcm->km", c, c))  # |v x w| = sin angle(v, w)
-        # Lemma 9's condition and a band narrower than the sphere; cos and sin of the half-width delta.
-        usable, cos_d, sin_d = widened_bands(sin_phi, psi, sigma, eps)
-        has_base = np.count_nonzero(usable, axis=1) >= 2
-        if not np.any(has_base):
-            return none
-        ar = np.arange(k_cubes)
-        inv = 1.0 / np.maximum(sin_phi, 1e-300)
-
-        def pairs_with(j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            """Unit c_j (K, 3), cos angle(c_j, c_k) (K, m), and Inequalities 2 and 3 for base j:
-            angle(c_j, c_k) in (d_j + d_k, pi - d_j - d_k), i.e. |c_j . c_k| < cos(d_j + d_k)."""
-            cj_arr = c[ar, :, j] * inv[ar, j][:, None]
-            cos = np.einsum("kcm,kc->km", c, cj_arr) * inv
-            meet = usable & has_base[:, None]
-            meet &= np.abs(cos) < cos_d[ar, j][:, None] * cos_d - sin_d[ar, j][:, None] * sin_d
-            meet[ar, j] = False
-            return cj_arr, cos, meet
-
-        # The base of Sect. 5.3 has the widest aperture, but with a narrow field of view the normals
-        # c span a narrow fan around t_A and that base often sits inside it, where no partner is
-        # farther than half the fan: the two ends of the fan (the correspondence farthest from the
-        # widest-aperture one, and the one farthest from that) are tried as bases too when the widest
-        # one meets Inequalities 2-3 with fewer than max_constraints partners, and the base with the
-        # most partners is kept.  Any base gives a valid relaxation.
-        j = np.argmax(np.where(usable, sin_phi, -1.0), axis=1)  # the widest aperture: delta falls as sin phi grows
-        cj_arr, cos, meet = pairs_with(j)
-        count = np.count_nonzero(meet, axis=1)
-        search = cos
-        for _ in range(2):
-            far = np.argmin(np.where(usable, np.abs(search), np.inf), axis=1)
-            cj_far, cos_far, meet_far = pairs_with(far)
-            count_far = np.count_nonzero(meet_far, axis=1)
-            better = (count_far > count) & (count < self.max_constraints)
-            j = np.where(better, far, j)
-            cj_arr = np.where(better[:, None], cj_far, cj_arr)
-            cos = np.where(better[:, None], cos_far, cos)
-            meet = np.where(better[:, None], meet_far, meet)
-            count = np.where(better, count_far, count)
-            search = cos_far  # the next end is sought from the last one tried
-        width = min(int(np.max(np.count_nonzero(meet, axis=1))), CANDIDATE_FACTOR * self.max_constraints)
-        if width == 0:
-            return none
-        # Only the first candidates by |c_j . c_k| can be among the max_constraints pairs taken (fewer
-        # candidates is still a valid relaxation); CANDIDATE_FACTOR bounds the work per cube.
-        key = np.where(meet, np.abs(cos), np.inf)
-        part = np.argpartition(key, width - 1, axis=1)[:, :width] if width < m else np.broadcast_to(np.arange(m), (k_cubes, m))
-        order = np.take_along_axis(part, np.argsort(np.take_along_axis(key, part, axis=1), axis=1, kind="stable"), axis=1)
-        flat = order + (ar * m)[:, None]
-        take = lambda a: a.reshape(-1)[flat]  # noqa: E731  (K, m) -> (K, W); faster than take_along_axis
-        meet = take(meet)
-        # Components as separate (K, W) arrays from here: elementwise products beat matmul on 3-vectors.
-        # Values of pairs that do not meet are replaced by harmless ones; their faces are masked below.
-        cos, sk = np.where(meet, take(cos), 0.0), np.where(meet, take(sin_d), 0.0)
-        sj = np.where(has_base, sin_d[ar, j], 0.0)[:, None]
-        inv_k = take(inv)
-        c_flat = c.reshape(-1)
-        ck = tuple(c_flat[flat + (ar * 2 * m + a * m)[:, None]] * inv_k for a in range(3))
-        u_t, v_t = self._u_t[i], self._v_t[i]
-        w_k = np.einsum("kab,bkw->akw", r_a, u_t[:, order])
-        bk = tuple(v_t[a][order] - w_k[a] for a in range(3))
-        bj_arr = v_t[:, j].T - np.einsum("kab,bk->ka", r_a, u_t[:, j])
-        bj = tuple(bj_arr[:, a, None] for a in range(3))
-        cj = tuple(cj_arr[:, a, None] for a in range(3))
-        mj = chirality_margin(sigma, psi, np.linalg.norm(bj_arr, axis=1))[:, None]
-        mk = chirality_margin(sigma, psi, np.sqrt(dot3(bk, bk)))
-
-        d = cross3(cj, ck)
-        scale = np.where(dot3(d, bj) >= 0, 1.0, -1.0) / np.maximum(np.sqrt(dot3(d, d)), 1e-300)
-        d = tuple(x * scale for x in d)
-        one_minus = np.maximum(1.0 - cos * cos, 1e-300)
-        edges = []
-        # Edges l (unit) with c_j . l = s1 sin(d_j), c_k . l = s2 sin(d_k), on the side of d:
-        # l1 (+,+), l2 (+,-), l3 (-,-), l4 (-,+).
-        for s1, s2 in ((1, 1), (1, -1), (-1, -1), (-1, 1)):
-            p, q = s1 * sj, s2 * sk
-            a = (p - cos * q) / one_minus
-            bb = (q - cos * p) / one_minus
-            lam = np.sqrt(np.maximum(0.0, 1.0 - (a * p + bb * q)))
-            edges.append(tuple(a * cj[x] + bb * ck[x] + lam * d[x] for x in range(3)))
-
-        ok_j = meet & (np.minimum.reduce([dot3(edge, bj) for edge in edges]) > mj)
-        infeasible = np.any(ok_j & (np.maximum.reduce([dot3(edge, bk) for edge in edges]) < -mk), axis=1)
-        keep = ok_j & (np.cumsum(ok_j, axis=1) <= self.max_constraints)
-
-        # 2D pre-test in the base plane.
-        e1 = tuple(x / np.maximum(np.linalg.norm(bj_arr, axis=1), 1e-300)[:, None] for x in bj)
-        e2 = cross3(cj, e1)
-        angles = [np.arctan2(dot3(edge, e2), dot3(edge, e1)) for edge in edges]
-        low = np.max(np.where(keep, np.minimum.reduce(angles), -np.inf), axis=1)
-        high = np.min(np.where(keep, np.maximum.reduce(angles), np.inf), axis=1)
-        infeasible |= keep.any(axis=1) & (low > high)
-
-        # Faces on the bands of k, (l4, l1) and (l2, l3), for every pair; those of the base once.
-        inside = tuple(sum(edge[x] for edge in edges) for x in range(3))
-        first = np.argmax(keep, axis=1)
-        base = [tuple(edge[x][ar, first][:, None] for x in range(3)) for edge in edges]
-        inside_base = tuple(x[ar, first][:, None] for x in inside)
-        has = keep.any(axis=1)[:, None]
-        faces = (
-            (cross3(edges[3], edges[0]), inside, keep),
-            (cross3(edges[1], edges[2]), inside, keep),
-            (cross3(base[0], base[1]), inside_base, has),
-            (cross3(base[2], base[3]), inside_base, has),
-        )
-        normals = np.empty((k_cubes, 2 * width + 2, 3))
-        use, col = [], 0
-        for n, towards, mask in faces:
-            f = n[0].shape[1]
-            norm = np.sqrt(dot3(n, n))
-            scale = np.where(dot3(n, towards) >= 0, 1.0, -1.0) / np.maximum(norm, 1e-300)
-            for x in range(3):
-                normals[:, col : col + f, x] = n[x] * scale
-            use.append(mask & (norm > 1e-12))
-            col += f
-        # The kept pyramid with the narrowest cone around its axis localizes s for first_order.py.
-        stack = np.stack([np.stack(edge, axis=-1) for edge in edges], axis=2)  # (K, W, 4, 3)
-        best = np.argmax(np.where(keep, pyramid_axis(stack)[1], -np.inf), axis=1)
-        located = np.where(has[:, :, None], stack[ar, best], np.nan)
-        return infeasible, normals, np.concatenate(use, axis=1), located
-
+    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray | None, tuple | None]:
+        """Algorithm 1 for motion i and K cubes with centre rotations R_A (K, 3, 3): :func:`algorithm1.select_constraints`."""
+        return select_constraints(r_a, self._u_t[i], self._v_t[i], self._cross_maps[i], sigma, eps, psi,
+                                  self.max_constraints)
