@@ -1,7 +1,9 @@
-"""Per-level prune counts of the hand-eye search: before, with the turned pyramids (handeye/dilated.py), and with
-those and the common-turn rows (handeye/common_turn.py), in one run.
+"""Per-level prune counts of the hand-eye search: before, with the coupled LP (handeye/coupled.py) on Problem 5's
+pyramids, with the turned pyramids (handeye/dilated.py) and the coupled LP on their cones (the common turn), and with
+all of them, in one run.
 
     nice python bench/bench_handeye_levels.py [--workers 1] [--max-seconds 60] [--robot-arm-model DIR] [--cases planar robot_arm]
+        [--configurations 0 3]
 
 Cases (issue 10): ``planar``, the bench's eye-in-hand capture (testing/handeye_scenes.eye_in_hand_scene, seed 0:
 10 poses of a 9x6 grid, 640x480, f 600, 0.3 px, exact robot log), and ``robot_arm``, sample_scenes/robot_arm
@@ -35,6 +37,11 @@ from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
 from colmap_autocal.testing.sample_models import sample_scene_model
 
 ROOT = Path(__file__).resolve().parents[1]
+# (label, coupled LP on Problem 5's pyramids, turned pyramids, coupled LP on their cones): before, each alone, all.
+CONFIGURATIONS = (("Problem 5 + first order (before)", False, False, False),
+                  ("with the coupled LP", True, False, False),
+                  ("with the turned pyramids and the common turn", False, True, True),
+                  ("with all three", True, True, True))
 
 
 def planar() -> HandEyeData:
@@ -80,6 +87,8 @@ def main() -> None:
     parser.add_argument("--max-seconds", type=float, default=60.0)
     parser.add_argument("--robot-arm-model", help="COLMAP model of sample_scenes/robot_arm (default: its lab model)")
     parser.add_argument("--cases", nargs="+", default=["planar", "robot_arm"], choices=["planar", "robot_arm"])
+    parser.add_argument("--configurations", nargs="+", type=int, default=list(range(len(CONFIGURATIONS))),
+                        help="indices into CONFIGURATIONS (default: all; 0 is the baseline)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     for case in args.cases:
@@ -87,12 +96,10 @@ def main() -> None:
         initial = start(data)
         print(f"{case}: {data.num_motions} motions, {data.num_correspondences} correspondences, "
               f"{args.workers} worker(s), limit {args.max_seconds:g} s")
-        for label, dilated, common in (("Problem 5 + first order (before)", False, False),
-                                       ("with the turned pyramids", True, False),
-                                       ("with the turned pyramids and the common turn", True, True)):
+        for label, coupled, dilated, common in (CONFIGURATIONS[n] for n in args.configurations):
             wall = time.perf_counter()
             result = solve_branch_and_bound(data, initial=initial, workers=args.workers, max_seconds=args.max_seconds,
-                                            dilated=dilated, common_turn=common)
+                                            coupled=coupled, dilated=dilated, common_turn=common)
             report(label, result, time.perf_counter() - wall)
     print(f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 
