@@ -1,11 +1,19 @@
-"""The coupled first-order relaxation of the hand-eye search (handeye/coupled.py): valid by sampling, and it prunes."""
+"""The coupled LP of the hand-eye search (handeye/coupled.py: one turn d for all motions, W = d t'^T lifted, bounded
+by its McCormick envelope and by the cones): valid by sampling, fails when the turn is left out, and it prunes."""
 
 import numpy as np
 import pytest
 
 from colmap_autocal.handeye.algorithms import FeasibilityProblem
 from colmap_autocal.handeye.baselines import solution_residual
-from colmap_autocal.handeye.coupled import coupled_rows, mccormick_rows, t_prime_box
+from colmap_autocal.handeye.coupled import (
+    coupled_rows,
+    expansion_norms,
+    mccormick_rows,
+    second_order,
+    t_prime_box,
+    third_order_bound,
+)
 from colmap_autocal.handeye.geometry import (
     cube_rotation_radius,
     plane_angles,
@@ -53,17 +61,28 @@ def _pyramid_around(direction, rho, rng):
                      for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
 
 
+def _cone_around(t_a, rng):
+    """Cones (axis (n, 3), cos rho (n,)) holding each true t_A, half-angles 0.01-0.4 rad, axes off by up to 0.8 rho."""
+    rho = 10 ** rng.uniform(-2, -0.4, len(t_a))
+    off = np.cross(t_a, rng.normal(size=(len(t_a), 3)))
+    off /= np.linalg.norm(off, axis=1, keepdims=True)
+    axis = t_a / np.linalg.norm(t_a, axis=1, keepdims=True) + np.tan(0.8 * rho * rng.uniform(0, 1, len(t_a)))[:, None] * off
+    return axis / np.linalg.norm(axis, axis=1, keepdims=True), np.cos(rho)
+
+
 @pytest.mark.parametrize("case", [_planar, _narrow_ball, _wide_ball])
 def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
-    """At (R, t') in a cube (R at a corner: the largest |d|), with the one d of R and Y = d t'^T, the two rows
-    of a correspondence hold at eps = its own residual, where they are tightest, and so does the envelope."""
+    """At (R, t') in a cube (R at a corner: the largest |d|), with the one d of R and W = d t'^T, every row holds at
+    eps = each correspondence's own residual, where they are tightest: with pyramids holding the centre's x and
+    with cones holding the true t_A (dilated.py's), and the cone rows of W and the envelope too.  Some rows come
+    within 1e-3 of binding, and the same rows built without the turn (sigma 0) fail at many samples."""
     data, truth = case()
     problem = FeasibilityProblem(data)
     rng = np.random.default_rng(5)
     alpha = vector_from_rotation(truth[:3, :3])
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
-    checked, tightest = 0, np.inf
-    for _ in range(40):
+    tightest, broken, samples = np.inf, 0, 30
+    for _ in range(samples):
         sigma = 10 ** rng.uniform(-4, -1.3)
         center = alpha + rng.normal(0, 0.01, 3)
         rotation = rotation_from_vector(center + sigma * rng.choice([-1.0, 1.0], 3))
@@ -73,25 +92,60 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
         r_a = r_c @ problem.rotation_b @ r_c.T
         g, h = r_c @ (problem.rotation_b - np.eye(3)), problem.t_b @ r_c.T
         s = np.einsum("nij,j->ni", g, t_prime) + h
-        edges = np.array([_pyramid_around(x / np.linalg.norm(x), 10 ** rng.uniform(-3, -0.5), rng) for x in s])
-        w = np.einsum("kab,kb->ka", r_a[problem.motion], problem.u)
         d = r_c @ vector_from_rotation(r_c.T @ rotation)  # R = R_c exp([e]) = exp([d]) R_c, |d| <= sqrt(3) sigma
         assert np.linalg.norm(d) <= cube_rotation_radius(sigma) * (1 + 1e-12)
+        t_a = s @ rotation_from_vector(d).T
         x = np.concatenate([t_prime, d, np.outer(d, t_prime).ravel()])
         half = rng.uniform(0, 0.1, 3)
         envelope, envelope_rhs = mccormick_rows(t_prime - half * rng.uniform(0, 1, 3),
                                                 t_prime + half * rng.uniform(0, 1, 3), cube_rotation_radius(sigma))
         assert np.min(envelope @ x - envelope_rhs) >= -1e-12
-        m = len(problem.motion)
-        for j in np.r_[np.argmax(residuals), rng.choice(m, 4, replace=False)]:
-            found = coupled_rows(r_a, g, h, problem.v, w, problem.motion, edges, float(residuals[j]), sigma)
-            assert len(found.rhs) == 2 * m  # every motion has a pyramid here
-            slack = found.rows[[j, m + j]] @ x - found.rhs[[j, m + j]]
+        w = np.einsum("kab,kb->ka", r_a[problem.motion], problem.u)
+        m, n = len(problem.motion), len(s)
+        edges = np.array([_pyramid_around(y / np.linalg.norm(y), 10 ** rng.uniform(-3, -0.5), rng) for y in s])
+        no_edges = np.full_like(edges, np.nan)
+        cone = _cone_around(t_a, rng)
+        for pyramids, cones in ((edges, None), (no_edges, cone), (edges, cone)):
+            found = coupled_rows(r_a, g, h, problem.v, w, problem.motion, pyramids, residuals, sigma, cones)
+            assert len(found.rhs) == 2 * m and len(found.w_rhs) == 6 * n  # every motion has a pyramid or a cone
+            slack = found.rows @ x - found.rhs
             assert np.min(slack) >= -1e-12
-            assert np.min(found.t_rows @ t_prime - found.t_rhs) >= -1e-12  # s in its pyramid
+            assert np.min(found.w_rows @ x - found.w_rhs) >= -1e-12
+            assert np.min(found.t_rows @ t_prime - found.t_rhs, initial=0.0) >= -1e-12  # x in its pyramid
             tightest = min(tightest, float(np.min(slack)))
-            checked += 1
-    assert checked == 200 and tightest < 1e-3  # some rows come close: the sampling probes the bound
+        unturned = coupled_rows(r_a, g, h, problem.v, w, problem.motion, edges, residuals, 0.0, cone)
+        broken += np.min(unturned.rows @ x - unturned.rhs) < -1e-12
+    assert tightest < 1e-3  # some rows come close: the sampling probes the bound
+    assert broken >= samples // 3  # and a bound without the turn is caught
+
+
+def test_expansion_bounds_hold_on_the_sphere_of_turns():
+    """F(d) = (Q^T v) x R (Q^T u), Q = exp([d]), |d| = r: its first- and second-order terms and the bounds of
+    coupled.py (||F1|| r, h2 r^2, the third-order tail) hold, and the second-order bound comes within 2x of
+    the largest sampled value (it is not loose by orders)."""
+    rng = np.random.default_rng(3)
+    worst_ratio = 0.0
+    for _ in range(60):
+        v = rng.normal(size=3)
+        v /= np.linalg.norm(v)
+        rot = rotation_from_vector(rng.normal(size=3) * rng.uniform(0.05, 1.5))
+        w = rotation_from_vector(rng.normal(size=3) * 0.1) @ v  # a bearing near v, as with small parallax
+        u = rot.T @ w
+        r = 10 ** rng.uniform(-3, np.log10(0.3))
+        first, second = expansion_norms(v[None], w[None], rot[None])
+        c = np.cross(v, w)
+        for _ in range(40):
+            d = rng.normal(size=3)
+            d *= r / np.linalg.norm(d)
+            q = rotation_from_vector(d)
+            f = np.cross(q.T @ v, rot @ (q.T @ u))
+            f1 = -np.cross(np.cross(d, v), w) - np.cross(v, np.cross(rot @ d, w))
+            h2 = second_order(d[None], v[None], w[None], rot[None])[0]
+            assert np.linalg.norm(f1) <= first[0] * r * (1 + 1e-9)
+            assert np.linalg.norm(h2) <= second[0] * r**2 * (1 + 1e-9)
+            assert np.linalg.norm(f - c - f1 - h2) <= third_order_bound(r) + 1e-15
+            worst_ratio = max(worst_ratio, np.linalg.norm(h2) / (second[0] * r**2))
+    assert worst_ratio > 0.5
 
 
 def test_t_prime_box_holds_every_point_of_the_polytope_and_is_tight():
@@ -159,7 +213,7 @@ def test_coupled_proves_near_the_optimum_where_first_order_alone_cannot():
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
     rotation, _, residual = _polish(problem, truth[:3, :3], t_true, solution_residual(data, truth)[0])
     centers = vector_from_rotation(rotation) + np.random.default_rng(1).uniform(-5e-4, 5e-4, (6, 3))
-    alone = FeasibilityProblem(data, coupled=False).test_batch(centers, 5e-4, 0.98 * residual)
+    alone = FeasibilityProblem(data, coupled=False, common_turn=False).test_batch(centers, 5e-4, 0.98 * residual)
     both = problem.test_batch(centers, 5e-4, 0.98 * residual)
     assert all(o.feasible for o in alone)
     assert not any(o.feasible for o in both) and all(o.coupled_lps > 0 for o in both)

@@ -10,14 +10,14 @@ of D can have a residual below eps_min (Algorithm 2):
   and pre-tested in 2D, with one addition for narrow fields of view: other bases
   than the widest-aperture one.
 * The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the LP of
-  coupled.py (ours: one rotation perturbation for every motion, lifted with a McCormick envelope,
-  bands closed at second order near the optimum), then to the first-order LP of first_order.py
-  (ours: each motion its own perturbation; bands widened by second-order terms only, once a
-  pyramid of Sect. 5.2 localizes a motion's t_A).  On the screening subset (coarse cubes) the
-  rows of dilated.py follow (Algorithm 1 again for the true t_A, without the turn of t_A in its
-  bands, then that turn once per motion) and, on the cubes those keep, common_turn.py's (one turn
-  for every motion, first order, lifted; ours).  A feasible cube's t' is refined by Problem 6
-  (problem6.py) and gives a candidate.
+  coupled.py (ours: one rotation turn d for every motion, W = d t'^T lifted and bounded by its
+  McCormick envelope and by cones around each motion's translation, bands closed at second order
+  near the optimum), then to the first-order LP of first_order.py (ours: each motion its own
+  perturbation; bands widened by second-order terms only, once a pyramid of Sect. 5.2 localizes a
+  motion's t_A).  Then dilated.py's rows (Algorithm 1 again for the true t_A, without the turn of
+  t_A in its bands, then that turn once per motion; ours, for coarse cubes; on the screening subset
+  when there is one) and, on the cubes those keep, coupled.py's LP again with their cones (the
+  common turn).  A feasible cube's t' is refined by Problem 6 (problem6.py) and gives a candidate.
 
 The problem solved is Problem 1 restricted to weak chirality (geometry.py): every
 correspondence has t_A . (v - R_A u) >= 0.  It is what selects one pyramid of
@@ -91,7 +91,7 @@ class FeasibilityProblem:
         # and coupled.py's on the cubes both keep; first_order False is Problem 5 alone, without either
         self.coupled = coupled and first_order
         self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
-        self.common_turn = common_turn  # and, on the cubes those keep, common_turn.py's (one turn for all motions)
+        self.common_turn = common_turn  # and, on the cubes those keep, coupled.py's LP with their cones
         self.dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.
@@ -244,7 +244,7 @@ class FeasibilityProblem:
         if self.dilated:
             # After the first-order LPs: on small cubes they refute most of what Problem 5 keeps, and the turned
             # pyramids' yield gate then sees only what they leave.
-            dilated_test(self, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found, LP_TOLERANCE)
+            dilated_test(self, r_a, g, h, psi, pyramids, eps, sigma, rows, rhs, use, counts, outcomes, stats, found, LP_TOLERANCE)
         if stats:
             idx = np.array(sorted(stats))
             for k, outcome in zip(idx, self._candidates(r_a, g, h, idx, found[idx], [stats[k] for k in idx], eps)):

@@ -1,30 +1,32 @@
-"""A coupled first-order relaxation of Problem 3 on small rotation cubes (ours, beyond Heller, Havlena, Pajdla, PAMI 2016).
+"""One rotation for every motion, the bilinear d t'^T lifted: the coupled LP of a cube (ours, beyond Heller et al.).
 
-first_order.py gives each motion its own rotation perturbation z_i = |s_i| d: the motions
-are relaxed apart, so its bands close only at first order in the cube's radius r, and the
-lower bound (lower_bound.py) had to subdivide the cubes near the optimum down to r below
-the gap it proves (half-side 5e-5 for 1 % of the timing task's residual).  Here the one d
-of the cube is shared by every motion, at the cost of a lifting:
+first_order.py gives each motion its own rotation perturbation z_i = |s_i| d: the motions are relaxed apart,
+so its bands close only at first order in the cube's radius r.  Here the one turn d of the cube is shared by
+every motion, as in Problem 1 itself, at the cost of a lifting.  With R = exp([d]) R_c, |d| <= r = sqrt(3)
+sigma, x_i = G_i t' + h_i (the centre's t_A, G_i = R_c (R_B_i - I), h_i = R_c t_B_i), v, w = R_A_c u, c = v x w:
 
-With R = R_c exp([d]), |d| <= r = sqrt(3) sigma, s_i = G_i t' + h_i (the centre's t_A,
-G_i = R_c (R_B_i - I), h_i = R_c t_B_i) and the notation of first_order.py (v, w = R_A_c u,
-c = v x w, H = (v.w)(I - R_A^T) - w v^T + R_A^T v w^T), the numerator of a residual is
-c . s + d^T H s + N2 . s with |N2| <= first_order.remainder_bound(r), and
+* the numerator of a residual is exactly n . t_A = x . F(d), F(d) = (Q^T v) x R_A_c (Q^T u), Q = exp([d]), and
+  |n| = |F(d)| <= 1 (a cross product of unit vectors);
+* F(d) = c + F1 d + N(d) with x . F1 d = d^T H x, H = (v.w)(I - R_A^T) - w v^T + R_A^T v w^T, and the remainder
+  |N(d)| <= min(remainder_bound(r), r^2 h2 + third_order_bound(r)): first_order.py's bound for any bearings,
+  or the second-order term bounded per correspondence by h2 = sqrt(sum_c rho(A_c)^2) over the symmetric
+  matrices of its three components (expansion_norms; v and w are close and its terms nearly cancel, 5x
+  below the first bound on the timing task) and the exponential series' tail;
+* d^T H x = <H G_i, W> + (H h_i) . d with W = d t'^T (3x3, shared by all correspondences);
+* x_i lies within an angle a_i of a unit m_i (cos a_i > 0): the narrowest pyramid of Sect. 5.2 for motion i
+  (Algorithm 1 at the cube's widened bands proves it holds x_i) or dilated.py's cone around the true t_A_i
+  widened by r (x_i = Q^T t_A_i), whichever is narrower; so |x_i| <= l_i / cos a_i with l_i = m_i . x_i.
 
-    d^T H s = <H G_i, Y> + (H h_i) . d,    Y = d t'^T (3x3, shared by all correspondences).
+So e <= eps gives, for every correspondence of a located motion, two rows linear in z = (t', d, W):
 
-Y is relaxed by its McCormick envelope over the box |d_a| <= r, t' in [L, U], where [L, U]
-is the bounding box of Problem 5's feasible t' (six small LPs over Problem 5's rows and
-the pyramids of Sect. 5.2; a cube whose box is unbounded is kept undecided).  With |n(d)|
-<= min(1, |c| + 2r) and |s| <= l / cos rho (s in a pyramid of axis m, l = m . s),
-e <= eps gives for every correspondence of a motion with a pyramid
+    |c . x + <H G_i, W> + (H h_i) . d| <= (sin(eps) min(1, |c| + 2r, |c| + r ||F1|| + N) + N) l_i / cos a_i.
 
-    |c . s + <H G_i, Y> + (H h_i) . d| <= (sin(eps) min(1, |c| + 2r) + remainder_bound(r)) l / cos rho,
-
-linear in x = (t', d, Y): 15 columns whatever the number of motions.  No rho term as in
-first_order.py (d^T H s is exact here), and the envelope's gap is r (U - L) / 2 per entry,
-second order once the box is small.  Valid for every rotation of the cube: tested by
-sampling rotations at cube corners (tests/test_handeye_coupled.py).
+W is bounded two ways, both rows of the LP: by the cone, y_i = l_i d = W G_i^T m_i + (m_i . h_i) d has
+|y_i|_inf <= r l_i (6 rows per located motion; no box needed), and the McCormick envelope of W over
+|d_a| <= r and the bounding box [L, U] of the feasible t' (six small LPs over the t' rows, their ends the
+LPs' dual bounds; the envelope's gap is r (U - L) / 2 per entry, second order once the box is small).
+15 columns whatever the number of motions.  Valid for every rotation of the cube: tested by sampling
+rotations at cube corners (tests/test_handeye_coupled.py, which also fails on a bound without the turn).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from colmap_autocal.handeye.geometry import cube_rotation_radius
 COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
+TIGHTEN_GAIN = 0.01  # the relative gain in K below which coupled_rows keeps the first remainder bound
 BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
 _INF = highspy.kHighsInf
 _COLWISE = int(highspy.MatrixFormat.kColwise)
@@ -50,54 +53,132 @@ _MINIMIZE = int(highspy.ObjSense.kMinimize)
 
 @dataclass(frozen=True)
 class CoupledRows:
-    """The rows A x >= b of the module doc, x = (t', d, Y); two per correspondence of a located motion."""
+    """The rows A z >= b of the module doc, z = (t', d, W)."""
 
-    rows: np.ndarray  # (2M', 15), unit norm
+    rows: np.ndarray  # (2M', 15): two per correspondence of a located motion, unit norm
     rhs: np.ndarray  # (2M',)
-    t_rows: np.ndarray  # (F, 3): the pyramids' faces f . s >= 0 in t', unit norm
+    t_rows: np.ndarray  # (F, 3): the pyramids' faces f . x >= 0 in t', unit norm
     t_rhs: np.ndarray  # (F,)
+    w_rows: np.ndarray  # (6L, 15): the cone's bound of W, six per located motion, unit norm
+    w_rhs: np.ndarray  # (6L,)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (broadcast); np.cross's axis handling costs more than the products here."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def second_order(d: np.ndarray, v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> np.ndarray:
+    """The second-order term (..., M, 3) of F(d) = (Q^T v) x R (Q^T u), Q = exp([d]), w = R u:
+    (d x (d x v)) x w / 2 + v x (R d x (R d x w)) / 2 + (d x v) x (R d x w).  d (..., M, 3); v, w (M, 3); r_a (M, 3, 3)."""
+    rd = np.einsum("mab,...mb->...ma", r_a, d)
+    dv = _cross(d, v)
+    return _cross(_cross(d, dv), w) / 2 + _cross(v, _cross(rd, _cross(rd, w))) / 2 + _cross(dv, _cross(rd, w))
+
+
+def expansion_norms(v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(||F1||, h2) per correspondence (M,): the operator norm of F's first-order term (its matrix) and a bound of
+    |second_order(d)| / |d|^2, sqrt(sum_c rho(A_c)^2) with A_c the symmetric matrices of its components."""
+    m = len(v)
+    eye = np.eye(3)
+    basis = np.broadcast_to(eye[:, None, :], (3, m, 3))  # e_a for every correspondence
+    rd = np.einsum("mab,jmb->jma", r_a, basis)
+    f1 = -_cross(_cross(basis, v), w) - _cross(v, _cross(rd, w))  # (3, M, 3): column a of F1
+    pairs = [(0, 1), (0, 2), (1, 2)]
+    both = np.broadcast_to(np.array([eye[a] + eye[b] for a, b in pairs])[:, None, :], (3, m, 3))
+    diag, off = second_order(basis, v, w, r_a), second_order(both, v, w, r_a)
+    forms = np.zeros((m, 3, 3, 3))  # (M, component, a, b)
+    for a in range(3):
+        forms[:, :, a, a] = diag[a]
+    for n, (a, b) in enumerate(pairs):
+        forms[:, :, a, b] = forms[:, :, b, a] = (off[n] - diag[a] - diag[b]) / 2
+    spectral = np.max(np.abs(np.linalg.eigvalsh(forms)), axis=2)  # (M, 3)
+    return np.linalg.norm(f1.transpose(1, 2, 0), ord=2, axis=(1, 2)), np.sqrt(np.sum(spectral**2, axis=1))
+
+
+def third_order_bound(r: float) -> float:
+    """Bound of |F(d) - c - F1 d - second_order(d)| for |d| <= r: the exponential series' tail tau = e^r - 1 - r
+    - r^2/2 in each bearing and the products of order 3 and more."""
+    tau = math.expm1(r) - r - r * r / 2
+    low = 1 + r + r * r / 2
+    return tau * (low + tau) + low * tau + r**3 + r**4 / 4
 
 
 def coupled_rows(
     r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray, motion: np.ndarray,
-    edges: np.ndarray, eps: float, sigma: float,
+    edges: np.ndarray, eps, sigma: float, cone: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> CoupledRows:
     """The rows of the module doc for one cube.
 
     Shapes: r_a, g (n, 3, 3), h (n, 3) at the cube's centre (algorithms.py); v, w (M, 3) the
-    bearings (w = R_A_c u), motion (M,); edges (n, 4, 3) of each motion's pyramid, NaN for a
-    motion without one (it gives no row).
+    bearings (w = R_A_c u), motion (M,); edges (n, 4, 3) of each motion's pyramid holding x_i, NaN
+    for none; ``cone`` (axis (n, 3), cos rho (n,), -1: none) cones holding the true t_A_i (dilated.py);
+    eps a scalar or (M,).  A motion with neither gives no row.
     """
     r = cube_rotation_radius(sigma)
-    axis, cos_rho = pyramid_axis(edges)
-    located = np.all(np.isfinite(edges.reshape(len(edges), -1)), axis=1) & (cos_rho > 0)
-    used = np.flatnonzero(located)
+    axis, cos_a = pyramid_axis(edges)
+    pyramid = np.all(np.isfinite(edges.reshape(len(edges), -1)), axis=1) & (cos_a > 0)
+    cos_a = np.where(pyramid, cos_a, -1.0)
+    if cone is not None:
+        alpha = np.arccos(np.clip(cone[1], -1.0, 1.0)) + r
+        turned = np.all(np.isfinite(cone[0]), axis=1) & (cone[1] > 0) & (alpha < np.pi / 2 - 1e-6)
+        wider = turned & (np.cos(alpha) > cos_a)
+        axis, cos_a = np.where(wider[:, None], cone[0], axis), np.where(wider, np.cos(alpha), cos_a)
+    located = cos_a > 0
+    used = np.flatnonzero(pyramid)
     faces = pyramid_faces(edges[used])  # (u, 4, 3)
     t_rows = np.einsum("ufa,uab->ufb", faces, g[used]).reshape(-1, 3)
     t_rhs = -np.einsum("ufa,ua->uf", faces, h[used]).reshape(-1)
     sel = np.flatnonzero(located[motion])
     mo, vi, wi = motion[sel], v[sel], w[sel]
-    c = np.cross(vi, wi)
+    eps = np.broadcast_to(np.asarray(eps, float), motion.shape)[sel]
+    c = _cross(vi, wi)
     vw = np.einsum("ka,ka->k", vi, wi)
     # H G = (v.w)(G - R_A^T G) - w (G^T v)^T + (R_A^T v)(G^T w)^T and H h likewise: outer products, no (M, 3, 3) matmul.
     r_at = r_a.transpose(0, 2, 1)
     g_m, h_m = g[mo], h[mo]
     q = np.einsum("kba,kb->ka", r_a[mo], vi)  # R_A^T v
     hg = (vw[:, None, None] * (g - r_at @ g)[mo] - wi[:, :, None] * np.einsum("ka,kab->kb", vi, g_m)[:, None, :]
-          + q[:, :, None] * np.einsum("ka,kab->kb", wi, g_m)[:, None, :]).reshape(-1, 9)  # <H G, Y>, Y_ab at 3 a + b
+          + q[:, :, None] * np.einsum("ka,kab->kb", wi, g_m)[:, None, :]).reshape(-1, 9)  # <H G, W>, W_ab at 3 a + b
     hh = (vw[:, None] * (h - np.einsum("nab,nb->na", r_at, h))[mo] - wi * np.einsum("ka,ka->k", vi, h_m)[:, None]
           + q * np.einsum("ka,ka->k", wi, h_m)[:, None])
-    k = (math.sin(min(eps, math.pi / 2)) * np.minimum(1.0, np.linalg.norm(c, axis=1) + 2.0 * r)
-         + remainder_bound(r)) / cos_rho[mo]
+    c_norm = np.linalg.norm(c, axis=1)
+    sin_eps = np.sin(np.minimum(eps, np.pi / 2))
+    rest = np.full(len(sel), remainder_bound(r))  # |N(d)|
+    n_bound = np.minimum(1.0, c_norm + 2.0 * r)  # |F(d)|
+    # The expansion's bounds cost 5 us per correspondence: only where they can lower K by over TIGHTEN_GAIN (on small
+    # cubes the remainder is negligible beside sin(eps) |c|; speed only, the first bounds are valid too).
+    tighten = np.flatnonzero(rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest))
+    if len(tighten):
+        first, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
+        rest[tighten] = np.minimum(rest[tighten], r * r * second + third_order_bound(r))
+        n_bound[tighten] = np.minimum(n_bound[tighten], c_norm[tighten] + r * first + rest[tighten])
+    k = (sin_eps * n_bound + rest) / cos_a[mo]
     lg = np.einsum("na,nab->nb", axis, g)[mo]  # l = lg . t' + lh
     lh = np.einsum("na,na->n", axis, h)[mo]
-    cg = np.einsum("ka,kab->kb", c, g_m)  # c . s = cg . t' + ch
+    cg = np.einsum("ka,kab->kb", c, g_m)  # c . x = cg . t' + ch
     ch = np.einsum("ka,ka->k", c, h_m)
-    # k l - sign (c . s + <HG, Y> + Hh . d) >= 0, sign +1 then -1
+    # k l - sign (c . x + <HG, W> + Hh . d) >= 0, sign +1 then -1
     kl = k[:, None] * lg
     rows = np.vstack([np.hstack([kl - cg, -hh, -hg]), np.hstack([kl + cg, hh, hg])])
     rhs = np.concatenate([ch - k * lh, -ch - k * lh])
-    return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs))
+    return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs), *_unit(*_cone_rows(axis, g, h, located, r)))
+
+
+def _cone_rows(axis: np.ndarray, g: np.ndarray, h: np.ndarray, located: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """r l_i - sign (W G_i^T m_i + (m_i . h_i) d)_a >= 0 for each located motion i, axis a, sign: (6L, 15), (6L,)."""
+    idx = np.flatnonzero(located)
+    gm = np.einsum("nab,na->nb", g[idx], axis[idx])  # G^T m: l = gm . t' + mh
+    mh = np.einsum("na,na->n", axis[idx], h[idx])
+    rows, rhs = np.zeros((len(idx), 3, 2, COLUMNS)), np.zeros((len(idx), 3, 2))
+    for a in range(3):
+        for s, sign in enumerate((1.0, -1.0)):
+            rows[:, a, s, :3] = r * gm
+            rows[:, a, s, 3 + a] = -sign * mh
+            rows[:, a, s, 6 + 3 * a:9 + 3 * a] = -sign * gm
+            rhs[:, a, s] = -r * mh
+    return rows.reshape(-1, COLUMNS), rhs.reshape(-1)
 
 
 def mccormick_rows(lower: np.ndarray, upper: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -190,30 +271,32 @@ def coupled_test(
     highs: highspy.Highs, r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray,
     motion: np.ndarray, edges: np.ndarray, eps: float, sigma: float, rows: np.ndarray, rhs: np.ndarray,
     t_start: np.ndarray, tolerance: float, known_box: np.ndarray | None = None,
+    cone: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[bool, np.ndarray | None, int, float, np.ndarray | None]:
-    """Whether the rows of :func:`coupled_rows` with Problem 5's ``rows`` t' >= ``rhs`` (F, 3) may be met.
+    """Whether the rows of :func:`coupled_rows` (``edges``, ``cone``) with the t' rows ``rows`` t' >= ``rhs``
+    (F, 3; Problem 5's, and any other rows valid for the cube) may be met.
 
     ``known_box`` (6,): (lower, upper) of a t' box valid for this cube at this eps (a parent cube's,
     proven at an eps at least this one: the cube is inside it, so its feasible t' are too).  The cube
-    is first tested with that box; only a cube it keeps pays for its own (:func:`t_prime_box`, six
-    LPs), intersected with the known one, and is tested again.  Each test is row generation as in
-    first_order.first_order_test: the ADD_ROWS rows tightest at (t_start, d = 0, Y = 0), then the most
-    violated at each solution, ROUNDS times at most; infeasible on a subset proves the cube infeasible;
-    a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
+    is first tested with that box, or without a box (W bounded by the cones only); only a cube that test
+    keeps pays for its own box (:func:`t_prime_box`, six LPs), intersected with the known one, and is
+    tested again.  Each test is row generation as in first_order.first_order_test: the ADD_ROWS rows
+    tightest at (t_start, d = 0, W = 0), then the most violated at each solution, ROUNDS times at most;
+    infeasible on a subset proves the cube infeasible; a solution meeting every row, the last round, an
+    unbounded box or a solver failure keeps it.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
-    coupled = coupled_rows(r_a, g, h, v, w, motion, edges, eps, sigma)
+    coupled = coupled_rows(r_a, g, h, v, w, motion, edges, eps, sigma, cone)
     if len(coupled.rhs) == 0:
         return True, None, 0, 0.0, None
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
     r = cube_rotation_radius(sigma)
-    lps, own_total, t_prime = 0, 0.0, None
-    if known_box is not None:
-        feasible, t_prime, n, own = _row_generation(highs, coupled, t_rows, t_rhs, known_box[:3], known_box[3:], r,
-                                                    t_start, tolerance)
-        lps, own_total = lps + n, own_total + own
-        if not feasible:
-            return False, None, lps, own_total, None
+    unbounded = np.full(3, np.inf)
+    first_box = (-unbounded, unbounded) if known_box is None else (known_box[:3], known_box[3:])
+    feasible, t_prime, lps, own_total = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
+                                                        tolerance)
+    if not feasible:
+        return False, None, lps, own_total, None
     status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
     lps, own_total = lps + n, own_total + own
     if status != "bounded":
@@ -231,12 +314,16 @@ def _row_generation(
     highs: highspy.Highs, coupled: CoupledRows, t_rows: np.ndarray, t_rhs: np.ndarray, lower: np.ndarray,
     upper: np.ndarray, r: float, t_start: np.ndarray, tolerance: float,
 ) -> tuple[bool, np.ndarray | None, int, float]:
-    """One test of :func:`coupled_test` with the t' box [lower, upper]: (feasible, t' or None, LPs, HiGHS seconds)."""
+    """One test of :func:`coupled_test` with the t' box [lower, upper] (infinite: no envelope, W bounded by the
+    cones' rows only): (feasible, t' or None, LPs, HiGHS seconds)."""
     if np.any(lower > upper):
         return False, None, 0, 0.0  # no t' in the box: proven, as the box holds every feasible t'
-    envelope, envelope_rhs = mccormick_rows(lower, upper, r)
-    base = np.vstack([np.pad(t_rows, ((0, 0), (0, COLUMNS - 3))), envelope])
-    base_rhs = np.concatenate([t_rhs, envelope_rhs])
+    base = [np.pad(t_rows, ((0, 0), (0, COLUMNS - 3))), coupled.w_rows]
+    base_rhs = [t_rhs, coupled.w_rhs]
+    if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)):
+        envelope, envelope_rhs = mccormick_rows(lower, upper, r)
+        base, base_rhs = base + [envelope], base_rhs + [envelope_rhs]
+    base, base_rhs = np.vstack(base), np.concatenate(base_rhs)
     x = np.concatenate([np.clip(t_start, lower, upper), np.zeros(COLUMNS - 3)])
     active = np.zeros(len(coupled.rhs), bool)
     mu, lps, own_total = math.inf, 0, 0.0

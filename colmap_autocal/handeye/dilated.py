@@ -32,8 +32,7 @@ import time
 
 import numpy as np
 
-from colmap_autocal.handeye.common_turn import COLUMNS, common_turn_rows
-from colmap_autocal.handeye.first_order import solve_rows_lp
+from colmap_autocal.handeye.coupled import coupled_test
 from colmap_autocal.handeye.geometry import cube_rotation_radius
 from colmap_autocal.handeye.lp import solve_margin_lp
 from colmap_autocal.handeye.outcome import NodeOutcome
@@ -43,7 +42,6 @@ from colmap_autocal.handeye.outcome import NodeOutcome
 # they tripled the level's time) the rest of that level goes without them.  Speed only: skipping a valid test is valid.
 DILATED_TRIAL = 256
 DILATED_MIN_YIELD = 0.01
-COMMON_TURN_PER_MOTION = 8  # rows of common_turn.py per motion (planar, half-side 0.098: 64 of 100 refuted; 68 with 20)
 
 
 def dilated_rows(axis: np.ndarray, cos_rho: np.ndarray, faces: np.ndarray, turn: float) -> tuple[np.ndarray, np.ndarray]:
@@ -76,7 +74,7 @@ def tangent_planes(axis: np.ndarray, alpha) -> np.ndarray:
     return np.sin(alpha)[..., None, None] * axis[..., None, :] - np.cos(alpha)[..., None, None] * around
 
 
-def dilated_test(problem, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, outcomes, stats, found, tolerance) -> None:
+def dilated_test(problem, r_a, g, h, psi, pyramids, eps, sigma, rows, rhs, use, counts, outcomes, stats, found, tolerance) -> None:
     """The test of the cubes of a batch still kept (algorithms.FeasibilityProblem ``problem``; the arrays of its
     ``_test``): pyramids of the true t_A (``_select`` without the turn of
     t_A, sigma 0 in its bands and margins; its infeasibility proofs hold for the true t_A too), turned by
@@ -91,14 +89,13 @@ def dilated_test(problem, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, ou
     dead = np.zeros(len(alive), bool)
     on_t, on_h = [], []
     cones = np.zeros((len(alive), n, 3)), np.full((len(alive), n), -1.0)
-    all_faces = [np.zeros((len(alive), 0, 3))] * n
     for i in range(n):
         infeasible, normals, use_i, _, region = problem._select(r_a[alive, i], i, 0.0, eps, float(psi[i]))
         dead |= infeasible
         if region is None:
             continue
         faces = np.where(use_i[..., None], normals, 0.0)
-        cones[0][:, i], cones[1][:, i], all_faces[i] = region[0], region[1], faces
+        cones[0][:, i], cones[1][:, i] = region[0], region[1]
         turned, valid = dilated_rows(*region, faces, cube_rotation_radius(sigma))  # (A, F + 4, 3) on x = G t' + h
         turned = np.where(valid[:, None, None], turned, np.nan)
         on_t.append(turned @ g[alive, i])
@@ -109,49 +106,42 @@ def dilated_test(problem, r_a, g, h, psi, eps, sigma, rows, rhs, use, counts, ou
     geometry_seconds = (time.thread_time() - start) / len(alive)
     for a, k in enumerate(alive):
         kept = stats.pop(int(k), (int(counts[k]), False, 0.0, 0.0))
-        (count, solved, lp_s, highs_s), first_order_lps = kept[:4], kept[4:]  # (first-order LPs, when it ran)
+        (count, solved, lp_s, highs_s), (first_lps, coupled_lps, box) = kept[:4], (*kept[4:], 0, 0, None)[:3]
         if dead[a]:
             outcomes[k] = NodeOutcome(False, math.inf, None, count, solved, lp_s + geometry_seconds, highs_s, True,
-                                      *first_order_lps)
+                                      first_lps, coupled_lps, box)
             tried[1] += 1
             continue
         extra_rows, extra_rhs = on_t[a][valid[a]].reshape(-1, 3), on_h[a][valid[a]].reshape(-1)
         known = found[k]
         if len(extra_rhs) == 0:
             if np.all(np.isfinite(known)):
-                stats[int(k)] = (count, solved, lp_s + geometry_seconds, highs_s, *first_order_lps)
+                stats[int(k)] = (count, solved, lp_s + geometry_seconds, highs_s, first_lps, coupled_lps, box)
             continue
         lp_start = time.thread_time()
+        base, base_rhs = np.vstack([rows[k][use[k]], extra_rows]), np.concatenate([rhs[k][use[k]], extra_rhs])
         if np.all(np.isfinite(known)) and np.all(extra_rows @ known - extra_rhs >= 0):
             s, t_prime, own = 0.0, known, 0.0
         else:
-            s, t_prime, own = solve_margin_lp(problem._highs_of(), np.vstack([rows[k][use[k]], extra_rows]),
-                                             np.concatenate([rhs[k][use[k]], extra_rhs]))
+            s, t_prime, own = solve_margin_lp(problem._highs_of(), base, base_rhs)
         if problem.common_turn and s >= -tolerance:
-            lifted, lifted_rhs = _common_turn_rows(problem, r_a[k], g[k], h[k], cones[0][a], cones[1][a], eps, sigma)
-            base = np.vstack([rows[k][use[k]], extra_rows])
-            mu, _, own_l = solve_rows_lp(problem._highs_of(), np.vstack([np.pad(base, ((0, 0), (0, COLUMNS - 3))), lifted]),
-                                         np.concatenate([rhs[k][use[k]], extra_rhs, lifted_rhs]))
-            own += own_l
-            if mu < -tolerance:
+            # coupled.py's LP with these cones around the true t_A (widened by the turn) and the turned rows.
+            w = np.einsum("kab,kb->ka", r_a[k][problem.motion], problem.u)
+            start_t = t_prime if math.isfinite(s) else np.zeros(3)
+            feasible, _, lps, own_c, box_c = coupled_test(
+                problem._highs_of(), r_a[k], g[k], h[k], problem.v, w, problem.motion, pyramids[k], eps, sigma, base,
+                base_rhs, start_t, tolerance, None if box is None else box[:6], cone=(cones[0][a], cones[1][a]))
+            own, coupled_lps = own + own_c, coupled_lps + lps
+            box = box if box_c is None else np.r_[box_c, eps]
+            if not feasible:
                 s = -math.inf
         seconds = lp_s + geometry_seconds + time.thread_time() - lp_start
         if s < -tolerance:
             outcomes[k] = NodeOutcome(False, math.inf, None, count + len(extra_rhs), True, seconds, highs_s + own,
-                                      False, *first_order_lps)
+                                      False, first_lps, coupled_lps, None)
             tried[1] += 1
         elif math.isfinite(s):
             found[k] = t_prime
-            stats[int(k)] = (count + len(extra_rhs), True, seconds, highs_s + own, *first_order_lps)
+            stats[int(k)] = (count + len(extra_rhs), True, seconds, highs_s + own, first_lps, coupled_lps, box)
         elif np.all(np.isfinite(known)):
-            stats[int(k)] = (count, solved, seconds, highs_s + own, *first_order_lps)
-
-def _common_turn_rows(problem, r_a, g, h, axis, cos_rho, eps, sigma) -> tuple[np.ndarray, np.ndarray]:
-    """common_turn.py's rows of one cube, from the COMMON_TURN_PER_MOTION correspondences of each motion with the
-    largest |v x R_A u| (the bands its remainder widens least; a subset is a relaxation too)."""
-    w = np.einsum("kab,kb->ka", r_a[problem.motion], problem.u)
-    strength = np.linalg.norm(np.cross(problem.v, w), axis=1)
-    pick = np.concatenate([a + np.argsort(-strength[a:b])[:COMMON_TURN_PER_MOTION]
-                           for a, b in zip(problem.bounds[:-1], problem.bounds[1:]) if b > a])
-    return common_turn_rows(r_a, g, h, problem.v[pick], w[pick], problem.motion[pick], axis, cos_rho, eps,
-                            cube_rotation_radius(sigma))
+            stats[int(k)] = (count, solved, seconds, highs_s + own, first_lps, coupled_lps, box)

@@ -220,9 +220,8 @@ def solve_branch_and_bound(
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
     first-order LP of first_order.py, ``coupled`` False without coupled.py's, ``screen`` False without the
     screening test (algorithms.py), ``dilated`` False without the turned pyramids of dilated.py, ``common_turn``
-    False without common_turn.py's rows: all for comparison.  ``progress`` (if given) is called with a
-    :class:`SearchProgress` after
-    each batch of cubes.
+    False without coupled.py's LP on the cones of those (one turn for all motions): all for comparison.
+    ``progress`` (if given) is called with a :class:`SearchProgress` after each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
