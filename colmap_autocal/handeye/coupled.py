@@ -45,6 +45,7 @@ COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
 TIGHTEN_GAIN = 0.01  # the relative gain in K below which coupled_rows keeps the first remainder bound
+TIGHTEN_PER_MOTION = 8  # correspondences per motion given the expansion's bounds (common_turn.py's 8 rows per motion)
 BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
 _INF = highspy.kHighsInf
 _COLWISE = int(highspy.MatrixFormat.kColwise)
@@ -61,6 +62,7 @@ class CoupledRows:
     t_rhs: np.ndarray  # (F,)
     w_rows: np.ndarray  # (6L, 15): the cone's bound of W, six per located motion, unit norm
     w_rhs: np.ndarray  # (6L,)
+    first: np.ndarray  # (2M',) bool: the rows given the expansion's bounds, in the first round of row generation
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -148,8 +150,13 @@ def coupled_rows(
     rest = np.full(len(sel), remainder_bound(r))  # |N(d)|
     n_bound = np.minimum(1.0, c_norm + 2.0 * r)  # |F(d)|
     # The expansion's bounds cost 5 us per correspondence: only where they can lower K by over TIGHTEN_GAIN (on small
-    # cubes the remainder is negligible beside sin(eps) |c|; speed only, the first bounds are valid too).
-    tighten = np.flatnonzero(rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest))
+    # cubes the remainder is negligible beside sin(eps) |c|), and for the TIGHTEN_PER_MOTION correspondences of each
+    # motion with the largest |c| (the narrowest bands relative to |c|, the rows that bind).  Speed only: the
+    # first bounds are valid too (on the timing task, all 2835 tightened doubled the search's CPU for 9 % fewer cubes).
+    rank = np.empty(len(sel), int)
+    order = np.lexsort((-c_norm, mo))
+    rank[order] = np.arange(len(sel)) - np.searchsorted(mo[order], mo[order])
+    tighten = np.flatnonzero((rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest)) & (rank < TIGHTEN_PER_MOTION))
     if len(tighten):
         first, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
         rest[tighten] = np.minimum(rest[tighten], r * r * second + third_order_bound(r))
@@ -163,7 +170,10 @@ def coupled_rows(
     kl = k[:, None] * lg
     rows = np.vstack([np.hstack([kl - cg, -hh, -hg]), np.hstack([kl + cg, hh, hg])])
     rhs = np.concatenate([ch - k * lh, -ch - k * lh])
-    return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs), *_unit(*_cone_rows(axis, g, h, located, r)))
+    first = np.zeros(len(sel), bool)
+    first[tighten] = True
+    return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs), *_unit(*_cone_rows(axis, g, h, located, r)),
+                       np.concatenate([first, first]))
 
 
 def _cone_rows(axis: np.ndarray, g: np.ndarray, h: np.ndarray, located: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -271,19 +281,20 @@ def coupled_test(
     highs: highspy.Highs, r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray,
     motion: np.ndarray, edges: np.ndarray, eps: float, sigma: float, rows: np.ndarray, rhs: np.ndarray,
     t_start: np.ndarray, tolerance: float, known_box: np.ndarray | None = None,
-    cone: tuple[np.ndarray, np.ndarray] | None = None,
+    cone: tuple[np.ndarray, np.ndarray] | None = None, own_box: bool = True,
 ) -> tuple[bool, np.ndarray | None, int, float, np.ndarray | None]:
     """Whether the rows of :func:`coupled_rows` (``edges``, ``cone``) with the t' rows ``rows`` t' >= ``rhs``
     (F, 3; Problem 5's, and any other rows valid for the cube) may be met.
 
     ``known_box`` (6,): (lower, upper) of a t' box valid for this cube at this eps (a parent cube's,
     proven at an eps at least this one: the cube is inside it, so its feasible t' are too).  The cube
-    is first tested with that box, or without a box (W bounded by the cones only); only a cube that test
-    keeps pays for its own box (:func:`t_prime_box`, six LPs), intersected with the known one, and is
-    tested again.  Each test is row generation as in first_order.first_order_test: the ADD_ROWS rows
-    tightest at (t_start, d = 0, W = 0), then the most violated at each solution, ROUNDS times at most;
-    infeasible on a subset proves the cube infeasible; a solution meeting every row, the last round, an
-    unbounded box or a solver failure keeps it.
+    is first tested with that box, or, given a ``cone``, without a box (W bounded by the cones only); only
+    a cube that test keeps pays for its own box (:func:`t_prime_box`, six LPs), intersected with the known
+    one, and is tested again, unless ``own_box`` is False (the common turn: the cubes it keeps had the
+    coupled LP with a box before it, or get it in the full test after the screen).  Each test is row
+    generation as in first_order.first_order_test: the ADD_ROWS rows tightest at (t_start, d = 0, W = 0),
+    then the most violated at each solution, ROUNDS times at most; infeasible on a subset proves the cube
+    infeasible; a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
     coupled = coupled_rows(r_a, g, h, v, w, motion, edges, eps, sigma, cone)
@@ -291,12 +302,16 @@ def coupled_test(
         return True, None, 0, 0.0, None
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
     r = cube_rotation_radius(sigma)
-    unbounded = np.full(3, np.inf)
-    first_box = (-unbounded, unbounded) if known_box is None else (known_box[:3], known_box[3:])
-    feasible, t_prime, lps, own_total = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
-                                                        tolerance)
-    if not feasible:
-        return False, None, lps, own_total, None
+    lps, own_total, t_prime = 0, 0.0, None
+    if known_box is not None or cone is not None:
+        # With a cone (the common turn, coarse cubes) W is bounded well enough without a box to refute most cubes
+        # before paying for one; on Algorithm 1's pyramids alone the cube goes straight to its box (lp10's order).
+        unbounded = np.full(3, np.inf)
+        first_box = (-unbounded, unbounded) if known_box is None else (known_box[:3], known_box[3:])
+        feasible, t_prime, lps, own_total = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
+                                                            tolerance)
+        if not feasible or not own_box:
+            return feasible, t_prime, lps, own_total, None
     status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
     lps, own_total = lps + n, own_total + own
     if status != "bounded":
@@ -325,7 +340,7 @@ def _row_generation(
         base, base_rhs = base + [envelope], base_rhs + [envelope_rhs]
     base, base_rhs = np.vstack(base), np.concatenate(base_rhs)
     x = np.concatenate([np.clip(t_start, lower, upper), np.zeros(COLUMNS - 3)])
-    active = np.zeros(len(coupled.rhs), bool)
+    active = coupled.first.copy()  # the rows that bind most often (coupled_rows), with the tightest ADD_ROWS below
     mu, lps, own_total = math.inf, 0, 0.0
     for round_ in range(ROUNDS):
         slack = coupled.rows @ x - coupled.rhs

@@ -130,7 +130,7 @@ def dilated_test(problem, r_a, g, h, psi, pyramids, eps, sigma, rows, rhs, use, 
             start_t = t_prime if math.isfinite(s) else np.zeros(3)
             feasible, _, lps, own_c, box_c = coupled_test(
                 problem._highs_of(), r_a[k], g[k], h[k], problem.v, w, problem.motion, pyramids[k], eps, sigma, base,
-                base_rhs, start_t, tolerance, None if box is None else box[:6], cone=(cones[0][a], cones[1][a]))
+                base_rhs, start_t, tolerance, None if box is None else box[:6], cone=(cones[0][a], cones[1][a]), own_box=False)
             own, coupled_lps = own + own_c, coupled_lps + lps
             box = box if box_c is None else np.r_[box_c, eps]
             if not feasible:
