@@ -81,12 +81,13 @@ def test_rows_need_an_axis_and_room_for_the_turn():
     assert not valid and np.all(rows == 0)
 
 
+@pytest.mark.parametrize("common_turn", [False, True])
 @pytest.mark.parametrize("case", [_planar, _narrow_ball])
-def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case):
+def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case, common_turn):
     """With the turned pyramids, the cube test never rejects a cube (half-side 0.1 to 0.003) holding a chiral
-    (R, t') at eps = its own residual; points off the optimum, where the bands bind differently."""
+    (R, t') at eps = its own residual, with and without the common turn (common_turn.py) after them."""
     data, truth = case()
-    problem = FeasibilityProblem(data)
+    problem = FeasibilityProblem(data, common_turn=common_turn)
     rng = np.random.default_rng(4)
     alpha = vector_from_rotation(truth[:3, :3])
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit

@@ -95,7 +95,7 @@ class FeasibilityProblem:
 
     def __init__(
         self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
-        dilated: bool = True, common_turn: bool = True,
+        dilated: bool = True, common_turn: bool = False,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -114,7 +114,8 @@ class FeasibilityProblem:
         self.max_constraints = max_constraints
         self.first_order = first_order  # run first_order.py's LP on the cubes Problem 5 keeps
         self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
-        self.common_turn = common_turn  # and, on the cubes those keep, common_turn.py's (one turn for all motions)
+        # and, on the cubes those keep, common_turn.py's (one turn for all motions; off by default: design 5.5)
+        self.common_turn = common_turn
         self._dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.

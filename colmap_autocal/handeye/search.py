@@ -204,7 +204,7 @@ def solve_branch_and_bound(
     first_order: bool = True,
     screen: bool = True,
     dilated: bool = True,
-    common_turn: bool = True,
+    common_turn: bool = False,
     progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
@@ -217,7 +217,8 @@ def solve_branch_and_bound(
     ``max_seconds`` None is no time limit; bad options are an AutocalError
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
     first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py), ``dilated``
-    False without the turned pyramids of dilated.py, ``common_turn`` False without common_turn.py's rows: all for
+    False without the turned pyramids of dilated.py, ``common_turn`` True with common_turn.py's rows (off by default:
+    about even in time on the coarse cubes, and its lower-bound steps can overrun their budget): all for
     comparison.  ``progress`` (if given) is called with a :class:`SearchProgress` after
     each batch of cubes.
     """
