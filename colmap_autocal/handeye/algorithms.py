@@ -70,7 +70,7 @@ class FeasibilityProblem:
 
     def __init__(
         self, data: HandEyeData, max_constraints: int = MAX_CONSTRAINTS, first_order: bool = True, screen: bool = True,
-        coupled: bool = True, dilated: bool = True, common_turn: bool = True,
+        coupled: bool = True, dilated: bool = True, common_turn: bool = False,
     ) -> None:
         order = np.argsort(data.motion, kind="stable")
         self.unit = float(np.median(np.linalg.norm(data.t_b, axis=1))) or 1.0
@@ -91,7 +91,8 @@ class FeasibilityProblem:
         # and coupled.py's on the cubes both keep; first_order False is Problem 5 alone, without either
         self.coupled = coupled and first_order
         self.dilated = dilated  # and dilated.py's rows (pyramids of the true t_A, turned once per motion)
-        self.common_turn = common_turn  # and, on the cubes those keep, coupled.py's LP with their cones
+        # and, on the cubes those keep, coupled.py's LP with their cones (off by default: design 5.5)
+        self.common_turn = common_turn
         self.dilated_yield: dict[float, list[int]] = {}  # half-side -> [cubes tested, refuted] by dilated.py here
         self._highs: highspy.Highs | None = None
         # A motion with many correspondences is screened first by SCREEN_SIZE of them, spread over its list.

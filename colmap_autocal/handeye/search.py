@@ -206,7 +206,7 @@ def solve_branch_and_bound(
     screen: bool = True,
     coupled: bool = True,
     dilated: bool = True,
-    common_turn: bool = True,
+    common_turn: bool = False,
     progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
@@ -220,7 +220,8 @@ def solve_branch_and_bound(
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
     first-order LP of first_order.py, ``coupled`` False without coupled.py's, ``screen`` False without the
     screening test (algorithms.py), ``dilated`` False without the turned pyramids of dilated.py, ``common_turn``
-    False without coupled.py's LP on the cones of those (one turn for all motions): all for comparison.
+    True with coupled.py's LP on the cones of those (one turn for all motions; off by default: about even in
+    time on the coarse cubes, and its lower-bound steps can overrun their budget): all for comparison.
     ``progress`` (if given) is called with a :class:`SearchProgress` after each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
