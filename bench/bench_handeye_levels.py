@@ -41,7 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIGURATIONS = (("Problem 5 + first order (before)", False, False, False),
                   ("with the coupled LP", True, False, False),
                   ("with the turned pyramids and the common turn", False, True, True),
-                  ("with all three", True, True, True))
+                  ("with all three", True, True, True),
+                  ("the default: coupled LP and turned pyramids", True, True, False))
 
 
 def planar() -> HandEyeData:
