@@ -232,7 +232,8 @@ def timing(args) -> None:
         solvers = {"before": _load_search_copy(args.before_module).solve_branch_and_bound, **solvers}
     elif not args.no_baseline:
         # The baseline in the same run: Problem 5 alone on every correspondence (no screening, no first-order LP).
-        solvers = {"before": functools.partial(solve_branch_and_bound, first_order=False, screen=False), **solvers}
+        solvers = {"before": functools.partial(solve_branch_and_bound, first_order=False, screen=False, coupled=False,
+                                                dilated=False, common_turn=False), **solvers}
     runs = {}
     for name, solver in solvers.items():
         cpu, wall = _cpu_seconds(), time.perf_counter()
@@ -242,7 +243,7 @@ def timing(args) -> None:
     rows = [
         ("seconds (wall)", lambda r, w, c: f"{r.seconds:.1f}"),
         ("CPU seconds, all processes", lambda r, w, c: f"{c:.1f}"),
-        ("  of which lower-bound bisection (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
+        ("  of which lower bound (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
         ("certified", lambda r, w, c: f"{r.certified} ({r.stopped_by})"),
         ("nodes (cubes tested)", lambda r, w, c: f"{r.nodes}"),
         ("LPs (search)", lambda r, w, c: f"{r.lps}"),

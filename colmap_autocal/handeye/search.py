@@ -44,6 +44,7 @@ from colmap_autocal.handeye.geometry import (
 from colmap_autocal.handeye.lower_bound import refined_lower_bound
 from colmap_autocal.handeye.lp import quiet_highs, solve_minimax_step
 from colmap_autocal.handeye.motions import HandEyeData
+from colmap_autocal.handeye.outcome import hint_of, no_hints
 from colmap_autocal.handeye.pool import Tester
 
 logger = logging.getLogger(__name__)
@@ -203,6 +204,9 @@ def solve_branch_and_bound(
     root_half_side: float = math.pi,
     first_order: bool = True,
     screen: bool = True,
+    coupled: bool = True,
+    dilated: bool = True,
+    common_turn: bool = False,
     progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
@@ -214,13 +218,15 @@ def solve_branch_and_bound(
     a smaller one is a prior on R_X and the certificate then holds inside it only.
     ``max_seconds`` None is no time limit; bad options are an AutocalError
     (:func:`check_search_options`).  ``first_order`` False tests Problem 5 alone, without the
-    first-order LP of first_order.py, ``screen`` False without the screening test (algorithms.py):
-    both for comparison.  ``progress`` (if given) is called with a :class:`SearchProgress` after
-    each batch of cubes.
+    first-order LP of first_order.py, ``coupled`` False without coupled.py's, ``screen`` False without the
+    screening test (algorithms.py), ``dilated`` False without the turned pyramids of dilated.py, ``common_turn``
+    True with coupled.py's LP on the cones of those (one turn for all motions; off by default: about even in
+    time on the coarse cubes, and its lower-bound steps can overrun their budget): all for comparison.
+    ``progress`` (if given) is called with a :class:`SearchProgress` after each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
     start_time = time.perf_counter()
-    problem = FeasibilityProblem(data, max_constraints, first_order, screen)
+    problem = FeasibilityProblem(data, max_constraints, first_order, screen, coupled, dilated, common_turn)
     best_rotation, best_t, eps = np.eye(3), np.zeros(3), math.pi / 2
     if initial is not None:
         r0 = np.asarray(initial, float)[:3, :3]
@@ -247,26 +253,25 @@ def solve_branch_and_bound(
 
     centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
     sigma = float(root_half_side)
-    hints = np.full((1, 3), np.nan)
+    hints = no_hints(1)
     levels: list[LevelStats] = []
     survivors = centers
     tester = Tester(problem, workers)
     try:
         while True:
             feasible = np.zeros(len(centers), bool)
-            solutions = np.full((len(centers), 3), np.nan)
+            solutions = hints.copy()  # each cube's t' and t' box for its children (outcome.hint_of)
             level_lps = level_pre = level_done = 0
 
             def on_done(sl: slice, outcomes: list[NodeOutcome]) -> None:
                 nonlocal level_lps, level_pre, level_done
                 for k, outcome in zip(range(sl.start, sl.stop), outcomes):
                     feasible[k] = outcome.feasible
-                    if outcome.t_prime is not None:
-                        solutions[k] = outcome.t_prime
+                    solutions[k] = hint_of(outcome, hints[k])
                     state["nodes"] += 1
-                    if outcome.lp_solved or outcome.first_order_lps:
-                        level_lps += outcome.lp_solved + outcome.first_order_lps
-                        state["lps"] += outcome.lp_solved + outcome.first_order_lps
+                    if outcome.lps:
+                        level_lps += outcome.lps
+                        state["lps"] += outcome.lps
                         state["lp_s"] += outcome.lp_seconds
                         state["highs_s"] += outcome.highs_seconds
                     level_pre += outcome.pretest_rejected
@@ -294,7 +299,7 @@ def solve_branch_and_bound(
             survivors = centers[feasible]
             # Children are first tried with their parent's t', else with the incumbent's.
             known = solutions[feasible]
-            known[np.isnan(known[:, 0])] = state["t"]
+            known[np.isnan(known[:, 0]), :3] = state["t"]
             if len(survivors) == 0:
                 stopped_by = "no_cube_left"
                 break
