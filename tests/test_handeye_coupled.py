@@ -21,44 +21,9 @@ from colmap_autocal.handeye.geometry import (
     vector_from_rotation,
 )
 from colmap_autocal.handeye.lp import quiet_highs
-from colmap_autocal.handeye.motions import build_handeye_data
 from colmap_autocal.handeye.outcome import hint_of, no_hints
 from colmap_autocal.handeye.search import _polish
-from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
-
-
-def _planar():
-    scene = eye_in_hand_scene(10, seed=0)
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy)
-    return data, scene.cam_from_gripper
-
-
-def _narrow_ball():
-    scene = ball_scene(6, 5e-4, n_points=40, n_poses=8, seed=3)  # 24 degrees
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy, consecutive=True)
-    return data, scene.cam_from_gripper
-
-
-def _wide_ball():
-    scene = ball_scene(0, 1e-3, n_points=60, n_poses=6, seed=7)  # 119 degrees, the timing task's lens
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy, consecutive=True)
-    return data, scene.cam_from_gripper
-
-
-def _pyramid_around(direction, rho, rng):
-    """Unit edges (4, 3) of a square pyramid of half-angle rho whose axis is off ``direction`` by up to rho/2."""
-    e1 = np.cross(direction, rng.normal(size=3))
-    e1 /= np.linalg.norm(e1)
-    axis = direction + np.tan(rho / 2) * rng.uniform(-1, 1) * e1
-    axis /= np.linalg.norm(axis)
-    f1 = np.cross(axis, e1)
-    f1 /= np.linalg.norm(f1)
-    f2 = np.cross(axis, f1)
-    return np.array([np.cos(rho) * axis + np.sin(rho) * (a * f1 + b * f2) / np.sqrt(2)
-                     for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
+from colmap_autocal.testing.handeye_cases import narrow_ball_case, planar_case, pyramid_around, wide_ball_case
 
 
 def _cone_around(t_a, rng):
@@ -70,7 +35,7 @@ def _cone_around(t_a, rng):
     return axis / np.linalg.norm(axis, axis=1, keepdims=True), np.cos(rho)
 
 
-@pytest.mark.parametrize("case", [_planar, _narrow_ball, _wide_ball])
+@pytest.mark.parametrize("case", [planar_case, narrow_ball_case, wide_ball_case])
 def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
     """At (R, t') in a cube (R at a corner: the largest |d|), with the one d of R and W = d t'^T, every row holds at
     eps = each correspondence's own residual, where they are tightest: with pyramids holding the centre's x and
@@ -102,7 +67,7 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
         assert np.min(envelope @ x - envelope_rhs) >= -1e-12
         w = np.einsum("kab,kb->ka", r_a[problem.motion], problem.u)
         m, n = len(problem.motion), len(s)
-        edges = np.array([_pyramid_around(y / np.linalg.norm(y), 10 ** rng.uniform(-3, -0.5), rng) for y in s])
+        edges = np.array([pyramid_around(y / np.linalg.norm(y), 10 ** rng.uniform(-3, -0.5), rng) for y in s])
         no_edges = np.full_like(edges, np.nan)
         cone = _cone_around(t_a, rng)
         for pyramids, cones in ((edges, None), (no_edges, cone), (edges, cone)):
@@ -176,7 +141,7 @@ def test_envelope_fails_outside_its_box():
     assert np.min(outside[0] @ x - outside[1]) < -1e-6
 
 
-@pytest.mark.parametrize("case", [_planar, _narrow_ball, _wide_ball])
+@pytest.mark.parametrize("case", [planar_case, narrow_ball_case, wide_ball_case])
 def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
     """Problem 5 with both first-order LPs never rejects a cube that holds (R, t') at eps = its residual."""
     data, truth = case()
@@ -208,7 +173,7 @@ def test_coupled_proves_near_the_optimum_where_first_order_alone_cannot():
     """The wide ball at 0.98 of its best known residual (the true X polished by the search's L-inf descent):
     cubes of half-side 5e-4 around that rotation are all kept by Problem 5 with first_order.py's LP (each
     motion its own rotation) and all rejected with the coupled one (one rotation for all motions)."""
-    data, truth = _wide_ball()
+    data, truth = wide_ball_case()
     problem = FeasibilityProblem(data)
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
     rotation, _, residual = _polish(problem, truth[:3, :3], t_true, solution_residual(data, truth)[0])

@@ -8,22 +8,7 @@ from colmap_autocal.handeye.baselines import solution_residual
 from colmap_autocal.handeye.dilated import dilated_rows
 from colmap_autocal.handeye.first_order import pyramid_axis, pyramid_faces
 from colmap_autocal.handeye.geometry import rotation_from_vector, vector_from_rotation
-from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
-
-
-def _planar():
-    scene = eye_in_hand_scene(10, seed=0)
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy)
-    return data, scene.cam_from_gripper
-
-
-def _narrow_ball():
-    scene = ball_scene(6, 5e-4, n_points=40, n_poses=8, seed=3)  # 24 degrees
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy, consecutive=True)
-    return data, scene.cam_from_gripper
+from colmap_autocal.testing.handeye_cases import narrow_ball_case, planar_case
 
 
 def _random_pyramid(rng):
@@ -82,7 +67,7 @@ def test_rows_need_an_axis_and_room_for_the_turn():
 
 
 @pytest.mark.parametrize("common_turn", [False, True])
-@pytest.mark.parametrize("case", [_planar, _narrow_ball])
+@pytest.mark.parametrize("case", [planar_case, narrow_ball_case])
 def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case, common_turn):
     """With the turned pyramids, the cube test never rejects a cube (half-side 0.1 to 0.003) holding a chiral
     (R, t') at eps = its own residual, with and without the common turn (common_turn.py) after them."""
@@ -108,7 +93,7 @@ def test_search_test_keeps_coarse_cubes_holding_a_point_at_its_residual(case, co
 def test_turned_pyramids_prune_coarse_cubes_problem_5_keeps():
     """On the planar target, at the true X's residual, cubes of half-side 0.1 centred 2.5 rad from the truth are all
     kept by Problem 5 and most are rejected with the turned pyramids (nearer ones, 0.8 rad off, are not yet)."""
-    data, truth = _planar()
+    data, truth = planar_case()
     eps = solution_residual(data, truth)[0]
     alpha = vector_from_rotation(truth[:3, :3])
     rng = np.random.default_rng(2)

@@ -7,38 +7,10 @@ from colmap_autocal.handeye.algorithms import FeasibilityProblem
 from colmap_autocal.handeye.baselines import solution_residual
 from colmap_autocal.handeye.first_order import first_order_rows, pyramid_axis, pyramid_faces
 from colmap_autocal.handeye.geometry import plane_angles, rotation_from_vector, vector_from_rotation
-from colmap_autocal.handeye.motions import build_handeye_data
-from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
+from colmap_autocal.testing.handeye_cases import narrow_ball_case, planar_case, pyramid_around
 
 
-def _planar():
-    scene = eye_in_hand_scene(10, seed=0)
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy)
-    return data, scene.cam_from_gripper
-
-
-def _narrow_ball():
-    scene = ball_scene(6, 5e-4, n_points=40, n_poses=8, seed=3)  # 24 degrees
-    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                              scene.obs_point, scene.obs_xy, consecutive=True)
-    return data, scene.cam_from_gripper
-
-
-def _pyramid_around(direction, rho, rng):
-    """Unit edges (4, 3) of a square pyramid of half-angle rho whose axis is off ``direction`` by up to rho/2."""
-    e1 = np.cross(direction, rng.normal(size=3))
-    e1 /= np.linalg.norm(e1)
-    axis = direction + np.tan(rho / 2) * rng.uniform(-1, 1) * e1
-    axis /= np.linalg.norm(axis)
-    f1 = np.cross(axis, e1)
-    f1 /= np.linalg.norm(f1)
-    f2 = np.cross(axis, f1)
-    return np.array([np.cos(rho) * axis + np.sin(rho) * (a * f1 + b * f2) / np.sqrt(2)
-                     for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))])
-
-
-@pytest.mark.parametrize("case", [_planar, _narrow_ball])
+@pytest.mark.parametrize("case", [planar_case, narrow_ball_case])
 def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
     """At (R, t') in a cube (R at a corner: the largest |d|), with z_i = |s_i| d, the two rows of a
     correspondence hold at eps = its own residual, where they are tightest."""
@@ -58,7 +30,7 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
         r_a = r_c @ problem.rotation_b @ r_c.T
         g, h = r_c @ (problem.rotation_b - np.eye(3)), problem.t_b @ r_c.T
         s = np.einsum("nij,j->ni", g, t_prime) + h
-        edges = np.array([_pyramid_around(x / np.linalg.norm(x), 10 ** rng.uniform(-3, -0.5), rng) for x in s])
+        edges = np.array([pyramid_around(x / np.linalg.norm(x), 10 ** rng.uniform(-3, -0.5), rng) for x in s])
         assert np.all(np.einsum("nfc,nc->nf", pyramid_faces(edges), s) >= 0)  # s lies in its pyramid
         w = np.einsum("kab,kb->ka", r_a[problem.motion], problem.u)
         d = r_c @ vector_from_rotation(r_c.T @ rotation)  # R = R_c exp([d]), d in the centre's camera frame
@@ -75,7 +47,7 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
     assert checked == 200 and tightest < 1e-3  # some rows come close: the sampling probes the bound
 def test_pyramid_axis_bounds_every_direction_of_the_pyramid():
     rng = np.random.default_rng(0)
-    edges = _pyramid_around(np.array([0.0, 0.0, 1.0]), 0.2, rng)
+    edges = pyramid_around(np.array([0.0, 0.0, 1.0]), 0.2, rng)
     axis, cos_rho = pyramid_axis(edges)
     weights = rng.uniform(0, 1, (500, 4))
     inside = weights @ edges
@@ -84,7 +56,7 @@ def test_pyramid_axis_bounds_every_direction_of_the_pyramid():
     assert np.all(inside @ pyramid_faces(edges).T >= -1e-12)
 
 
-@pytest.mark.parametrize("case", [_planar, _narrow_ball])
+@pytest.mark.parametrize("case", [planar_case, narrow_ball_case])
 def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
     """Problem 5 with the first-order LP never rejects a cube that holds (R, t') at eps = its residual."""
     data, truth = case()
@@ -110,7 +82,7 @@ def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
 def test_first_order_prunes_where_problem_5_cannot():
     """On the planar target, at half the true X's residual, cubes of half-side 3e-3 holding the true rotation are
     all kept by Problem 5 alone and all rejected with the first-order LP (the bound such cubes prove is above it)."""
-    data, truth = _planar()
+    data, truth = planar_case()
     eps = 0.5 * solution_residual(data, truth)[0]
     alpha = vector_from_rotation(truth[:3, :3])
     centers = alpha + np.random.default_rng(1).uniform(-3e-3, 3e-3, (8, 3))
