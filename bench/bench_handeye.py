@@ -269,7 +269,7 @@ def timing(args) -> None:
           f"certified {motion.certified}, residual {motion.rotation.residual_rad:.6g}, lower bound "
           f"{motion.rotation.lower_bound_rad:.6g}; its X {rotation_error_deg(motion.cam_from_gripper, scene.cam_from_gripper):.4f}"
           f" deg / {np.linalg.norm(motion.cam_from_gripper[:3, 3] - true_t):.3f} units off")
-    print(f"paper: 85 s on 8 threads in C++; target < 60 s on 2 cores; true X's residual "
+    print(f"paper: 85 s on 8 threads in C++; target (issue 10) < 45 s on 2 cores, certified; true X's residual "
           f"{solution_residual(data, scene.cam_from_gripper)[0]:.6g} rad")
     if "before" in runs:
         a, b = runs["before"][0], runs["after"][0]
