@@ -40,6 +40,7 @@ import numpy as np
 
 from colmap_autocal.handeye.first_order import pyramid_axis, pyramid_faces, remainder_bound
 from colmap_autocal.handeye.geometry import cube_rotation_radius
+from colmap_autocal.handeye.lp import solve_max_margin
 
 COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
@@ -257,24 +258,7 @@ def solve_coupled_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray, r:
 
     Returns (mu, x (15,), HiGHS CPU seconds); mu is inf on a solver failure (never prune on it).
     """
-    f, cols = len(rows), COLUMNS + 1
-    cost = np.zeros(cols)
-    cost[-1] = -1.0
-    lower = np.full(cols, -_INF)
-    upper = np.full(cols, _INF)
-    lower[3:6], upper[3:6], upper[-1] = -r, r, 1.0
-    values = np.concatenate([np.ascontiguousarray(rows.T).ravel(), np.full(f, -1.0)])
-    status = highs.passModel(cols, f, cols * f, _COLWISE, _MINIMIZE, 0.0, cost, lower, upper, np.ascontiguousarray(rhs),
-                             np.full(f, _INF), np.arange(0, cols * f, f, dtype=np.int32),
-                             np.tile(np.arange(f, dtype=np.int32), cols), values, np.zeros(cols, dtype=np.int32))
-    before = time.thread_time()
-    if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
-        return math.inf, np.zeros(COLUMNS), time.thread_time() - before
-    own = time.thread_time() - before
-    if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return math.inf, np.zeros(COLUMNS), own
-    x = np.array(highs.getSolution().col_value)
-    return float(x[-1]), x[:-1], own
+    return solve_max_margin(highs, rows, rhs, (slice(3, 6), r))
 
 
 def coupled_test(

@@ -37,12 +37,10 @@ import highspy
 import numpy as np
 
 from colmap_autocal.handeye.geometry import cube_rotation_radius, gamma_bound
+from colmap_autocal.handeye.lp import solve_max_margin
 
-# The LP's columns: t' (3), then z_i (3) per localized motion, then the margin.
-_COLWISE = int(highspy.MatrixFormat.kColwise)
 ADD_ROWS = 40  # rows added per round of the row generation of first_order_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
-_MINIMIZE = int(highspy.ObjSense.kMinimize)
 
 
 @dataclass(frozen=True)
@@ -168,36 +166,15 @@ def first_order_rows(
 
 
 def solve_rows_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """max mu subject to rows x - mu >= rhs (rows scaled to unit norm), mu <= 1.
+    """max mu subject to rows x - mu >= rhs (rows scaled to unit norm), mu <= 1: lp.solve_max_margin's LP.
+
+    x is t' (3), then z_i (3) per localized motion.
 
     Returns (mu, x, HiGHS CPU seconds); mu is inf on a solver failure (never prune on it).
     The rows are feasible when mu >= -LP tolerance.
     """
-    import time
-
     norm = np.maximum(np.linalg.norm(rows, axis=1), 1e-300)
-    rows, rhs = rows / norm[:, None], rhs / norm
-    f, ncol = rows.shape
-    cols = ncol + 1
-    inf = highspy.kHighsInf
-    cost = np.zeros(cols)
-    cost[-1] = -1.0
-    upper = np.full(cols, inf)
-    upper[-1] = 1.0
-    values = np.concatenate([rows.T.ravel(), np.full(f, -1.0)])
-    status = highs.passModel(
-        cols, f, cols * f, _COLWISE, _MINIMIZE, 0.0, cost, np.full(cols, -inf), upper,
-        np.ascontiguousarray(rhs), np.full(f, inf), np.arange(0, cols * f, f, dtype=np.int32),
-        np.tile(np.arange(f, dtype=np.int32), cols), values, np.zeros(cols, dtype=np.int32),
-    )
-    before = time.thread_time()
-    if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
-        return math.inf, np.zeros(ncol), time.thread_time() - before
-    own = time.thread_time() - before
-    if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return math.inf, np.zeros(ncol), own
-    x = np.array(highs.getSolution().col_value)
-    return float(x[-1]), x[:-1], own
+    return solve_max_margin(highs, rows / norm[:, None], rhs / norm)
 
 
 def first_order_test(

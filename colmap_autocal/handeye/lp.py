@@ -23,7 +23,6 @@ import numpy as np
 _LP_COST = np.array([0.0, 0.0, 0.0, -1.0])
 _LP_COL_LOWER = np.full(4, -highspy.kHighsInf)
 _LP_COL_UPPER = np.array([highspy.kHighsInf, highspy.kHighsInf, highspy.kHighsInf, 1.0])
-_LP_INTEGRALITY = np.zeros(4, dtype=np.int32)  # all continuous
 _COLWISE = int(highspy.MatrixFormat.kColwise)
 _MINIMIZE = int(highspy.ObjSense.kMinimize)
 
@@ -50,27 +49,45 @@ def margin_lp_highs() -> highspy.Highs:
     return highs
 
 
-def solve_margin_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
-    """Problem 5: max s subject to rows t' - s >= rhs, s <= 1; rows (F, 3), rhs (F,).
+def solve_max_margin(
+    highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray, bound: tuple[slice, float] | None = None,
+) -> tuple[float, np.ndarray, float]:
+    """max mu subject to rows x - mu >= rhs, mu <= 1; rows (F, N), rhs (F,); the rows are feasible when mu >= 0.
 
-    Returns (s, t' (3,), HiGHS seconds).  s is inf on a solver failure: the caller
-    must never prune on it (the cube then counts as feasible without a candidate).
+    ``bound`` (columns, b) boxes those columns of x in [-b, b] (the coupled LP's turn d); x is free otherwise.
+    The LP of Problem 5 and of the relaxations that add rows to it (first_order.py, coupled.py).
+    Returns (mu, x (N,), HiGHS seconds).  mu is inf on a solver failure: the caller must never
+    prune on it (the cube then counts as feasible without a candidate).
     """
-    m = len(rows)
+    f, n = rows.shape
+    if n == 3 and bound is None:  # Problem 5's LP, thousands per search: its fixed arrays are kept
+        cost, lower, upper = _LP_COST, _LP_COL_LOWER, _LP_COL_UPPER
+    else:
+        cost, lower, upper = np.zeros(n + 1), np.full(n + 1, -highspy.kHighsInf), np.full(n + 1, highspy.kHighsInf)
+        cost[-1], upper[-1] = -1.0, 1.0
+        if bound is not None:
+            lower[bound[0]], upper[bound[0]] = -bound[1], bound[1]
+    cols = n + 1
     status = highs.passModel(
-        4, m, 4 * m, _COLWISE, _MINIMIZE, 0.0, _LP_COST, _LP_COL_LOWER, _LP_COL_UPPER,
-        np.ascontiguousarray(rhs), np.full(m, highspy.kHighsInf), np.arange(0, 4 * m, m, dtype=np.int32),
-        np.tile(np.arange(m, dtype=np.int32), 4), np.concatenate([rows.T.ravel(), np.full(m, -1.0)]), _LP_INTEGRALITY,
+        cols, f, cols * f, _COLWISE, _MINIMIZE, 0.0, cost, lower, upper,
+        np.ascontiguousarray(rhs), np.full(f, highspy.kHighsInf), np.arange(0, cols * f, f, dtype=np.int32),
+        np.tile(np.arange(f, dtype=np.int32), cols), np.concatenate([np.ascontiguousarray(rows.T).ravel(), np.full(f, -1.0)]),
+        np.zeros(cols, dtype=np.int32),
     )
     # CPU time of this thread: on a shared machine HiGHS's own (wall) run time counts other processes too.
     before = time.thread_time()
     if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
-        return math.inf, np.zeros(3), time.thread_time() - before
+        return math.inf, np.zeros(n), time.thread_time() - before
     own = time.thread_time() - before
     if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-        return math.inf, np.zeros(3), own
+        return math.inf, np.zeros(n), own
     x = np.array(highs.getSolution().col_value)
-    return float(x[3]), x[:3], own
+    return float(x[-1]), x[:-1], own
+
+
+def solve_margin_lp(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Problem 5: max s subject to rows t' - s >= rhs, s <= 1; rows (F, 3), rhs (F,): (s, t' (3,), HiGHS seconds)."""
+    return solve_max_margin(highs, rows, rhs)
 
 
 def solve_minimax_step(highs: highspy.Highs, e0: np.ndarray, jac: np.ndarray, radius: float) -> np.ndarray | None:
