@@ -51,14 +51,13 @@ def metric_points(points: np.ndarray, H: np.ndarray) -> np.ndarray:
     return X[:, :3] / X[:, 3:4]
 
 
-def depths(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(m, n) depths of every point in every camera: z of R_i X_j + t_i."""
-    return np.einsum("ik,jk->ij", poses[:, 2, :3], points) + poses[:, 2, 3][:, None]
-
-
 def observation_depths(poses: np.ndarray, points: np.ndarray, obs_image: np.ndarray, obs_point: np.ndarray) -> np.ndarray:
-    """(k,) depth of each observed point in the camera that observes it."""
-    return depths(poses, points)[obs_image, obs_point]
+    """(k,) depth of each observed point in the camera that observes it: z of R_i X_j + t_i.
+
+    Per observation, never the (m, n) table of every point in every camera (640 MB at 1000
+    images and 80,000 points, 4 s of the metric model's 5 s there).
+    """
+    return np.einsum("kj,kj->k", poses[obs_image, 2, :3], points[obs_point]) + poses[obs_image, 2, 3]
 
 
 def orient_in_front(
