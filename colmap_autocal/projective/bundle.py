@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,8 +60,8 @@ from colmap_autocal.projective.schur import (
     CAMERA_DOF,
     POINT_DOF,
     CameraPairs,
+    factorize_reduced,
     group_by,
-    solve_reduced,
     sum_by,
     sum_rows,
 )
@@ -93,6 +94,10 @@ GAUGE_DAMPING = 1e-6
 # Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
 # (Holland & Welsch 1977).
 CAUCHY_EFFICIENCY_SCALE = 2.3849
+# Geodesic acceleration (Transtrum & Sethna 2012): the finite-difference step h, relative to
+# the LM step, and the largest 2 ||a|| / ||v|| accepted (their recommended 0.1 and 0.75).
+GEODESIC_STEP = 0.1
+GEODESIC_MAX_RATIO = 0.75
 
 
 @dataclass(frozen=True)
@@ -239,11 +244,72 @@ def _camera_gram(J: np.ndarray, r: np.ndarray, rows: np.ndarray) -> tuple[np.nda
     return U, g
 
 
+def _moved(cameras: np.ndarray, points: np.ndarray, lin: _Linearization, d_cam: np.ndarray, d_pt: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras (m, 3, 4) and points (n, 4) after the chart step d_cam (11 (m-1),), d_pt (n, 3); camera 0 stays."""
+    m = len(cameras)
+    new_cameras = cameras.copy()
+    if m > 1:
+        new_cameras[1:] = _retract(
+            cameras[1:].reshape(m - 1, 12), lin.cam_bases[1:], d_cam.reshape(m - 1, CAMERA_DOF)
+        ).reshape(m - 1, 3, 4)
+    return new_cameras, _retract(points, lin.pt_bases, d_pt)
+
+
+def _gradient(Jc_free: np.ndarray, Jp: np.ndarray, r: np.ndarray, free: slice, free_rows: np.ndarray,
+              by_point: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """J^T r: cameras 1.. (11 (m-1),) and points (n, 3), for residuals r (k, 2) sorted by camera."""
+    g_cam = sum_rows(np.einsum("kij,ki->kj", Jc_free, r[free]), free_rows)
+    return g_cam, sum_by(np.einsum("kij,ki->kj", Jp, r), by_point, len(by_point[2]))
+
+
+def _geodesic_acceleration(
+    residuals_at: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    solve: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+    r: np.ndarray,
+    Jc: np.ndarray,
+    Jp: np.ndarray,
+    velocity: tuple[np.ndarray, np.ndarray],
+    obs_image: np.ndarray,
+    obs_point: np.ndarray,
+    scale: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The second-order correction a of the LM step v (Transtrum & Sethna 2012, eq. (14)-(16)).
+
+    a = -(J^T J + damping D)^-1 J^T r_vv, r_vv the residuals' second directional derivative
+    along v, by the finite difference (2 / h) ((r(h v) - r) / h - J v) (their eq. (18)); the
+    step is then v + a / 2, the second-order path along the curved valley.  ``solve`` applies
+    the damped system already factored for v, so a costs one residual evaluation and one
+    back-substitution.  Zero when 2 ||a|| / ||v|| (scaled by ``scale``, the square roots of the
+    normal equations' diagonal) exceeds GEODESIC_MAX_RATIO: the quadratic path is then no
+    better than the straight one.  r (k, 2), Jc (k, 2, 11), Jp (k, 2, 3) as in the normal
+    equations (weighted for the robust loss); ``residuals_at`` gives them at a chart step.
+    """
+    d_cam, d_pt = velocity
+    m = len(d_cam) // CAMERA_DOF + 1
+    full_cam = np.vstack([np.zeros((1, CAMERA_DOF)), d_cam.reshape(m - 1, CAMERA_DOF)])
+    Jv = np.einsum("kij,kj->ki", Jc, full_cam[obs_image]) + np.einsum("kij,kj->ki", Jp, d_pt[obs_point])
+    h = GEODESIC_STEP
+    r_vv = (2.0 / h) * ((residuals_at(h * d_cam, h * d_pt) - r) / h - Jv)
+    zero = np.zeros_like(d_cam), np.zeros_like(d_pt)
+    if not np.all(np.isfinite(r_vv)):
+        return zero
+    a_cam, a_pt = solve(*gradient(r_vv))
+    v_norm = np.linalg.norm(scale * np.concatenate([d_cam, d_pt.ravel()]))
+    a_norm = np.linalg.norm(scale * np.concatenate([a_cam, a_pt.ravel()]))
+    return (a_cam, a_pt) if 2.0 * a_norm <= GEODESIC_MAX_RATIO * v_norm else zero
+
+
 class _Linearization:
     """Residuals and Jacobian blocks at the centre of the current charts.
 
     The observations are sorted by camera, camera c's at rows[c]:rows[c+1], so that each
-    camera's Jacobian blocks are one GEMM with its chart basis.
+    camera's Jacobian blocks come from one GEMM with its chart basis.  With y = P X and
+    (u, v) = (y1, y2) / y3, d(u, v)/dP has rows (X, 0, -u X) / y3 and (0, X, -v X) / y3
+    over P's rows, so J_cam's rows are (X B_1 - u X B_3) / y3 and (X B_2 - v X B_3) / y3,
+    B_r the camera basis' 4 rows for P's row r: one (k_c, 4) x (4, 33) product per camera,
+    never the (k, 2, 12) derivative (the former construction, 0.7 of 1.0 s at 441 k observations).
     """
 
     def __init__(self, cameras, points, obs_image, obs_point, obs_xy, rows):
@@ -252,19 +318,19 @@ class _Linearization:
         self.pt_bases = orthonormal_complement(points)
         P = cameras[obs_image]
         X = points[obs_point]
-        y = (P @ X[:, :, None])[:, :, 0]
+        y = np.einsum("kij,kj->ki", P, X)
         inv = 1.0 / y[:, 2]
-        self.residuals = y[:, :2] * inv[:, None] - obs_xy
-        D = np.zeros((len(y), 2, 3))  # d(y1/y3, y2/y3) / dy
-        D[:, 0, 0] = D[:, 1, 1] = inv
-        D[:, :, 2] = -y[:, :2] * (inv**2)[:, None]
+        uv = y[:, :2] * inv[:, None]
+        self.residuals = uv - obs_xy
         # At the chart centre d(q/||q||) = B (P0, X0 unit and B orthogonal to them).
-        dr_dP = (D[:, :, :, None] * X[:, None, None, :]).reshape(len(y), 2, 12)
-        self.J_cam = np.zeros((len(y), 2, CAMERA_DOF))  # camera 0 is the gauge: its blocks stay 0
+        XB = np.zeros((len(y), 3, CAMERA_DOF))  # camera 0 is the gauge: its blocks stay 0
+        row_bases = self.cam_bases.reshape(m, 3, 4, CAMERA_DOF).transpose(0, 2, 1, 3).reshape(m, 4, 3 * CAMERA_DOF)
         for c in range(1, m):
             s, e = rows[c], rows[c + 1]
-            self.J_cam[s:e] = (dr_dP[s:e].reshape(-1, 12) @ self.cam_bases[c]).reshape(e - s, 2, CAMERA_DOF)
-        self.J_pt = (D @ P) @ self.pt_bases[obs_point]
+            XB[s:e] = (X[s:e] @ row_bases[c]).reshape(e - s, 3, CAMERA_DOF)
+        self.J_cam = (XB[:, :2] - uv[:, :, None] * XB[:, 2:]) * inv[:, None, None]
+        dr_dX = (P[:, :2] - uv[:, :, None] * P[:, 2:]) * inv[:, None, None]  # (k, 2, 4)
+        self.J_pt = dr_dX @ self.pt_bases[obs_point]
 
 
 # The reduced camera systems are a few hundred unknowns: one BLAS thread solves them
@@ -357,29 +423,40 @@ def projective_bundle_adjustment(
         V_inv = np.linalg.inv(Vd)
         Y_t = V_inv[free_point] @ W_t  # (k', 3, 11) blocks (W V^-1)^T
         Ud = U + damping * np.einsum("mi,ij->mij", U_diag, np.eye(CAMERA_DOF))
-        S = pairs.reduced_matrix(Ud, pairs.products(Y_t, W_t))
-        rhs = -g_cam + sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt.reshape(n, POINT_DOF)[free_point]), free_rows)
         try:
-            d_cam = solve_reduced(S, rhs)
+            factor = factorize_reduced(pairs.reduced_matrix(Ud, pairs.products(Y_t, W_t)))
         except np.linalg.LinAlgError:
             damping *= growth
             growth *= 2.0
             continue
-        W_t_d = np.einsum("kij,kj->ki", W_t, d_cam.reshape(m - 1, CAMERA_DOF)[free_camera])
-        d_pt = (V_inv @ (-g_pt.reshape(n, POINT_DOF) - sum_by(W_t_d, free_by_point, n))[:, :, None])[:, :, 0]
+
+        def solve(g_cam: np.ndarray, g_pt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The damped system's solution (d_cam (11 (m-1),), d_pt (n, 3)) for the gradient g; g_pt (n, 3)."""
+            rhs = -g_cam + sum_rows(np.einsum("kji,kj->ki", Y_t, g_pt[free_point]), free_rows)
+            d_cam = factor(rhs)
+            W_t_d = np.einsum("kij,kj->ki", W_t, d_cam.reshape(m - 1, CAMERA_DOF)[free_camera])
+            return d_cam, (V_inv @ (-g_pt - sum_by(W_t_d, free_by_point, n))[:, :, None])[:, :, 0]
+
+        d_cam, d_pt = solve(g_cam, g_pt.reshape(n, POINT_DOF))
         step = np.concatenate([d_cam, d_pt.ravel()])
 
-        new_cameras = cameras.copy()
-        if m > 1:
-            new_cameras[1:] = _retract(
-                cameras[1:].reshape(m - 1, 12), lin.cam_bases[1:], d_cam.reshape(m - 1, CAMERA_DOF)
-            ).reshape(m - 1, 3, 4)
-        new_points = _retract(points, lin.pt_bases, d_pt)
+        def weighted_residuals(d_cam: np.ndarray, d_pt: np.ndarray) -> np.ndarray:
+            moved = _moved(cameras, points, lin, d_cam, d_pt)
+            r_moved = reprojection_residuals(*moved, obs_image, obs_point, obs_xy)
+            return r_moved if robust_scale is None else r_moved * root_w[:, None]
+
+        accel_cam, accel_pt = _geodesic_acceleration(
+            weighted_residuals, lambda r_vv: _gradient(Jc[free], Jp, r_vv, free, free_rows, by_point), solve,
+            r, Jc, Jp, (d_cam, d_pt), obs_image, obs_point, np.sqrt(np.concatenate([U_diag.ravel(), V_diag.ravel()])),
+        )
+        new_cameras, new_points = _moved(cameras, points, lin, d_cam + 0.5 * accel_cam, d_pt + 0.5 * accel_pt)
         new_residuals = reprojection_residuals(new_cameras, new_points, obs_image, obs_point, obs_xy)
         new_cost = _cost(new_residuals, robust_scale) if np.all(np.isfinite(new_residuals)) else np.inf
         gradient = np.concatenate([g_cam, g_pt])
         damped = damping * np.concatenate([U_diag.ravel(), V_diag.ravel()]) * step
         predicted = 0.5 * float(step @ (damped - gradient) + gauge_weight @ np.einsum("nj,nj->n", ray, d_pt) ** 2)
+        logger.debug("LM iteration %d: cost %.12g -> %.12g (predicted decrease %.3g), damping %.3g, |step| %.3g",
+                     iterations, cost, new_cost, predicted, damping, np.linalg.norm(step))
         if new_cost < cost and predicted > 0:
             rho = (cost - new_cost) / predicted
             damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
