@@ -88,9 +88,14 @@ def chi2_ftol(num_observations: int) -> float:
 # directions of :func:`realign_gauge`.
 MIN_POINTS = 4
 # Weight of the gauge damping relative to a point block's mean diagonal: enough to keep
-# the reduced camera system regular (its gauge eigenvalues ~1e-6 of the rest), too small to
-# slow the points' real motion along their rays through c0 (1e-2 did, 1e-4 a little).
-GAUGE_DAMPING = 1e-6
+# the reduced camera system regular (its gauge eigenvalues ~1e-9 of the rest, far from
+# rounding), too small to slow the points' real motion along their rays through c0.  It damps
+# those motions like a Levenberg-Marquardt damping that never decreases, so it must stay below
+# the softest real modes, which soften as 1 / m^2 along an orbit of m views: 1e-6 made the
+# 1000-image orbit of bench/bench_scale.py converge linearly in its last steps (19 iterations,
+# the last six each changing chi^2 by 5x less), 1e-9 quadratically (15, to a lower cost);
+# 1e-2 had slowed 200 images, 1e-4 a little.
+GAUGE_DAMPING = 1e-9
 # Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
 # (Holland & Welsch 1977).
 CAUCHY_EFFICIENCY_SCALE = 2.3849
