@@ -22,6 +22,8 @@ def test_stages_are_a_spread_subset_then_all_views():
     assert np.array_equal(whole, np.arange(400))
     assert [len(s) for s in tightening_stages(49, 25)] == [49]
     assert [len(s) for s in tightening_stages(50, 25)] == [25, 50]
+    assert [len(s) for s in tightening_stages(1000, 25)] == [25, 250, 1000]
+    assert [len(s) for s in tightening_stages(499, 25)] == [25, 499]
 
 
 def test_subset_tightening_keeps_every_point_of_the_whole_objective_below_the_cap():

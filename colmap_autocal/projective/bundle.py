@@ -328,12 +328,16 @@ class _Linearization:
         uv = y[:, :2] * inv[:, None]
         self.residuals = uv - obs_xy
         # At the chart centre d(q/||q||) = B (P0, X0 unit and B orthogonal to them).
-        XB = np.zeros((len(y), 3, CAMERA_DOF))  # camera 0 is the gauge: its blocks stay 0
+        XB = np.empty((len(y), 3, CAMERA_DOF))
+        XB[: rows[1]] = 0.0  # camera 0 is the gauge: its blocks stay 0
         row_bases = self.cam_bases.reshape(m, 3, 4, CAMERA_DOF).transpose(0, 2, 1, 3).reshape(m, 4, 3 * CAMERA_DOF)
         for c in range(1, m):
             s, e = rows[c], rows[c + 1]
-            XB[s:e] = (X[s:e] @ row_bases[c]).reshape(e - s, 3, CAMERA_DOF)
-        self.J_cam = (XB[:, :2] - uv[:, :, None] * XB[:, 2:]) * inv[:, None, None]
+            np.dot(X[s:e], row_bases[c], out=XB[s:e].reshape(e - s, 3 * CAMERA_DOF))
+        # In place: at 441 k observations each (k, 2, 11) temporary costs more than its arithmetic.
+        self.J_cam = np.multiply(uv[:, :, None], XB[:, 2:])
+        np.subtract(XB[:, :2], self.J_cam, out=self.J_cam)
+        self.J_cam *= inv[:, None, None]
         dr_dX = (P[:, :2] - uv[:, :, None] * P[:, 2:]) * inv[:, None, None]  # (k, 2, 4)
         self.J_pt = dr_dX @ self.pt_bases[obs_point]
 

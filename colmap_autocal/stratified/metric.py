@@ -31,7 +31,8 @@ Choices beyond the paper, each valid (every feasible point of (24) satisfies the
   tightening over relaxation (28) of S's views alone, capped by the incumbent's value of
   the whole objective, keeps the global optimum inside, whatever S is.  Its solves cost
   about |S| / m of the full ones; the cap, loose for a part of the sum, stalls them at a
-  wider box, from which the rounds over all views go on.  The search and its
+  wider box, from which the rounds over a larger subset (10x, while at most half the views),
+  then over all views go on.  The search and its
   certificate are over all views.
 * The DIAC box is the bounding box of the DIACs of the K box, a superset.  Each node's
   box is contracted (interval arithmetic, ``contract_diac_box``) to the DIACs of K in
@@ -106,6 +107,11 @@ TIGHTENING_STALL = 0.75
 # and 200 views in between (one round each, and one more to stall) took longer than the one
 # more round of all views they saved (12.1-12.7 s against 10.3-10.8 s for the stage).
 TIGHTENING_FIRST_VIEWS = 25
+# Each further subset stage holds this many times the views of the one before (while at most half
+# of them): 250 of 1000 views.  Measured on the 1000-view orbit of bench/bench_scale.py (one run
+# each, load 2.7): 25 views then all, 22.0 s (3 + 8 rounds); 25, 250, all: 15.6-15.7 s (3 + 4 + 6);
+# 25, 150: 16.6 s; 25, 500: 19.5 s; 25, 100, 400: 17.4 s.  The 400-view orbit keeps 25 then all.
+TIGHTENING_STAGE_GROWTH = 10
 CAMERA_MODELS = ("square", "free")  # square pixels and zero skew; the paper's general K
 
 
@@ -223,15 +229,21 @@ def _calibration_uncertainty(
     return ratio, float(np.max(np.sqrt(np.maximum(variances, 0.0)) / focals(w)))
 
 
-def tightening_stages(num_views: int, first: int = TIGHTENING_FIRST_VIEWS) -> list[np.ndarray]:
-    """The views of each stage of root bound tightening (module docstring): ``first`` of them when that is at
-    most half of ``num_views``, then all of them.
+def tightening_stages(
+    num_views: int, first: int = TIGHTENING_FIRST_VIEWS, growth: int = TIGHTENING_STAGE_GROWTH
+) -> list[np.ndarray]:
+    """The views of each stage of root bound tightening (module docstring): ``first`` of them, then ``growth``
+    times more, each while at most half of ``num_views``, then all of them.
 
-    The subset (indices, ascending) is spread evenly over the views' order, the ones a
+    Each subset (indices, ascending) is spread evenly over the views' order, the ones a
     sequence or an orbit visits in turn.  Any choice is valid (it only decides how far
     its stage shrinks the box).
     """
-    subsets = [np.unique(np.linspace(0, num_views - 1, first).round().astype(int))] if 2 * first <= num_views else []
+    sizes = []
+    while 2 * first <= num_views:
+        sizes.append(first)
+        first *= growth
+    subsets = [np.unique(np.linspace(0, num_views - 1, size).round().astype(int)) for size in sizes]
     return subsets + [np.arange(num_views)]
 
 
@@ -376,6 +388,8 @@ def metric_upgrade(
                 rounds, stage_rounds = rounds + 1, stage_rounds + 1
                 shrink = (new_upper - new_lower) / np.maximum(box_upper - box_lower, 1e-300)
                 box_lower, box_upper = new_lower, new_upper
+                logger.debug("metric tightening round %d over %d views: %.2f s of solvers, width ratios %s",
+                             rounds, len(views), seconds, np.round(shrink, 3))
                 state = Progress(1, min(root.lower_bound, best[0]), best[0], 1, time.perf_counter() - start)
                 tightening_history.append(state)
                 if progress is not None:
