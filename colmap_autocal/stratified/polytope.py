@@ -30,6 +30,8 @@ _MAX_BRUTE_FORCE_ROWS = 12
 # Relative widening of every bound on a_j, b_j, c_j, d: absorbs rounding in the
 # vertex computation so the bounds stay valid.
 _BOUND_MARGIN = 1e-11
+# Rows of the chiral inequalities per block of facet_rows' slack table (a few MB of it at a time).
+_SLACK_BLOCK_ROWS = 4096
 
 
 def _unit_rows(rows: np.ndarray) -> np.ndarray:
@@ -159,8 +161,13 @@ def facet_rows(rows: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.nda
         )
     hs = HalfspaceIntersection(np.hstack([-planes[:, :3], -planes[:, 3:]]), centre)
     vertices = hs.intersections
-    slack = vertices @ rows[:, :3].T + rows[:, 3]
-    active = np.sum(np.abs(slack) <= 1e-9 * scale, axis=0) >= 3
+    # The (vertices, rows) slack table by blocks of rows: whole, it is 788 x 81,000 at 1000 views,
+    # 0.5 GB and 4 s of page faults and memory traffic for 0.1 s of arithmetic.
+    active = np.zeros(len(rows), bool)
+    for start in range(0, len(rows), _SLACK_BLOCK_ROWS):
+        block = rows[start : start + _SLACK_BLOCK_ROWS]
+        slack = vertices @ block[:, :3].T + block[:, 3]
+        active[start : start + len(block)] = np.sum(np.abs(slack) <= 1e-9 * scale, axis=0) >= 3
     return rows[active]
 
 
