@@ -399,8 +399,9 @@ def projective_bundle_adjustment(
     lin = linearize(cameras, points)
     if not np.all(np.isfinite(lin.residuals)):
         raise AutocalError("the start of the projective bundle adjustment has points on a camera's principal plane")
-    cost = _cost(lin.residuals, robust_scale)
-    rms_initial = rms(lin.residuals)
+    residuals = lin.residuals
+    cost = _cost(residuals, robust_scale)
+    rms_initial = rms(residuals)
     damping, growth = 1e-4, 2.0
     iterations, message = 0, f"stopped after {max_iterations} iterations"
     while iterations < max_iterations:
@@ -471,14 +472,14 @@ def projective_bundle_adjustment(
             damping *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             growth = 2.0
             reduction = (cost - new_cost) / cost
-            cameras, points, cost = new_cameras, new_points, new_cost
-            lin = linearize(cameras, points)
+            cameras, points, cost, residuals = new_cameras, new_points, new_cost, new_residuals
             if reduction < ftol:
                 message = "relative cost reduction below ftol"
                 break
             if np.linalg.norm(step) < xtol * np.sqrt(m + n):
                 message = "step below xtol"
                 break
+            lin = linearize(cameras, points)  # only when the loop goes on: 0.5 s at 441 k observations
         else:
             damping *= growth
             growth *= 2.0
@@ -492,7 +493,7 @@ def projective_bundle_adjustment(
         cameras=cameras,
         points=points,
         rms_initial=rms_initial,
-        rms=rms(lin.residuals),
+        rms=rms(residuals),
         iterations=iterations,
         seconds=seconds,
         message=message,
