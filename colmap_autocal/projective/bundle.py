@@ -3,7 +3,10 @@
 Minimizes sum_ij ||x_ij - pi(P_i X_j)||^2 over cameras P_i (3x4) and homogeneous
 points X_j (4) by Levenberg-Marquardt with the points eliminated (Schur
 complement on 3x3 point blocks, Triggs et al. 2000), an analytic sparse Jacobian
-and Marquardt's diagonal scaling (the analogue of scipy's x_scale="jac").
+and Marquardt's diagonal scaling (the analogue of scipy's x_scale="jac"), each step
+corrected by geodesic acceleration (Transtrum & Sethna 2012, :mod:`colmap_autocal.projective.geodesic`):
+along the curved valley of a long orbit (1000 views, tracks of 3-8) the plain steps crept
+at a constant damping, 48 iterations against 19 with the correction, to the same cost.
 
 Why not scipy.optimize.least_squares: its sparse trust-region mode ("trf" with
 lsmr and jac_sparsity, x_scale="jac") reaches the same optimum but crawls near
@@ -49,13 +52,13 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
+from colmap_autocal.projective.geodesic import geodesic_acceleration
 from colmap_autocal.projective.schur import (
     CAMERA_DOF,
     POINT_DOF,
@@ -99,10 +102,6 @@ GAUGE_DAMPING = 1e-9
 # Cauchy scale in units of the noise sigma: 95 % asymptotic efficiency at the Gaussian
 # (Holland & Welsch 1977).
 CAUCHY_EFFICIENCY_SCALE = 2.3849
-# Geodesic acceleration (Transtrum & Sethna 2012): the finite-difference step h, relative to
-# the LM step, and the largest 2 ||a|| / ||v|| accepted (their recommended 0.1 and 0.75).
-GEODESIC_STEP = 0.1
-GEODESIC_MAX_RATIO = 0.75
 
 
 @dataclass(frozen=True)
@@ -268,44 +267,6 @@ def _gradient(Jc_free: np.ndarray, Jp: np.ndarray, r: np.ndarray, free: slice, f
     return g_cam, sum_by(np.einsum("kij,ki->kj", Jp, r), by_point, len(by_point[2]))
 
 
-def _geodesic_acceleration(
-    residuals_at: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
-    solve: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
-    r: np.ndarray,
-    Jc: np.ndarray,
-    Jp: np.ndarray,
-    velocity: tuple[np.ndarray, np.ndarray],
-    obs_image: np.ndarray,
-    obs_point: np.ndarray,
-    scale: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """The second-order correction a of the LM step v (Transtrum & Sethna 2012, eq. (14)-(16)).
-
-    a = -(J^T J + damping D)^-1 J^T r_vv, r_vv the residuals' second directional derivative
-    along v, by the finite difference (2 / h) ((r(h v) - r) / h - J v) (their eq. (18)); the
-    step is then v + a / 2, the second-order path along the curved valley.  ``solve`` applies
-    the damped system already factored for v, so a costs one residual evaluation and one
-    back-substitution.  Zero when 2 ||a|| / ||v|| (scaled by ``scale``, the square roots of the
-    normal equations' diagonal) exceeds GEODESIC_MAX_RATIO: the quadratic path is then no
-    better than the straight one.  r (k, 2), Jc (k, 2, 11), Jp (k, 2, 3) as in the normal
-    equations (weighted for the robust loss); ``residuals_at`` gives them at a chart step.
-    """
-    d_cam, d_pt = velocity
-    m = len(d_cam) // CAMERA_DOF + 1
-    full_cam = np.vstack([np.zeros((1, CAMERA_DOF)), d_cam.reshape(m - 1, CAMERA_DOF)])
-    Jv = np.einsum("kij,kj->ki", Jc, full_cam[obs_image]) + np.einsum("kij,kj->ki", Jp, d_pt[obs_point])
-    h = GEODESIC_STEP
-    r_vv = (2.0 / h) * ((residuals_at(h * d_cam, h * d_pt) - r) / h - Jv)
-    zero = np.zeros_like(d_cam), np.zeros_like(d_pt)
-    if not np.all(np.isfinite(r_vv)):
-        return zero
-    a_cam, a_pt = solve(*gradient(r_vv))
-    v_norm = np.linalg.norm(scale * np.concatenate([d_cam, d_pt.ravel()]))
-    a_norm = np.linalg.norm(scale * np.concatenate([a_cam, a_pt.ravel()]))
-    return (a_cam, a_pt) if 2.0 * a_norm <= GEODESIC_MAX_RATIO * v_norm else zero
-
-
 class _Linearization:
     """Residuals and Jacobian blocks at the centre of the current charts.
 
@@ -455,7 +416,7 @@ def projective_bundle_adjustment(
             r_moved = reprojection_residuals(*moved, obs_image, obs_point, obs_xy)
             return r_moved if robust_scale is None else r_moved * root_w[:, None]
 
-        accel_cam, accel_pt = _geodesic_acceleration(
+        accel_cam, accel_pt = geodesic_acceleration(
             weighted_residuals, lambda r_vv: _gradient(Jc[free], Jp, r_vv, free, free_rows, by_point), solve,
             r, Jc, Jp, (d_cam, d_pt), obs_image, obs_point, np.sqrt(np.concatenate([U_diag.ravel(), V_diag.ravel()])),
         )

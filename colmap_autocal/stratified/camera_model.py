@@ -32,6 +32,7 @@ import numpy as np
 import pycolmap
 import scipy.stats
 
+from colmap_autocal.projective.outliers import FLOAT32_ROUNDING
 from colmap_autocal.reprojection import model_reprojection_rms, model_residuals
 from colmap_autocal.stratified.uncertainty import CameraAdjustment, camera_adjustments
 
@@ -267,7 +268,12 @@ def final_bundle_adjustment(
     rss_free, _ = residual_sum_of_squares(model_residuals(free_model))
     dof = len(reconstruction.cameras) * (PARAMETER_COUNT[free.camera_model] - PARAMETER_COUNT[square.camera_model])
     dof_residual = num_residuals - free_fit_parameters(free_model)
-    statistic, p_value = nested_f_test(rss_square, rss_free, dof, dof_residual)
+    # A square fit that reproduces the observations to the rounding of float32 keypoints (COLMAP's)
+    # leaves the free one nothing to explain: F would be a ratio of rounding errors (noise-free
+    # scenes: F = 0 or 29 by the last bits of the start).
+    size = max(max(c.width, c.height) for c in reconstruction.cameras.values())
+    exact = rss_square <= num_residuals * (FLOAT32_ROUNDING * size) ** 2
+    statistic, p_value = (0.0, 1.0) if exact else nested_f_test(rss_square, rss_free, dof, dof_residual)
     # A square fit with a non-finite RSS failed (the test cannot prefer it): measured on an orbit, in the input's frame.
     failed = not np.isfinite(rss_square) and np.isfinite(rss_free)
     chosen = "free" if p_value < TEST_LEVEL or failed else "square"
