@@ -260,10 +260,13 @@ def _moved(cameras: np.ndarray, points: np.ndarray, lin: _Linearization, d_cam: 
     return new_cameras, _retract(points, lin.pt_bases, d_pt)
 
 
-def _gradient(Jc_free: np.ndarray, Jp: np.ndarray, r: np.ndarray, free: slice, free_rows: np.ndarray,
+def _gradient(Jc: np.ndarray, Jp: np.ndarray, r: np.ndarray, camera_rows: np.ndarray,
               by_point: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """J^T r: cameras 1.. (11 (m-1),) and points (n, 3), for residuals r (k, 2) sorted by camera."""
-    g_cam = sum_rows(np.einsum("kij,ki->kj", Jc_free, r[free]), free_rows)
+    """J^T r: cameras 1.. (11 (m-1),) and points (n, 3), for residuals r (k, 2) sorted by camera.
+
+    ``camera_rows`` (m,): camera c + 1's observations at camera_rows[c]:camera_rows[c + 1].
+    """
+    g_cam = sum_rows(np.einsum("kij,ki->kj", Jc, r), camera_rows)
     return g_cam, sum_by(np.einsum("kij,ki->kj", Jp, r), by_point, len(by_point[2]))
 
 
@@ -417,7 +420,7 @@ def projective_bundle_adjustment(
             return r_moved if robust_scale is None else r_moved * root_w[:, None]
 
         accel_cam, accel_pt = geodesic_acceleration(
-            weighted_residuals, lambda r_vv: _gradient(Jc[free], Jp, r_vv, free, free_rows, by_point), solve,
+            weighted_residuals, lambda r_vv: _gradient(Jc, Jp, r_vv, rows[1:], by_point), solve,
             r, Jc, Jp, (d_cam, d_pt), obs_image, obs_point, np.sqrt(np.concatenate([U_diag.ravel(), V_diag.ravel()])),
         )
         new_cameras, new_points = _moved(cameras, points, lin, d_cam + 0.5 * accel_cam, d_pt + 0.5 * accel_pt)
