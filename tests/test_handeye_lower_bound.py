@@ -11,14 +11,11 @@ from colmap_autocal.handeye.search import solve_branch_and_bound
 from colmap_autocal.testing.handeye_scenes import ball_scene, eye_in_hand_scene
 
 
-def test_targets_halve_then_quarter_the_gap_and_end_at_the_tolerance():
+def test_targets_are_half_the_residual_then_the_tolerance():
     assert next_target(0.0, 1.0, 0.01) == pytest.approx(0.5)
-    assert next_target(0.5, 1.0, 0.01) == pytest.approx(0.625)
-    assert next_target(0.97, 1.0, 0.05) == pytest.approx(0.95)  # never above residual - tolerance
-    lower, steps = 0.0, 0
-    while 1.0 - lower > 0.01 and steps < 100:
-        lower, steps = next_target(lower, 1.0, 0.01), steps + 1
-    assert lower == pytest.approx(0.99) and 1.0 - lower <= 0.01 and steps < 20
+    assert next_target(0.5, 1.0, 0.01) == pytest.approx(0.99)
+    assert 1.0 - next_target(0.5, 1.0, 0.01) <= 0.01  # inside the tolerance despite rounding
+    assert next_target(0.0, 1.0, 0.6) == pytest.approx(0.4)  # never above residual - tolerance
 
 
 @pytest.mark.parametrize("fov_level", [0, 5])  # 119 and 31 degrees

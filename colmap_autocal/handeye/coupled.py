@@ -40,7 +40,7 @@ import numpy as np
 
 from colmap_autocal.handeye.first_order import pyramid_axis, pyramid_faces, remainder_bound
 from colmap_autocal.handeye.geometry import cube_rotation_radius
-from colmap_autocal.handeye.lp import solve_max_margin
+from colmap_autocal.handeye.lp import extend_max_margin, solve_max_margin
 
 COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
@@ -330,9 +330,19 @@ def _row_generation(
         slack = coupled.rows @ x - coupled.rhs
         if round_ and np.min(slack) >= -tolerance:
             break  # x meets every row
-        active[np.argsort(np.where(active, np.inf, slack))[:ADD_ROWS]] = True
-        idx = np.flatnonzero(active)
-        mu, x, own = solve_coupled_lp(highs, np.vstack([base, coupled.rows[idx]]), np.concatenate([base_rhs, coupled.rhs[idx]]), r)
+        added = np.argsort(np.where(active, np.inf, slack))[:ADD_ROWS]
+        if round_:
+            # The rounds after the first add their rows to the last LP and resume from its basis.
+            added = added[~active[added]]
+            if len(added) == 0:
+                break
+            mu, x, own = extend_max_margin(highs, coupled.rows[added], coupled.rhs[added])
+        else:
+            active[added] = True
+            idx = np.flatnonzero(active)
+            mu, x, own = solve_coupled_lp(highs, np.vstack([base, coupled.rows[idx]]),
+                                          np.concatenate([base_rhs, coupled.rhs[idx]]), r)
+        active[added] = True
         lps, own_total = lps + 1, own_total + own
         if not math.isfinite(mu) or mu < -tolerance:
             break

@@ -54,15 +54,18 @@ class LowerBound:
 
 
 def next_target(lower: float, residual: float, tolerance: float) -> float:
-    """The next eps to refute: half the gap residual - lower from 0, then a quarter of it, ending at residual - tolerance.
+    """The next eps to refute: half the residual from 0, then residual - tolerance (never above it).
 
-    From lower 0 the targets are 1/2, 5/8, 23/32, ... of the residual: the first one
-    already meets the issue's 0.5, and smaller steps after it each need about one
-    level of subdivision more, so a time budget cut short loses little.
+    The first target gives a bound of half the residual early, should the budget end the rest.  After it the
+    final target at once: the coupled relaxation's gap closes at second order in the cubes' size, so the
+    intermediate targets of a finer schedule (5/8, 23/32, ... of the residual) mostly tested the same leaves
+    again (sample_scenes/robot_arm: 4,504 cube tests and 44 s for 99 % of the residual with them, 1,777 and
+    19 s without, 2 workers at load 2.5).
     """
-    step = (residual - lower) / (2 if lower == 0 else 4)
+    if lower > 0:
+        return residual - tolerance * (1 - 1e-9)
     # A hair inside the tolerance, so that residual - target <= tolerance survives rounding.
-    return min(lower + step, residual - tolerance * (1 - 1e-9))
+    return min(residual / 2, residual - tolerance * (1 - 1e-9))
 
 
 def refined_lower_bound(

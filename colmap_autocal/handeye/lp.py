@@ -74,9 +74,33 @@ def solve_max_margin(
         np.tile(np.arange(f, dtype=np.int32), cols), np.concatenate([np.ascontiguousarray(rows.T).ravel(), np.full(f, -1.0)]),
         np.zeros(cols, dtype=np.int32),
     )
+    if status == highspy.HighsStatus.kError:
+        return math.inf, np.zeros(n), 0.0
+    return _run_margin(highs, n)
+
+
+def extend_max_margin(highs: highspy.Highs, rows: np.ndarray, rhs: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """Adds rows x - mu >= rhs (F, N) to the LP of the last :func:`solve_max_margin` on ``highs`` and solves again.
+
+    HiGHS keeps the last basis (the new rows enter with basic slacks), so the dual simplex resumes from it
+    instead of starting over: the rounds of a row generation (coupled.py) cost a few pivots each.
+    Returns what :func:`solve_max_margin` returns.
+    """
+    f, n = rows.shape
+    values = np.column_stack([rows, -np.ones(f)]).ravel()
+    status = highs.addRows(f, np.ascontiguousarray(rhs, float), np.full(f, highspy.kHighsInf), f * (n + 1),
+                           np.arange(0, f * (n + 1), n + 1, dtype=np.int32),
+                           np.tile(np.arange(n + 1, dtype=np.int32), f), values)
+    if status == highspy.HighsStatus.kError:
+        return math.inf, np.zeros(n), 0.0
+    return _run_margin(highs, n)
+
+
+def _run_margin(highs: highspy.Highs, n: int) -> tuple[float, np.ndarray, float]:
+    """Solves the margin LP passed to ``highs`` (N columns and mu): (mu, x (N,), HiGHS seconds), mu inf on failure."""
     # CPU time of this thread: on a shared machine HiGHS's own (wall) run time counts other processes too.
     before = time.thread_time()
-    if status == highspy.HighsStatus.kError or highs.run() == highspy.HighsStatus.kError:
+    if highs.run() == highspy.HighsStatus.kError:
         return math.inf, np.zeros(n), time.thread_time() - before
     own = time.thread_time() - before
     if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:

@@ -33,6 +33,7 @@ from threadpoolctl import threadpool_limits
 
 from colmap_autocal.errors import AutocalError
 from colmap_autocal.handeye.algorithms import MAX_CONSTRAINTS, FeasibilityProblem, NodeOutcome
+from colmap_autocal.handeye.axis_sets import AxisSets
 from colmap_autocal.handeye.geometry import (
     cube_meets_ball,
     rotation_from_vector,
@@ -59,6 +60,7 @@ SIGMA_MIN = 5e-4  # half-side; the paper's stopping criterion 2 sigma_min = 0.00
 # (1 + ||beta_i|| / sin phi), often larger than the residual itself.
 GAP_ABS_TOL = 1e-6
 GAP_REL_TOL = 1e-2
+AXIS_YIELD = 0.01  # share of a level's cubes the axis sets must refute to be used at the next level (speed only)
 LOWER_BOUND_MIN_SECONDS = 5.0  # wall time the lower bound may always take (search.py, lower_bound.py)
 
 
@@ -73,6 +75,8 @@ class LevelStats:
     pretest_rejected: int
     eps_after: float
     seconds: float = 0.0  # wall time of the level
+    axis_rejected: int = 0  # cubes of the level refuted by the motions' axis sets (axis_sets.py), not in ``cubes``
+    axis_seconds: float = 0.0  # wall time of the axis sets at this level (in ``seconds``)
 
 
 @dataclass(frozen=True)
@@ -131,6 +135,9 @@ class HandEyeResult:
     lower_bound_lps: int = 0  # LPs of the lower bound (not in lps)
     gap_tolerance_rad: float = GAP_ABS_TOL  # the certificate's tolerance on gap_rad (certificate_tolerance)
     stop_reason: str = ""  # one sentence: what stopped the search, the gap and whether it closed
+    axis_rejected: int = 0  # cubes refuted by the axis sets before any LP (not in nodes)
+    axis_cell_tests: int = 0  # cells of the axis sets tested (axis_sets.py)
+    axis_seconds: float = 0.0  # wall time of the axis sets (in seconds)
 
     @property
     def gap_rad(self) -> float:
@@ -207,6 +214,7 @@ def solve_branch_and_bound(
     coupled: bool = True,
     dilated: bool = True,
     common_turn: bool = False,
+    axis_sets: bool = True,
     progress: Callable[[SearchProgress], None] | None = None,
 ) -> HandEyeResult:
     """Algorithm 3 from the start ``initial`` (a cam_from_gripper, e.g. the best OpenCV baseline).
@@ -221,7 +229,8 @@ def solve_branch_and_bound(
     first-order LP of first_order.py, ``coupled`` False without coupled.py's, ``screen`` False without the
     screening test (algorithms.py), ``dilated`` False without the turned pyramids of dilated.py, ``common_turn``
     True with coupled.py's LP on the cones of those (one turn for all motions; off by default: about even in
-    time on the coarse cubes, and its lower-bound steps can overrun their budget): all for comparison.
+    time on the coarse cubes, and its lower-bound steps can overrun their budget), ``axis_sets`` False without the
+    test of whole levels by the motions' axis sets (axis_sets.py): all for comparison.
     ``progress`` (if given) is called with a :class:`SearchProgress` after each batch of cubes.
     """
     sigma_min, workers = check_search_options(sigma_min, workers, max_seconds)
@@ -257,8 +266,18 @@ def solve_branch_and_bound(
     levels: list[LevelStats] = []
     survivors = centers
     tester = Tester(problem, workers)
+    axes = AxisSets(problem, max_constraints) if axis_sets else None
+    axis_rejected, productive = 0, False
     try:
         while True:
+            level_start = time.perf_counter()
+            level_axis_rejected, axis_seconds = 0, 0.0
+            if axes is not None and axes.active:
+                before = axes.seconds
+                keep = axes.prune(centers, sigma, state["eps"])
+                level_axis_rejected, axis_seconds = int(np.count_nonzero(~keep)), axes.seconds - before
+                axis_rejected += level_axis_rejected
+                centers, hints = centers[keep], hints[keep]
             feasible = np.zeros(len(centers), bool)
             solutions = hints.copy()  # each cube's t' and t' box for its children (outcome.hint_of)
             level_lps = level_pre = level_done = 0
@@ -286,16 +305,21 @@ def solve_branch_and_bound(
                                                sigma_min),
                         max_seconds))
 
-            level_start = time.perf_counter()
             tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
             limit = over_limit()
             levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"],
-                                     time.perf_counter() - level_start))
-            logger.info("sigma %.3g: %d cubes, %d feasible, %d LPs, eps_min %.6g",
-                        sigma, len(centers), feasible.sum(), level_lps, state["eps"])
+                                     time.perf_counter() - level_start, level_axis_rejected, axis_seconds))
+            logger.info("sigma %.3g: %d cubes (%d more refuted by the axis sets), %d feasible, %d LPs, eps_min %.6g",
+                        sigma, len(centers), level_axis_rejected, feasible.sum(), level_lps, state["eps"])
             if limit is not None:
                 stopped_by = limit
                 break
+            if axes is not None and axes.active:
+                # Speed only (fewer tests are never invalid): once the axis sets have refuted a share AXIS_YIELD of a
+                # level, a level where they refute less ends them (their cells would be refined for nothing).
+                enough = level_axis_rejected >= AXIS_YIELD * (len(centers) + level_axis_rejected)
+                axes.active = enough or not productive
+                productive |= enough
             survivors = centers[feasible]
             # Children are first tried with their parent's t', else with the incumbent's.
             known = solutions[feasible]
@@ -358,6 +382,9 @@ def solve_branch_and_bound(
         lower_bound_lps=bound_lps,
         gap_tolerance_rad=certificate_tolerance(residual),
         stop_reason=stop_reason,
+        axis_rejected=axis_rejected,
+        axis_cell_tests=0 if axes is None else axes.cell_tests,
+        axis_seconds=0.0 if axes is None else axes.seconds,
     )
 
 
