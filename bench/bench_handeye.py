@@ -246,6 +246,9 @@ def timing(args) -> None:
         ("  of which lower bound (wall)", lambda r, w, c: f"{getattr(r, 'lower_bound_seconds', float('nan')):.1f}"),
         ("certified", lambda r, w, c: f"{r.certified} ({r.stopped_by})"),
         ("nodes (cubes tested)", lambda r, w, c: f"{r.nodes}"),
+        ("cubes refuted by the axis sets", lambda r, w, c: f"{getattr(r, 'axis_rejected', '-')}"),
+        ("  their cells tested / wall s", lambda r, w, c: f"{getattr(r, 'axis_cell_tests', '-')} / "
+                                                           f"{getattr(r, 'axis_seconds', float('nan')):.1f}"),
         ("LPs (search)", lambda r, w, c: f"{r.lps}"),
         ("LPs (lower bound)", lambda r, w, c: f"{getattr(r, 'lower_bound_lps', 'not counted')}"),
         ("ms per LP (build + solve) *", lambda r, w, c: f"{1e3 * r.lp_seconds / max(r.lps, 1):.3f}"),
@@ -281,14 +284,15 @@ def timing(args) -> None:
               f"speed-up {runs['before'][1] / runs['after'][1]:.2f} (wall), {runs['before'][2] / runs['after'][2]:.2f} (CPU)")
     levels = {name: {f"{level.sigma:.2e}": level for level in run[0].levels} for name, run in runs.items()}
     sigmas = sorted({s for by_sigma in levels.values() for s in by_sigma}, key=float, reverse=True)
-    print("per level: cubes / feasible / LPs / rejected before an LP / wall s" + (" (before | after)" if len(runs) > 1 else ""))
+    print("per level: cubes / feasible / LPs / rejected before an LP / refuted by the axis sets / wall s"
+          + (" (before | after)" if len(runs) > 1 else ""))
     for sigma in sigmas:
         cells = []
         for by_sigma in levels.values():
             level = by_sigma.get(sigma)
             cells.append("-" if level is None else f"{level.cubes:>6} {level.feasible:>6} {level.lps:>6} {level.pretest_rejected:>6}"
-                         f" {getattr(level, 'seconds', float('nan')):>6.1f}")
-        print(f"  sigma {sigma}: " + " | ".join(f"{cell:>34}" for cell in cells))
+                         f" {getattr(level, 'axis_rejected', 0):>6} {getattr(level, 'seconds', float('nan')):>6.1f}")
+        print(f"  sigma {sigma}: " + " | ".join(f"{cell:>41}" for cell in cells))
 
 
 def _motion_errors(scene, data) -> tuple[float, float]:

@@ -104,7 +104,8 @@ class FeasibilityProblem:
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
             # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
             # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False,
+            sc = bool(__import__("os").environ.get("SCREENCOUPLED"))
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=sc, screen=False, coupled=sc,
                                              dilated=dilated, common_turn=common_turn)
             self.dilated = False
 
@@ -130,6 +131,14 @@ class FeasibilityProblem:
         if self._highs is None:
             self._highs = margin_lp_highs()
         return self._highs
+
+    def highs(self) -> highspy.Highs:
+        """This process's HiGHS instance for the margin LPs (axis_sets.py)."""
+        return self._highs_of()
+
+    def motion_bearings(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Motion i's bearings u, v (3, m), components first, and its cross_map (9, 3m) (geometry.cross_map)."""
+        return self._u_t[i], self._v_t[i], self._cross_maps[i]
 
     def test(self, center: np.ndarray, sigma: float, eps: float, hint: np.ndarray | None = None) -> NodeOutcome:
         """Algorithm 2 for one cube of half-side sigma around ``center`` at eps_min = eps."""

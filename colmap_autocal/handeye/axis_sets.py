@@ -29,15 +29,15 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
-import highspy
 import numpy as np
 from scipy.spatial import cKDTree
 
 from colmap_autocal.handeye.algorithm1 import select_constraints
 from colmap_autocal.handeye.geometry import cube_rotation_radius, rotation_from_vector
-from colmap_autocal.handeye.lp import margin_lp_highs, solve_max_margin
+from colmap_autocal.handeye.lp import solve_max_margin
 
 logger = logging.getLogger(__name__)
 
@@ -80,18 +80,18 @@ def axis_turn(theta: float, rho: np.ndarray | float) -> np.ndarray:
     return 4.0 * np.arcsin(np.clip(math.sin(theta / 2) * np.sin(np.minimum(rho, np.pi) / 2), 0.0, 1.0))
 
 
-def cells_feasible(
-    highs: highspy.Highs, theta: float, centers: np.ndarray, radius: np.ndarray, u_t: np.ndarray, v_t: np.ndarray,
-    cross_map: np.ndarray, eps: float, max_constraints: int,
-) -> np.ndarray:
+def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray, eps: float,
+                   max_constraints: int) -> np.ndarray:
     """Whether each cell (centres (N, 3), radii (N,)) may hold an axis of A(eps) of one motion: (N,) bool.
 
-    u_t, v_t (3, m) the motion's bearings, components first, and cross_map (9, 3m) (geometry.cross_map).
-    False is proven (Algorithm 1's pre-tests or an infeasible LP); True is undecided.
+    ``problem`` is the FeasibilityProblem whose correspondences are tested (its screening subset where it has
+    one: :func:`axis_problem`).  False is proven (Algorithm 1's pre-tests or an infeasible LP); True is undecided.
     """
     keep = np.ones(len(centers), bool)
     if len(centers) == 0:
         return keep
+    theta = float(problem.beta[motion])
+    u_t, v_t, cross_map = problem.motion_bearings(motion)
     psi = float(np.max(axis_turn(theta, radius)))
     r_a = rotation_from_vector(centers * theta).reshape(-1, 3, 3)
     infeasible, normals, use, _, cone = select_constraints(r_a, u_t, v_t, cross_map, 0.0, eps, psi, max_constraints)
@@ -99,6 +99,7 @@ def cells_feasible(
     if normals is None or cone is None:
         return keep
     axis, cos_rho = cone
+    highs = problem.highs()
     for k in np.flatnonzero(keep & np.any(use, axis=1) & (cos_rho > 0)):
         # Every direction the kept pyramids leave is within rho < pi/2 of m, so m . t = 1 loses none.
         m = axis[k] / np.linalg.norm(axis[k])
@@ -112,10 +113,22 @@ def cells_feasible(
     return keep
 
 
+def axis_problem(problem):
+    """The FeasibilityProblem the cells are tested on: the screening subset where there is one (algorithms.py).
+
+    Fewer rows are a relaxation too, and a cell's test costs in proportion to the correspondences.
+    """
+    return problem if problem.screen is None else problem.screen
+
+
+CellTest = Callable[[int, np.ndarray, np.ndarray, float], np.ndarray]  # (motion, centres, radii, eps) -> may hold
+
+
 @dataclass
 class _MotionCells:
     """The live cells of one motion: all of half-side ``half`` on their face."""
 
+    motion: int
     theta: float
     axis_b: np.ndarray  # (3,) unit axis b of R_B
     face: np.ndarray  # (N,)
@@ -131,25 +144,24 @@ class AxisSets:
     Lives in the search's process; :meth:`prune` is called once per level, before the cubes go to the workers.
     """
 
-    def __init__(self, problem, max_constraints: int) -> None:
-        # Where the problem has a screening subset (algorithms.py), the cells are tested on it: fewer rows are a
-        # relaxation too, and the cells' test costs in proportion to the correspondences.
-        self._problem = problem if problem.screen is None else problem.screen
-        self._max_constraints = max_constraints
-        self._highs = margin_lp_highs()
-        self._motions: list[tuple[int, _MotionCells]] = []
+    def __init__(self, problem, test_cells: CellTest) -> None:
+        """``problem`` the search's FeasibilityProblem, ``test_cells`` :func:`cells_feasible` of its
+        :func:`axis_problem` (pool.Tester.test_cells runs it in the workers)."""
+        problem = axis_problem(problem)
+        self._test_cells = test_cells
+        self._motions: list[_MotionCells] = []
         self.cell_tests = 0
         self.seconds = 0.0  # wall time in prune
         self.active = True  # False once they stop paying (search.py): prune then keeps every cube
-        for i, rotation_b in enumerate(self._problem.rotation_b):
-            theta = float(self._problem.beta[i])
-            if theta < MIN_ANGLE or self._problem.bounds[i + 1] - self._problem.bounds[i] < 2:
+        for i, rotation_b in enumerate(problem.rotation_b):
+            theta = float(problem.beta[i])
+            if theta < MIN_ANGLE or problem.bounds[i + 1] - problem.bounds[i] < 2:
                 continue
             face, xy = np.arange(6), np.zeros((6, 2))
             centers, radius = cell_geometry(face, xy, 1.0)
-            self._motions.append((i, _MotionCells(theta, unit_axis(rotation_b), face, xy, 1.0, centers, radius)))
+            self._motions.append(_MotionCells(i, theta, unit_axis(rotation_b), face, xy, 1.0, centers, radius))
         # The motions with the largest rotations first: their axes move most with R_X, so they refute most.
-        self._motions.sort(key=lambda item: -item[1].theta)
+        self._motions.sort(key=lambda cells: -cells.theta)
 
     def prune(self, centers: np.ndarray, sigma: float, eps: float) -> np.ndarray:
         """Which cubes (centres (K, 3) rotation vectors, half-side sigma) may hold a residual <= eps: (K,) bool."""
@@ -159,12 +171,12 @@ class AxisSets:
         start = time.perf_counter()
         r = cube_rotation_radius(sigma)
         rotation_c = rotation_from_vector(centers).reshape(-1, 3, 3)
-        for i, cells in self._motions:
+        for cells in self._motions:
             idx = np.flatnonzero(alive)
             if len(idx) == 0:
                 break
             caps = rotation_c[idx] @ cells.axis_b
-            self._refine(i, cells, caps, r, eps)
+            self._refine(cells, caps, r, eps)
             if len(cells.centers) == 0:
                 alive[:] = False
                 break
@@ -174,10 +186,8 @@ class AxisSets:
         self.seconds += time.perf_counter() - start
         return alive
 
-    def _refine(self, i: int, cells: _MotionCells, caps: np.ndarray, r: float, eps: float) -> None:
+    def _refine(self, cells: _MotionCells, caps: np.ndarray, r: float, eps: float) -> None:
         """Keeps the cells that meet a cap (radius r around ``caps`` (K, 3)), split until their radius is <= r / 2."""
-        problem = self._problem
-        u_t, v_t, cross = problem._u_t[i], problem._v_t[i], problem._cross_maps[i]
         tree = cKDTree(caps)
         while True:
             reach = 2.0 * np.sin(np.minimum((r + cells.radius) / 2.0, np.pi / 2))  # chord of r + rho
@@ -189,8 +199,7 @@ class AxisSets:
             cells.xy = np.concatenate([cells.xy + half * corner for corner in _CORNERS])
             cells.half = half
             cells.centers, cells.radius = cell_geometry(cells.face, cells.xy, half)
-            feasible = cells_feasible(self._highs, cells.theta, cells.centers, cells.radius, u_t, v_t, cross, eps,
-                                      self._max_constraints)
+            feasible = self._test_cells(cells.motion, cells.centers, cells.radius, eps)
             self.cell_tests += len(feasible)
             self._keep(cells, feasible)
 

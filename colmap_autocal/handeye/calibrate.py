@@ -48,9 +48,9 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_SECONDS = 300.0  # the search's time limit, as the scene run's handeye_max_seconds
 # The scene run's limit on the paper's search when the motion certificate holds: the recommended X can rest on
-# that certificate, and on narrow lenses and planar targets the paper's search does not certify within minutes
-# (its lower bound stays 0: docs/design.md 5.5), so waiting for it would only delay the answer.
-RUN_SEARCH_BUDGET_SECONDS = 10.0
+# that certificate, so a search that has not certified in a minute (issue 10's target on narrow lenses and planar
+# targets, met with the axis sets: docs/design.md 5.5) would only delay the answer.
+RUN_SEARCH_BUDGET_SECONDS = 60.0
 
 
 def match_log_to_model(

@@ -22,8 +22,10 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from colmap_autocal.handeye.algorithms import FeasibilityProblem, NodeOutcome
+from colmap_autocal.handeye.axis_sets import axis_problem, cells_feasible
 
 MAX_BATCH = 256  # cubes per vectorized feasibility call (larger batches amortize numpy's per-call cost)
+MIN_CELL_BATCH = 128  # axis-set cells per worker call (smaller ones cost more to send than to test)
 
 _WORKER_PROBLEM: FeasibilityProblem | None = None
 
@@ -66,6 +68,12 @@ def _run_batch(
     return problem.test_batch(centers, sigma, eps, hints)
 
 
+def _run_cells(motion: int, centers: np.ndarray, radius: np.ndarray, eps: float, max_constraints: int,
+               problem: FeasibilityProblem | None = None) -> np.ndarray:
+    problem = problem if problem is not None else _WORKER_PROBLEM
+    return cells_feasible(axis_problem(problem), motion, centers, radius, eps, max_constraints)
+
+
 class Tester:
     """Runs batches of feasibility tests in-process (workers=1) or in a process pool."""
 
@@ -82,6 +90,17 @@ class Tester:
             self.pool = ProcessPoolExecutor(
                 max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(problem, parent)
             )
+
+    def test_cells(self, motion: int, centers: np.ndarray, radius: np.ndarray, eps: float,
+                   max_constraints: int) -> np.ndarray:
+        """axis_sets.cells_feasible of motion ``motion`` for cells (centres (N, 3), radii (N,)), split over the workers."""
+        n = len(centers)
+        if self.pool is None or n < 2 * MIN_CELL_BATCH:
+            return _run_cells(motion, centers, radius, eps, max_constraints, self.problem)
+        chunk = max(MIN_CELL_BATCH, math.ceil(n / (2 * self.workers)))
+        futures = [self.pool.submit(_run_cells, motion, centers[a : a + chunk], radius[a : a + chunk], eps, max_constraints)
+                   for a in range(0, n, chunk)]
+        return np.concatenate([future.result() for future in futures])
 
     def close(self) -> None:
         if self.pool is not None:

@@ -266,7 +266,9 @@ def solve_branch_and_bound(
     levels: list[LevelStats] = []
     survivors = centers
     tester = Tester(problem, workers)
-    axes = AxisSets(problem, max_constraints) if axis_sets else None
+    axes = None
+    if axis_sets:
+        axes = AxisSets(problem, lambda i, centers, radius, eps: tester.test_cells(i, centers, radius, eps, max_constraints))
     axis_rejected, productive = 0, False
     try:
         while True:
