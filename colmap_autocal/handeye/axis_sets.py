@@ -99,15 +99,18 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
     if normals is None or cone is None:
         return keep
     axis, cos_rho = cone
+    pending = keep & np.any(use, axis=1) & (cos_rho > 0)
+    # Every direction the kept pyramids leave is within rho < pi/2 of m, so m . t = 1 loses none: t = m + E p.
+    idx = np.flatnonzero(pending)
+    m = axis[idx] / np.linalg.norm(axis[idx], axis=1, keepdims=True)
+    e1 = np.cross(m, np.where((np.abs(m[:, 0]) < 0.9)[:, None], (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)))
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    tangent = np.stack([e1, np.cross(m, e1)], axis=2)  # (K, 3, 2)
+    rows = np.einsum("kfc,kcj->kfj", normals[idx], tangent)
+    rhs = -np.einsum("kfc,kc->kf", normals[idx], m)
     highs = problem.highs()
-    for k in np.flatnonzero(keep & np.any(use, axis=1) & (cos_rho > 0)):
-        # Every direction the kept pyramids leave is within rho < pi/2 of m, so m . t = 1 loses none.
-        m = axis[k] / np.linalg.norm(axis[k])
-        e1 = np.cross(m, (1.0, 0.0, 0.0) if abs(m[0]) < 0.9 else (0.0, 1.0, 0.0))
-        e1 /= np.linalg.norm(e1)
-        tangent = np.stack([e1, np.cross(m, e1)], axis=1)
-        rows = normals[k][use[k]]
-        margin, _, _ = solve_max_margin(highs, rows @ tangent, -(rows @ m))
+    for n, k in enumerate(idx):
+        margin, _, _ = solve_max_margin(highs, rows[n][use[k]], rhs[n][use[k]])
         if margin < -LP_TOLERANCE:
             keep[k] = False
     return keep
@@ -121,7 +124,7 @@ def axis_problem(problem):
     return problem if problem.screen is None else problem.screen
 
 
-CellTest = Callable[[int, np.ndarray, np.ndarray, float], np.ndarray]  # (motion, centres, radii, eps) -> may hold
+CellTest = Callable[[int, np.ndarray, np.ndarray, float], np.ndarray]  # cells_feasible (motion, centres, radii, eps)
 
 
 @dataclass
