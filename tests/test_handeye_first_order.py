@@ -60,7 +60,7 @@ def test_pyramid_axis_bounds_every_direction_of_the_pyramid():
 def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
     """Problem 5 with the first-order LP never rejects a cube that holds (R, t') at eps = its residual."""
     data, truth = case()
-    problem = FeasibilityProblem(data)
+    problem = FeasibilityProblem(data, coupled=False)  # the first-order LP runs without the coupled one
     rng = np.random.default_rng(9)
     alpha = vector_from_rotation(truth[:3, :3])
     t_true = -truth[:3, :3].T @ truth[:3, 3] / problem.unit
@@ -87,6 +87,6 @@ def test_first_order_prunes_where_problem_5_cannot():
     alpha = vector_from_rotation(truth[:3, :3])
     centers = alpha + np.random.default_rng(1).uniform(-3e-3, 3e-3, (8, 3))
     alone = FeasibilityProblem(data, first_order=False, dilated=False).test_batch(centers, 3e-3, eps)
-    both = FeasibilityProblem(data).test_batch(centers, 3e-3, eps)
+    both = FeasibilityProblem(data, coupled=False).test_batch(centers, 3e-3, eps)
     assert all(o.feasible for o in alone)
     assert not any(o.feasible for o in both)

@@ -12,7 +12,7 @@ of D can have a residual below eps_min (Algorithm 2):
 * The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the LP of
   coupled.py (ours: one rotation turn d for every motion, W = d t'^T lifted and bounded by its
   McCormick envelope and by cones around each motion's translation, bands closed at second order
-  near the optimum), then to the first-order LP of first_order.py (ours: each motion its own
+  near the optimum), or, without it (coupled=False), to the first-order LP of first_order.py (ours: each motion its own
   perturbation; bands widened by second-order terms only, once a pyramid of Sect. 5.2 localizes a
   motion's t_A).  Then dilated.py's rows (Algorithm 1 again for the true t_A, without the turn of
   t_A in its bands, then that turn once per motion; ours, for coarse cubes; on the screening subset
@@ -262,7 +262,7 @@ class FeasibilityProblem:
         return outcomes
 
     def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, hint, outcomes, stats, found) -> None:
-        """coupled.py's LP (with the box of ``hint`` when it holds at eps), then first_order.py's, of cube k."""
+        """coupled.py's LP (with the box of ``hint`` when it holds at eps), or first_order.py's without it, of cube k."""
         start = time.thread_time()
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
         args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
@@ -273,7 +273,9 @@ class FeasibilityProblem:
             known = hint[3:9] if np.all(np.isfinite(hint[3:])) and hint[9] >= eps else None
             feasible, t_prime, lps[1], own, box = coupled_test(*args, t_of(), LP_TOLERANCE, known)
             found[k] = t_prime if t_prime is not None and not np.all(np.isfinite(found[k])) else found[k]
-        if feasible:
+        if feasible and not self.coupled:
+            # After the coupled LP the first-order LP refuted no cube on the timing task, the planar case or
+            # sample_scenes/robot_arm (the same cube counts, 6-25 % of the CPU): it runs only without it.
             feasible, t_prime, lps[0], own_first = first_order_test(*args, t_of(), LP_TOLERANCE, self.beta)
             own += own_first
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
