@@ -12,7 +12,7 @@ of D can have a residual below eps_min (Algorithm 2):
 * The LP of Problem 5 (lp.py) over t' decides feasibility; a cube it keeps goes to the LP of
   coupled.py (ours: one rotation turn d for every motion, W = d t'^T lifted and bounded by its
   McCormick envelope and by cones around each motion's translation, bands closed at second order
-  near the optimum), then to the first-order LP of first_order.py (ours: each motion its own
+  near the optimum), or, without it (coupled=False), to the first-order LP of first_order.py (ours: each motion its own
   perturbation; bands widened by second-order terms only, once a pyramid of Sect. 5.2 localizes a
   motion's t_A).  Then dilated.py's rows (Algorithm 1 again for the true t_A, without the turn of
   t_A in its bands, then that turn once per motion; ours, for coarse cubes; on the screening subset
@@ -104,7 +104,8 @@ class FeasibilityProblem:
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
             # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
             # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False,
+            sc = bool(__import__("os").environ.get("SCREENCOUPLED"))
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=sc, screen=False, coupled=sc,
                                              dilated=dilated, common_turn=common_turn)
             self.dilated = False
 
@@ -130,6 +131,14 @@ class FeasibilityProblem:
         if self._highs is None:
             self._highs = margin_lp_highs()
         return self._highs
+
+    def highs(self) -> highspy.Highs:
+        """This process's HiGHS instance for the margin LPs (axis_sets.py)."""
+        return self._highs_of()
+
+    def motion_bearings(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Motion i's bearings u, v (3, m), components first, and its cross_map (9, 3m) (geometry.cross_map)."""
+        return self._u_t[i], self._v_t[i], self._cross_maps[i]
 
     def test(self, center: np.ndarray, sigma: float, eps: float, hint: np.ndarray | None = None) -> NodeOutcome:
         """Algorithm 2 for one cube of half-side sigma around ``center`` at eps_min = eps."""
@@ -253,7 +262,7 @@ class FeasibilityProblem:
         return outcomes
 
     def _relaxations(self, k, r_a, g, h, pyramids, eps, sigma, rows, rhs, hint, outcomes, stats, found) -> None:
-        """coupled.py's LP (with the box of ``hint`` when it holds at eps), then first_order.py's, of cube k."""
+        """coupled.py's LP (with the box of ``hint`` when it holds at eps), or first_order.py's without it, of cube k."""
         start = time.thread_time()
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
         args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
@@ -264,7 +273,9 @@ class FeasibilityProblem:
             known = hint[3:9] if np.all(np.isfinite(hint[3:])) and hint[9] >= eps else None
             feasible, t_prime, lps[1], own, box = coupled_test(*args, t_of(), LP_TOLERANCE, known)
             found[k] = t_prime if t_prime is not None and not np.all(np.isfinite(found[k])) else found[k]
-        if feasible:
+        if feasible and not self.coupled:
+            # After the coupled LP the first-order LP refuted no cube on the timing task, the planar case or
+            # sample_scenes/robot_arm (the same cube counts, 6-25 % of the CPU): it runs only without it.
             feasible, t_prime, lps[0], own_first = first_order_test(*args, t_of(), LP_TOLERANCE, self.beta)
             own += own_first
         count, solved, lp_s, highs_s = stats.pop(int(k), (len(rows), False, 0.0, 0.0))
