@@ -78,6 +78,7 @@ def _motions(problem, rotation_x, t_prime):
         if theta < MIN_ANGLE:
             continue
         a = rotation_x @ unit_axis(rotation_b)
+        assert np.allclose(rotation_from_vector(theta * a), rotation_x @ rotation_b @ rotation_x.T)  # R_A = exp(theta [a])
         e, chiral = _motion_residual(problem, i, theta, a, t_a[i])
         assert chiral
         out.append((i, theta, a, t_a[i], e))
@@ -326,11 +327,7 @@ def test_axis_sets_refute_most_coarse_cubes_of_the_ball_and_none_near_the_optimu
     (the nearest refuted is 0.44 rad away)."""
     _, problem, points = _points(planar_case)
     rotation_x, _, residual = points[1]
-    centers, sigma = np.zeros((1, 3)), np.pi
-    while sigma > 0.1:
-        centers = subdivide(centers, sigma)
-        sigma /= 2
-        centers = centers[cube_meets_ball(centers, sigma)]
+    centers, sigma = _ball_cubes(0.1)
     keep = AxisSets(problem, MAX_CONSTRAINTS).prune(centers, sigma, 1.2 * residual)
     assert np.count_nonzero(~keep) > 0.9 * len(centers)
     alpha = vector_from_rotation(rotation_x)
@@ -338,3 +335,61 @@ def test_axis_sets_refute_most_coarse_cubes_of_the_ball_and_none_near_the_optimu
     distance = Rotation.from_rotvec(centers).inv() * Rotation.from_matrix(rotation_x)
     near = distance.magnitude() <= 0.1 + cube_rotation_radius(sigma)
     assert np.count_nonzero(near) >= 2 and np.all(keep[near])
+
+
+def _ball_cubes(largest):
+    """Centres (K, 3) and half-side of the first level of cubes of half-side <= ``largest`` that meet the ball of
+    rotations, subdivided from [-pi, pi]^3 as search.py does."""
+    centers, sigma = np.zeros((1, 3)), np.pi
+    while sigma > largest:
+        centers = subdivide(centers, sigma)
+        sigma /= 2
+        centers = centers[cube_meets_ball(centers, sigma)]
+    return centers, sigma
+
+
+def _containing_cells(axes, half):
+    """Face (N,) and centre xy (N, 2) of the cells of half-side ``half`` (a level of the quadtree) holding ``axes``."""
+    face, xy = _face_xy(axes)
+    index = np.clip(np.floor((xy + 1) / (2 * half)), 0, round(1 / half) - 1)
+    return face, -1 + half * (2 * index + 1)
+
+
+def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps():
+    """One motion (the wide ball's largest rotation) alone, eps 1.2 x the optimum's residual, the cubes of half-side
+    0.098 of the ball: for the 12 refuted cubes nearest the live cells, 300 axes at random in each cap of radius
+    sqrt(3) sigma around R_c b lie each in some cell (of a level the quadtree went through) that cells_feasible,
+    run on that cell alone, refutes at eps.  So the refutation is justified by the cells, whatever prune's
+    shortcuts (nearest centres, reach, lazy refinement)."""
+    data, full, points = _points(wide_ball_case)
+    i = int(np.argmax(full.beta))
+    sel = full.motion == i
+    one = FeasibilityProblem(replace(data, rotation_b=data.rotation_b[[i]], t_b=data.t_b[[i]],
+                                     rotation_a=data.rotation_a[[i]], t_a=data.t_a[[i]], u=full.u[sel], v=full.v[sel],
+                                     motion=np.zeros(np.count_nonzero(sel), int), pairs=data.pairs[[i]]))
+    eps = 1.2 * points[1][2]
+    centers, sigma = _ball_cubes(0.1)
+    axes = AxisSets(one, MAX_CONSTRAINTS)
+    keep = axes.prune(centers, sigma, eps)
+    cells = axes._motions[0][1]
+    theta, b = cells.theta, cells.axis_b
+    r = cube_rotation_radius(sigma)
+    caps = rotation_from_vector(centers[~keep]) @ b
+    gap = np.min(np.arccos(np.clip(caps @ cells.centers.T, -1, 1)), axis=1) - r
+    assert 0.2 * len(centers) < np.count_nonzero(~keep) < 0.95 * len(centers)
+    assert np.all(gap > np.max(cells.radius) - 1e-9)
+    rng = np.random.default_rng(8)
+    halves = 2.0 ** -np.arange(1, round(-np.log2(cells.half)) + 1)
+    for cap in caps[np.argsort(gap)[:12]]:
+        off = np.cross(cap, rng.normal(size=(300, 3)))
+        off /= np.linalg.norm(off, axis=1, keepdims=True)
+        angle = r * np.sqrt(rng.uniform(size=300))
+        samples = np.cos(angle)[:, None] * cap + np.sin(angle)[:, None] * off
+        excluded = np.zeros(len(samples), bool)
+        for half in halves:
+            face, xy = _containing_cells(samples, half)
+            for f, x in {(int(f), tuple(x)) for f, x in zip(face, xy)}:
+                c, rad = cell_geometry(np.array([f]), np.array([x]), half)
+                if not _feasible(one, 0, theta, c, rad, eps)[0]:
+                    excluded |= (face == f) & np.all(xy == x, axis=1)
+        assert np.all(excluded), np.count_nonzero(~excluded)
