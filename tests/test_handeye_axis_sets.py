@@ -1,7 +1,10 @@
 """The per-motion sets of camera rotation axes (handeye/axis_sets.py): valid by sampling, and they refute.
 
-R_A_i = exp(theta_i [R_X b_i]_x) (Heller, Havlena, Pajdla, PAMI 2016, Sect. 2): every test builds the axis a_i = R_X b_i
-and the camera translation t_A_i of a known (R_X, t') and checks that what the sets keep holds it.
+R_A_i = exp(theta_i [R_X b_i]_x) (Heller, Havlena, Pajdla, PAMI 2016, Sect. 2).  The bounds (axis_turn, the cells'
+radii and tiling) are checked against sampled rotations and points; cells_feasible and AxisSets.prune against
+axes and rotations whose residual is known: the truth's and the optimum's (a_i = R_X b_i and their t_A), and
+sampled axes with the best t_A found for them.  Where the probes can be near the edge of the sets, a lower eps
+must refute some, so that the probes are not vacuous.
 """
 
 import functools
@@ -273,7 +276,8 @@ def test_cells_keep_every_sampled_axis_at_its_best_translation(case):
 def _nested_prune(problem, point, eps, rng, sigmas):
     """Prunes cubes of half-sides ``sigmas`` (decreasing) around ``point`` (3,) at eps, as the search does: each
     level the children of the last level's kept cubes (those within two half-sides of the point); the first holds
-    the point off-centre.  Returns, per level, (whether the cube holding the point was kept, cubes, refuted)."""
+    the point off-centre.  Returns, per level down to the first that refutes the point's cube, (whether the cube
+    holding the point was kept, cubes, refuted)."""
     axes = AxisSets(problem, MAX_CONSTRAINTS)
     centers = (point + sigmas[0] * rng.uniform(-1, 1, 3))[None]
     out = []
@@ -282,6 +286,8 @@ def _nested_prune(problem, point, eps, rng, sigmas):
         holding = np.all(np.abs(centers - point) <= sigma, axis=1)
         assert np.count_nonzero(holding) >= 1
         out.append((bool(np.all(keep[holding])), len(centers), int(np.count_nonzero(~keep))))
+        if not out[-1][0]:
+            break
         if k + 1 < len(sigmas):
             children = subdivide(centers[keep], sigma)
             centers = children[np.max(np.abs(children - point), axis=1) <= 2 * sigmas[k + 1]]
@@ -310,8 +316,8 @@ def test_search_with_and_without_axis_sets_bounds_what_both_find(monkeypatch):
     truth = np.eye(4)
     truth[:3, :3], truth[:3, 3] = rotation_x, -rotation_x @ t_prime * problem.unit
     center = vector_from_rotation(rotation_x) + np.random.default_rng(6).uniform(-0.025, 0.025, 3)
-    found = {flag: solve_branch_and_bound(data, initial=truth, workers=1, root_center=center, root_half_side=0.05, sigma_min=4e-3,
-                                          axis_sets=flag, lower_bound=flag) for flag in (True, False)}
+    found = {flag: solve_branch_and_bound(data, initial=truth, workers=1, root_center=center, root_half_side=0.05,
+                                          sigma_min=4e-3, axis_sets=flag, lower_bound=flag) for flag in (True, False)}
     for result in found.values():
         assert result.stopped_by == "sigma_min"
         assert result.residual_linf_rad <= truth_residual
@@ -355,6 +361,43 @@ def _containing_cells(axes, half):
     return face, -1 + half * (2 * index + 1)
 
 
+def _one_motion(data, full, i, step=1):
+    """The problem of motion i alone, on every ``step``-th of its correspondences (``full`` the case's problem)."""
+    sel = np.flatnonzero(full.motion == i)[::step]
+    return FeasibilityProblem(replace(data, rotation_b=data.rotation_b[[i]], t_b=data.t_b[[i]],
+                                      rotation_a=data.rotation_a[[i]], t_a=data.t_a[[i]], u=full.u[sel], v=full.v[sel],
+                                      motion=np.zeros(len(sel), int), pairs=data.pairs[[i]]))
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_prune_keeps_the_cubes_holding_a_rotation_at_its_axis_best_residual(case):
+    """One motion alone, on every 5th correspondence (as above: Algorithm 1 nearly exact), rotations R = Q R_X that
+    turn its true axis by 0.1 to 0.3 rad: nested cubes (half-side 0.2 to 0.003) holding R are kept at eps = the
+    best residual r found for the axis R b (SLSQP).  At 0.7 r the cube holding R is refuted at some level for
+    some R: the probes are near the edge of the sets."""
+    data, full, points = _points(case)
+    rotation_x, t_prime, _ = points[1]
+    rng = np.random.default_rng(9)
+    probes = refuted = 0
+    for i, theta, a_i, t_a, _ in _motions(full, rotation_x, t_prime)[:2]:
+        one = _one_motion(data, full, i, 5)
+        for _ in range(2):
+            off = np.cross(a_i, rng.normal(size=3))
+            turn = rotation_from_vector(10 ** rng.uniform(-1, -0.5) * off / np.linalg.norm(off))
+            axis = turn @ a_i
+            found = [_best_translation(one, 0, theta, axis, start)
+                     for start in (t_a, _least_squares_direction(one, 0, theta, axis))]
+            residuals = [r for _, r, chiral in found if chiral]
+            if not residuals:
+                continue
+            point, sigmas = vector_from_rotation(turn @ rotation_x), 0.2 / 2.0 ** np.arange(7)
+            levels = _nested_prune(one, point, min(residuals) * SLACK, rng, sigmas)
+            assert all(kept for kept, _, _ in levels), levels
+            probes += 1
+            refuted += not all(kept for kept, _, _ in _nested_prune(one, point, 0.7 * min(residuals), rng, sigmas))
+    assert probes >= 3 and refuted >= 2, (probes, refuted)
+
+
 def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps():
     """One motion (the wide ball's largest rotation) alone, eps 1.2 x the optimum's residual, the cubes of half-side
     0.098 of the ball: for the 12 refuted cubes nearest the live cells, 300 axes at random in each cap of radius
@@ -362,11 +405,7 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
     run on that cell alone, refutes at eps.  So the refutation is justified by the cells, whatever prune's
     shortcuts (nearest centres, reach, lazy refinement)."""
     data, full, points = _points(wide_ball_case)
-    i = int(np.argmax(full.beta))
-    sel = full.motion == i
-    one = FeasibilityProblem(replace(data, rotation_b=data.rotation_b[[i]], t_b=data.t_b[[i]],
-                                     rotation_a=data.rotation_a[[i]], t_a=data.t_a[[i]], u=full.u[sel], v=full.v[sel],
-                                     motion=np.zeros(np.count_nonzero(sel), int), pairs=data.pairs[[i]]))
+    one = _one_motion(data, full, int(np.argmax(full.beta)))
     eps = 1.2 * points[1][2]
     centers, sigma = _ball_cubes(0.1)
     axes = AxisSets(one, MAX_CONSTRAINTS)
