@@ -330,7 +330,7 @@ def test_axis_sets_refute_most_coarse_cubes_of_the_ball_and_none_near_the_optimu
     """The planar target at half-side 0.098 over the whole ball of rotations (subdivided from [-pi, pi]^3 as
     search.py does), eps = 1.2 x the optimum's residual: prune refutes over 90 % of the cubes (98.9 % measured),
     keeps the cube holding the optimum and every cube whose centre is within 0.1 rad + the cube's radius of it
-    (the nearest refuted is 0.44 rad away)."""
+    (14 cubes; the nearest refuted is 0.44 rad away)."""
     _, problem, points = _points(planar_case)
     rotation_x, _, residual = points[1]
     centers, sigma = _ball_cubes(0.1)
@@ -340,7 +340,7 @@ def test_axis_sets_refute_most_coarse_cubes_of_the_ball_and_none_near_the_optimu
     assert np.all(keep[np.all(np.abs(centers - alpha) <= sigma, axis=1)])
     distance = Rotation.from_rotvec(centers).inv() * Rotation.from_matrix(rotation_x)
     near = distance.magnitude() <= 0.1 + cube_rotation_radius(sigma)
-    assert np.count_nonzero(near) >= 2 and np.all(keep[near])
+    assert np.count_nonzero(near) >= 10 and np.all(keep[near])
 
 
 def _ball_cubes(largest):
@@ -415,7 +415,7 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
     r = cube_rotation_radius(sigma)
     caps = rotation_from_vector(centers[~keep]) @ b
     gap = np.min(np.arccos(np.clip(caps @ cells.centers.T, -1, 1)), axis=1) - r
-    assert 0.2 * len(centers) < np.count_nonzero(~keep) < 0.95 * len(centers)
+    assert 0.5 * len(centers) < np.count_nonzero(~keep) < 0.95 * len(centers)  # 82.7 % measured: both kinds to check
     assert np.all(gap > np.max(cells.radius) - 1e-9)
     rng = np.random.default_rng(8)
     halves = 2.0 ** -np.arange(1, round(-np.log2(cells.half)) + 1)
