@@ -19,6 +19,7 @@ from colmap_autocal.handeye.algorithms import MAX_CONSTRAINTS, FeasibilityProble
 from colmap_autocal.handeye.axis_sets import (
     MIN_ANGLE,
     AxisSets,
+    axis_problem,
     axis_turn,
     cell_geometry,
     cells_feasible,
@@ -33,7 +34,6 @@ from colmap_autocal.handeye.geometry import (
     subdivide,
     vector_from_rotation,
 )
-from colmap_autocal.handeye.lp import margin_lp_highs
 from colmap_autocal.handeye.search import _polish, solve_branch_and_bound
 from colmap_autocal.testing.handeye_cases import narrow_ball_case, planar_case, wide_ball_case
 
@@ -99,8 +99,14 @@ def _motion_residual(problem, i, theta, a, t):
 
 
 def _feasible(problem, i, theta, centers, radius, eps):
-    return cells_feasible(margin_lp_highs(), theta, centers, radius, problem._u_t[i], problem._v_t[i],
-                          problem._cross_maps[i], eps, MAX_CONSTRAINTS)
+    assert theta == problem.beta[i]
+    return cells_feasible(problem, i, centers, radius, eps, MAX_CONSTRAINTS)
+
+
+def _axis_sets(problem):
+    """AxisSets testing its cells in this process, as pool.Tester.test_cells does with one worker."""
+    return AxisSets(problem, lambda i, centers, radius, eps: cells_feasible(axis_problem(problem), i, centers, radius, eps,
+                                                                           MAX_CONSTRAINTS))
 
 
 def test_axis_turn_bounds_the_angle_between_rotations_of_near_axes():
@@ -278,7 +284,7 @@ def _nested_prune(problem, point, eps, rng, sigmas):
     level the children of the last level's kept cubes (those within two half-sides of the point); the first holds
     the point off-centre.  Returns, per level down to the first that refutes the point's cube, (whether the cube
     holding the point was kept, cubes, refuted)."""
-    axes = AxisSets(problem, MAX_CONSTRAINTS)
+    axes = _axis_sets(problem)
     centers = (point + sigmas[0] * rng.uniform(-1, 1, 3))[None]
     out = []
     for k, sigma in enumerate(sigmas):
@@ -334,7 +340,7 @@ def test_axis_sets_refute_most_coarse_cubes_of_the_ball_and_none_near_the_optimu
     _, problem, points = _points(planar_case)
     rotation_x, _, residual = points[1]
     centers, sigma = _ball_cubes(0.1)
-    keep = AxisSets(problem, MAX_CONSTRAINTS).prune(centers, sigma, 1.2 * residual)
+    keep = _axis_sets(problem).prune(centers, sigma, 1.2 * residual)
     assert np.count_nonzero(~keep) > 0.9 * len(centers)
     alpha = vector_from_rotation(rotation_x)
     assert np.all(keep[np.all(np.abs(centers - alpha) <= sigma, axis=1)])
@@ -408,9 +414,9 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
     one = _one_motion(data, full, int(np.argmax(full.beta)))
     eps = 1.2 * points[1][2]
     centers, sigma = _ball_cubes(0.1)
-    axes = AxisSets(one, MAX_CONSTRAINTS)
+    axes = _axis_sets(one)
     keep = axes.prune(centers, sigma, eps)
-    cells = axes._motions[0][1]
+    cells = axes._motions[0]
     theta, b = cells.theta, cells.axis_b
     r = cube_rotation_radius(sigma)
     caps = rotation_from_vector(centers[~keep]) @ b
