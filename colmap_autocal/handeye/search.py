@@ -274,7 +274,7 @@ def solve_branch_and_bound(
         while True:
             level_start = time.perf_counter()
             level_axis_rejected, axis_seconds = 0, 0.0
-            if axes is not None and axes.active:
+            if axes is not None and axes.active and over_limit() is None:  # the cells' refinement is not cut short
                 before = axes.seconds
                 keep = axes.prune(centers, sigma, state["eps"])
                 level_axis_rejected, axis_seconds = int(np.count_nonzero(~keep)), axes.seconds - before
