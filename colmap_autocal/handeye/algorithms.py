@@ -104,8 +104,7 @@ class FeasibilityProblem:
             subset = replace(data, u=self.u[pick], v=self.v[pick], motion=self.motion[pick])
             # The turned pyramids run on the screen only: on all correspondences they cost 2-3x as much and prune
             # about as many cubes (robot_arm at half-side 0.049: 194 of 200 against 196).
-            sc = bool(__import__("os").environ.get("SCREENCOUPLED"))
-            self.screen = FeasibilityProblem(subset, max_constraints, first_order=sc, screen=False, coupled=sc,
+            self.screen = FeasibilityProblem(subset, max_constraints, first_order=False, screen=False, coupled=False,
                                              dilated=dilated, common_turn=common_turn)
             self.dilated = False
 
@@ -126,15 +125,11 @@ class FeasibilityProblem:
 
     # -- Problem 5 -------------------------------------------------------------------------
 
-    def _highs_of(self) -> highspy.Highs:
-        """This process's HiGHS instance, made at the first call (not pickled)."""
+    def highs(self) -> highspy.Highs:
+        """This process's HiGHS instance for the margin LPs, made at the first call (not pickled)."""
         if self._highs is None:
             self._highs = margin_lp_highs()
         return self._highs
-
-    def highs(self) -> highspy.Highs:
-        """This process's HiGHS instance for the margin LPs (axis_sets.py)."""
-        return self._highs_of()
 
     def motion_bearings(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Motion i's bearings u, v (3, m), components first, and its cross_map (9, 3m) (geometry.cross_map)."""
@@ -236,7 +231,7 @@ class FeasibilityProblem:
         while len(pending):
             k, pending = pending[0], pending[1:]
             start = time.thread_time()
-            s, t_prime, own = solve_margin_lp(self._highs_of(), rows[k][use[k]], rhs[k][use[k]])
+            s, t_prime, own = solve_margin_lp(self.highs(), rows[k][use[k]], rhs[k][use[k]])
             seconds = time.thread_time() - start
             if s < -LP_TOLERANCE:
                 outcomes[k] = NodeOutcome(False, math.inf, None, int(counts[k]), True, seconds, own, False)
@@ -265,7 +260,7 @@ class FeasibilityProblem:
         """coupled.py's LP (with the box of ``hint`` when it holds at eps), or first_order.py's without it, of cube k."""
         start = time.thread_time()
         w = np.einsum("kab,kb->ka", r_a[self.motion], self.u)
-        args = (self._highs_of(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
+        args = (self.highs(), r_a, g, h, self.v, w, self.motion, pyramids, eps, sigma, rows, rhs)
         t_of = lambda: found[k] if np.all(np.isfinite(found[k])) else self._least_squares_t(r_a[None], g[None], h[None])[0]  # noqa: E731
         # coupled.py's LP first: on the timing task it rejected every cube first_order.py's did, and more.
         feasible, t_prime, lps, own, box = True, None, [0, 0], 0.0, None

@@ -26,7 +26,6 @@ to radius r / 2, at the current eps (cells refuted at a larger eps stay refuted:
 
 from __future__ import annotations
 
-import logging
 import math
 import time
 from collections.abc import Callable
@@ -36,12 +35,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from colmap_autocal.handeye.algorithm1 import select_constraints
-from colmap_autocal.handeye.geometry import cube_rotation_radius, rotation_from_vector
+from colmap_autocal.handeye.algorithms import LP_TOLERANCE
+from colmap_autocal.handeye.geometry import cube_rotation_radius, rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.lp import solve_max_margin
 
-logger = logging.getLogger(__name__)
-
-LP_TOLERANCE = 1e-9  # margin below which a cell's LP counts as infeasible (algorithms.LP_TOLERANCE)
 MIN_ANGLE = 1e-6  # rad: a robot rotation below this has no axis; its motion takes no part
 # (axis, first tangent, second tangent, sign) of the six faces of the cube that tiles the sphere
 _FACES = ((0, 1, 2, 1.0), (0, 1, 2, -1.0), (1, 2, 0, 1.0), (1, 2, 0, -1.0), (2, 0, 1, 1.0), (2, 0, 1, -1.0))
@@ -212,8 +209,6 @@ class AxisSets:
 
 
 def unit_axis(rotation: np.ndarray) -> np.ndarray:
-    """Unit rotation axis (3,) of a rotation of angle in (0, pi] (the eigenvector of eigenvalue 1 at angle pi)."""
-    w, vecs = np.linalg.eigh(rotation + rotation.T)  # R + R^T = 2 cos theta I + 2 (1 - cos theta) b b^T
-    axis = vecs[:, np.argmax(w)]
-    skew = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]])
-    return axis if skew @ axis >= 0 else -axis
+    """Unit rotation axis (3,) of a rotation of angle in (0, pi]."""
+    vector = vector_from_rotation(rotation)
+    return vector / np.linalg.norm(vector)

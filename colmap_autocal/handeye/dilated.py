@@ -123,13 +123,13 @@ def dilated_test(problem, r_a, g, h, psi, pyramids, eps, sigma, rows, rhs, use, 
         if np.all(np.isfinite(known)) and np.all(extra_rows @ known - extra_rhs >= 0):
             s, t_prime, own = 0.0, known, 0.0
         else:
-            s, t_prime, own = solve_margin_lp(problem._highs_of(), base, base_rhs)
+            s, t_prime, own = solve_margin_lp(problem.highs(), base, base_rhs)
         if problem.common_turn and s >= -tolerance:
             # coupled.py's LP with these cones around the true t_A (widened by the turn) and the turned rows.
             w = np.einsum("kab,kb->ka", r_a[k][problem.motion], problem.u)
             start_t = t_prime if math.isfinite(s) else np.zeros(3)
             feasible, _, lps, own_c, box_c = coupled_test(
-                problem._highs_of(), r_a[k], g[k], h[k], problem.v, w, problem.motion, pyramids[k], eps, sigma, base,
+                problem.highs(), r_a[k], g[k], h[k], problem.v, w, problem.motion, pyramids[k], eps, sigma, base,
                 base_rhs, start_t, tolerance, None if box is None else box[:6], cone=(cones[0][a], cones[1][a]), own_box=False)
             own, coupled_lps = own + own_c, coupled_lps + lps
             box = box if box_c is None else np.r_[box_c, eps]
