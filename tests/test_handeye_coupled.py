@@ -143,7 +143,8 @@ def test_envelope_fails_outside_its_box():
 
 @pytest.mark.parametrize("case", [planar_case, narrow_ball_case, wide_ball_case])
 def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
-    """Problem 5 with both first-order LPs never rejects a cube that holds (R, t') at eps = its residual."""
+    """Problem 5 with both first-order LPs never rejects a cube that holds (R, t') at eps = its residual, and the t'
+    box it leaves its children holds t'."""
     data, truth = case()
     problem = FeasibilityProblem(data)
     rng = np.random.default_rng(9)
@@ -164,7 +165,9 @@ def test_search_test_keeps_cubes_holding_a_point_at_its_residual(case):
             # Its child holding the point, with the box the parent leaves it (outcome.hint_of), at eps.
             child = center + sigma / 2 * np.where(point >= center, 1.0, -1.0)
             hint = hint_of(outcome, no_hints(1)[0])
-            boxed += outcome.box is not None
+            if outcome.box is not None:  # the box (tightened by the coupled rows) holds the point's t'
+                boxed += 1
+                assert np.all(outcome.box[:3] <= t_prime) and np.all(t_prime <= outcome.box[3:6]), (sigma, eps)
             assert problem.test(child, sigma / 2, eps * (1 + 1e-9), hint).feasible, (sigma, eps)
     assert ran >= 6 and boxed >= 6  # the coupled LP ran, and left boxes to the children
 

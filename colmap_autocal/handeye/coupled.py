@@ -47,6 +47,8 @@ ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
 TIGHTEN_GAIN = 0.01  # the relative gain in K below which coupled_rows keeps the first remainder bound
 TIGHTEN_PER_MOTION = 8  # correspondences per motion given the expansion's bounds (common_turn.py's 8 rows per motion)
+BOX_ROUNDS = 3  # rounds of the box's tightening by the coupled rows (tighten_box); each is six LPs
+BOX_SHRINK = 0.5  # a round that leaves the box's widest side above this share of the last stops the tightening
 BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
 _INF = highspy.kHighsInf
 _COLWISE = int(highspy.MatrixFormat.kColwise)
@@ -162,14 +164,30 @@ def coupled_rows(
         first, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
         rest[tighten] = np.minimum(rest[tighten], r * r * second + third_order_bound(r))
         n_bound[tighten] = np.minimum(n_bound[tighten], c_norm[tighten] + r * first + rest[tighten])
-    k = (sin_eps * n_bound + rest) / cos_a[mo]
+    cos_m = cos_a[mo]
+    k = (sin_eps * n_bound + rest) / cos_m
+    # |F(d)| <= |c| + f . d + q + |N| with f = F1^T c_hat = (v.w)(I - R_A^T) c_hat and q = |F1 d|^2 / (2 |c|): the
+    # norm's first order is kept, its gap is second order.  (f . d) |x| <= (f . d) l + |f| r (1/cos a - 1) l, and
+    # (f . d) l = <f lg^T, W> + lh f . d.  Used where its worst case in the cube is within the constant bound's.
+    c_hat = c / np.maximum(c_norm, 1e-300)[:, None]
+    f = vw[:, None] * (c_hat - np.einsum("kba,kb->ka", r_a[mo], c_hat))
+    f_norm = np.linalg.norm(f, axis=1)
+    q = (2.0 * r) ** 2 / (2.0 * np.maximum(c_norm, 1e-300))  # |F1 d| <= 2 |d|
+    if len(tighten):
+        q[tighten] = (r * first) ** 2 / (2.0 * np.maximum(c_norm[tighten], 1e-300))
+    k_linear = (sin_eps * (c_norm + q + rest) + rest) / cos_m + sin_eps * f_norm * r * (1.0 / cos_m - 1.0)
+    linear = (c_norm > 0) & (k_linear + sin_eps * f_norm * r / cos_m <= k)
+    k = np.where(linear, k_linear, k)
+    f = np.where(linear[:, None], sin_eps[:, None] * f, 0.0)
     lg = np.einsum("na,nab->nb", axis, g)[mo]  # l = lg . t' + lh
     lh = np.einsum("na,na->n", axis, h)[mo]
     cg = np.einsum("ka,kab->kb", c, g_m)  # c . x = cg . t' + ch
     ch = np.einsum("ka,ka->k", c, h_m)
-    # k l - sign (c . x + <HG, W> + Hh . d) >= 0, sign +1 then -1
+    # k l + sin(eps) (f . d) l - sign (c . x + <HG, W> + Hh . d) >= 0, sign +1 then -1
     kl = k[:, None] * lg
-    rows = np.vstack([np.hstack([kl - cg, -hh, -hg]), np.hstack([kl + cg, hh, hg])])
+    fd = lh[:, None] * f
+    fw = (f[:, :, None] * lg[:, None, :]).reshape(-1, 9)
+    rows = np.vstack([np.hstack([kl - cg, fd - hh, fw - hg]), np.hstack([kl + cg, fd + hh, fw + hg])])
     rhs = np.concatenate([ch - k * lh, -ch - k * lh])
     first = np.zeros(len(sel), bool)
     first[tighten] = True
@@ -292,8 +310,8 @@ def coupled_test(
         # before paying for one; on Algorithm 1's pyramids alone the cube goes straight to its box (lp10's order).
         unbounded = np.full(3, np.inf)
         first_box = (-unbounded, unbounded) if known_box is None else (known_box[:3], known_box[3:])
-        feasible, t_prime, lps, own_total = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
-                                                            tolerance)
+        feasible, t_prime, lps, own_total, _ = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
+                                                               tolerance)
         if not feasible or not own_box:
             return feasible, t_prime, lps, own_total, None
     status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
@@ -302,29 +320,41 @@ def coupled_test(
         return True, t_prime, lps, own_total, None
     if known_box is not None:
         lower, upper = np.maximum(lower, known_box[:3]), np.minimum(upper, known_box[3:])
-    feasible, t_found, n, own = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r, t_start, tolerance)
+    feasible, t_found, n, own, active = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r, t_start,
+                                                        tolerance)
     lps, own_total = lps + n, own_total + own
+    t_prime = t_found if t_found is not None else t_prime
+    for _ in range(BOX_ROUNDS if feasible else 0):
+        # The coupled rows bound t' far tighter than the box they started from, and a tighter box a tighter envelope.
+        changed, new_lower, new_upper, n, own = tighten_box(highs, coupled, t_rows, t_rhs, lower, upper, r, active,
+                                                           tolerance)
+        lps, own_total = lps + n, own_total + own
+        if not changed:
+            break
+        shrink = np.max(new_upper - new_lower) / max(np.max(upper - lower), 1e-300)
+        lower, upper = new_lower, new_upper
+        feasible, t_found, n, own, active = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r,
+                                                            t_prime if t_prime is not None else t_start, tolerance)
+        lps, own_total = lps + n, own_total + own
+        t_prime = t_found if t_found is not None else t_prime
+        if not feasible or shrink > BOX_SHRINK:
+            break
     if not feasible:
         return False, None, lps, own_total, None
-    return True, (t_found if t_found is not None else t_prime), lps, own_total, np.concatenate([lower, upper])
+    return True, t_prime, lps, own_total, np.concatenate([lower, upper])
 
 
 def _row_generation(
     highs: highspy.Highs, coupled: CoupledRows, t_rows: np.ndarray, t_rhs: np.ndarray, lower: np.ndarray,
     upper: np.ndarray, r: float, t_start: np.ndarray, tolerance: float,
-) -> tuple[bool, np.ndarray | None, int, float]:
+) -> tuple[bool, np.ndarray | None, int, float, np.ndarray]:
     """One test of :func:`coupled_test` with the t' box [lower, upper] (infinite: no envelope, W bounded by the
-    cones' rows only): (feasible, t' or None, LPs, HiGHS seconds)."""
-    if np.any(lower > upper):
-        return False, None, 0, 0.0  # no t' in the box: proven, as the box holds every feasible t'
-    base = [np.pad(t_rows, ((0, 0), (0, COLUMNS - 3))), coupled.w_rows]
-    base_rhs = [t_rhs, coupled.w_rhs]
-    if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)):
-        envelope, envelope_rhs = mccormick_rows(lower, upper, r)
-        base, base_rhs = base + [envelope], base_rhs + [envelope_rhs]
-    base, base_rhs = np.vstack(base), np.concatenate(base_rhs)
-    x = np.concatenate([np.clip(t_start, lower, upper), np.zeros(COLUMNS - 3)])
+    cones' rows only): (feasible, t' or None, LPs, HiGHS seconds, the coupled rows in its last LP (bool))."""
     active = coupled.first.copy()  # the rows that bind most often (coupled_rows), with the tightest ADD_ROWS below
+    if np.any(lower > upper):
+        return False, None, 0, 0.0, active  # no t' in the box: proven, as the box holds every feasible t'
+    base, base_rhs = _base_rows(coupled, t_rows, t_rhs, lower, upper, r)
+    x = np.concatenate([np.clip(t_start, lower, upper), np.zeros(COLUMNS - 3)])
     mu, lps, own_total = math.inf, 0, 0.0
     for round_ in range(ROUNDS):
         slack = coupled.rows @ x - coupled.rhs
@@ -347,8 +377,85 @@ def _row_generation(
         if not math.isfinite(mu) or mu < -tolerance:
             break
     if mu < -tolerance:
-        return False, None, lps, own_total
-    return True, (x[:3] if math.isfinite(mu) else None), lps, own_total
+        return False, None, lps, own_total, active
+    return True, (x[:3] if math.isfinite(mu) else None), lps, own_total, active
+
+
+def _base_rows(coupled: CoupledRows, t_rows: np.ndarray, t_rhs: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+               r: float) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (F, 15) every coupled LP of a cube has: t' rows, the cones' bound of W, the envelope (finite box)."""
+    base, base_rhs = [np.pad(t_rows, ((0, 0), (0, COLUMNS - 3))), coupled.w_rows], [t_rhs, coupled.w_rhs]
+    if np.all(np.isfinite(lower)) and np.all(np.isfinite(upper)):
+        envelope, envelope_rhs = mccormick_rows(lower, upper, r)
+        base, base_rhs = base + [envelope], base_rhs + [envelope_rhs]
+    return np.vstack(base), np.concatenate(base_rhs)
+
+
+def tighten_box(
+    highs: highspy.Highs, coupled: CoupledRows, t_rows: np.ndarray, t_rhs: np.ndarray, lower: np.ndarray,
+    upper: np.ndarray, r: float, active: np.ndarray, tolerance: float,
+) -> tuple[bool, np.ndarray, np.ndarray, int, float]:
+    """The t' box [lower, upper] (finite) shrunk to min and max of each t'_b over the coupled LP (optimization-based
+    bound tightening): (changed, lower, upper, LPs, HiGHS seconds); changed is also True when an LP was not solved
+    (infeasible, most often), so that the caller tests the cube again.
+
+    Why: the envelope's gap r (U - L) / 2 is first order in r with the box of Problem 5's rows, which the eps-band
+    sets whatever the cube's size (a third of |t'| at half-side 8e-4 on the planar case with robot errors); the
+    coupled rows bound t' some 10x tighter, and the envelope of that box refutes most cubes the first one keeps.
+    The rows ``active`` (bool, of ``coupled.rows``) start the model; rows the solutions violate are added (row
+    generation).  Each end is a dual bound, y . rhs + min over the columns' box of (c - A^T y) . z for y >= 0,
+    valid whatever HiGHS's tolerances (columns t' in the box, |d_a| <= r, |W_ab| <= r max(|L_b|, |U_b|)).  A model
+    HiGHS does not solve to optimality leaves that end as it was.
+    """
+    base, base_rhs = _base_rows(coupled, t_rows, t_rhs, lower, upper, r)
+    rows, rhs = np.vstack([base, coupled.rows[active]]), np.concatenate([base_rhs, coupled.rhs[active]])
+    in_model = active.copy()
+    w_bound = r * np.tile(np.maximum(np.abs(lower), np.abs(upper)), 3)
+    col_lower = np.concatenate([lower, np.full(3, -r), -w_bound])
+    col_upper = np.concatenate([upper, np.full(3, r), w_bound])
+    f = len(rows)
+    highs.passModel(COLUMNS, f, COLUMNS * f, _COLWISE, _MINIMIZE, 0.0, np.zeros(COLUMNS), col_lower, col_upper,
+                    np.ascontiguousarray(rhs), np.full(f, _INF), np.arange(0, COLUMNS * f, f, dtype=np.int32),
+                    np.tile(np.arange(f, dtype=np.int32), COLUMNS), np.ascontiguousarray(rows.T).ravel(),
+                    np.zeros(COLUMNS, dtype=np.int32))
+    new_lower, new_upper = lower.copy(), upper.copy()
+    lps, own, unsolved = 0, 0.0, False
+    for col in range(3):
+        for sign in (1.0, -1.0):
+            cost = np.zeros(COLUMNS)
+            cost[col] = sign
+            highs.changeColsCost(COLUMNS, np.arange(COLUMNS, dtype=np.int32), cost)
+            for _ in range(ROUNDS):
+                before = time.thread_time()
+                highs.run()
+                own, lps = own + time.thread_time() - before, lps + 1
+                if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+                    break
+                x = np.asarray(highs.getSolution().col_value)
+                slack = np.where(in_model, np.inf, coupled.rows @ x - coupled.rhs)
+                added = np.argsort(slack)[:ADD_ROWS]
+                added = added[slack[added] < -tolerance]
+                if len(added) == 0:
+                    break
+                highs.addRows(len(added), np.ascontiguousarray(coupled.rhs[added]), np.full(len(added), _INF),
+                              len(added) * COLUMNS, np.arange(0, len(added) * COLUMNS, COLUMNS, dtype=np.int32),
+                              np.tile(np.arange(COLUMNS, dtype=np.int32), len(added)),
+                              np.ascontiguousarray(coupled.rows[added]).ravel())
+                rows, rhs = np.vstack([rows, coupled.rows[added]]), np.concatenate([rhs, coupled.rhs[added]])
+                in_model[added] = True
+            if highs.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+                unsolved = True
+                continue
+            y = np.maximum(np.asarray(highs.getSolution().row_dual), 0.0)
+            reduced = cost - rows.T @ y
+            value = sign * (float(rhs @ y) + float(np.sum(np.minimum(reduced * col_lower, reduced * col_upper))))
+            margin = BOX_MARGIN * (1.0 + abs(value))
+            if sign > 0:
+                new_lower[col] = max(new_lower[col], value - margin)
+            else:
+                new_upper[col] = min(new_upper[col], value + margin)
+    changed = unsolved or bool(np.any(new_lower > lower) or np.any(new_upper < upper))
+    return changed, new_lower, new_upper, lps, own
 
 
 def _unit(rows: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
