@@ -260,6 +260,10 @@ def solve_branch_and_bound(
             return "time_limit"
         return None
 
+    def pruning_eps() -> float:
+        eps_min = state["eps"]
+        return eps_min - certificate_tolerance(eps_min) * (1 - 1e-9) if eps_min < math.pi / 2 else eps_min
+
     centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
     sigma = float(root_half_side)
     hints = no_hints(1)
@@ -276,7 +280,7 @@ def solve_branch_and_bound(
             level_axis_rejected, axis_seconds = 0, 0.0
             if axes is not None and axes.active and over_limit() is None:  # the cells' refinement is not cut short
                 before = axes.seconds
-                keep = axes.prune(centers, sigma, state["eps"])
+                keep = axes.prune(centers, sigma, pruning_eps())
                 level_axis_rejected, axis_seconds = int(np.count_nonzero(~keep)), axes.seconds - before
                 axis_rejected += level_axis_rejected
                 centers, hints = centers[keep], hints[keep]
@@ -307,7 +311,7 @@ def solve_branch_and_bound(
                                                sigma_min),
                         max_seconds))
 
-            tester.run(centers, hints, sigma, lambda: state["eps"], on_done, lambda: over_limit() is not None)
+            tester.run(centers, hints, sigma, pruning_eps, on_done, lambda: over_limit() is not None)
             limit = over_limit()
             levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"],
                                      time.perf_counter() - level_start, level_axis_rejected, axis_seconds))
@@ -342,7 +346,7 @@ def solve_branch_and_bound(
         rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
         bound, bound_seconds, bound_lps = 0.0, 0.0, 0
         if lower_bound and stopped_by == "no_cube_left":
-            bound = state["eps"]
+            bound = pruning_eps()
         elif lower_bound and stopped_by == "sigma_min":
             # The certificate may take as long as the search did, and at least LOWER_BOUND_MIN_SECONDS:
             # a search of a fraction of a second leaves too little time to subdivide anything.
