@@ -7,6 +7,7 @@ import pytest
 from colmap_autocal.handeye.algorithms import FeasibilityProblem
 from colmap_autocal.handeye.baselines import solution_residual
 from colmap_autocal.handeye.coupled import (
+    box_norm_bounds,
     coupled_rows,
     expansion_norms,
     mccormick_rows,
@@ -40,7 +41,8 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
     """At (R, t') in a cube (R at a corner: the largest |d|), with the one d of R and W = d t'^T, every row holds at
     eps = each correspondence's own residual, where they are tightest: with pyramids holding the centre's x and
     with cones holding the true t_A (dilated.py's), and the cone rows of W and the envelope too.  Some rows come
-    within 1e-3 of binding, and the same rows built without the turn (sigma 0) fail at many samples."""
+    within 1e-3 of binding, and the same rows built without the turn (sigma 0) fail at many samples.  A t' box
+    holding t' (tighten_box's) bounds |x_i| in place of the pyramid where it is narrower: the rows hold too."""
     data, truth = case()
     problem = FeasibilityProblem(data)
     rng = np.random.default_rng(5)
@@ -70,8 +72,10 @@ def test_rows_hold_at_every_sampled_rotation_of_the_cube(case):
         edges = np.array([pyramid_around(y / np.linalg.norm(y), 10 ** rng.uniform(-3, -0.5), rng) for y in s])
         no_edges = np.full_like(edges, np.nan)
         cone = _cone_around(t_a, rng)
-        for pyramids, cones in ((edges, None), (no_edges, cone), (edges, cone)):
-            found = coupled_rows(r_a, g, h, problem.v, w, problem.motion, pyramids, residuals, sigma, cones)
+        box = (t_prime - half * rng.uniform(0, 1, 3), t_prime + half * rng.uniform(0, 1, 3))  # holds t'
+        for pyramids, cones, boxed in ((edges, None, None), (no_edges, cone, None), (edges, cone, None),
+                                       (edges, None, box), (no_edges, cone, box)):
+            found = coupled_rows(r_a, g, h, problem.v, w, problem.motion, pyramids, residuals, sigma, cones, boxed)
             assert len(found.rhs) == 2 * m and len(found.w_rhs) == 6 * n  # every motion has a pyramid or a cone
             slack = found.rows @ x - found.rhs
             assert np.min(slack) >= -1e-12
@@ -111,6 +115,24 @@ def test_expansion_bounds_hold_on_the_sphere_of_turns():
             assert np.linalg.norm(f - c - f1 - h2) <= third_order_bound(r) + 1e-15
             worst_ratio = max(worst_ratio, np.linalg.norm(h2) / (second[0] * r**2))
     assert worst_ratio > 0.5
+
+
+def test_box_norm_bound_holds_over_the_box_and_is_second_order():
+    """|x| <= m . x + q at sampled t' of the box (and at its corners, where it is loosest); q shrinks as the box's
+    half-side squared."""
+    rng = np.random.default_rng(3)
+    g, h = rng.normal(size=(4, 3, 3)), rng.normal(size=(4, 3)) * 5
+    centre = rng.normal(size=3)
+    offsets = []
+    for half in (0.1, 0.01):
+        lower, upper = centre - half, centre + half
+        axis, offset = box_norm_bounds(g, h, lower, upper)
+        corners = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T
+        for t in np.vstack([rng.uniform(lower, upper, (200, 3)), corners]):
+            x = np.einsum("nab,b->na", g, t) + h
+            assert np.all(np.linalg.norm(x, axis=1) <= np.einsum("na,na->n", axis, x) + offset + 1e-12)
+        offsets.append(offset)
+    assert np.all(np.isfinite(offsets[1])) and np.all(offsets[1] < 0.011 * offsets[0])
 
 
 def test_t_prime_box_holds_every_point_of_the_polytope_and_is_tight():

@@ -113,13 +113,16 @@ def third_order_bound(r: float) -> float:
 def coupled_rows(
     r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray, motion: np.ndarray,
     edges: np.ndarray, eps, sigma: float, cone: tuple[np.ndarray, np.ndarray] | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> CoupledRows:
     """The rows of the module doc for one cube.
 
     Shapes: r_a, g (n, 3, 3), h (n, 3) at the cube's centre (algorithms.py); v, w (M, 3) the
     bearings (w = R_A_c u), motion (M,); edges (n, 4, 3) of each motion's pyramid holding x_i, NaN
     for none; ``cone`` (axis (n, 3), cos rho (n,), -1: none) cones holding the true t_A_i (dilated.py);
-    eps a scalar or (M,).  A motion with neither gives no row.
+    eps a scalar or (M,); ``box`` (lower (3,), upper (3,)) a box holding every feasible t' of the cube at eps
+    (tighten_box), which bounds |x_i| more tightly than a pyramid where its image is narrow (box_norm_bounds).
+    A motion with neither a pyramid, a cone nor such a box gives no row.
     """
     r = cube_rotation_radius(sigma)
     axis, cos_a = pyramid_axis(edges)
@@ -130,6 +133,14 @@ def coupled_rows(
         turned = np.all(np.isfinite(cone[0]), axis=1) & (cone[1] > 0) & (alpha < np.pi / 2 - 1e-6)
         wider = turned & (np.cos(alpha) > cos_a)
         axis, cos_a = np.where(wider[:, None], cone[0], axis), np.where(wider, np.cos(alpha), cos_a)
+    offset = np.zeros(len(g))
+    if box is not None:
+        box_axis, box_offset = box_norm_bounds(g, h, *box)
+        # |x| <= m . x + q beats |x| <= l / cos a where q / |x| < 1 / cos a - 1 (about a^2 / 2)
+        better = np.isfinite(box_offset) & ((cos_a <= 0) | (box_offset < (1.0 / np.where(cos_a > 0, cos_a, 1.0) - 1.0)
+                                                            * np.einsum("na,na->n", box_axis, g @ ((box[0] + box[1]) / 2) + h)))
+        axis = np.where(better[:, None], box_axis, axis)
+        cos_a, offset = np.where(better, 1.0, cos_a), np.where(better, box_offset, 0.0)
     located = cos_a > 0
     used = np.flatnonzero(pyramid)
     faces = pyramid_faces(edges[used])  # (u, 4, 3)
@@ -172,15 +183,17 @@ def coupled_rows(
     c_hat = c / np.maximum(c_norm, 1e-300)[:, None]
     f = vw[:, None] * (c_hat - np.einsum("kba,kb->ka", r_a[mo], c_hat))
     f_norm = np.linalg.norm(f, axis=1)
-    q = (2.0 * r) ** 2 / (2.0 * np.maximum(c_norm, 1e-300))  # |F1 d| <= 2 |d|
+    norm_gap = (2.0 * r) ** 2 / (2.0 * np.maximum(c_norm, 1e-300))  # |F1 d| <= 2 |d|
     if len(tighten):
-        q[tighten] = (r * first) ** 2 / (2.0 * np.maximum(c_norm[tighten], 1e-300))
-    k_linear = (sin_eps * (c_norm + q + rest) + rest) / cos_m + sin_eps * f_norm * r * (1.0 / cos_m - 1.0)
+        norm_gap[tighten] = (r * first) ** 2 / (2.0 * np.maximum(c_norm[tighten], 1e-300))
+    k_linear = (sin_eps * (c_norm + norm_gap + rest) + rest) / cos_m + sin_eps * f_norm * r * (1.0 / cos_m - 1.0)
     linear = (c_norm > 0) & (k_linear + sin_eps * f_norm * r / cos_m <= k)
+    # With the box's bound (cos a = 1), (f . d) |x| <= (f . d) l + |f| r q: a constant, on the right-hand side.
+    extra = np.where(linear, sin_eps * f_norm * r * offset[mo], 0.0)
     k = np.where(linear, k_linear, k)
     f = np.where(linear[:, None], sin_eps[:, None] * f, 0.0)
     lg = np.einsum("na,nab->nb", axis, g)[mo]  # l = lg . t' + lh
-    lh = np.einsum("na,na->n", axis, h)[mo]
+    lh = (np.einsum("na,na->n", axis, h) + offset)[mo]
     cg = np.einsum("ka,kab->kb", c, g_m)  # c . x = cg . t' + ch
     ch = np.einsum("ka,ka->k", c, h_m)
     # k l + sin(eps) (f . d) l - sign (c . x + <HG, W> + Hh . d) >= 0, sign +1 then -1
@@ -188,11 +201,25 @@ def coupled_rows(
     fd = lh[:, None] * f
     fw = (f[:, :, None] * lg[:, None, :]).reshape(-1, 9)
     rows = np.vstack([np.hstack([kl - cg, fd - hh, fw - hg]), np.hstack([kl + cg, fd + hh, fw + hg])])
-    rhs = np.concatenate([ch - k * lh, -ch - k * lh])
+    rhs = np.concatenate([ch - k * lh - extra, -ch - k * lh - extra])
     first = np.zeros(len(sel), bool)
     first[tighten] = True
     return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs), *_unit(*_cone_rows(axis, g, h, located, r)),
                        np.concatenate([first, first]))
+
+
+def box_norm_bounds(g: np.ndarray, h: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m (n, 3), q (n,)) with |x_i| <= m_i . x_i + q_i for every x_i = G_i t' + h_i, t' in the box [lower, upper].
+
+    |x0 + e| <= |x0| + x0_hat . e + |e|^2 / (2 |x0|) for any e (square both sides), x0 the image of the box's
+    centre and |e| <= ||G_i||_2 |half-sides|; m = x0_hat.  q is inf where the box's image may hold 0.
+    """
+    middle, half = (lower + upper) / 2, np.linalg.norm((upper - lower) / 2)
+    x0 = np.einsum("nab,b->na", g, middle) + h
+    norm = np.linalg.norm(x0, axis=1)
+    spread = np.linalg.norm(g, ord=2, axis=(1, 2)) * half
+    q = np.where(norm > spread, spread**2 / (2.0 * np.maximum(norm, 1e-300)), np.inf)
+    return x0 / np.maximum(norm, 1e-300)[:, None], q
 
 
 def _cone_rows(axis: np.ndarray, g: np.ndarray, h: np.ndarray, located: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -299,7 +326,8 @@ def coupled_test(
     infeasible; a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
-    coupled = coupled_rows(r_a, g, h, v, w, motion, edges, eps, sigma, cone)
+    bounds_of = lambda box: (r_a, g, h, v, w, motion, edges, eps, sigma, cone, box)  # noqa: E731
+    coupled = coupled_rows(*bounds_of(None if known_box is None else (known_box[:3], known_box[3:])))
     if len(coupled.rhs) == 0:
         return True, None, 0, 0.0, None
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
@@ -333,6 +361,7 @@ def coupled_test(
             break
         shrink = np.max(new_upper - new_lower) / max(np.max(upper - lower), 1e-300)
         lower, upper = new_lower, new_upper
+        coupled = coupled_rows(*bounds_of((lower, upper)))  # the box now bounds |x_i| too (box_norm_bounds)
         feasible, t_found, n, own, active = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r,
                                                             t_prime if t_prime is not None else t_start, tolerance)
         lps, own_total = lps + n, own_total + own
