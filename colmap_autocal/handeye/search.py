@@ -9,7 +9,9 @@ The search stops when the cubes reach sigma_min: as in Algorithm 3, the children
 the last level tested (half-side <= sigma_min) are not tested themselves.
 
 Beyond the paper: the start is polished by a local L-inf descent (a lower eps_min
-prunes far more cubes), so is the search's best point, and the surviving cubes,
+prunes far more cubes), so is the search's best point; cubes are pruned at eps_min less
+the certificate's tolerance (a better point by less than that is not needed), so a
+search whose queue empties has proven that bound; otherwise the surviving cubes,
 subdivided past sigma_min where an eps below the residual cannot refute them, give a
 proven lower bound of the optimum (lower_bound.py).
 The result is certified only when that bound meets the residual within
@@ -261,6 +263,8 @@ def solve_branch_and_bound(
         return None
 
     def pruning_eps() -> float:
+        # The certificate's target from the start: at eps_min itself the cubes around a flat optimum survive until
+        # the relaxations' gap is below what the lower bound must then close anyway.
         eps_min = state["eps"]
         return eps_min - certificate_tolerance(eps_min) * (1 - 1e-9) if eps_min < math.pi / 2 else eps_min
 
