@@ -176,21 +176,26 @@ def test_batch_verdicts_do_not_depend_on_hints_or_batching():
     assert lps_saved > 0
 
 
-def test_lower_bound_is_below_the_optimum_of_a_small_full_search():
+@pytest.mark.parametrize("sigma_min, stop", [(0.008, "sigma_min"), (0.002, "no_cube_left")])
+def test_lower_bound_is_below_the_optimum_of_a_small_full_search(sigma_min, stop):
     """The certificate's lower bound (cubes refuted at an eps are not retested below it) stays below the optimum,
-    itself at most the true X's residual; a search with the true X as the start cannot end above it."""
+    itself at most the true X's residual; a search with the true X as the start cannot end above it.  Stopped at
+    sigma_min the bound comes from lower_bound.py's subdivision; with the queue emptied (cubes are pruned at the
+    residual less the tolerance) it is that pruning eps, without a lower-bound LP."""
     scene = ball_scene(0, 5e-3, n_points=30, n_poses=5, seed=32)
     data = _data(scene)
     truth = scene.cam_from_gripper
     true_residual, _ = solution_residual(data, truth)
     center = vector_from_rotation(truth[:3, :3]) + 0.01
     result = solve_branch_and_bound(
-        data, initial=truth, sigma_min=0.002, workers=1, root_center=center, root_half_side=0.03
+        data, initial=truth, sigma_min=sigma_min, workers=1, root_center=center, root_half_side=0.03
     )
-    assert result.stopped_by == "sigma_min"
+    assert result.stopped_by == stop
     assert 0.0 < result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
     assert result.certified == (result.gap_rad <= result.gap_tolerance_rad)
-    assert result.lower_bound_lps > 0
+    assert (result.lower_bound_lps > 0) == (stop == "sigma_min")
+    if stop == "no_cube_left":
+        assert result.residual_linf_rad - result.lower_bound_rad == pytest.approx(result.gap_tolerance_rad, rel=1e-6)
 
 
 def _pairs_from_base(c_hat, delta, base):
