@@ -25,8 +25,14 @@ W is bounded two ways, both rows of the LP: by the cone, y_i = l_i d = W G_i^T m
 |y_i|_inf <= r l_i (6 rows per located motion; no box needed), and the McCormick envelope of W over
 |d_a| <= r and the bounding box [L, U] of the feasible t' (six small LPs over the t' rows, their ends the
 LPs' dual bounds; the envelope's gap is r (U - L) / 2 per entry, second order once the box is small).
-15 columns whatever the number of motions.  Valid for every rotation of the cube: tested by sampling
-rotations at cube corners (tests/test_handeye_coupled.py, which also fails on a bound without the turn).
+15 columns whatever the number of motions.
+
+Three refinements keep the gap second order in r at the fine cubes of a flat optimum (design 5.5):
+|F(d)| <= |c| + f . d + |F1 d|^2 / (2 |c|) + |N|, f = F1^T c_hat, with (f . d) l lifted through W (the constant
+bound's 2 r / |c| was 1 % of the band); the t' box is tightened by the coupled rows themselves (tighten_box);
+and that box bounds |x_i| <= m . x_i + q_i (box_norm_bounds) where the pyramid's l / cos a is looser.
+Valid for every rotation of the cube: tested by sampling rotations at cube corners
+(tests/test_handeye_coupled.py, which also fails on a bound without the turn).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import highspy
 import numpy as np
@@ -326,8 +333,8 @@ def coupled_test(
     infeasible; a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
-    bounds_of = lambda box: (r_a, g, h, v, w, motion, edges, eps, sigma, cone, box)  # noqa: E731
-    coupled = coupled_rows(*bounds_of(None if known_box is None else (known_box[:3], known_box[3:])))
+    rows_with_box = partial(coupled_rows, r_a, g, h, v, w, motion, edges, eps, sigma, cone)
+    coupled = rows_with_box(None if known_box is None else (known_box[:3], known_box[3:]))
     if len(coupled.rhs) == 0:
         return True, None, 0, 0.0, None
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
@@ -361,7 +368,7 @@ def coupled_test(
             break
         shrink = np.max(new_upper - new_lower) / max(np.max(upper - lower), 1e-300)
         lower, upper = new_lower, new_upper
-        coupled = coupled_rows(*bounds_of((lower, upper)))  # the box now bounds |x_i| too (box_norm_bounds)
+        coupled = rows_with_box((lower, upper))  # the box now bounds |x_i| too (box_norm_bounds)
         feasible, t_found, n, own, active = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r,
                                                             t_prime if t_prime is not None else t_start, tolerance)
         lps, own_total = lps + n, own_total + own
