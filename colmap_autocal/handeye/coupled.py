@@ -435,9 +435,8 @@ def tighten_box(
     bound tightening): (changed, lower, upper, LPs, HiGHS seconds); changed is also True when an LP was not solved
     (infeasible, most often), so that the caller tests the cube again.
 
-    Why: the envelope's gap r (U - L) / 2 is first order in r with the box of Problem 5's rows, which the eps-band
-    sets whatever the cube's size (a third of |t'| at half-side 8e-4 on the planar case with robot errors); the
-    coupled rows bound t' some 10x tighter, and the envelope of that box refutes most cubes the first one keeps.
+    Why: the envelope's gap r (U - L) / 2 is first order in r with Problem 5's box, set by the eps-band whatever the
+    cube's size; the coupled rows bound t' some 10x tighter, and that box's envelope refutes most cubes kept before.
     The rows ``active`` (bool, of ``coupled.rows``) start the model; rows the solutions violate are added (row
     generation).  Each end is a dual bound, y . rhs + min over the columns' box of (c - A^T y) . z for y >= 0,
     valid whatever HiGHS's tolerances (columns t' in the box, |d_a| <= r, |W_ab| <= r max(|L_b|, |U_b|)).  A model
