@@ -349,7 +349,7 @@ def solve_branch_and_bound(
 
         rotation, t_prime, residual = _polish(problem, state["rotation"], state["t"], state["eps"])
         bound, bound_seconds, bound_lps = 0.0, 0.0, 0
-        if lower_bound and stopped_by == "no_cube_left":
+        if stopped_by == "no_cube_left":  # proven by the search itself, asked for or not
             bound = pruning_eps()
         elif lower_bound and stopped_by == "sigma_min":
             # The certificate may take as long as the search did, and at least LOWER_BOUND_MIN_SECONDS:
