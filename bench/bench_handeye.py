@@ -3,7 +3,7 @@
     python bench/bench_handeye.py ball    [--fov-levels 0 3 7] [--noise-levels 0 5e-4 1e-3] [--trials 1]
     python bench/bench_handeye.py planar  [--noise-levels ...] [--trials 1]
     python bench/bench_handeye.py timing  [--workers 2] [--sigma-min 5e-4] [--before-module OLD_BNB.py] [--no-baseline]
-    python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1] [--poses 10]
+    python bench/bench_handeye.py eyeinhand [--workers 2] [--max-seconds 60] [--trials 1] [--poses 10] [--focal 600] [--seed 0]
     python bench/bench_handeye.py eyeinhand-poses [--trials 8] [--pose-counts 8 10 12 15 20 30]
 
 ball/planar print, per cell, the median and max L-inf residual and the calibration
@@ -312,14 +312,15 @@ def eyeinhand(args) -> None:
     from colmap_autocal.handeye.calibrate import calibrate_hand_eye
     from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
 
-    print(f"eye-in-hand: {args.poses} poses, 9x6 grid, 640x480, f 600, grid over a third of the image, 0.3 px; "
+    print(f"eye-in-hand: {args.poses} poses, 9x6 grid, 640x480, f {args.focal:g}, grid over a third of the image, 0.3 px; "
           f"{args.workers} worker(s), "
           f"sigma_min {args.sigma_min}, max {args.max_seconds} s; load average {os.getloadavg()[0]:.2f}")
     print("targets: certified, lower bound >= 0.5 residual, < 60 s; refined X within 0.1 deg / 2 mm (exact log), "
           "0.2 deg / 3 mm (robot errors 0.5 deg / 5 mm)")
     for label, err_deg, err_mm in (("exact log", 0.0, 0.0), ("robot errors", 0.5, 5.0)):
-        for trial in range(args.trials):
-            scene = eye_in_hand_scene(args.poses, robot_error_deg=err_deg, robot_error_mm=err_mm, seed=trial)
+        for trial in range(args.seed, args.seed + args.trials):
+            scene = eye_in_hand_scene(args.poses, focal=args.focal, robot_error_deg=err_deg, robot_error_mm=err_mm,
+                                      seed=trial)
             data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
                                       scene.obs_point, scene.obs_xy)
             tracks = tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
@@ -429,6 +430,8 @@ def main() -> None:
     parser.add_argument("--noise-levels", type=float, nargs="+", default=list(PAPER_NOISE))
     parser.add_argument("--trials", type=int, default=1)
     parser.add_argument("--poses", type=int, default=10, help="eyeinhand: poses of the capture (issue 10: 8-15)")
+    parser.add_argument("--focal", type=float, default=600.0, help="eyeinhand: focal length, pixels (issue 10: 550-650)")
+    parser.add_argument("--seed", type=int, default=0, help="eyeinhand: the first seed (then one per trial)")
     parser.add_argument("--pose-counts", type=int, nargs="+", default=[8, 10, 12, 15, 20, 30],
                         help="eyeinhand-poses: the pose counts to study")
     parser.add_argument("--sigma-min", type=float, default=5e-4)
