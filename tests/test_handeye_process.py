@@ -124,3 +124,38 @@ def test_workers_are_capped_at_the_cpu_count(data, caplog):
 
 def test_calibration_has_a_default_time_limit():
     assert calibrate_hand_eye.__kwdefaults__["max_seconds"] == DEFAULT_MAX_SECONDS == 300.0
+
+
+def test_batches_shrink_near_a_time_limit_and_stop_when_asked():
+    """Tester.run: far from a limit the batches keep their size; near it (seconds_left) they shrink to what the two
+    batches each worker may hold can do by then, at the rate measured last; once should_stop holds nothing more is
+    submitted, and the cubes of batches never run stay untested (no on_done)."""
+    import numpy as np
+
+    from colmap_autocal.handeye.algorithms import FeasibilityProblem
+    from colmap_autocal.handeye.outcome import no_hints
+    from colmap_autocal.handeye.pool import Tester
+
+    scene = ball_scene(0, 5e-4, n_points=30, n_poses=4, seed=3)
+    data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
+                              scene.obs_point, scene.obs_xy, consecutive=True)
+    centers = np.random.default_rng(0).uniform(-1, 1, (400, 3))
+    tester = Tester(FeasibilityProblem(data), 2)
+    try:
+        sizes = {}
+        for name, left in (("far", lambda: 1e6), ("near", lambda: 0.4)):
+            tester.seconds_per_cube = 0.01  # a rate measured before; it is updated as batches return
+            seen = []
+            tester.run(centers, no_hints(len(centers)), 0.05, lambda: 0.01, lambda sl, out: seen.append(sl),
+                       lambda: False, left)
+            assert sorted(cube for sl in seen for cube in range(sl.start, sl.stop)) == list(range(len(centers)))
+            first = next(sl for sl in seen if sl.start == 0)  # submitted at that rate
+            sizes[name] = first.stop - first.start
+        assert sizes["far"] == 50  # 400 cubes / (4 x 2 workers)
+        assert sizes["near"] == 10  # 0.4 s / (2 batches x 2 (the rate's spread) x 0.01 s)
+        seen = []
+        tester.run(centers, no_hints(len(centers)), 0.05, lambda: 0.01, lambda sl, out: seen.append(sl),
+                   lambda: len(seen) > 0, None)
+        assert 1 <= len(seen) <= 4  # the first result stops it: at most the batches already running end
+    finally:
+        tester.close()

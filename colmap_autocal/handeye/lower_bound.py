@@ -118,7 +118,8 @@ def refined_lower_bound(
                         best.update(residual=outcome.residual, rotation=rotation_from_vector(centers[group[n]]),
                                     t=outcome.t_prime)
 
-        tester.run(centers[group], leaf_hints[group], s, lambda: target, on_done, lambda: time.perf_counter() > deadline)
+        tester.run(centers[group], leaf_hints[group], s, lambda: target, on_done, lambda: time.perf_counter() > deadline,
+                   lambda: deadline - time.perf_counter())
         return tested, feasible, solutions
 
     if len(centers):

@@ -15,6 +15,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -81,6 +82,7 @@ class Tester:
         self.problem = problem
         self.workers = workers
         self.pool = None
+        self.seconds_per_cube = 0.0  # a worker's wall time per cube in the last batches run (0: none yet)
         if workers > 1:
             context = multiprocessing.get_context()
             # The death signal is tied to the thread that forks the worker: the pool forks from the thread
@@ -114,27 +116,47 @@ class Tester:
         eps_of: Callable[[], float],
         on_done: Callable[[slice, list[NodeOutcome]], None],
         should_stop: Callable[[], bool],
+        seconds_left: Callable[[], float] | None = None,
     ) -> None:
-        """Test ``centers``; eps_of() gives the current eps_min at submission, on_done(slice, outcomes)."""
+        """Test ``centers``; eps_of() gives the current eps_min at submission, on_done(slice, outcomes).
+
+        Once should_stop() holds, no batch is submitted and the ones not started are cancelled (their cubes stay
+        untested, no on_done).  Given ``seconds_left`` (the time to a limit), batches shrink near it, at the rate
+        measured last, so that the two each worker may hold end by then (with a factor 2 for the rate's spread):
+        batches of MAX_BATCH cubes took 5 s on the planar case and overran a limit by up to 7 s.  Far from it they
+        keep their size (larger batches share more t' between neighbours: batches of 1 s cost the planar search 30 %
+        more CPU).
+        """
         n = len(centers)
-        chunk = int(np.clip(math.ceil(n / (4 * self.workers)), 4, MAX_BATCH)) if self.pool else MAX_BATCH
-        slices = [slice(a, min(n, a + chunk)) for a in range(0, n, chunk)]
         if self.pool is None:
-            for sl in slices:
+            for a in range(0, n, MAX_BATCH):
+                sl = slice(a, min(n, a + MAX_BATCH))
                 on_done(sl, _run_batch(centers[sl], hints[sl], sigma, eps_of(), self.problem))
                 if should_stop():
                     return
             return
+        largest = int(np.clip(math.ceil(n / (4 * self.workers)), 4, MAX_BATCH))
+        start, done, submitted = time.perf_counter(), 0, 0
         pending = {}
-        queue = list(slices)
-        while queue or pending:
-            while queue and len(pending) < 2 * self.workers and not should_stop():
-                sl = queue.pop(0)
+        while submitted < n or pending:
+            while submitted < n and len(pending) < 2 * self.workers and not should_stop():
+                if done:
+                    self.seconds_per_cube = (time.perf_counter() - start) * self.workers / done
+                chunk = largest
+                if seconds_left is not None and self.seconds_per_cube > 0:  # the last run's rate until this one's
+                    chunk = int(np.clip(seconds_left() / (4 * self.seconds_per_cube), 4, largest))
+                sl = slice(submitted, min(n, submitted + chunk))
                 pending[self.pool.submit(_run_batch, centers[sl], hints[sl], sigma, eps_of())] = sl
+                submitted = sl.stop
+            if should_stop():
+                for future in [f for f in pending if f.cancel()]:
+                    del pending[future]
             if not pending:
                 return
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                on_done(pending.pop(future), future.result())
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                sl = pending.pop(future)
+                done += sl.stop - sl.start
+                on_done(sl, future.result())
             if should_stop():
-                queue.clear()
+                submitted = n

@@ -315,7 +315,8 @@ def solve_branch_and_bound(
                                                sigma_min),
                         max_seconds))
 
-            tester.run(centers, hints, sigma, pruning_eps, on_done, lambda: over_limit() is not None)
+            tester.run(centers, hints, sigma, pruning_eps, on_done, lambda: over_limit() is not None,
+                       None if max_seconds is None else lambda: max_seconds - (time.perf_counter() - start_time))
             limit = over_limit()
             levels.append(LevelStats(sigma, len(centers), int(feasible.sum()), level_lps, level_pre, state["eps"],
                                      time.perf_counter() - level_start, level_axis_rejected, axis_seconds))
