@@ -126,7 +126,7 @@ def test_box_norm_bound_holds_over_the_box_and_is_second_order():
     offsets = []
     for half in (0.1, 0.01):
         lower, upper = centre - half, centre + half
-        axis, offset = box_norm_bounds(g, h, lower, upper)
+        axis, offset, _ = box_norm_bounds(g, h, lower, upper)
         corners = np.array(np.meshgrid(*zip(lower, upper))).reshape(3, -1).T
         for t in np.vstack([rng.uniform(lower, upper, (200, 3)), corners]):
             x = np.einsum("nab,b->na", g, t) + h

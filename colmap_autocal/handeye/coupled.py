@@ -142,10 +142,10 @@ def coupled_rows(
         axis, cos_a = np.where(wider[:, None], cone[0], axis), np.where(wider, np.cos(alpha), cos_a)
     offset = np.zeros(len(g))
     if box is not None:
-        box_axis, box_offset = box_norm_bounds(g, h, *box)
+        box_axis, box_offset, centre_norm = box_norm_bounds(g, h, *box)
         # |x| <= m . x + q beats |x| <= l / cos a where q / |x| < 1 / cos a - 1 (about a^2 / 2)
-        better = np.isfinite(box_offset) & ((cos_a <= 0) | (box_offset < (1.0 / np.where(cos_a > 0, cos_a, 1.0) - 1.0)
-                                                            * np.einsum("na,na->n", box_axis, g @ ((box[0] + box[1]) / 2) + h)))
+        looseness = 1.0 / np.where(cos_a > 0, cos_a, 1.0) - 1.0
+        better = np.isfinite(box_offset) & ((cos_a <= 0) | (box_offset < looseness * centre_norm))
         axis = np.where(better[:, None], box_axis, axis)
         cos_a, offset = np.where(better, 1.0, cos_a), np.where(better, box_offset, 0.0)
     located = cos_a > 0
@@ -179,9 +179,9 @@ def coupled_rows(
     rank[order] = np.arange(len(sel)) - np.searchsorted(mo[order], mo[order])
     tighten = np.flatnonzero((rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest)) & (rank < TIGHTEN_PER_MOTION))
     if len(tighten):
-        first, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
+        f1_norm, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
         rest[tighten] = np.minimum(rest[tighten], r * r * second + third_order_bound(r))
-        n_bound[tighten] = np.minimum(n_bound[tighten], c_norm[tighten] + r * first + rest[tighten])
+        n_bound[tighten] = np.minimum(n_bound[tighten], c_norm[tighten] + r * f1_norm + rest[tighten])
     cos_m = cos_a[mo]
     k = (sin_eps * n_bound + rest) / cos_m
     # |F(d)| <= |c| + f . d + q + |N| with f = F1^T c_hat = (v.w)(I - R_A^T) c_hat and q = |F1 d|^2 / (2 |c|): the
@@ -192,7 +192,7 @@ def coupled_rows(
     f_norm = np.linalg.norm(f, axis=1)
     norm_gap = (2.0 * r) ** 2 / (2.0 * np.maximum(c_norm, 1e-300))  # |F1 d| <= 2 |d|
     if len(tighten):
-        norm_gap[tighten] = (r * first) ** 2 / (2.0 * np.maximum(c_norm[tighten], 1e-300))
+        norm_gap[tighten] = (r * f1_norm) ** 2 / (2.0 * np.maximum(c_norm[tighten], 1e-300))
     k_linear = (sin_eps * (c_norm + norm_gap + rest) + rest) / cos_m + sin_eps * f_norm * r * (1.0 / cos_m - 1.0)
     linear = (c_norm > 0) & (k_linear + sin_eps * f_norm * r / cos_m <= k)
     # With the box's bound (cos a = 1), (f . d) |x| <= (f . d) l + |f| r q: a constant, on the right-hand side.
@@ -215,18 +215,17 @@ def coupled_rows(
                        np.concatenate([first, first]))
 
 
-def box_norm_bounds(g: np.ndarray, h: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(m (n, 3), q (n,)) with |x_i| <= m_i . x_i + q_i for every x_i = G_i t' + h_i, t' in the box [lower, upper].
-
+def box_norm_bounds(g: np.ndarray, h: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(m (n, 3), q (n,), |x0| (n,)) with |x_i| <= m_i . x_i + q_i for every x_i = G_i t' + h_i, t' in the box:
     |x0 + e| <= |x0| + x0_hat . e + |e|^2 / (2 |x0|) for any e (square both sides), x0 the image of the box's
-    centre and |e| <= ||G_i||_2 |half-sides|; m = x0_hat.  q is inf where the box's image may hold 0.
+    centre, |e| <= ||G_i||_2 |half-sides|, m = x0_hat.  q is inf where the box's image may hold 0.
     """
     middle, half = (lower + upper) / 2, np.linalg.norm((upper - lower) / 2)
     x0 = np.einsum("nab,b->na", g, middle) + h
     norm = np.linalg.norm(x0, axis=1)
     spread = np.linalg.norm(g, ord=2, axis=(1, 2)) * half
     q = np.where(norm > spread, spread**2 / (2.0 * np.maximum(norm, 1e-300)), np.inf)
-    return x0 / np.maximum(norm, 1e-300)[:, None], q
+    return x0 / np.maximum(norm, 1e-300)[:, None], q, norm
 
 
 def _cone_rows(axis: np.ndarray, g: np.ndarray, h: np.ndarray, located: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:

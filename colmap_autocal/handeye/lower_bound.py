@@ -53,6 +53,11 @@ class LowerBound:
     t_prime: np.ndarray | None  # its t' (normalized units)
 
 
+def gap_target(residual: float, tolerance: float) -> float:
+    """residual - tolerance, a hair inside it, so that residual - target <= tolerance survives rounding."""
+    return residual - tolerance * (1 - 1e-9)
+
+
 def next_target(lower: float, residual: float, tolerance: float) -> float:
     """The next eps to refute: half the residual from 0, then residual - tolerance (never above it).
 
@@ -63,9 +68,8 @@ def next_target(lower: float, residual: float, tolerance: float) -> float:
     19 s without, 2 workers at load 2.5).
     """
     if lower > 0:
-        return residual - tolerance * (1 - 1e-9)
-    # A hair inside the tolerance, so that residual - target <= tolerance survives rounding.
-    return min(residual / 2, residual - tolerance * (1 - 1e-9))
+        return gap_target(residual, tolerance)
+    return min(residual / 2, gap_target(residual, tolerance))
 
 
 def refined_lower_bound(
@@ -123,7 +127,7 @@ def refined_lower_bound(
         return tested, feasible, solutions
 
     if len(centers):
-        final = residual - tolerance_of(residual) * (1 - 1e-9)
+        final = gap_target(residual, tolerance_of(residual))
         tested, feasible, solutions = test(np.arange(len(centers)), float(sigma), final)
         refuted[tested & ~feasible] = final
         leaf_hints = solutions

@@ -44,7 +44,7 @@ from colmap_autocal.handeye.geometry import (
     transform_from,
     vector_from_rotation,
 )
-from colmap_autocal.handeye.lower_bound import refined_lower_bound
+from colmap_autocal.handeye.lower_bound import gap_target, refined_lower_bound
 from colmap_autocal.handeye.lp import quiet_highs, solve_minimax_step
 from colmap_autocal.handeye.motions import HandEyeData
 from colmap_autocal.handeye.outcome import hint_of, no_hints
@@ -266,7 +266,7 @@ def solve_branch_and_bound(
         # The certificate's target from the start: at eps_min itself the cubes around a flat optimum survive until
         # the relaxations' gap is below what the lower bound must then close anyway.
         eps_min = state["eps"]
-        return eps_min - certificate_tolerance(eps_min) * (1 - 1e-9) if eps_min < math.pi / 2 else eps_min
+        return gap_target(eps_min, certificate_tolerance(eps_min)) if eps_min < math.pi / 2 else eps_min
 
     centers = np.zeros((1, 3)) if root_center is None else np.asarray(root_center, float).reshape(1, 3)
     sigma = float(root_half_side)
