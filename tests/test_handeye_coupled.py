@@ -12,6 +12,7 @@ from colmap_autocal.handeye.coupled import (
     expansion_norms,
     mccormick_rows,
     second_order,
+    symmetric_spectral_radius,
     t_prime_box,
     third_order_bound,
 )
@@ -115,6 +116,19 @@ def test_expansion_bounds_hold_on_the_sphere_of_turns():
             assert np.linalg.norm(f - c - f1 - h2) <= third_order_bound(r) + 1e-15
             worst_ratio = max(worst_ratio, np.linalg.norm(h2) / (second[0] * r**2))
     assert worst_ratio > 0.5
+
+
+def test_symmetric_spectral_radius_bounds_eigvalsh_within_rounding():
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(2000, 3, 3))
+    u = rng.normal(size=(200, 3))
+    cases = [a + a.transpose(0, 2, 1), u[:, :, None] * u[:, None, :], -(a @ a.transpose(0, 2, 1)) * 1e-9,
+             np.array([np.eye(3), np.diag([1.0, 1.0, -3.0]), np.diag([2.0, 2.0, 1.0]), np.diag([0.0, -5.0, 5.0])])]
+    for m in cases:
+        exact = np.abs(np.linalg.eigvalsh(m)).max(axis=-1)
+        bound = symmetric_spectral_radius(m)
+        assert np.all(bound >= exact)
+        np.testing.assert_allclose(bound, exact, rtol=1e-6)
 
 
 def test_box_norm_bound_holds_over_the_box_and_is_second_order():

@@ -53,7 +53,7 @@ COLUMNS = 15  # t' (3), d (3), Y = d t'^T (9, Y_ab at 6 + 3 a + b)
 ADD_ROWS = 40  # rows added per round of the row generation of coupled_test
 ROUNDS = 8  # rounds; a cube still undecided after them is kept (always valid)
 TIGHTEN_GAIN = 0.01  # the relative gain in K below which coupled_rows keeps the first remainder bound
-TIGHTEN_PER_MOTION = 8  # correspondences per motion given the expansion's bounds (common_turn.py's 8 rows per motion)
+FIRST_PER_MOTION = 8  # rows per motion (largest |c|) in the first round of row generation (common_turn.py's 8 per motion)
 BOX_ROUNDS = 3  # rounds of the box's tightening by the coupled rows (tighten_box); each is six LPs
 BOX_SHRINK = 0.5  # a round that leaves the box's widest side above this share of the last stops the tightening
 BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
@@ -72,7 +72,7 @@ class CoupledRows:
     t_rhs: np.ndarray  # (F,)
     w_rows: np.ndarray  # (6L, 15): the cone's bound of W, six per located motion, unit norm
     w_rhs: np.ndarray  # (6L,)
-    first: np.ndarray  # (2M',) bool: the rows given the expansion's bounds, in the first round of row generation
+    first: np.ndarray  # (2M',) bool: the rows in the first round of row generation
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -105,8 +105,36 @@ def expansion_norms(v: np.ndarray, w: np.ndarray, r_a: np.ndarray) -> tuple[np.n
         forms[:, :, a, a] = diag[a]
     for n, (a, b) in enumerate(pairs):
         forms[:, :, a, b] = forms[:, :, b, a] = (off[n] - diag[a] - diag[b]) / 2
-    spectral = np.max(np.abs(np.linalg.eigvalsh(forms)), axis=2)  # (M, 3)
-    return np.linalg.norm(f1.transpose(1, 2, 0), ord=2, axis=(1, 2)), np.sqrt(np.sum(spectral**2, axis=1))
+    f1 = f1.transpose(1, 2, 0)
+    f1_norm = np.sqrt(symmetric_spectral_radius(f1.transpose(0, 2, 1) @ f1))
+    return f1_norm, np.sqrt(np.sum(symmetric_spectral_radius(forms) ** 2, axis=1))
+
+
+def symmetric_spectral_radius(a: np.ndarray) -> np.ndarray:
+    """max |eigenvalue| of symmetric 3x3 matrices (..., 3, 3), an upper bound within 1e-7 of it: the trigonometric
+    closed form (Smith, CACM 1961), some 10x cheaper than a batched eigvalsh on the expansions' many small matrices."""
+    q = np.trace(a, axis1=-2, axis2=-1) / 3
+    off = a[..., 0, 1] ** 2 + a[..., 0, 2] ** 2 + a[..., 1, 2] ** 2
+    p = np.sqrt(((a[..., 0, 0] - q) ** 2 + (a[..., 1, 1] - q) ** 2 + (a[..., 2, 2] - q) ** 2 + 2 * off) / 6)
+    b = (a - q[..., None, None] * np.eye(3)) / np.where(p > 0, p, 1.0)[..., None, None]
+    det = (b[..., 0, 0] * (b[..., 1, 1] * b[..., 2, 2] - b[..., 1, 2] ** 2)
+           - b[..., 0, 1] * (b[..., 0, 1] * b[..., 2, 2] - b[..., 1, 2] * b[..., 0, 2])
+           + b[..., 0, 2] * (b[..., 0, 1] * b[..., 1, 2] - b[..., 1, 1] * b[..., 0, 2]))
+    phi = np.arccos(np.clip(det / 2, -1.0, 1.0)) / 3
+    largest, smallest = q + 2 * p * np.cos(phi), q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    # arccos near +-1 (repeated eigenvalues) turns a rounding of the determinant into an error of ~sqrt(1e-16) p.
+    return np.maximum(np.abs(largest), np.abs(smallest)) * (1 + 1e-12) + 1e-7 * p + 1e-300
+
+
+def _expansion_norms_of(norms: np.ndarray | None, idx: np.ndarray, v: np.ndarray, w: np.ndarray,
+                        r_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """expansion_norms of correspondences ``idx`` (their v, w, r_a given), from the cache ``norms`` (2, M) where known."""
+    if norms is None:
+        return expansion_norms(v, w, r_a)
+    missing = np.isnan(norms[0, idx])
+    if np.any(missing):
+        norms[:, idx[missing]] = expansion_norms(v[missing], w[missing], r_a[missing])
+    return norms[0, idx], norms[1, idx]
 
 
 def third_order_bound(r: float) -> float:
@@ -120,7 +148,7 @@ def third_order_bound(r: float) -> float:
 def coupled_rows(
     r_a: np.ndarray, g: np.ndarray, h: np.ndarray, v: np.ndarray, w: np.ndarray, motion: np.ndarray,
     edges: np.ndarray, eps, sigma: float, cone: tuple[np.ndarray, np.ndarray] | None = None,
-    box: tuple[np.ndarray, np.ndarray] | None = None,
+    box: tuple[np.ndarray, np.ndarray] | None = None, norms: np.ndarray | None = None,
 ) -> CoupledRows:
     """The rows of the module doc for one cube.
 
@@ -129,6 +157,8 @@ def coupled_rows(
     for none; ``cone`` (axis (n, 3), cos rho (n,), -1: none) cones holding the true t_A_i (dilated.py);
     eps a scalar or (M,); ``box`` (lower (3,), upper (3,)) a box holding every feasible t' of the cube at eps
     (tighten_box), which bounds |x_i| more tightly than a pyramid where its image is narrow (box_norm_bounds).
+    ``norms`` (2, M), NaN where unknown: the cube's expansion_norms, filled in place (they do not depend on the box
+    or the radius, and a cube's rows are built again after each tightening of its box).
     A motion with neither a pyramid, a cone nor such a box gives no row.
     """
     r = cube_rotation_radius(sigma)
@@ -170,16 +200,17 @@ def coupled_rows(
     sin_eps = np.sin(np.minimum(eps, np.pi / 2))
     rest = np.full(len(sel), remainder_bound(r))  # |N(d)|
     n_bound = np.minimum(1.0, c_norm + 2.0 * r)  # |F(d)|
-    # The expansion's bounds cost 5 us per correspondence: only where they can lower K by over TIGHTEN_GAIN (on small
-    # cubes the remainder is negligible beside sin(eps) |c|), and for the TIGHTEN_PER_MOTION correspondences of each
-    # motion with the largest |c| (the narrowest bands relative to |c|, the rows that bind).  Speed only: the
-    # first bounds are valid too (on the timing task, all 2835 tightened doubled the search's CPU for 9 % fewer cubes).
     rank = np.empty(len(sel), int)
     order = np.lexsort((-c_norm, mo))
     rank[order] = np.arange(len(sel)) - np.searchsorted(mo[order], mo[order])
-    tighten = np.flatnonzero((rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest)) & (rank < TIGHTEN_PER_MOTION))
+    # The expansion's bounds only where they can lower K by over TIGHTEN_GAIN: on small cubes the remainder is
+    # negligible beside sin(eps) |c|, and the norm's bound is the linear one below.  Every such correspondence gets
+    # them: those of small |c| bind on flat optima (their |c| + 2 r is the loosest), and refuted most cubes there.
+    tighten = rest > TIGHTEN_GAIN * (sin_eps * n_bound + rest)
+    first = tighten & (rank < FIRST_PER_MOTION)
+    tighten = np.flatnonzero(tighten)
     if len(tighten):
-        f1_norm, second = expansion_norms(vi[tighten], wi[tighten], r_a[mo[tighten]])
+        f1_norm, second = _expansion_norms_of(norms, sel[tighten], vi[tighten], wi[tighten], r_a[mo[tighten]])
         rest[tighten] = np.minimum(rest[tighten], r * r * second + third_order_bound(r))
         n_bound[tighten] = np.minimum(n_bound[tighten], c_norm[tighten] + r * f1_norm + rest[tighten])
     cos_m = cos_a[mo]
@@ -209,8 +240,6 @@ def coupled_rows(
     fw = (f[:, :, None] * lg[:, None, :]).reshape(-1, 9)
     rows = np.vstack([np.hstack([kl - cg, fd - hh, fw - hg]), np.hstack([kl + cg, fd + hh, fw + hg])])
     rhs = np.concatenate([ch - k * lh - extra, -ch - k * lh - extra])
-    first = np.zeros(len(sel), bool)
-    first[tighten] = True
     return CoupledRows(*_unit(rows, rhs), *_unit(t_rows, t_rhs), *_unit(*_cone_rows(axis, g, h, located, r)),
                        np.concatenate([first, first]))
 
@@ -332,7 +361,8 @@ def coupled_test(
     infeasible; a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
-    rows_with_box = partial(coupled_rows, r_a, g, h, v, w, motion, edges, eps, sigma, cone)
+    norms = np.full((2, len(motion)), np.nan)
+    rows_with_box = partial(coupled_rows, r_a, g, h, v, w, motion, edges, eps, sigma, cone, norms=norms)
     coupled = rows_with_box(None if known_box is None else (known_box[:3], known_box[3:]))
     if len(coupled.rhs) == 0:
         return True, None, 0, 0.0, None
