@@ -9,13 +9,10 @@ from colmap_autocal.handeye.baselines import solution_residual
 from colmap_autocal.handeye.coupled import (
     box_norm_bounds,
     coupled_rows,
-    expansion_norms,
     mccormick_rows,
-    second_order,
-    symmetric_spectral_radius,
     t_prime_box,
-    third_order_bound,
 )
+from colmap_autocal.handeye.expansion import expansion_norms, second_order, symmetric_spectral_radius, third_order_bound
 from colmap_autocal.handeye.geometry import (
     cube_rotation_radius,
     plane_angles,
