@@ -218,3 +218,19 @@ def test_coupled_proves_near_the_optimum_where_first_order_alone_cannot():
     both = problem.test_batch(centers, 5e-4, 0.98 * residual)
     assert all(o.feasible for o in alone)
     assert not any(o.feasible for o in both) and all(o.coupled_lps > 0 for o in both)
+
+
+def test_cubes_without_a_t_prime_box_get_the_coupled_lp_and_keep_the_truth():
+    """On the narrow ball at half-side 0.025 Problem 5's t' polytope is unbounded (no box, no envelope): the coupled
+    LP with the pyramids' bound of W alone refutes cubes around the truth (none before), and never one holding it."""
+    data, truth = narrow_ball_case()
+    problem = FeasibilityProblem(data)
+    eps = solution_residual(data, truth)[0] * (1 + 1e-9)
+    alpha = vector_from_rotation(truth[:3, :3])
+    rng = np.random.default_rng(0)
+    sigma = 0.025
+    around = problem.test_batch(alpha + rng.normal(0, 3 * sigma, (60, 3)), sigma, eps)
+    assert all(o.box is None for o in around if o.feasible)  # no cube had a bounded t' polytope
+    assert sum(not o.feasible for o in around) >= 5
+    holding = problem.test_batch(alpha + rng.uniform(-sigma, sigma, (12, 3)), sigma, eps)
+    assert all(o.feasible for o in holding)

@@ -289,7 +289,8 @@ def coupled_test(
     coupled LP with a box before it, or get it in the full test after the screen).  Each test is row
     generation as in first_order.first_order_test: the ADD_ROWS rows tightest at (t_start, d = 0, W = 0),
     then the most violated at each solution, ROUNDS times at most; infeasible on a subset proves the cube
-    infeasible; a solution meeting every row, the last round, an unbounded box or a solver failure keeps it.
+    infeasible; a solution meeting every row, the last round or a solver failure keeps it.  A cube whose t' polytope
+    is unbounded (no box) is tested without the envelope, W bounded by the pyramids' rows only.
     Returns (feasible, t' or None, LPs, HiGHS seconds, the cube's own box (6,) or None).
     """
     norms = np.full((2, len(motion)), np.nan)
@@ -312,6 +313,13 @@ def coupled_test(
     status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
     lps, own_total = lps + n, own_total + own
     if status != "bounded":
+        if known_box is None and cone is None:
+            # An unbounded t' polytope (coarse cubes, wide pyramids) gives no envelope; the pyramids' bound of W remains.
+            unbounded = np.full(3, np.inf)
+            feasible, t_prime, n, own, _ = _row_generation(highs, coupled, t_rows, t_rhs, -unbounded, unbounded, r,
+                                                           t_start, tolerance)
+            lps, own_total = lps + n, own_total + own
+            return feasible, t_prime, lps, own_total, None
         return True, t_prime, lps, own_total, None
     if known_box is not None:
         lower, upper = np.maximum(lower, known_box[:3]), np.minimum(upper, known_box[3:])
