@@ -41,7 +41,9 @@ def test_lower_bound_is_a_real_fraction_of_the_residual_on_a_planar_target():
                               scene.obs_point, scene.obs_xy)
     truth = scene.cam_from_gripper
     true_residual, _ = solution_residual(data, truth)
-    result = solve_branch_and_bound(data, initial=truth, sigma_min=1e-3, workers=1,
+    # sigma_min at the root's children: the search's own LPs empty this queue at half-side 0.002 (no_cube_left),
+    # and the lower bound's subdivision is what this tests.
+    result = solve_branch_and_bound(data, initial=truth, sigma_min=2e-3, workers=1,
                                     root_center=vector_from_rotation(truth[:3, :3]) + 0.001, root_half_side=0.004)
     assert result.stopped_by == "sigma_min"
     assert 0.5 * result.residual_linf_rad <= result.lower_bound_rad <= result.residual_linf_rad <= true_residual + 1e-12
