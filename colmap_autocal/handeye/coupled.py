@@ -59,6 +59,7 @@ BOX_ROUNDS = 3  # rounds of the box's tightening by the coupled rows (tighten_bo
 BOX_SHRINK = 0.5  # a round that leaves the box's widest side above this share of the last stops the tightening
 BOX_MARGIN = 1e-12  # widening of the t' box (relative to 1 + |bound|) for the rounding of its dual bound
 _INF = highspy.kHighsInf
+_NO_BOX = (np.full(3, -np.inf), np.full(3, np.inf))  # a t' box of no bound: no envelope, W bounded by the cones only
 _COLWISE = int(highspy.MatrixFormat.kColwise)
 _MINIMIZE = int(highspy.ObjSense.kMinimize)
 
@@ -301,11 +302,11 @@ def coupled_test(
     t_rows, t_rhs = _unit(np.vstack([rows, coupled.t_rows]), np.concatenate([rhs, coupled.t_rhs]))
     r = cube_rotation_radius(sigma)
     lps, own_total, t_prime = 0, 0.0, None
-    if known_box is not None or cone is not None:
+    tested_first = known_box is not None or cone is not None
+    if tested_first:
         # With a cone (the common turn, coarse cubes) W is bounded well enough without a box to refute most cubes
         # before paying for one; on Algorithm 1's pyramids alone the cube goes straight to its box (lp10's order).
-        unbounded = np.full(3, np.inf)
-        first_box = (-unbounded, unbounded) if known_box is None else (known_box[:3], known_box[3:])
+        first_box = _NO_BOX if known_box is None else (known_box[:3], known_box[3:])
         feasible, t_prime, lps, own_total, _ = _row_generation(highs, coupled, t_rows, t_rhs, *first_box, r, t_start,
                                                                tolerance)
         if not feasible or not own_box:
@@ -313,14 +314,11 @@ def coupled_test(
     status, lower, upper, n, own = t_prime_box(highs, t_rows, t_rhs)
     lps, own_total = lps + n, own_total + own
     if status != "bounded":
-        if known_box is None and cone is None:
-            # An unbounded t' polytope (coarse cubes, wide pyramids) gives no envelope; the pyramids' bound of W remains.
-            unbounded = np.full(3, np.inf)
-            feasible, t_prime, n, own, _ = _row_generation(highs, coupled, t_rows, t_rhs, -unbounded, unbounded, r,
-                                                           t_start, tolerance)
-            lps, own_total = lps + n, own_total + own
-            return feasible, t_prime, lps, own_total, None
-        return True, t_prime, lps, own_total, None
+        if tested_first:
+            return True, t_prime, lps, own_total, None
+        # An unbounded t' polytope (coarse cubes, wide pyramids) gives no envelope; the pyramids' bound of W remains.
+        feasible, t_prime, n, own, _ = _row_generation(highs, coupled, t_rows, t_rhs, *_NO_BOX, r, t_start, tolerance)
+        return feasible, t_prime, lps + n, own_total + own, None
     if known_box is not None:
         lower, upper = np.maximum(lower, known_box[:3]), np.minimum(upper, known_box[3:])
     feasible, t_found, n, own, active = _row_generation(highs, coupled, t_rows, t_rhs, lower, upper, r, t_start,

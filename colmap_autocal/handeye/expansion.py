@@ -63,8 +63,9 @@ def symmetric_spectral_radius(a: np.ndarray) -> np.ndarray:
     return np.maximum(np.abs(largest), np.abs(smallest)) * (1 + 1e-12) + 1e-7 * p + 1e-300
 
 
-def cached_expansion_norms(norms: np.ndarray | None, idx: np.ndarray, v: np.ndarray, w: np.ndarray,
-                        r_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cached_expansion_norms(
+    norms: np.ndarray | None, idx: np.ndarray, v: np.ndarray, w: np.ndarray, r_a: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """expansion_norms of correspondences ``idx`` (their v, w, r_a given), from the cache ``norms`` (2, M) where known."""
     if norms is None:
         return expansion_norms(v, w, r_a)
