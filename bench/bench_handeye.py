@@ -310,9 +310,13 @@ def eyeinhand(args) -> None:
     """The planar-target eye-in-hand capture of issue 10, exact robot log and with robot pose errors, through
     calibrate_hand_eye as a user runs it (all OpenCV methods, the search with its lower bound, the refinement)."""
     from colmap_autocal.handeye.calibrate import calibrate_hand_eye
-    from colmap_autocal.testing.handeye_scenes import eye_in_hand_scene
+    from colmap_autocal.io.model import observations_from_reconstruction
+    from colmap_autocal.testing.handeye_scenes import distorted_model, eye_in_hand_scene
 
+    lens = (f"a SIMPLE_RADIAL lens of k1 {args.k1:g}, its keypoints "
+            f"{'as measured' if args.as_measured else 'undistorted'}; ") if args.k1 else ""
     print(f"eye-in-hand: {args.poses} poses, 9x6 grid, 640x480, f {args.focal:g}, grid over a third of the image, 0.3 px; "
+          f"{lens}"
           f"{args.workers} worker(s), "
           f"sigma_min {args.sigma_min}, max {args.max_seconds} s; load average {os.getloadavg()[0]:.2f}")
     print("targets: certified, lower bound >= 0.5 residual, < 60 s; refined X within 0.1 deg / 2 mm (exact log), "
@@ -321,9 +325,13 @@ def eyeinhand(args) -> None:
         for trial in range(args.seed, args.seed + args.trials):
             scene = eye_in_hand_scene(args.poses, focal=args.focal, robot_error_deg=err_deg, robot_error_mm=err_mm,
                                       seed=trial)
-            data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, scene.K, scene.obs_pose,
-                                      scene.obs_point, scene.obs_xy)
-            tracks = tracks_from_observations(scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+            pixels = (scene.K, scene.obs_pose, scene.obs_point, scene.obs_xy)
+            if args.k1:
+                model = observations_from_reconstruction(distorted_model(scene, "SIMPLE_RADIAL", [args.k1]),
+                                                         undistort=not args.as_measured)
+                pixels = (model.K, model.obs_image, model.obs_point, model.obs_xy)
+            data = build_handeye_data(scene.base_from_gripper, scene.cam_from_world, *pixels)
+            tracks = tracks_from_observations(*pixels)
             wall = time.perf_counter()
             result = calibrate_hand_eye(data, baselines=True, sigma_min=args.sigma_min, workers=args.workers,
                                         max_seconds=args.max_seconds, tracks=tracks)
@@ -432,6 +440,10 @@ def main() -> None:
     parser.add_argument("--poses", type=int, default=10, help="eyeinhand: poses of the capture (issue 10: 8-15)")
     parser.add_argument("--focal", type=float, default=600.0, help="eyeinhand: focal length, pixels (issue 10: 550-650)")
     parser.add_argument("--seed", type=int, default=0, help="eyeinhand: the first seed (then one per trial)")
+    parser.add_argument("--k1", type=float, default=0.0,
+                        help="eyeinhand: the model's camera is SIMPLE_RADIAL with this k1, its keypoints distorted by it")
+    parser.add_argument("--as-measured", action="store_true",
+                        help="eyeinhand with --k1: use the distorted keypoints as measured (no undistortion)")
     parser.add_argument("--pose-counts", type=int, nargs="+", default=[8, 10, 12, 15, 20, 30],
                         help="eyeinhand-poses: the pose counts to study")
     parser.add_argument("--sigma-min", type=float, default=5e-4)

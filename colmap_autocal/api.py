@@ -17,7 +17,7 @@ import pycolmap
 from colmap_autocal.handeye import CalibrationResult, RobotLog, handeye_data_from_model, read_robot_log
 from colmap_autocal.handeye import calibrate_hand_eye as _calibrate_hand_eye_data
 from colmap_autocal.handeye.log_values import check_transform
-from colmap_autocal.io.model import Observations, observations_from_reconstruction
+from colmap_autocal.io.model import Observations, observations_from_reconstruction, read_model
 from colmap_autocal.pipeline.scene import SceneOptions, SceneProgress, SceneResult
 from colmap_autocal.pipeline.scene import run_scene as _run_scene
 from colmap_autocal.projective.incremental import read_input
@@ -30,6 +30,13 @@ def _observations(model: pycolmap.Reconstruction | str | Path, single_camera: bo
     if isinstance(model, pycolmap.Reconstruction):
         return observations_from_reconstruction(model, source=None, single_camera=single_camera)
     return read_input(model, single_camera=single_camera)
+
+
+def _calibrated_observations(model: pycolmap.Reconstruction | str | Path) -> Observations:
+    """A calibrated model's observations, undistorted through its cameras (a model folder or in memory)."""
+    if isinstance(model, pycolmap.Reconstruction):
+        return observations_from_reconstruction(model, source=None, undistort=True)
+    return read_model(model, undistort=True)
 
 
 def upgrade(
@@ -68,12 +75,14 @@ def calibrate_hand_eye(
 ) -> CalibrationResult:
     """Certified ``cam_from_gripper`` of a metric reconstruction and the gripper poses of its images.
 
+    ``reconstruction``: a ``pycolmap.Reconstruction`` or a model folder; its keypoints are undistorted
+    through its cameras (SIMPLE_RADIAL, OPENCV, ...).
     ``robot_log``: a log file (CSV, TUM, JSON, YAML), a :class:`~colmap_autocal.handeye.RobotLog`,
     or a mapping image name -> 4x4 ``base_from_gripper`` (robot units).  ``options`` go to
     :func:`colmap_autocal.handeye.calibrate_hand_eye` (``workers``, ``max_seconds``,
     ``sigma_min``, ``baselines``, ...).
     """
-    observations = _observations(reconstruction, single_camera=False)
+    observations = _calibrated_observations(reconstruction)
     log = _robot_log(robot_log, observations.image_names)
     data = handeye_data_from_model(observations, log, skip_unknown=skip_missing)
     return _calibrate_hand_eye_data(data, **options)

@@ -8,7 +8,7 @@ import pytest
 
 import colmap_autocal
 from colmap_autocal.io.model import build_reconstruction
-from colmap_autocal.testing.handeye_scenes import ball_scene
+from colmap_autocal.testing.handeye_scenes import ball_scene, distorted_model
 
 # .ci/run runs these again at the lowest supported pycolmap
 pytestmark = pytest.mark.pycolmap_api
@@ -58,6 +58,21 @@ def test_calibrate_hand_eye_of_an_in_memory_reconstruction_and_pose_mapping():
     scene = ball_scene(0, 0.0, n_points=40, n_poses=6, seed=51)
     observations = scene.observations()
     reconstruction = build_reconstruction(observations, scene.K[0], scene.cam_from_world, scene.points_model)
+    poses = dict(zip(scene.names, scene.base_from_gripper))
+    result = colmap_autocal.calibrate_hand_eye(reconstruction, poses, workers=1, sigma_min=0.3)
+    assert result.certified
+    assert np.allclose(result.cam_from_gripper[:3, :3], scene.cam_from_gripper[:3, :3], atol=1e-6)
+    assert np.allclose(result.cam_from_gripper[:3, 3], scene.cam_from_gripper[:3, 3], atol=1e-3)
+
+
+def test_calibrate_hand_eye_undistorts_through_the_model_camera():
+    """A model whose COLMAP camera has distortion (OPENCV, as a calibrated real lens): its keypoints are the pinhole
+    ones moved by it, and X is found as exactly as from the pinhole model (distortion as measured moves them by px)."""
+    scene = ball_scene(0, 0.0, n_points=40, n_poses=6, seed=51)
+    reconstruction = distorted_model(scene, "OPENCV", [-0.12, 0.03, 5e-4, -3e-4])
+    distorted = np.array([p.xy for im in reconstruction.images.values() for p in im.points2D])
+    pinhole = np.concatenate([scene.obs_xy[scene.obs_pose == k] for k in range(len(scene.names))])
+    assert np.max(np.abs(distorted - pinhole)) > 3.0
     poses = dict(zip(scene.names, scene.base_from_gripper))
     result = colmap_autocal.calibrate_hand_eye(reconstruction, poses, workers=1, sigma_min=0.3)
     assert result.certified

@@ -6,7 +6,7 @@ import pycolmap
 import pytest
 
 from colmap_autocal.errors import AutocalError
-from colmap_autocal.io.model import read_model, write_metric_model
+from colmap_autocal.io.model import observations_from_reconstruction, read_model, write_metric_model
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.testing import synthetic
 
@@ -222,3 +222,54 @@ def test_distortion_is_reported_not_silently_used(tmp_path, caplog):
         obs = read_model(_write(rec, tmp_path / "radial"))
     assert any("distortion" in r.message for r in caplog.records)
     np.testing.assert_allclose(obs.K[0], [[500, 0, 500], [0, 500, 500], [0, 0, 1]])
+
+
+
+def _distorted_model(model: str, params: list[float]):
+    """:func:`_model` through a COLMAP camera with distortion: (reconstruction, the pinhole keypoints' Observations).
+
+    ``params`` start with fx, fy, cx, cy (OPENCV) or f, cx, cy (SIMPLE_RADIAL); the keypoints are the pinhole
+    projections moved by the camera's distortion (pycolmap's img_from_cam).
+    """
+    camera = pycolmap.Camera(model=model, width=1000, height=1000, params=params)
+    K = np.asarray(camera.calibration_matrix())
+    pinhole = pycolmap.Camera(model="PINHOLE", width=1000, height=1000, params=K[[0, 1, 0, 1], [0, 1, 2, 2]])
+    rec, _ = _model(num_images=4, cameras=[pinhole])
+    reference = observations_from_reconstruction(rec)
+    for image in rec.images.values():
+        xy = np.array([p.xy for p in image.points2D])
+        distorted = camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T)
+        for p2d, moved in zip(image.points2D, distorted):
+            p2d.xy = moved
+    rec.camera(1).model, rec.camera(1).params = camera.model, camera.params
+    return rec, reference
+
+
+@pytest.mark.parametrize("model, params", [("OPENCV", [520, 510, 480, 530, -0.2, 0.05, 1e-3, -5e-4]),
+                                           ("SIMPLE_RADIAL", [500, 500, 500, 0.4])])
+def test_undistort_gives_back_the_pinhole_keypoints(tmp_path, model, params, caplog):
+    rec, reference = _distorted_model(model, params)
+    folder = _write(rec, tmp_path / model)
+    as_measured = read_model(folder)
+    with caplog.at_level(logging.INFO, logger="colmap_autocal.io.model"):
+        undistorted = read_model(folder, undistort=True)
+    assert any("undistorted by its parameters" in r.message for r in caplog.records)
+    assert np.max(np.abs(as_measured.obs_xy - reference.obs_xy)) > 5.0  # the distortion matters here
+    np.testing.assert_allclose(undistorted.obs_xy, reference.obs_xy, atol=1e-6)
+    np.testing.assert_array_equal(undistorted.obs_point, reference.obs_point)
+    np.testing.assert_allclose(undistorted.K, reference.K)
+
+
+def test_keypoints_that_cannot_be_undistorted_are_left_out(caplog):
+    rec, reference = _distorted_model("SIMPLE_RADIAL", [500, 500, 500, 0.0])
+    # A strong barrel distortion folds back beyond a radius: pycolmap cannot undistort keypoints out there.
+    rec.camera(1).params = [500, 500, 500, -3.0]
+    xy = np.array([p.xy for im in rec.images.values() for p in im.points2D if p.has_point3D()])
+    fails = int(np.sum(~np.isfinite(rec.camera(1).cam_from_img(xy)).all(axis=1)))
+    assert 0 < fails < len(xy) - 10
+    with caplog.at_level(logging.WARNING, logger="colmap_autocal.io.model"):
+        obs = observations_from_reconstruction(rec, undistort=True)
+    assert any(f"{fails} keypoint(s) cannot be undistorted" in r.message for r in caplog.records)
+    assert np.all(np.isfinite(obs.obs_xy))
+    assert len(obs.obs_xy) <= len(reference.obs_xy) - fails
+    assert np.all(np.bincount(obs.obs_point) >= 2)

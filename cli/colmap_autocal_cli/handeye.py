@@ -147,7 +147,7 @@ def _handeye(args: argparse.Namespace) -> int:
         check_outputs_apart({"report": args.report}, inputs)
         check_writable(args.report, "report")
         check_replaceable_json(args.report, "report", REPORT_MARKERS)
-    observations = read_model(args.model)
+    observations = read_model(args.model, undistort=True)
     timestamps = read_timestamps(args.timestamps) if args.timestamps else None
     synced = read_synchronized_log(
         args.robot_log, observations.image_names, observations.cam_from_world, image_timestamps=timestamps,

@@ -5,8 +5,8 @@ B = gripper_p_from_gripper_q = (base_from_gripper_p)^-1 base_from_gripper_q from
 robot, and A = cam_p_from_cam_q from the model (its scale is unknown, only its
 rotation and the direction of its translation are used in the search).  The
 correspondences of a motion are the model's tracks seen in both images: u the
-bearing in image q, v in image p (unit vectors K^-1 x, normalized; lens distortion
-is ignored, as :mod:`colmap_autocal.io.model` passes pixels as measured).
+bearing in image q, v in image p (unit vectors K^-1 x, normalized; the pixels x come
+undistorted through the model's COLMAP cameras, :func:`colmap_autocal.io.model.undistorted_keypoints`).
 """
 
 from __future__ import annotations

@@ -64,13 +64,15 @@ class Observations:
         return len(self.point_ids)
 
 
-def check_cameras(cameras: dict[int, pycolmap.Camera], source: str | Path | None, single_camera: bool) -> None:
+def check_cameras(
+    cameras: dict[int, pycolmap.Camera], source: str | Path | None, single_camera: bool, undistort: bool = False
+) -> None:
     """The model's COLMAP cameras: each id is one physical camera (calibrated on its own,
     :mod:`colmap_autocal.stratified.groups`), even when its parameters equal another's
     (COLMAP writes one starting guess for every folder of one image size).  With
     ``single_camera`` all are one camera, which needs one image size.
 
-    Distortion parameters are warned about.
+    Distortion parameters are warned about, unless ``undistort`` (the observations go through them).
     """
     if single_camera and len(cameras) > 1:
         sizes = {(int(cam.width), int(cam.height)) for cam in cameras.values()}
@@ -88,7 +90,10 @@ def check_cameras(cameras: dict[int, pycolmap.Camera], source: str | Path | None
         check_camera(cid, cam, cameras_file(source))
     for cid, cam in cameras.items():
         extra = np.asarray(cam.params, float)[np.asarray(cam.extra_params_idxs(), dtype=np.int64)]
-        if np.any(np.abs(extra) > 0):
+        if np.any(np.abs(extra) > 0) and undistort:
+            logger.info("camera %d (%s): observations undistorted by its parameters %s", cid, cam.model_name,
+                        np.round(extra, 6).tolist())
+        elif np.any(np.abs(extra) > 0):
             logger.warning(
                 "camera %d (%s) has distortion parameters %s; observations are used as measured (not undistorted)",
                 cid,
@@ -148,11 +153,15 @@ def observations_from_reconstruction(
     *,
     source: str | Path | None = None,
     single_camera: bool = False,
+    undistort: bool = False,
 ) -> Observations:
     """Registered images and their tracks of length >= 2 as arrays.
 
     Each COLMAP camera id is one physical camera unless ``single_camera`` says all
-    are one (:func:`check_cameras`). Errors name ``source``.
+    are one (:func:`check_cameras`). Errors name ``source``.  With ``undistort`` (a calibrated
+    model, as hand-eye reads one) the keypoints are undistorted through their COLMAP camera
+    (:func:`undistorted_keypoints`), so that ``K`` alone maps them to rays; a keypoint its camera
+    cannot undistort is dropped, with any track left shorter than two.
     """
     image_ids = np.array(sorted(reconstruction.reg_image_ids()), dtype=np.int64)
     if len(image_ids) < MIN_IMAGES:
@@ -162,13 +171,21 @@ def observations_from_reconstruction(
         )
     images = [reconstruction.image(int(i)) for i in image_ids]
     cameras = {int(im.camera_id): reconstruction.camera(int(im.camera_id)) for im in images}
-    check_cameras(cameras, source, single_camera)
+    check_cameras(cameras, source, single_camera, undistort)
 
     index_of_image = {int(i): k for k, i in enumerate(image_ids)}
+    # Undistorted keypoints by image id, and those their camera cannot undistort.
+    undistorted = {int(im.image_id): _undistorted(im, cameras[int(im.camera_id)]) for im in images} if undistort else {}
+    lost = sum(int(np.sum(failed)) for _, failed in undistorted.values())
+    if lost:
+        logger.warning("%d keypoint(s) cannot be undistorted by their camera's parameters and are left out", lost)
     point_ids = []
     for pid, point in reconstruction.points3D.items():
         # Count only observations in registered images: a track may still name deregistered ones.
-        if sum(1 for el in point.track.elements if int(el.image_id) in index_of_image) >= MIN_TRACK_LENGTH:
+        seen = [el for el in point.track.elements if int(el.image_id) in index_of_image]
+        if undistort:
+            seen = [el for el in seen if not undistorted[int(el.image_id)][1][int(el.point2D_idx)]]
+        if len(seen) >= MIN_TRACK_LENGTH:
             point_ids.append(int(pid))
     point_ids = np.array(sorted(point_ids), dtype=np.int64)
     if len(point_ids) == 0:
@@ -177,11 +194,12 @@ def observations_from_reconstruction(
 
     obs_image, obs_point, obs_xy = [], [], []
     for k, im in enumerate(images):
-        for p2d in im.points2D:
-            if p2d.has_point3D() and int(p2d.point3D_id) in index_of_point:
+        xy, failed = undistorted.get(int(im.image_id), (None, None))
+        for idx, p2d in enumerate(im.points2D):
+            if p2d.has_point3D() and int(p2d.point3D_id) in index_of_point and (xy is None or not failed[idx]):
                 obs_image.append(k)
                 obs_point.append(index_of_point[int(p2d.point3D_id)])
-                obs_xy.append(np.asarray(p2d.xy, float))
+                obs_xy.append(np.asarray(p2d.xy, float) if xy is None else xy[idx])
 
     cam_from_world = np.array([im.cam_from_world().matrix() for im in images])
     points_xyz = np.array([reconstruction.point3D(int(p)).xyz for p in point_ids]).reshape(-1, 3)
@@ -203,7 +221,30 @@ def observations_from_reconstruction(
     )
 
 
-def read_model(path: str | Path, *, single_camera: bool = False) -> Observations:
+def undistorted_keypoints(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """Pixels (k, 2) of ``camera`` without its distortion: K cam_from_img(xy), K its calibration matrix.
+
+    NaN where the camera's model cannot invert its distortion there (pycolmap's own NaN).
+    """
+    normalized = np.asarray(camera.cam_from_img(np.asarray(xy, float).reshape(-1, 2)), float).reshape(-1, 2)
+    K = np.asarray(camera.calibration_matrix(), float)
+    return normalized @ K[:2, :2].T + K[:2, 2]
+
+
+def _undistorted(image: pycolmap.Image, camera: pycolmap.Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Every keypoint of ``image`` (k, 2) undistorted by ``camera``, and which of them (k,) have a 3D point and are
+    finite yet cannot be undistorted (a non-finite keypoint stays as it is, for check_finite to name)."""
+    xy = np.array([p2d.xy for p2d in image.points2D], float).reshape(-1, 2)
+    if len(xy) == 0:
+        return xy, np.zeros(0, bool)
+    measured = np.isfinite(xy).all(axis=1)
+    undistorted = undistorted_keypoints(camera, np.where(measured[:, None], xy, 0.0))
+    tracked = np.array([p2d.has_point3D() for p2d in image.points2D])
+    failed = tracked & measured & ~np.isfinite(undistorted).all(axis=1)
+    return np.where(measured[:, None], undistorted, xy), failed
+
+
+def read_model(path: str | Path, *, single_camera: bool = False, undistort: bool = False) -> Observations:
     """Read a COLMAP model folder (binary or text) into :class:`Observations`.
 
     A ``database.db`` has no model: :func:`colmap_autocal.projective.incremental.read_input`
@@ -221,7 +262,7 @@ def read_model(path: str | Path, *, single_camera: bool = False) -> Observations
         reconstruction = pycolmap.Reconstruction(str(path))
     except Exception as error:  # pycolmap raises ValueError/RuntimeError with C++ file:line prefixes
         raise AutocalError(f"cannot read a COLMAP model here ({error})", text_model_culprit(path) or path) from error
-    return observations_from_reconstruction(reconstruction, source=path, single_camera=single_camera)
+    return observations_from_reconstruction(reconstruction, source=path, single_camera=single_camera, undistort=undistort)
 
 
 def build_reconstruction(

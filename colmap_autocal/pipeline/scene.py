@@ -296,7 +296,7 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
     if log is not None:
         clock = time.perf_counter()
         progress.step("hand-eye branch and bound", 0, 1)
-        metric = observations_from_reconstruction(upgrade.reconstruction, source=paths["sparse"])
+        metric = observations_from_reconstruction(upgrade.reconstruction, source=paths["sparse"], undistort=True)
         synced = read_synchronized_log(
             log_path, metric.image_names, metric.cam_from_world, time_offset=log_options.time_offset, **log_args
         )

@@ -13,10 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pycolmap
 from scipy.spatial.transform import Rotation
 
 from colmap_autocal.handeye.geometry import transform_from
-from colmap_autocal.io.model import Observations
+from colmap_autocal.io.model import Observations, build_reconstruction
 from colmap_autocal.testing.render import look_at
 
 BALL_RADIUS = 1000.0  # mm, Sect. 7.1
@@ -310,3 +311,20 @@ def eye_in_hand_scene(
         true_cam_from_world=true_poses,
         names=tuple(f"{k:06d}.png" for k in range(n)),
     )
+
+
+def distorted_model(scene: SyntheticHandEye, model: str, distortion: list[float]) -> pycolmap.Reconstruction:
+    """The scene as a COLMAP model whose one camera (``model``, e.g. "SIMPLE_RADIAL" or "OPENCV") has the scene's K
+    and ``distortion`` (its parameters after the focal and principal point): every keypoint is the scene's
+    pinhole pixel moved by that distortion (pycolmap's img_from_cam), as a real lens's model holds them."""
+    K = scene.K[0]
+    intrinsics = [K[0, 0], K[0, 2], K[1, 2]] if model.startswith("SIMPLE") else [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    camera = pycolmap.Camera(model=model, width=scene.image_size[0], height=scene.image_size[1],
+                             params=intrinsics + list(distortion))
+    reconstruction = build_reconstruction(scene.observations(), K, scene.cam_from_world, scene.points_model)
+    for image in reconstruction.images.values():
+        xy = np.array([p.xy for p in image.points2D])
+        for p2d, moved in zip(image.points2D, camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T)):
+            p2d.xy = moved
+    reconstruction.camera(1).model, reconstruction.camera(1).params = camera.model, camera.params
+    return reconstruction
