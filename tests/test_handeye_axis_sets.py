@@ -420,9 +420,10 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
     theta, b = cells.theta, cells.axis_b
     r = cube_rotation_radius(sigma)
     caps = rotation_from_vector(centers[~keep]) @ b
-    gap = np.min(np.arccos(np.clip(caps @ cells.centers.T, -1, 1)), axis=1) - r
+    # How far each refuted cap is from meeting the nearest cell (its own radius): never below 0.
+    gap = np.min(np.arccos(np.clip(caps @ cells.centers.T, -1, 1)) - cells.radius, axis=1) - r
     assert 0.5 * len(centers) < np.count_nonzero(~keep) < 0.95 * len(centers)  # 82.7 % measured: both kinds to check
-    assert np.all(gap > np.max(cells.radius) - 1e-9)
+    assert np.all(gap > -1e-9)
     rng = np.random.default_rng(8)
     halves = 2.0 ** -np.arange(1, round(-np.log2(cells.half)) + 1)
     for cap in caps[np.argsort(gap)[:12]]:

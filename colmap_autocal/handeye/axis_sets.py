@@ -180,9 +180,7 @@ class AxisSets:
             if len(cells.centers) == 0:
                 alive[:] = False
                 break
-            distance, _ = cKDTree(cells.centers).query(caps)
-            angle = 2.0 * np.arcsin(np.minimum(distance / 2.0, 1.0))
-            alive[idx[angle - float(np.max(cells.radius)) > r]] = False
+            alive[idx[~_meets_a_cell(cells, caps, r)]] = False
         self.seconds += time.perf_counter() - start
         return alive
 
@@ -206,6 +204,22 @@ class AxisSets:
     @staticmethod
     def _keep(cells: _MotionCells, mask: np.ndarray) -> None:
         cells.face, cells.xy, cells.centers, cells.radius = cells.face[mask], cells.xy[mask], cells.centers[mask], cells.radius[mask]
+
+
+def _meets_a_cell(cells: _MotionCells, caps: np.ndarray, r: float) -> np.ndarray:
+    """Whether each cap (radius r around ``caps`` (K, 3)) meets a cell: angle(cap, centre) <= r + that cell's radius
+    for some cell, (K,) bool.  The cells' radii differ by up to 3x over a face (the gnomonic map), so each is its own."""
+    tree = cKDTree(cells.centers)
+    distance, nearest = tree.query(caps)
+    angle = 2.0 * np.arcsin(np.minimum(distance / 2.0, 1.0))
+    meets = angle <= r + cells.radius[nearest]
+    # Past the nearest centre, only a cell within r + the largest radius can meet the cap.
+    reach = 2.0 * np.sin(np.minimum((r + float(np.max(cells.radius))) / 2.0, np.pi / 2))
+    for k in np.flatnonzero(~meets & (angle <= r + float(np.max(cells.radius)))):
+        near = np.asarray(tree.query_ball_point(caps[k], reach), dtype=np.int64)
+        gap = 2.0 * np.arcsin(np.minimum(np.linalg.norm(cells.centers[near] - caps[k], axis=1) / 2.0, 1.0))
+        meets[k] = bool(np.any(gap <= r + cells.radius[near]))
+    return meets
 
 
 def unit_axis(rotation: np.ndarray) -> np.ndarray:
