@@ -100,13 +100,13 @@ def _motion_residual(problem, i, theta, a, t):
 
 def _feasible(problem, i, theta, centers, radius, eps):
     assert theta == problem.beta[i]
-    return cells_feasible(problem, i, centers, radius, eps, MAX_CONSTRAINTS)
+    return cells_feasible(problem, i, centers, radius, eps, MAX_CONSTRAINTS)[0]
 
 
 def _axis_sets(problem):
     """AxisSets testing its cells in this process, as pool.Tester.test_cells does with one worker."""
-    return AxisSets(problem, lambda i, centers, radius, eps: cells_feasible(axis_problem(problem), i, centers, radius, eps,
-                                                                           MAX_CONSTRAINTS))
+    return AxisSets(problem, lambda i, centers, radius, eps, witness: cells_feasible(
+        axis_problem(problem), i, centers, radius, eps, MAX_CONSTRAINTS, witness))
 
 
 def test_axis_turn_bounds_the_angle_between_rotations_of_near_axes():
@@ -439,3 +439,39 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
                 if not _feasible(one, 0, theta, c, rad, eps)[0]:
                     excluded |= (face == f) & np.all(xy == x, axis=1)
         assert np.all(excluded), np.count_nonzero(~excluded)
+
+
+
+def test_witnesses_spare_lps_and_change_no_verdict(monkeypatch):
+    """prune over the search's levels (cubes of half-side 0.2 to 0.05 meeting the ball, eps 1.2 x the optimum's
+    residual) of the planar case with the cells' witnesses and with none: the same cubes kept at every level, and
+    LPs spared (8 % measured).  A cell's witnesses, tested again, decide it without an LP."""
+    import colmap_autocal.handeye.axis_sets as axis_sets
+
+    _, problem, points = _points(planar_case)
+    eps = 1.2 * points[1][2]
+    lps = []
+    original = axis_sets.solve_max_margin
+    monkeypatch.setattr(axis_sets, "solve_max_margin", lambda *args: lps.append(1) or original(*args))
+    screen = axis_problem(problem)
+    blind = AxisSets(problem, lambda i, c, r, e, w: cells_feasible(screen, i, c, r, e, MAX_CONSTRAINTS))
+    seeing = _axis_sets(problem)
+    counts = {"blind": 0, "seeing": 0}
+    for largest in (0.2, 0.1, 0.05):
+        centers, sigma = _ball_cubes(largest)
+        for name, axes in (("blind", blind), ("seeing", seeing)):
+            lps.clear()
+            keep = axes.prune(centers, sigma, eps)
+            counts[name] += len(lps)
+            if name == "blind":
+                expected = keep
+        np.testing.assert_array_equal(keep, expected)
+        assert 0 < np.count_nonzero(~keep) < len(keep)
+    assert counts["seeing"] <= 0.95 * counts["blind"], counts
+    cells = max(seeing._motions, key=lambda c: np.count_nonzero(np.all(np.isfinite(c.witness), axis=1)))
+    has = np.all(np.isfinite(cells.witness), axis=1)
+    lps.clear()
+    kept, found = cells_feasible(screen, cells.motion, cells.centers[has], cells.radius[has], eps, MAX_CONSTRAINTS,
+                                 cells.witness[has])
+    assert np.all(kept) and len(lps) == 0 and np.count_nonzero(has) > 10
+    np.testing.assert_array_equal(found, cells.witness[has])

@@ -78,15 +78,19 @@ def axis_turn(theta: float, rho: np.ndarray | float) -> np.ndarray:
 
 
 def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray, eps: float,
-                   max_constraints: int) -> np.ndarray:
-    """Whether each cell (centres (N, 3), radii (N,)) may hold an axis of A(eps) of one motion: (N,) bool.
+                   max_constraints: int, witness: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each cell (centres (N, 3), radii (N,)) may hold an axis of A(eps) of one motion: (N,) bool, and a
+    direction t_A (N, 3) that meets the cell's rows (NaN where none is known).
 
     ``problem`` is the FeasibilityProblem whose correspondences are tested (its screening subset where it has
     one: :func:`axis_problem`).  False is proven (Algorithm 1's pre-tests or an infeasible LP); True is undecided.
+    ``witness`` (N, 3), NaN for none: a direction each cell's LP is skipped for if it meets the cell's rows (its
+    parent's: most cells a parent's point keeps feasible, and keeping a cell is always valid).
     """
     keep = np.ones(len(centers), bool)
+    found = np.full((len(centers), 3), np.nan)
     if len(centers) == 0:
-        return keep
+        return keep, found
     theta = float(problem.beta[motion])
     u_t, v_t, cross_map = problem.motion_bearings(motion)
     psi = float(np.max(axis_turn(theta, radius)))
@@ -94,9 +98,14 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
     infeasible, normals, use, _, cone = select_constraints(r_a, u_t, v_t, cross_map, 0.0, eps, psi, max_constraints)
     keep &= ~infeasible
     if normals is None or cone is None:
-        return keep
+        return keep, found
     axis, cos_rho = cone
     pending = keep & np.any(use, axis=1) & (cos_rho > 0)
+    if witness is not None:
+        # The rows are n . t >= 0 (t scaled to m . t = 1 in the LP): a witness meeting them is that LP's point.
+        met = pending & np.all((np.einsum("kfc,kc->kf", normals, np.nan_to_num(witness)) >= 0) | ~use, axis=1)
+        met &= np.all(np.isfinite(witness), axis=1) & (np.einsum("kc,kc->k", axis, np.nan_to_num(witness)) > 0)
+        found[met], pending = witness[met], pending & ~met
     # Every direction the kept pyramids leave is within rho < pi/2 of m, so m . t = 1 loses none: t = m + E p.
     idx = np.flatnonzero(pending)
     m = axis[idx] / np.linalg.norm(axis[idx], axis=1, keepdims=True)
@@ -107,10 +116,12 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
     rhs = -np.einsum("kfc,kc->kf", normals[idx], m)
     highs = problem.highs()
     for n, k in enumerate(idx):
-        margin, _, _ = solve_max_margin(highs, rows[n][use[k]], rhs[n][use[k]])
+        margin, p, _ = solve_max_margin(highs, rows[n][use[k]], rhs[n][use[k]])
         if margin < -LP_TOLERANCE:
             keep[k] = False
-    return keep
+        elif margin >= 0 and math.isfinite(margin):
+            found[k] = m[n] + tangent[n] @ p
+    return keep, found
 
 
 def axis_problem(problem):
@@ -121,7 +132,8 @@ def axis_problem(problem):
     return problem if problem.screen is None else problem.screen
 
 
-CellTest = Callable[[int, np.ndarray, np.ndarray, float], np.ndarray]  # cells_feasible (motion, centres, radii, eps)
+# cells_feasible (motion, centres, radii, eps, witnesses) -> (feasible, witnesses)
+CellTest = Callable[[int, np.ndarray, np.ndarray, float, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass
@@ -136,6 +148,7 @@ class _MotionCells:
     half: float
     centers: np.ndarray  # (N, 3)
     radius: np.ndarray  # (N,)
+    witness: np.ndarray  # (N, 3): a direction t_A meeting the cell's rows at its last test, NaN for none
 
 
 class AxisSets:
@@ -159,7 +172,8 @@ class AxisSets:
                 continue
             face, xy = np.arange(6), np.zeros((6, 2))
             centers, radius = cell_geometry(face, xy, 1.0)
-            self._motions.append(_MotionCells(i, theta, unit_axis(rotation_b), face, xy, 1.0, centers, radius))
+            self._motions.append(_MotionCells(i, theta, unit_axis(rotation_b), face, xy, 1.0, centers, radius,
+                                              np.full((6, 3), np.nan)))
         # The motions with the largest rotations first: their axes move most with R_X, so they refute most.
         self._motions.sort(key=lambda cells: -cells.theta)
 
@@ -197,13 +211,15 @@ class AxisSets:
             cells.xy = np.concatenate([cells.xy + half * corner for corner in _CORNERS])
             cells.half = half
             cells.centers, cells.radius = cell_geometry(cells.face, cells.xy, half)
-            feasible = self._test_cells(cells.motion, cells.centers, cells.radius, eps)
+            feasible, cells.witness = self._test_cells(cells.motion, cells.centers, cells.radius, eps,
+                                                       np.tile(cells.witness, (4, 1)))
             self.cell_tests += len(feasible)
             self._keep(cells, feasible)
 
     @staticmethod
     def _keep(cells: _MotionCells, mask: np.ndarray) -> None:
         cells.face, cells.xy, cells.centers, cells.radius = cells.face[mask], cells.xy[mask], cells.centers[mask], cells.radius[mask]
+        cells.witness = cells.witness[mask]
 
 
 def _meets_a_cell(cells: _MotionCells, caps: np.ndarray, r: float) -> np.ndarray:

@@ -70,9 +70,9 @@ def _run_batch(
 
 
 def _run_cells(motion: int, centers: np.ndarray, radius: np.ndarray, eps: float, max_constraints: int,
-               problem: FeasibilityProblem | None = None) -> np.ndarray:
+               witness: np.ndarray, problem: FeasibilityProblem | None = None) -> tuple[np.ndarray, np.ndarray]:
     problem = problem if problem is not None else _WORKER_PROBLEM
-    return cells_feasible(axis_problem(problem), motion, centers, radius, eps, max_constraints)
+    return cells_feasible(axis_problem(problem), motion, centers, radius, eps, max_constraints, witness)
 
 
 class Tester:
@@ -93,16 +93,18 @@ class Tester:
                 max_workers=workers, mp_context=context, initializer=_init_worker, initargs=(problem, parent)
             )
 
-    def test_cells(self, motion: int, centers: np.ndarray, radius: np.ndarray, eps: float,
-                   max_constraints: int) -> np.ndarray:
-        """axis_sets.cells_feasible of motion ``motion`` for cells (centres (N, 3), radii (N,)), split over the workers."""
+    def test_cells(self, motion: int, centers: np.ndarray, radius: np.ndarray, eps: float, max_constraints: int,
+                   witness: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """axis_sets.cells_feasible of motion ``motion`` for cells (centres (N, 3), radii (N,), witnesses (N, 3)),
+        split over the workers."""
         n = len(centers)
         if self.pool is None or n < 2 * MIN_CELL_BATCH:
-            return _run_cells(motion, centers, radius, eps, max_constraints, self.problem)
+            return _run_cells(motion, centers, radius, eps, max_constraints, witness, self.problem)
         chunk = max(MIN_CELL_BATCH, math.ceil(n / (2 * self.workers)))
-        futures = [self.pool.submit(_run_cells, motion, centers[a : a + chunk], radius[a : a + chunk], eps, max_constraints)
-                   for a in range(0, n, chunk)]
-        return np.concatenate([future.result() for future in futures])
+        futures = [self.pool.submit(_run_cells, motion, centers[a : a + chunk], radius[a : a + chunk], eps, max_constraints,
+                                    witness[a : a + chunk]) for a in range(0, n, chunk)]
+        results = [future.result() for future in futures]
+        return np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results])
 
     def close(self) -> None:
         if self.pool is not None:

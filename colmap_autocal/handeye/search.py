@@ -276,7 +276,8 @@ def solve_branch_and_bound(
     tester = Tester(problem, workers)
     axes = None
     if axis_sets:
-        axes = AxisSets(problem, lambda i, centers, radius, eps: tester.test_cells(i, centers, radius, eps, max_constraints))
+        axes = AxisSets(problem, lambda i, centers, radius, eps, witness: tester.test_cells(i, centers, radius, eps,
+                                                                                        max_constraints, witness))
     axis_rejected, productive = 0, False
     try:
         while True:
