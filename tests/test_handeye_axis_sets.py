@@ -444,8 +444,9 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
 
 def test_witnesses_spare_lps_and_change_no_verdict(monkeypatch):
     """prune over the search's levels (cubes of half-side 0.2 to 0.05 meeting the ball, eps 1.2 x the optimum's
-    residual) of the planar case with the cells' witnesses and with none: the same cubes kept at every level, and
-    LPs spared (8 % measured).  A cell's witnesses, tested again, decide it without an LP."""
+    residual) of the planar case with the parents' witnesses and without: the same cubes kept at every level, and
+    LPs spared (3.5 % measured, beside the cone axes' 40 %).  A cell's witnesses, tested again, decide it without
+    an LP."""
     import colmap_autocal.handeye.axis_sets as axis_sets
 
     _, problem, points = _points(planar_case)
@@ -467,7 +468,7 @@ def test_witnesses_spare_lps_and_change_no_verdict(monkeypatch):
                 expected = keep
         np.testing.assert_array_equal(keep, expected)
         assert 0 < np.count_nonzero(~keep) < len(keep)
-    assert counts["seeing"] <= 0.95 * counts["blind"], counts
+    assert counts["seeing"] < counts["blind"], counts
     cells = max(seeing._motions, key=lambda c: np.count_nonzero(np.all(np.isfinite(c.witness), axis=1)))
     has = np.all(np.isfinite(cells.witness), axis=1)
     lps.clear()
