@@ -445,15 +445,16 @@ def test_cubes_refuted_by_one_motion_have_no_axis_in_its_cap_that_a_cell_keeps()
 def test_witnesses_spare_lps_and_change_no_verdict(monkeypatch):
     """prune over the search's levels (cubes of half-side 0.2 to 0.05 meeting the ball, eps 1.2 x the optimum's
     residual) of the planar case with the parents' witnesses and without: the same cubes kept at every level, and
-    LPs spared (3.5 % measured, beside the cone axes' 40 %).  A cell's witnesses, tested again, decide it without
-    an LP."""
+    cell tests spared (3.5 % measured, beside the cone axes' 40 %).  A cell's witnesses, tested again, decide it
+    without a test."""
     import colmap_autocal.handeye.axis_sets as axis_sets
 
     _, problem, points = _points(planar_case)
     eps = 1.2 * points[1][2]
-    lps = []
-    original = axis_sets.solve_max_margin
+    lps = []  # the cells tested (planar_feasibility, then the LP where it does not decide): those a witness spares
+    original, planar = axis_sets.solve_max_margin, axis_sets.planar_feasibility
     monkeypatch.setattr(axis_sets, "solve_max_margin", lambda *args: lps.append(1) or original(*args))
+    monkeypatch.setattr(axis_sets, "planar_feasibility", lambda rows, *args: lps.extend([1] * len(rows)) or planar(rows, *args))
     screen = axis_problem(problem)
     blind = AxisSets(problem, lambda i, c, r, e, w: cells_feasible(screen, i, c, r, e, MAX_CONSTRAINTS))
     seeing = _axis_sets(problem)
@@ -476,3 +477,35 @@ def test_witnesses_spare_lps_and_change_no_verdict(monkeypatch):
                                  cells.witness[has])
     assert np.all(kept) and len(lps) == 0 and np.count_nonzero(has) > 10
     np.testing.assert_array_equal(found, cells.witness[has])
+
+
+def test_planar_feasibility_agrees_with_highs():
+    """Random planar row sets (12 rows; feasible, empty, unbounded, with rows parallel to p_2 and duplicated): where
+    planar_feasibility decides, HiGHS's margin LP agrees (refuted: margin < -1e-9; feasible: its point meets every
+    row), and it decides nearly all those without rows on p_1 alone."""
+    from colmap_autocal.handeye.axis_sets import planar_feasibility
+    from colmap_autocal.handeye.lp import margin_lp_highs, solve_max_margin
+
+    rng = np.random.default_rng(12)
+    k, f = 600, 12
+    rows = rng.normal(size=(k, f, 2))
+    rows[:100, :3, 1] = 0.0  # rows on p_1 alone
+    rows[100:150, 3] = rows[100:150, 4]  # duplicates
+    rows[150:200, 5, 1] = 1e-9  # nearly parallel to p_2
+    anchor = rng.normal(size=(k, 2)) * rng.choice([0.1, 1.0, 10.0], size=(k, 1))
+    # rhs below / above the rows' values at an anchor point: feasible sets of every size, and empty ones
+    rhs = np.einsum("kfc,kc->kf", rows, anchor) + rng.normal(scale=0.5, size=(k, f)) - rng.choice([0.0, 0.3], size=(k, 1))
+    use = rng.uniform(size=(k, f)) < 0.9
+    use[200:250, :] = False
+    use[200:250, :2] = True  # two rows only: unbounded
+    verdict, point = planar_feasibility(rows, rhs, use, np.full(k, 50.0))
+    highs = margin_lp_highs()
+    margins = np.array([solve_max_margin(highs, rows[n][use[n]], rhs[n][use[n]])[0] for n in range(k)])
+    assert np.all(margins[verdict < 0] < -1e-9)
+    feasible = verdict > 0
+    assert np.all((np.einsum("kfc,kc->kf", rows[feasible], point[feasible]) >= rhs[feasible]) | ~use[feasible])
+    assert np.all(margins[feasible] >= -1e-9)
+    assert np.count_nonzero(verdict < 0) > 50 and np.count_nonzero(feasible) > 50  # both verdicts occur
+    # Undecided: the LP's optimum lies outside the bracket (|p_1| > 50) or at the tolerance's edge.
+    # Undecided (the LP then decides): mostly the sets with rows on p_1 alone, which g leaves out.
+    assert np.count_nonzero(verdict[100:] == 0) <= 0.02 * k, np.flatnonzero(verdict == 0)

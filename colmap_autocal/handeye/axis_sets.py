@@ -39,6 +39,7 @@ from colmap_autocal.handeye.algorithms import LP_TOLERANCE
 from colmap_autocal.handeye.geometry import cube_rotation_radius, rotation_from_vector, vector_from_rotation
 from colmap_autocal.handeye.lp import solve_max_margin
 
+PLANAR_ITERATIONS = 60  # bisection steps of planar_feasibility (the bracket shrinks 2^-60: to rounding)
 MIN_ANGLE = 1e-6  # rad: a robot rotation below this has no axis; its motion takes no part
 # (axis, first tangent, second tangent, sign) of the six faces of the cube that tiles the sphere
 _FACES = ((0, 1, 2, 1.0), (0, 1, 2, -1.0), (1, 2, 0, 1.0), (1, 2, 0, -1.0), (2, 0, 1, 1.0), (2, 0, 1, -1.0))
@@ -83,11 +84,12 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
     direction t_A (N, 3) that meets the cell's rows (NaN where none is known).
 
     ``problem`` is the FeasibilityProblem whose correspondences are tested (its screening subset where it has
-    one: :func:`axis_problem`).  False is proven (Algorithm 1's pre-tests or an infeasible LP); True is undecided.
-    ``witness`` (N, 3), NaN for none: a direction each cell's LP is skipped for if it meets the cell's rows (its
-    parent's), as it is for the pyramids' cone axis; keeping a cell is always valid.  Over a search of 20 poses
-    with 1-degree robot errors they leave 47 % of the cells' LPs (71,575 of 152,428; the cone axes alone 51 %, the
-    parents' witnesses alone 66 %), with the same verdicts.
+    one: :func:`axis_problem`).  False is proven (Algorithm 1's pre-tests, :func:`planar_feasibility` or an
+    infeasible LP); True is undecided.  ``witness`` (N, 3), NaN for none: a direction each cell's test is skipped
+    for if it meets the cell's rows (its parent's), as it is for the pyramids' cone axis; keeping a cell is always
+    valid.  Over a search of 20 poses with 1-degree robot errors they leave 47 % of the cells' tests (71,575 of
+    152,428; the cone axes alone 51 %, the parents' witnesses alone 66 %), with the same verdicts, and
+    planar_feasibility decides every one of those left (no LP).
     """
     keep = np.ones(len(centers), bool)
     found = np.full((len(centers), 3), np.nan)
@@ -119,14 +121,93 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
     tangent = np.stack([e1, np.cross(m, e1)], axis=2)  # (K, 3, 2)
     rows = np.einsum("kfc,kcj->kfj", normals[idx], tangent)
     rhs = -np.einsum("kfc,kc->kf", normals[idx], m)
+    # Cells are decided without HiGHS where planar_feasibility can (3x faster than 0.13 ms per LP of 3 columns,
+    # mostly HiGHS's setup); the others get the LP.
+    cos_idx = cos_rho[idx]
+    verdict, planar = planar_feasibility(rows, rhs, use[idx], 2.0 * np.sqrt(1.0 - cos_idx**2) / cos_idx + 1.0)
+    keep[idx[verdict < 0]] = False
+    solved = verdict > 0
+    found[idx[solved]] = m[solved] + np.einsum("kcj,kj->kc", tangent[solved], planar[solved])
     highs = problem.highs()
     for n, k in enumerate(idx):
+        if verdict[n]:
+            continue
         margin, p, _ = solve_max_margin(highs, rows[n][use[k]], rhs[n][use[k]])
         if margin < -LP_TOLERANCE:
             keep[k] = False
         elif margin >= 0 and math.isfinite(margin):
             found[k] = m[n] + tangent[n] @ p
     return keep, found
+
+
+def planar_feasibility(rows: np.ndarray, rhs: np.ndarray, use: np.ndarray, reach: np.ndarray,
+                       iterations: int = PLANAR_ITERATIONS) -> tuple[np.ndarray, np.ndarray]:
+    """Whether {p : rows p >= rhs - LP_TOLERANCE} is empty, for K planar problems at once, without an LP.
+
+    rows (K, F, 2), rhs (K, F), use (K, F) bool, reach (K,) > 0 the half-width of the bracket searched for x = p_1.
+    For fixed x the rows bound p_2 between lines, so the problem is feasible iff g(x) = min of the upper lines - max
+    of the lower ones is >= 0 somewhere; g is concave, and a bisection on the sign of its supergradient brackets its
+    maximum.  Two points x_l < x_r with supergradients s_l >= 0 >= s_r bound g everywhere by
+    min(g_l + s_l (x - x_l), g_r + s_r (x - x_r)), whose largest value below 0 proves the rows infeasible.  Rows
+    nearly parallel to p_2 (|a_2| < 1e-6 |a|) are left out of g (fewer rows: a relaxation, still a proof).
+    Returns (verdict (K,): -1 proven infeasible, 1 a point p (K, 2) meets every row, 0 undecided (ask the LP)).
+    """
+    k_cells = len(rows)
+    verdict, point = np.zeros(k_cells, int), np.full((k_cells, 2), np.nan)
+    if k_cells == 0:
+        return verdict, point
+    a1, a2, b = rows[..., 0], rows[..., 1], rhs - LP_TOLERANCE
+    steep = use & (np.abs(a2) >= 1e-6 * np.hypot(a1, a2))
+    upper, lower = steep & (a2 < 0), steep & (a2 > 0)
+    safe = np.where(steep, a2, 1.0)
+    slope, offset = -a1 / safe, b / safe  # the line of each row: p_2 = offset + slope x (>= for lower, <= for upper)
+
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """g (K,), a supergradient (K,) and the middle p_2 (K,) at x (K,)."""
+        line = offset + slope * x[:, None]
+        up = np.where(upper, line, np.inf)
+        low = np.where(lower, line, -np.inf)
+        iu, il = np.argmin(up, axis=1), np.argmax(low, axis=1)
+        top, bottom = up[np.arange(k_cells), iu], low[np.arange(k_cells), il]
+        grad = np.where(np.isfinite(top), slope[np.arange(k_cells), iu], 0.0) - np.where(
+            np.isfinite(bottom), slope[np.arange(k_cells), il], 0.0)
+        # One side open: a unit inside the other side's line, clear of the rows' tolerance.
+        middle = np.where(np.isfinite(top) & np.isfinite(bottom), (top + bottom) / 2,
+                          np.where(np.isfinite(top), top - 1.0, np.where(np.isfinite(bottom), bottom + 1.0, 0.0)))
+        return top - bottom, grad, middle
+
+    lo, hi = -reach.astype(float), reach.astype(float)
+    g_lo, s_lo, m_lo = evaluate(lo)
+    g_hi, s_hi, m_hi = evaluate(hi)
+    bracketed = (s_lo >= 0) & (s_hi <= 0)
+    for x, g, middle in ((lo, g_lo, m_lo), (hi, g_hi, m_hi)):
+        found = (g >= 0) & np.isnan(point[:, 0])
+        point[found] = np.column_stack([x, middle])[found]
+    for _ in range(iterations):
+        open_ = bracketed & np.isnan(point[:, 0])
+        if not np.any(open_):
+            break
+        x = (lo + hi) / 2
+        g, grad, middle = evaluate(x)
+        found = open_ & (g >= 0)
+        point[found] = np.column_stack([x, middle])[found]
+        rising = open_ & (grad > 0)
+        lo, g_lo, s_lo = np.where(rising, x, lo), np.where(rising, g, g_lo), np.where(rising, grad, s_lo)
+        falling = open_ & ~rising
+        hi, g_hi, s_hi = np.where(falling, x, hi), np.where(falling, g, g_hi), np.where(falling, grad, s_hi)
+    # The two supporting lines cross at x_c; their common value there bounds g everywhere.  (g is +inf only where
+    # a point was found: those cells are not refuted, whatever inf - inf gives.)
+    spread = s_lo - s_hi
+    with np.errstate(invalid="ignore"):
+        cross = np.where(spread > 0, (g_hi - g_lo + s_lo * lo - s_hi * hi) / np.where(spread > 0, spread, 1.0), lo)
+        bound = np.where(spread > 0, g_lo + s_lo * (cross - lo), np.minimum(g_lo, g_hi))
+    scale = 1.0 + np.max(np.where(steep, np.abs(offset) + np.abs(slope) * reach[:, None], 0.0), axis=1)
+    verdict[bracketed & np.isnan(point[:, 0]) & (bound < -1e-12 * scale)] = -1
+    # A point counts only if it meets every row used, the nearly parallel ones too (as the LP's margin >= 0 would).
+    has = np.isfinite(point[:, 0])
+    meets = np.all((np.einsum("kfc,kc->kf", rows, np.nan_to_num(point)) >= rhs) | ~use, axis=1)
+    verdict[has & meets] = 1
+    return verdict, point
 
 
 def axis_problem(problem):
