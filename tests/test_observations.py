@@ -9,6 +9,7 @@ from colmap_autocal.errors import AutocalError
 from colmap_autocal.io.model import observations_from_reconstruction, read_model, write_metric_model
 from colmap_autocal.projective.incremental import read_input
 from colmap_autocal.testing import synthetic
+from colmap_autocal.testing.handeye_scenes import distort_keypoints
 
 # .ci/run runs these again at the lowest supported pycolmap
 pytestmark = pytest.mark.pycolmap_api
@@ -236,12 +237,7 @@ def _distorted_model(model: str, params: list[float]):
     pinhole = pycolmap.Camera(model="PINHOLE", width=1000, height=1000, params=K[[0, 1, 0, 1], [0, 1, 2, 2]])
     rec, _ = _model(num_images=4, cameras=[pinhole])
     reference = observations_from_reconstruction(rec)
-    for image in rec.images.values():
-        xy = np.array([p.xy for p in image.points2D])
-        distorted = camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T)
-        for p2d, moved in zip(image.points2D, distorted):
-            p2d.xy = moved
-    rec.camera(1).model, rec.camera(1).params = camera.model, camera.params
+    distort_keypoints(rec, camera)
     return rec, reference
 
 

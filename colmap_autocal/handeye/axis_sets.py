@@ -105,14 +105,11 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
         return keep, found
     axis, cos_rho = cone
     pending = keep & np.any(use, axis=1) & (cos_rho > 0)
-    if witness is not None:
-        # The rows are n . t >= 0 (t scaled to m . t = 1 in the LP): a witness meeting them is that LP's point.
-        met = pending & np.all((np.einsum("kfc,kc->kf", normals, np.nan_to_num(witness)) >= 0) | ~use, axis=1)
-        met &= np.all(np.isfinite(witness), axis=1) & (np.einsum("kc,kc->k", axis, np.nan_to_num(witness)) > 0)
-        found[met], pending = witness[met], pending & ~met
-    # The pyramids' cone axis itself (p = 0 below) often meets every row: no LP either.
-    central = pending & np.all((np.einsum("kfc,kc->kf", normals, axis) >= 0) | ~use, axis=1)
-    found[central], pending = axis[central], pending & ~central
+    # The parent's witness, then the pyramids' cone axis itself (p = 0 below): a direction meeting the rows is a point
+    # of the LP, and the cell needs no test.
+    for candidate in ([] if witness is None else [witness]) + [axis]:
+        met = pending & _meets_rows(normals, use, axis, candidate)
+        found[met], pending = candidate[met], pending & ~met
     # Every direction the kept pyramids leave is within rho < pi/2 of m, so m . t = 1 loses none: t = m + E p.
     idx = np.flatnonzero(pending)
     m = axis[idx] / np.linalg.norm(axis[idx], axis=1, keepdims=True)
@@ -138,6 +135,14 @@ def cells_feasible(problem, motion: int, centers: np.ndarray, radius: np.ndarray
         elif margin >= 0 and math.isfinite(margin):
             found[k] = m[n] + tangent[n] @ p
     return keep, found
+
+
+def _meets_rows(normals: np.ndarray, use: np.ndarray, axis: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Which cells' rows n . t >= 0 (normals (K, F, 3), use (K, F)) the directions t (K, 3; NaN: none) meet, on the
+    side of the cone axis m (K, 3) where the LP's t lies (m . t > 0, scaled to m . t = 1): (K,) bool."""
+    t = np.nan_to_num(direction)
+    return (np.all(np.isfinite(direction), axis=1) & (np.einsum("kc,kc->k", axis, t) > 0)
+            & np.all((np.einsum("kfc,kc->kf", normals, t) >= 0) | ~use, axis=1))
 
 
 def planar_feasibility(rows: np.ndarray, rhs: np.ndarray, use: np.ndarray, reach: np.ndarray,

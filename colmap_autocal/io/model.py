@@ -90,10 +90,12 @@ def check_cameras(
         check_camera(cid, cam, cameras_file(source))
     for cid, cam in cameras.items():
         extra = np.asarray(cam.params, float)[np.asarray(cam.extra_params_idxs(), dtype=np.int64)]
-        if np.any(np.abs(extra) > 0) and undistort:
+        if not np.any(np.abs(extra) > 0):
+            continue
+        if undistort:
             logger.info("camera %d (%s): observations undistorted by its parameters %s", cid, cam.model_name,
                         np.round(extra, 6).tolist())
-        elif np.any(np.abs(extra) > 0):
+        else:
             logger.warning(
                 "camera %d (%s) has distortion parameters %s; observations are used as measured (not undistorted)",
                 cid,

@@ -315,16 +315,23 @@ def eye_in_hand_scene(
 
 def distorted_model(scene: SyntheticHandEye, model: str, distortion: list[float]) -> pycolmap.Reconstruction:
     """The scene as a COLMAP model whose one camera (``model``, e.g. "SIMPLE_RADIAL" or "OPENCV") has the scene's K
-    and ``distortion`` (its parameters after the focal and principal point): every keypoint is the scene's
-    pinhole pixel moved by that distortion (pycolmap's img_from_cam), as a real lens's model holds them."""
+    and ``distortion`` (its parameters after the focal and principal point): :func:`distort_keypoints`."""
     K = scene.K[0]
     intrinsics = [K[0, 0], K[0, 2], K[1, 2]] if model.startswith("SIMPLE") else [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
     camera = pycolmap.Camera(model=model, width=scene.image_size[0], height=scene.image_size[1],
                              params=intrinsics + list(distortion))
     reconstruction = build_reconstruction(scene.observations(), K, scene.cam_from_world, scene.points_model)
+    distort_keypoints(reconstruction, camera)
+    return reconstruction
+
+
+def distort_keypoints(reconstruction: pycolmap.Reconstruction, camera: pycolmap.Camera) -> None:
+    """Give camera 1 of a pinhole ``reconstruction`` the model and parameters of ``camera`` (the same K), in place:
+    every keypoint is its pinhole pixel moved by that distortion (pycolmap's img_from_cam), as a real lens's model
+    holds them."""
+    K_inv = np.linalg.inv(np.asarray(camera.calibration_matrix()))
     for image in reconstruction.images.values():
         xy = np.array([p.xy for p in image.points2D])
-        for p2d, moved in zip(image.points2D, camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]) @ np.linalg.inv(K).T)):
+        for p2d, moved in zip(image.points2D, camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]) @ K_inv.T)):
             p2d.xy = moved
     reconstruction.camera(1).model, reconstruction.camera(1).params = camera.model, camera.params
-    return reconstruction
