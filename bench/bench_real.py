@@ -1,6 +1,6 @@
 """colmap-autocal on real photos with a measured K: certified K before BA and final K against the truth.
 
-    nice python bench/bench_real.py [../shared/data/strecha-castle-P19] [--work DIR]
+    nice python bench/bench_real.py [../shared/data/strecha-castle-P19] [--work DIR] [--crop W H [DX DY]]
 
 Copies the data set (images/ and truth.json, which the run never reads) to a fresh work
 folder, runs ``colmap-autocal run`` on the copy (the default camera model: square pixels,
@@ -12,6 +12,11 @@ fx, fy apart in the BA) in the same run.  Prints every K against the truth (foca
 of fx and fy in percent, principal point distance in pixels), the aspect ratio test, the
 two-view tracks dropped, the affine stage's root lower bound and nodes, the time per stage and the peak memory of
 each command (max RSS of the child process).  ~6-10 min on 2 shared cores.
+
+``--crop W H [DX DY]`` runs on every photo cut to the same W x H window, its centre DX, DY
+pixels from the image centre: real photos of a narrower lens (the focal in pixels is kept,
+the field of view shrinks) whose principal point is off the centre by -DX, -DY; the truth's K
+is moved by the window's corner.
 """
 
 from __future__ import annotations
@@ -67,19 +72,52 @@ def intrinsics_matrix(entry: dict) -> np.ndarray:
     return np.array([[k["fx"], k["skew"], k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
 
 
+def copy_images(source: Path, target: Path, crop: list[int] | None) -> tuple[int, int] | None:
+    """Copy the photos to ``target``, each cut to the ``crop`` window (W H [DX DY]); its corner (x0, y0) or None."""
+    if crop is None:
+        shutil.copytree(source, target)
+        return None
+    import cv2
+
+    width, height, dx, dy = (crop + [0, 0])[:4]
+    target.mkdir(parents=True)
+    corner = None
+    for path in sorted(source.iterdir()):
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            continue
+        x0, y0 = (image.shape[1] - width) // 2 + dx, (image.shape[0] - height) // 2 + dy
+        if x0 < 0 or y0 < 0 or x0 + width > image.shape[1] or y0 + height > image.shape[0]:
+            sys.exit(f"--crop {crop}: the window leaves {path} ({image.shape[1]} x {image.shape[0]})")
+        cv2.imwrite(str(target / (path.stem + ".png")), image[y0:y0 + height, x0:x0 + width])  # lossless
+        corner = (x0, y0)
+    return corner
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data", nargs="?", type=Path, default=DEFAULT_DATA, help="images/ and truth.json (only read)")
     parser.add_argument("--work", type=Path, help="work folder (default: a new temporary one)")
+    parser.add_argument("--crop", type=int, nargs="+", metavar="N",
+                        help="W H [DX DY]: cut every photo to a W x H window centred DX, DY px from the image centre")
     args = parser.parse_args()
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_real_"))
     scene = work / args.data.name
     if scene.exists():
         sys.exit(f"{scene} exists: give a fresh --work folder")
-    shutil.copytree(args.data / "images", scene / "images")
+    if args.crop is not None and len(args.crop) not in (2, 4):
+        parser.error("--crop takes W H or W H DX DY")
+    corner = copy_images(args.data / "images", scene / "images", args.crop)
     truth_path = work / "truth.json"  # outside the scene: the run sees only the images
-    shutil.copy(args.data / "truth.json", truth_path)
-    truth = np.asarray(json.loads(truth_path.read_text())["K"], float)
+    truth_data = json.loads((args.data / "truth.json").read_text())
+    if corner is not None:  # the window's pixel (0, 0) is the photo's corner: the principal point moves by it
+        truth_data["K"] = (np.asarray(truth_data["K"], float) - [[0, 0, corner[0]], [0, 0, corner[1]], [0, 0, 0]]).tolist()
+        truth_data["cameras"] = {Path(name).stem + ".png": camera for name, camera in truth_data["cameras"].items()}
+        K = truth_data["K"]
+        truth_data.update(width=args.crop[0], height=args.crop[1], cx=K[0][2], cy=K[1][2],
+                          params=[K[0][0], K[1][1], K[0][2], K[1][2]])
+    truth_path.write_text(json.dumps(truth_data))
+    truth = np.asarray(truth_data["K"], float)
 
     run_seconds, run_memory = command(["run", str(scene)], work / "run.log")
     report = json.loads((scene / "autocal" / "report.json").read_text())

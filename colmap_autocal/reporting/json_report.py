@@ -109,6 +109,18 @@ def _tracks(result) -> dict | None:
     }
 
 
+def _linked_views(result) -> dict | None:
+    """The images left out as too weakly tied to the rest (projective/linked_views.py), None when not recorded."""
+    linked = result.linked
+    if linked is None:
+        return None
+    return {
+        "images": int(linked.num_images), "parts": int(linked.num_parts),
+        "left_out": [{"image": name, "shared_points": int(shared)}
+                     for name, shared in zip(linked.left_out, linked.shared_points)],
+    }
+
+
 def _outliers(result) -> dict | None:
     """Counts of the projective stage's outlier rejection (None when it did not run)."""
     rejection = result.outliers
@@ -224,6 +236,7 @@ def upgrade_report(result) -> dict:
         "observations_behind_cameras": int(result.behind_cameras),
         "outliers": _outliers(result),
         "tracks": _tracks(result),
+        "linked_views": _linked_views(result),
         "bundle_adjustment": None
         if bundle is None
         else {

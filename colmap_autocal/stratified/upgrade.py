@@ -41,6 +41,7 @@ from colmap_autocal.io.files import check_outputs_apart, check_writable
 from colmap_autocal.io.model import Observations, write_reconstruction
 from colmap_autocal.projective.chirality import input_frame_delta, quasi_affine_frames
 from colmap_autocal.projective.incremental import read_input
+from colmap_autocal.projective.linked_views import LinkedViews, describe_left_out, linked_views
 from colmap_autocal.projective.outliers import OutlierRejection, restrict_observations
 from colmap_autocal.projective.reconstruction import ProjectiveReconstruction, projective_reconstruction
 from colmap_autocal.projective.tracks import MIN_VERIFIED_TRACK_LENGTH, TrackSelection, verified_tracks
@@ -192,6 +193,7 @@ class UpgradeResult:
     output_path: Path | None = None
     outliers: OutlierRejection | None = None
     tracks: TrackSelection | None = None  # the unverifiable (short) tracks dropped before the projective stage
+    linked: LinkedViews | None = None  # the images left out as too weakly tied to the rest (projective/linked_views.py)
     # One per physical camera (COLMAP camera id), the first view's first; ``K`` and
     # ``metric`` above are the first's.  K_written: the written model's K per camera.
     cameras: tuple[GroupCalibration, ...] = ()
@@ -300,6 +302,11 @@ def upgrade_observations(
     if not tracks.applied:  # verified_tracks has logged it already
         warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
                         "verified): without them an image would lose its pose")
+    observations, linked = linked_views(observations, tracks.min_track_length if tracks.applied else 2)
+    if linked.left_out:
+        warnings.append(f"the model falls into {linked.num_parts} parts held together by few tracks: upgraded the "
+                        f"largest, {observations.num_images} of {linked.num_images} images; left out "
+                        f"{describe_left_out(linked)}")
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
     rejection = projective.outliers
@@ -417,6 +424,7 @@ def upgrade_observations(
         input_path=observations.source,
         outliers=rejection,
         tracks=tracks,
+        linked=linked,
         cameras=calibrations,
         K_written=tuple(reconstruction.camera(g.camera_id).calibration_matrix() for g in groups),
         least_squares=least_squares,
