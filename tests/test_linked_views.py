@@ -70,3 +70,21 @@ def test_the_upgrade_keeps_the_largest_part_and_names_the_images_left_out():
     report = json.loads(json.dumps(upgrade_report(result)))
     assert report["linked_views"]["parts"] == 2 and report["linked_views"]["images"] == 12
     assert [e["image"] for e in report["linked_views"]["left_out"]] == list(names)
+
+
+def test_two_view_tracks_that_only_the_part_left_out_needed_are_dropped():
+    """The 4 images beyond the 6 links see their own points in two views each, so dropping two-view tracks would
+    starve them and every track was kept; once they are left out, the part's two-view tracks go: points 0-9 and
+    the 6 links, which the part sees in images 6 and 7 only."""
+    cut, _ = _two_clusters(6)
+    own_b = (cut.obs_point >= 120) & (cut.obs_point < NUM_POINTS - 6)
+    pair = np.where(cut.obs_point % 2 == 0, 8, 10)  # even points in images 8, 9; odd ones in 10, 11
+    in_pair = (cut.obs_image == pair) | (cut.obs_image == pair + 1)
+    # And two-view tracks in the part kept: points 0-9 seen by images 0 and 1 only.
+    short_a = (cut.obs_point < 10) & (cut.obs_image > 1)
+    keep = ~(own_b & ~in_pair) & ~short_a
+    thin = replace(cut, obs_image=cut.obs_image[keep], obs_point=cut.obs_point[keep], obs_xy=cut.obs_xy[keep])
+    result = upgrade_observations(thin, UpgradeOptions(affine_max_seconds=20.0, metric_max_seconds=10.0))
+    assert result.linked.left_out == tuple(f"image{i:03d}.png" for i in range(FIRST_PART, 12))
+    assert result.tracks.applied and result.tracks.num_points_dropped == 16 and result.num_points == 110
+    assert not any("are kept" in w for w in result.warnings)

@@ -299,14 +299,16 @@ def upgrade_observations(
     num_input_observations = len(observations.obs_image)
     clock = time.perf_counter()
     observations, tracks = verified_tracks(observations, options.min_track_length)
-    if not tracks.applied:  # verified_tracks has logged it already
-        warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
-                        "verified): without them an image would lose its pose")
     observations, linked = linked_views(observations, tracks.min_track_length if tracks.applied else 2)
     if linked.left_out:
         warnings.append(f"the model falls into {linked.num_parts} parts held together by few tracks: upgraded the "
                         f"largest, {observations.num_images} of {linked.num_images} images; left out "
                         f"{describe_left_out(linked)}")
+        if not tracks.applied:  # the images the verified tracks alone would starve may be among those left out
+            observations, tracks = verified_tracks(observations, options.min_track_length)
+    if not tracks.applied:  # verified_tracks has logged it already
+        warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
+                        "verified): without them an image would lose its pose")
     projective = projective_reconstruction(observations)
     stage_seconds["projective"] = time.perf_counter() - clock
     rejection = projective.outliers
