@@ -162,6 +162,10 @@ def main() -> None:
     tracks = report["tracks"]
     print(f"tracks: {tracks['points_dropped']} of {tracks['points']} seen in fewer than {tracks['min_track_length']} "
           f"images dropped ({tracks['observations_dropped']} observations; applied {tracks['applied']})")
+    linked = report.get("linked_views") or {"parts": 1, "images": report["num_images"], "left_out": []}
+    left_out = ", ".join(f"{e['image']} ({e['shared_points']} shared)" for e in linked["left_out"]) or "none"
+    print(f"linked views: the model falls into {linked['parts']} part(s); upgraded {report['num_images']} of "
+          f"{linked['images']} images; left out: {left_out}")
     affine, metric = report["affine"], report["metric"]
     root = affine["history"][0] if affine["history"] else [math.nan] * 4
     print(f"affine stage: root lower bound {root[1]:.3g} (upper {root[2]:.3g}), {affine['nodes']} nodes, "
