@@ -35,7 +35,7 @@ def test_parts_are_cut_where_images_share_few_tracks(num_links, parts):
     np.testing.assert_array_equal(labels, parts)
 
 
-def test_an_image_seeing_fewer_tracks_than_the_rule_joins_when_all_are_shared():
+def test_an_image_seeing_fewer_tracks_than_the_rule_joins_when_most_are_shared():
     """20 points in 6 views, each image sees them all: fewer than MIN_SHARED_POINTS, but every one of its own."""
     model, _ = wrong_intrinsics_model(6, 0.1, seed=2, num_points=20)
     obs = observations_from_reconstruction(model)
@@ -88,3 +88,28 @@ def test_two_view_tracks_that_only_the_part_left_out_needed_are_dropped():
     assert result.linked.left_out == tuple(f"image{i:03d}.png" for i in range(FIRST_PART, 12))
     assert result.tracks.applied and result.tracks.num_points_dropped == 16 and result.num_points == 110
     assert not any("are kept" in w for w in result.warnings)
+
+
+def test_a_ring_whose_neighbours_share_most_of_their_few_tracks_is_one_part():
+    """6 views around a ring, each seeing 3 bands of 10 points, each band in 3 consecutive views: an image shares
+    20 of its 30 points with each neighbour, fewer than MIN_SHARED_POINTS but most of its own."""
+    model, _ = wrong_intrinsics_model(6, 0.1, seed=4, num_points=60)
+    obs = observations_from_reconstruction(model)
+    band = obs.obs_point // 10
+    seen = (obs.obs_image == band) | (obs.obs_image == (band + 1) % 6) | (obs.obs_image == (band + 2) % 6)
+    ring = replace(obs, obs_image=obs.obs_image[seen], obs_point=obs.obs_point[seen], obs_xy=obs.obs_xy[seen])
+    np.testing.assert_array_equal(linked_parts(ring.obs_image, ring.obs_point, 6, 60), np.zeros(6))
+
+
+def test_a_model_whose_largest_part_is_too_small_to_upgrade_is_kept_whole():
+    """Images 0-2 see points 0-29, images 3-5 points 30-59, and 6 links are seen by images 2, 3 and 4: two parts
+    of 3 images, too few to upgrade alone, so every image is kept, and the result says so."""
+    model, _ = wrong_intrinsics_model(6, 0.1, seed=4, num_points=66)
+    obs = observations_from_reconstruction(model)
+    image, point = obs.obs_image, obs.obs_point
+    seen = (((point < 30) & (image < 3)) | ((point >= 30) & (point < 60) & (image >= 3))
+            | ((point >= 60) & np.isin(image, [2, 3, 4])))
+    cut = replace(obs, obs_image=image[seen], obs_point=point[seen], obs_xy=obs.obs_xy[seen])
+    np.testing.assert_array_equal(linked_parts(cut.obs_image, cut.obs_point, 6, 66), [0, 0, 0, 1, 1, 1])
+    same, linked = linked_views(cut, 3)
+    assert same is cut and not linked.applied and linked.num_parts == 2 and linked.left_out == ()

@@ -15,9 +15,10 @@ view, docs/design.md 5.13): COLMAP registers all 19 images, but images 12-18 sha
 Upgraded whole, the model gives a focal 31 % off; images 0-11 alone give 0.15 %.
 
 So the upgrade keeps the largest part in which every image shares at least
-:data:`MIN_SHARED_POINTS` of its tracks with the others (all of its tracks when it has fewer),
-grown image by image from the image with most observations, as the mapper grows a model; the
-images left out are named in the result, with the points they share with the part kept.
+:data:`MIN_SHARED_POINTS` of its tracks with the others (or most of them, when it has fewer
+than twice that), grown image by image from the image with most observations, as the mapper
+grows a model; the images left out are named in the result, with the points they share with
+the part kept.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ logger = logging.getLogger(__name__)
 # COLMAP's mapper registers an image from this many 2D-3D inliers (abs_pose_min_num_inliers): an image
 # that shares fewer tracks with a model would not join it today.
 MIN_SHARED_POINTS = 30
+# The fewest views whose modulus constraints with the first (3 pairs) fix a plane at infinity: a largest
+# part smaller than this could not be upgraded, so the whole model is kept (and the weak links said).
+MIN_PART_IMAGES = 4
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,7 @@ class LinkedViews:
     num_parts: int  # parts the images fall into (1: the whole model is held together)
     left_out: tuple[str, ...]  # images outside the part kept
     shared_points: tuple[int, ...]  # for each image left out, its tracks seen in the part kept
+    applied: bool = True  # False: the largest part has fewer than MIN_PART_IMAGES images, every image was kept
 
 
 def _incidence(obs_image: np.ndarray, obs_point: np.ndarray, m: int, n: int) -> scipy.sparse.csr_matrix:
@@ -59,14 +64,15 @@ def _incidence(obs_image: np.ndarray, obs_point: np.ndarray, m: int, n: int) -> 
 def linked_parts(obs_image: np.ndarray, obs_point: np.ndarray, m: int, n: int) -> np.ndarray:
     """Part label (m,) of every image: parts grown from the image with most points, largest first.
 
-    An image joins a part when it sees at least min(MIN_SHARED_POINTS, its own points) of the
-    points the part's images see.  Joining only adds points, so each part is the closure of its
+    An image joins a part when it sees at least MIN_SHARED_POINTS of the points the part's
+    images see, or more than half of its own points when that is fewer (an image of a small
+    scene is held by most of its tracks).  Joining only adds points, so each part is the closure of its
     first image whatever the order of growth; every observation's point is added once per part.
     """
     by_image = _incidence(obs_image, obs_point, m, n)
     by_point = by_image.T.tocsr()
     own = np.diff(by_image.indptr)
-    need = np.minimum(MIN_SHARED_POINTS, own)
+    need = np.minimum(MIN_SHARED_POINTS, own // 2 + 1)
     label = np.full(m, -1)
     for part in range(m):
         rest = np.flatnonzero(label < 0)
@@ -95,13 +101,19 @@ def linked_views(observations: Observations, min_track_length: int) -> tuple[Obs
 
     Tracks left with fewer than ``min_track_length`` views in the part are dropped, as are
     images they starve (projective/outliers.consistent_subset).  The input is returned when
-    the model is one part.
+    the model is one part, or when its largest part has fewer than MIN_PART_IMAGES images
+    (``applied`` False: nothing that could be upgraded would be left).
     """
     m, n = observations.num_images, observations.num_points
     labels = linked_parts(observations.obs_image, observations.obs_point, m, n)
     num_parts = int(labels.max()) + 1
     if num_parts == 1:
         return observations, LinkedViews(m, 1, (), ())
+    largest = int(np.sum(labels == 0))
+    if largest < MIN_PART_IMAGES:
+        logger.warning("the model is held together by few tracks: it falls into %d parts, the largest of %d images, "
+                       "too few to upgrade alone; every image is kept", num_parts, largest)
+        return observations, LinkedViews(m, num_parts, (), (), applied=False)
     in_part = labels[observations.obs_image] == 0
     images, points, kept = consistent_subset(in_part, observations.obs_image, observations.obs_point, m, n,
                                              min_track_length=min_track_length)

@@ -115,7 +115,7 @@ def _linked_views(result) -> dict | None:
     if linked is None:
         return None
     return {
-        "images": int(linked.num_images), "parts": int(linked.num_parts),
+        "images": int(linked.num_images), "parts": int(linked.num_parts), "applied": bool(linked.applied),
         "left_out": [{"image": name, "shared_points": int(shared)}
                      for name, shared in zip(linked.left_out, linked.shared_points)],
     }

@@ -306,6 +306,9 @@ def upgrade_observations(
                         f"{describe_left_out(linked)}")
         if not tracks.applied:  # the images the verified tracks alone would starve may be among those left out
             observations, tracks = verified_tracks(observations, options.min_track_length)
+    elif not linked.applied:
+        warnings.append(f"the model falls into {linked.num_parts} parts held together by few tracks, none large "
+                        "enough to upgrade alone: every image is kept, and the plane at infinity may fit none")
     if not tracks.applied:  # verified_tracks has logged it already
         warnings.append(f"tracks seen in fewer than {tracks.min_track_length} images are kept (they cannot be "
                         "verified): without them an image would lose its pose")
