@@ -9,16 +9,20 @@ that exits 0 has the true K inside its ranges; one that does not is flagged (exi
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from colmap_autocal.io.model import Observations, build_reconstruction
+from colmap_autocal.io.model import Observations, build_reconstruction, observations_from_reconstruction
 from colmap_autocal.reporting.html_report import render_report
 from colmap_autocal.reporting.ranges_report import ranges_section
+from colmap_autocal.reprojection import model_residuals
+from colmap_autocal.stratified.groups import camera_groups
 from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, camera_ranges
-from colmap_autocal.stratified.restarts import best_fit, fit_rms
+from colmap_autocal.stratified.restarts import best_fit, fit_rms, input_model
+from colmap_autocal.testing.synthetic import wrong_intrinsics_model
 from colmap_autocal.testing.weak_scenes import F_TRUE, near_orbit, pycolmap_scene, true_K
 
 NAMES = ("fx", "fy", "cx", "cy")
@@ -174,14 +178,15 @@ def test_restarts_keep_the_lowest_fit_inside_the_ranges_that_leaves_no_observati
         return best_fit(certified, lambda: restarts, lambda f: f[0], lambda f: f[1], lambda f: np.diag([f[2], f[2], 1.0]))
 
     certified = (5.35, True, 158.0)
-    fit, restart = pick(certified, [(192.0, (0.3032, True, 500.7)), (344.0, (0.2, False, 90.0)), (618.0, (35.0, True, 171.5))])
-    assert fit == (0.3032, True, 500.7) and restart.start_focal == 192.0  # the 0.2 px fit is outside the ranges
+    fit, restart = pick(certified, [("fx 192", (0.3032, True, 500.7)), ("fx 344", (0.2, False, 90.0)),
+                                    ("fx 618", (35.0, True, 171.5))])
+    assert fit == (0.3032, True, 500.7) and restart.start == "fx 192"  # the 0.2 px fit is outside the ranges
     assert restart.rms_certified_start == 5.35 and restart.K_certified_start[0, 0] == 158.0
     assert "that fit is written" in restart.message(written=True) and "ranges come" in restart.message(written=False)
-    assert pick((np.nan, True, 158.0), [(192.0, (0.4, True, 480.0))])[0] == (0.4, True, 480.0)  # a failed fit loses
+    assert pick((np.nan, True, 158.0), [("fx 192", (0.4, True, 480.0))])[0] == (0.4, True, 480.0)  # a failed fit loses
     same = (0.3032 * (1 + 1e-7), True, 500.6)
-    assert pick(same, [(192.0, (0.3032, True, 500.7))]) == (same, None)  # one minimum: no restart
-    assert pick(certified, [(192.0, (np.nan, True, 500.0))]) == (certified, None)
+    assert pick(same, [("fx 192", (0.3032, True, 500.7))]) == (same, None)  # one minimum: no restart
+    assert pick(certified, [("fx 192", (np.nan, True, 500.0))]) == (certified, None)
 
 
 def test_a_fit_with_an_observation_behind_its_camera_has_no_rms(tmp_path):
@@ -193,3 +198,17 @@ def test_a_fit_with_an_observation_behind_its_camera_has_no_rms(tmp_path):
     point_id = int(observations.point_ids[0])
     model.points3D[point_id].xyz = R.T @ (np.array([0.0, 0.0, -10.0]) - t)  # 10 units behind the first camera
     assert np.isnan(fit_rms(model, figures))
+
+
+def test_the_input_model_is_a_start_that_needs_no_plane_at_infinity():
+    """The restart from the input model (stratified/restarts.input_model) is that model: its poses, points and
+    K give back the input's reprojection error; a database's tracks have no such model."""
+    given, _ = wrong_intrinsics_model(6, 0.1, seed=1, num_points=40)  # a wrong K, poses and points fitted to it
+    observations = observations_from_reconstruction(given)
+    start = input_model(observations, camera_groups(observations, single_camera=False))
+    np.testing.assert_allclose(next(iter(start.cameras.values())).calibration_matrix(),
+                               next(iter(given.cameras.values())).calibration_matrix())
+    np.testing.assert_allclose(np.sqrt(np.mean(np.sum(model_residuals(start) ** 2, axis=1))),
+                               np.sqrt(np.mean(np.sum(model_residuals(given) ** 2, axis=1))), rtol=1e-9)
+    assert len(start.images) == 6 and len(start.points3D) == 40
+    assert input_model(replace(observations, model_frame=False), camera_groups(observations, False)) is None

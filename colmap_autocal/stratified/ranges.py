@@ -215,7 +215,7 @@ def ranges_warnings(
 def least_squares_ranges(
     reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, model: str,
     bounds: IntrinsicsBounds | None, first_camera_id: int,
-    restarts: Callable[[], list[tuple[float, pycolmap.Reconstruction]]], sizes: dict[int, tuple[int, int]],
+    restarts: Callable[[], list[tuple[str, pycolmap.Reconstruction]]], sizes: dict[int, tuple[int, int]],
     observations: Observations | None = None,
 ) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
     """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
@@ -252,7 +252,7 @@ def least_squares_ranges(
         lambda fit: fit_rms(*fit), lambda fit: inside_bounds(fit[1], bounds, sizes), lambda fit: fit[1].K_after)
     if fit is not continued:
         fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
-    start = "from its K" if restart is None else f"from the restart fx = fy = {restart.start_focal:.1f} px"
+    start = "from its K" if restart is None else f"from the restart at {restart.start}"
     how = "K held, then free by Gauss-Newton" if fit is continued else "by pycolmap"
     return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start} ({how})"), \
         restart, rms_held

@@ -8,9 +8,11 @@ the certified fx 192 on the 0.3x edge the square fit stops at RMS 5.35 px with f
 free one at 0.335 px with fx 475, where the maximum-likelihood fit is fx 501 at 0.303 px).
 The metric model is then also rebuilt by eq. (4) from the plane at infinity with each K
 of a ladder (RESTART_FOCALS focal lengths geometric over each camera's focal range,
-square pixels, principal point at the image centre) and fitted in the same camera model;
-the fit of lowest RMS whose K lies inside the intrinsics ranges (the user's region is
-where K is) replaces the one from the certified K.  Like the bundle adjustment itself
+square pixels, principal point at the image centre), and the input COLMAP model itself is
+a start too: its poses do not depend on the plane at infinity, which every other start
+shares, and on a narrow lens that plane can be far off (docs/design.md 5.10).  Each is
+fitted in the same camera model; the fit of lowest RMS whose K lies inside the intrinsics
+ranges (the user's region is where K is) replaces the one from the certified K.  Like the bundle adjustment itself
 this is local: it finds a better minimum when one of the starts lies in its basin, and
 certifies nothing.
 """
@@ -56,7 +58,7 @@ Fit = TypeVar("Fit")
 class Restart:
     """Why the written fit is not the one from the certified K: the start it came from and both fits."""
 
-    start_focal: float  # fx = fy of the first camera's ladder K, pixels
+    start: str  # the start of the fit kept: a ladder K (fx = fy) or the input model
     rms_certified_start: float  # RMS (px) of the fit from the certified K (NaN: it failed)
     K_certified_start: np.ndarray  # (3, 3) the first camera's K of that fit
     rms: float  # RMS (px) of the fit kept
@@ -66,7 +68,7 @@ class Restart:
         return (
             f"the least-squares fit from the certified K (on the edge of the intrinsics ranges) stops at RMS "
             f"{self.rms_certified_start:.4g} px with fx {self.K_certified_start[0, 0]:.1f}, outside the ranges of the "
-            f"fit from fx = fy = {self.start_focal:.1f} px (eq. (4), centred principal point), which reaches "
+            f"fit from {self.start}, which reaches "
             f"{self.rms:.4g} px: " + ("that fit is written" if written else "the ranges come from that fit")
         )
 
@@ -94,14 +96,34 @@ def ladder_calibrations(
     return ladder
 
 
+def ladder_start(calibrations: Sequence[GroupCalibration]) -> str:
+    """How :class:`Restart` names a start of :func:`ladder_calibrations`."""
+    return f"fx = fy = {calibrations[0].K[0, 0]:.1f} px (eq. (4), centred principal point)"
+
+
+INPUT_START = "the input model's own poses, points and K"
+
+
+def input_model(observations: Observations, groups: Sequence[CameraGroup]) -> pycolmap.Reconstruction | None:
+    """The input COLMAP model itself (its poses, points and each camera's K), a start that needs no plane at
+    infinity; None for a database's tracks, which have no metric model."""
+    if not observations.model_frame:
+        return None
+    return build_reconstruction(
+        observations, np.array([observations.K[g.views[0]] for g in groups]), observations.cam_from_world,
+        observations.points_xyz, skew_warning_tol=math.inf, image_camera=image_groups(tuple(groups),
+                                                                                      observations.num_images),
+        camera_ids=tuple(g.camera_id for g in groups))
+
+
 def best_fit(
     from_certified: Fit,
-    restarts: Callable[[], list[tuple[float, Fit]]],
+    restarts: Callable[[], list[tuple[str, Fit]]],
     rms: Callable[[Fit], float],
     inside: Callable[[Fit], bool],
     K: Callable[[Fit], np.ndarray],
 ) -> tuple[Fit, Restart | None]:
-    """The fit from the certified K, or the restart fit (start fx, fit) of lowest RMS inside the ranges when lower.
+    """The fit from the certified K, or the restart fit (its start, fit) of lowest RMS inside the ranges when lower.
 
     ``restarts`` is called once (the fits are costly); a fit from the certified K whose
     RMS is not finite (a failed adjustment, :func:`fit_rms`) loses to any finite restart inside the ranges.

@@ -70,11 +70,14 @@ from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
 from colmap_autocal.stratified.ranges import IntrinsicsRanges, least_squares_ranges, ranges_warnings
 from colmap_autocal.stratified.restarts import (
+    INPUT_START,
     align_to_input,
     best_fit,
     fit_rms,
+    input_model,
     inside_bounds,
     ladder_calibrations,
+    ladder_start,
     metric_model,
     start_on_edge,
 )
@@ -369,11 +372,15 @@ def upgrade_observations(
             )
     stage_seconds["metric_model"] = time.perf_counter() - clock
 
-    def restart_models() -> list[tuple[float, pycolmap.Reconstruction]]:
+    def restart_models() -> list[tuple[str, pycolmap.Reconstruction]]:
         if not start_on_edge(calibrations, options.bounds):  # a start the data chose: no restart
             return []
-        return [(ladder[0].K[0, 0], metric_model(observations, projective, p, H_inf, groups, ladder)[0])
-                for ladder in ladder_calibrations(calibrations, options.bounds)]
+        # Every ladder start shares the plane at infinity; the input model's poses do not (its K is the one
+        # the user distrusts, but a fit from it frees every intrinsic).
+        starts = [(ladder_start(ladder), metric_model(observations, projective, p, H_inf, groups, ladder)[0])
+                  for ladder in ladder_calibrations(calibrations, options.bounds)]
+        given = input_model(observations, groups)
+        return starts + ([] if given is None else [(INPUT_START, given)])
 
     sizes = {g.camera_id: g.image_size for g in groups}
     bundle, restart = None, None
