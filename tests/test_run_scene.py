@@ -14,9 +14,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from scipy.spatial.transform import Rotation
 
+import colmap_autocal.pipeline.scene as scene_module
+from colmap_autocal.io.model import build_reconstruction
 from colmap_autocal.pipeline.colmap import Intrinsics
+from colmap_autocal.projective.outliers import subset_observations
 from colmap_autocal.testing.datasets import synthesize_colmap_dataset
+from colmap_autocal.testing.handeye_scenes import ball_scene
 
 
 def folders(scene: Path) -> set[str]:
@@ -146,3 +151,33 @@ def test_run_on_a_scene_database_recovers_K_and_leaves_the_database_as_it_was(tm
     assert report["reprojection_error_pixels"]["after"]["count"] == report["num_observations"]
     model = pycolmap.Reconstruction(str(scene / "autocal" / "sparse"))
     assert model.num_reg_images() == 8
+
+
+def test_images_the_upgrade_leaves_out_keep_the_hand_eye_stage(tmp_path, monkeypatch, noise_images):
+    """A robot scene whose upgrade leaves one image out (as an outlier or a weakly tied view): the hand-eye stage
+    runs on the images the metric model has, instead of failing on a robot pose without a metric pose."""
+    truth = ball_scene(0, 0.0, n_points=40, n_poses=7, seed=51)
+    folder = tmp_path / "scene"
+    (folder / "sparse" / "0").mkdir(parents=True)
+    build_reconstruction(truth.observations(), truth.K[0], truth.cam_from_world, truth.points_model).write_binary(
+        str(folder / "sparse" / "0"))
+    noise_images(folder / "images", list(truth.names), size=truth.image_size)
+    rows = ["image_name,tx,ty,tz,qw,qx,qy,qz"]
+    for name, pose in zip(truth.names, truth.base_from_gripper):
+        x, y, z, w = Rotation.from_matrix(pose[:3, :3]).as_quat()
+        rows.append(",".join([name] + [f"{v:.17g}" for v in (*pose[:3, 3], w, x, y, z)]))
+    (folder / "robot_poses.csv").write_text("\n".join(rows) + "\n")
+
+    upgrade = scene_module.upgrade_observations
+
+    def without_last_image(observations, *args, **kwargs):
+        kept = np.flatnonzero(observations.obs_image < observations.num_images - 1)
+        points = np.unique(observations.obs_point[kept])
+        return upgrade(subset_observations(observations, np.arange(observations.num_images - 1), points, kept),
+                       *args, **kwargs)
+
+    monkeypatch.setattr(scene_module, "upgrade_observations", without_last_image)
+    result = scene_module.run_scene(folder, scene_module.SceneOptions(handeye_workers=1))
+    assert result.handeye is not None and len(result.handeye_data.base_from_gripper) == 6
+    x = result.handeye.cam_from_gripper
+    assert np.allclose(x[:3, :3], truth.cam_from_gripper[:3, :3], atol=1e-4)

@@ -300,7 +300,13 @@ def _run_claimed_scene(scene: Path, names: list[str], options: SceneOptions, pro
         synced = read_synchronized_log(
             log_path, metric.image_names, metric.cam_from_world, time_offset=log_options.time_offset, **log_args
         )
-        data = handeye_data_from_model(metric, synced.log, skip_unknown=options.skip_missing_poses)
+        # The log was matched to the input model above; images the upgrade left out (outliers, weakly tied
+        # views) have a robot pose but no metric pose, and only they can be missing here.
+        left_out = sorted(set(observations.image_names) - set(metric.image_names))
+        if left_out:
+            logger.warning("hand-eye: %d image(s) the upgrade left out have a robot pose but no metric pose and are "
+                           "not used: %s", len(left_out), ", ".join(left_out[:8]) + (" ..." if len(left_out) > 8 else ""))
+        data = handeye_data_from_model(metric, synced.log, skip_unknown=options.skip_missing_poses or bool(left_out))
         handeye = calibrate_hand_eye(
             data, baselines=True, workers=options.handeye_workers, max_seconds=options.handeye_max_seconds,
             budget_if_motions_certified=options.handeye_budget_if_certified, on_search_progress=progress.handeye,
