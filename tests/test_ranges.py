@@ -143,6 +143,10 @@ def test_html_report_shows_the_ranges():
     assert "id='ranges'" in section and "[381.10, 576.90]" in section and "&plusmn;37.8 %" in section
     assert "barely fix" in section and "weak" in section
     assert ranges_section({"intrinsics_ranges": None}) == ""
+    assert "Jackknife over 10 groups of images (5.4 s)" in ranges_section(
+        {"intrinsics_ranges": {**block, "jackknife": {"groups": 10, "seconds": 5.4, "reason": None}}})
+    assert "Jackknife not run: off" in ranges_section(
+        {"intrinsics_ranges": {**block, "jackknife": {"groups": 0, "seconds": 0.0, "reason": "off"}}})
     page = render_report(_report_data({"intrinsics_ranges": block}))
     assert "Ranges the tracks allow (99 %" in page
 

@@ -18,7 +18,8 @@ from colmap_autocal.reporting.json_report import REPORT_MARKERS, upgrade_report,
 from colmap_autocal.stratified.camera_model import CAMERA_MODELS
 from colmap_autocal.stratified.groups import GROUP_BY, MODULUS_PAIRS
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
-from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, RANGE_LEVEL
+from colmap_autocal.stratified.jackknife import JACKKNIFE_MODES, MAX_AUTO_IMAGES, MAX_GROUPS
+from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, NAMES, RANGE_LEVEL
 from colmap_autocal.stratified.submodels import submodel_folders, upgrade_submodels
 from colmap_autocal.stratified.upgrade import UpgradeOptions, UpgradeResult, check_output_path, upgrade_model
 from colmap_autocal_cli.console import native_stderr_silenced
@@ -110,11 +111,16 @@ def add_camera_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def add_strict_argument(parser: argparse.ArgumentParser) -> None:
-    """--strict (shared by upgrade and run)."""
+    """--strict and --jackknife, what the ranges of the intrinsics decide (shared by upgrade and run)."""
     parser.add_argument(
         "--strict", action="store_true", help=f"tracks that barely fix the intrinsics (focal range wider than "
         f"+-{100 * MAX_FOCAL_UNCERTAINTY:g} %% at {100 * RANGE_LEVEL:g} %%) are an error (exit 2, nothing written) "
         "instead of a warning with the model and the ranges written",
+    )
+    parser.add_argument(
+        "--jackknife", choices=JACKKNIFE_MODES, default="auto",
+        help=f"widen the ranges' 1-sigma to the fit's spread with groups of images left out ({MAX_GROUPS} refits): "
+        f"auto (default) on models of at most {MAX_AUTO_IMAGES} images, on, off",
     )
 
 
@@ -176,6 +182,7 @@ def options_from_args(args: argparse.Namespace) -> UpgradeOptions:
         camera_model=args.camera_model,
         modulus_pairs=args.modulus_pairs,
         strict=getattr(args, "strict", False),  # compare has no --strict: it reports, it writes no model
+        jackknife=getattr(args, "jackknife", "auto"),
         **limits,
     )
 
@@ -265,8 +272,18 @@ def ranges_lines(result: UpgradeResult) -> list[str]:
     if ranges is None:
         return []
     several = len(ranges.cameras) > 1
-    return [f"  {100 * ranges.level:.0f} % ranges the tracks allow{f' (camera {c.camera_id})' if several else ''} "
-            f"(pixels): {c.text()}{'  [WEAK]' if c.weak else ''}" for c in ranges.cameras]
+    lines = [f"  {100 * ranges.level:.0f} % ranges the tracks allow{f' (camera {c.camera_id})' if several else ''} "
+             f"(pixels): {c.text()}{'  [WEAK]' if c.weak else ''}" for c in ranges.cameras]
+    jackknife = ranges.jackknife
+    if jackknife is not None and jackknife.num_groups:
+        lines.extend(f"    1-sigma{f' (camera {c.camera_id})' if several else ''}: covariance "
+                     + "  ".join(f"{n} {v:.3g}" for n, v in zip(NAMES, c.std_covariance)) + "; jackknife over "
+                     f"{jackknife.num_groups} groups of images " + "  ".join(f"{n} {v:.3g}" for n, v in
+                                                                           zip(NAMES, c.std_jackknife))
+                     for c in ranges.cameras)
+    elif jackknife is not None:
+        lines.append(f"    jackknife over images: {jackknife.reason}")
+    return lines
 
 
 def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:

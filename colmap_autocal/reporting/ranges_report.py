@@ -3,9 +3,11 @@
 JSON ``intrinsics_ranges``: ``level`` (0.99, joint for the four intrinsics), ``method``
 (what the ranges are), ``fit`` (the least-squares fit they come from), ``weak`` (some
 camera's focal range is wider than +-``max_focal_uncertainty``), and per camera
-``camera_id``, ``centre`` and ``std`` ([fx, fy, cx, cy], pixels), ``fx``, ``fy``, ``cx``,
+``camera_id``, ``centre`` and ``std`` ([fx, fy, cx, cy], pixels: the larger of ``std_covariance``
+and ``std_jackknife``, the latter null when the jackknife did not run), ``fx``, ``fy``, ``cx``,
 ``cy`` ([low, high], pixels; null when unknown), ``focal_uncertainty`` (the larger
-relative half-width of fx, fy) and ``weak``.
+relative half-width of fx, fy) and ``weak``.  ``jackknife``: ``groups`` of images (0 when it did
+not run, ``reason`` then says why) and ``seconds``; null when not asked.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ from colmap_autocal.stratified.ranges import MAX_FOCAL_UNCERTAINTY, NAMES, Intri
 
 METHOD = (
     "simultaneous ranges: the projections of the confidence ellipsoid of (fx, fy, cx, cy) from the covariance of the "
-    "metric bundle adjustment (first order, Gaussian image noise; error of the camera model itself, such as "
-    "unmodelled lens distortion, is not included)"
+    "metric bundle adjustment (first order, Gaussian image noise), each 1-sigma widened to the delete-a-group "
+    "jackknife's over the images where that is larger (the fit's spread with images left out: weakly held poses, "
+    "errors of single images); an error of the camera model that every image shares, such as unmodelled lens "
+    "distortion, is not included"
 )
 
 
@@ -37,10 +41,15 @@ def ranges_block(ranges: IntrinsicsRanges | None) -> dict | None:
         "fit": ranges.fit,
         "max_focal_uncertainty": MAX_FOCAL_UNCERTAINTY,
         "weak": ranges.weak,
+        "jackknife": None if ranges.jackknife is None else {
+            "groups": ranges.jackknife.num_groups, "seconds": ranges.jackknife.seconds,
+            "reason": ranges.jackknife.reason or None},
         "cameras": [{
             "camera_id": int(c.camera_id),
             "centre": [_finite(v) for v in c.centre],
             "std": [_finite(v) for v in c.std],
+            "std_covariance": [_finite(v) for v in c.std_covariance],
+            "std_jackknife": [_finite(v) for v in c.std_jackknife],
             **{name: [_finite(lo), _finite(hi)] for name, lo, hi in zip(NAMES, c.low, c.high)},
             "focal_uncertainty": _finite(c.focal_uncertainty),
             "weak": c.weak,
@@ -78,5 +87,15 @@ def ranges_section(report: dict) -> str:
     return (
         f"<section id='ranges'><h2>Ranges the tracks allow ({level:.0f} %, pixels)</h2>{verdict}"
         f"<table class='numbers'><thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
-        f"<p>{html.escape(str(block.get('method', '')))}; from {html.escape(str(block.get('fit', '')))}.</p></section>"
+        f"<p>{html.escape(str(block.get('method', '')))}; from {html.escape(str(block.get('fit', '')))}."
+        f"{_jackknife_note(block.get('jackknife'))}</p></section>"
     )
+
+
+def _jackknife_note(jackknife: dict | None) -> str:
+    """' Jackknife over N groups of images (S s).' or ' Jackknife not run: REASON.' ('' when not asked)."""
+    if not jackknife:
+        return ""
+    if jackknife.get("groups"):
+        return f" Jackknife over {int(jackknife['groups'])} groups of images ({float(jackknife.get('seconds', 0)):.1f} s)."
+    return f" Jackknife not run: {html.escape(str(jackknife.get('reason')))}."

@@ -9,6 +9,10 @@ confidence ellipsoid
 (3.64 sigma): every K of the ellipsoid lies in the four ranges at once, so they are
 simultaneous 99 % ranges, not one-at-a-time ones.  They are first order (the
 linearisation at the optimum) and hold for the minimum the bundle adjustment reached.
+Each 1-sigma is widened to the jackknife's over the images where that is larger
+(:mod:`colmap_autocal.stratified.jackknife`): on real photos the covariance's is several
+times too small, because what moves K there is not independent image noise but a few
+weakly held poses and errors of single images (docs/design.md 5.10).
 
 Why not the search's regions.  The alternative the branch and bound offers, the DIACs
 whose objective (24) is within a statistical tolerance of the optimum (bound
@@ -52,9 +56,11 @@ from colmap_autocal.stratified.camera_model import (
     adjust_in_canonical_gauge,
     bundle_adjust_model,
     bundle_adjustment_options,
+    set_camera_model,
     with_uncertainty,
 )
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.jackknife import ImageJackknife, image_jackknife
 from colmap_autocal.stratified.least_squares import continued_free_fit
 from colmap_autocal.stratified.restarts import Restart, best_fit, fit_rms, inside_bounds
 
@@ -89,9 +95,11 @@ class CameraRanges:
 
     camera_id: int
     centre: np.ndarray  # (4,) fx, fy, cx, cy of the least-squares fit
-    std: np.ndarray  # (4,) 1-sigma (NaN: the covariance could not be estimated)
+    std: np.ndarray  # (4,) 1-sigma of the ranges: the larger of the two below (NaN: the covariance is unknown)
     low: np.ndarray  # (4,) centre - half-width (NaN when unknown)
     high: np.ndarray  # (4,)
+    std_covariance: np.ndarray  # (4,) the bundle adjustment's (stratified/uncertainty.py)
+    std_jackknife: np.ndarray  # (4,) the jackknife's over images (stratified/jackknife.py; NaN when not run)
 
     @property
     def focal_uncertainty(self) -> float:
@@ -119,6 +127,7 @@ class IntrinsicsRanges:
     cameras: tuple[CameraRanges, ...]
     level: float
     fit: str  # which least-squares fit they come from (the written model's, or a copy's)
+    jackknife: ImageJackknife | None = None  # the jackknife over images that widened them (None: not asked)
 
     @property
     def weak(self) -> bool:
@@ -146,22 +155,40 @@ class IntrinsicsRanges:
             "about one axis, or heavy noise)"
 
 
-def camera_ranges(camera_id: int, K: np.ndarray, std: np.ndarray, level: float = RANGE_LEVEL) -> CameraRanges:
-    """Simultaneous ``level`` ranges of fx, fy, cx, cy: K +- sqrt(chi2_4(level)) std (module docstring)."""
+def widened_std(std_covariance: np.ndarray, std_jackknife: np.ndarray) -> np.ndarray:
+    """(4,) the larger of the covariance's and the jackknife's 1-sigma; the covariance's where the jackknife's is
+    unknown, NaN where the covariance's is (a direction the tracks do not fix stays unfixed: refits started at the
+    fit need not explore it)."""
+    std_covariance = np.asarray(std_covariance, float)
+    return np.where(np.isnan(std_covariance), np.nan, np.fmax(std_covariance, np.asarray(std_jackknife, float)))
+
+
+def camera_ranges(
+    camera_id: int, K: np.ndarray, std: np.ndarray, level: float = RANGE_LEVEL, std_jackknife: np.ndarray | None = None,
+) -> CameraRanges:
+    """Simultaneous ``level`` ranges of fx, fy, cx, cy: K +- sqrt(chi2_4(level)) sigma (module docstring), sigma the
+    covariance's 1-sigma ``std`` widened to the jackknife's ``std_jackknife`` where that is larger."""
     centre = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], float)
-    std = np.asarray(std, float)
-    half = math.sqrt(scipy.stats.chi2.ppf(level, len(NAMES))) * std
-    return CameraRanges(camera_id, centre, std, centre - half, centre + half)
+    std_covariance = np.asarray(std, float)
+    std_jackknife = np.full(4, np.nan) if std_jackknife is None else np.asarray(std_jackknife, float)
+    sigma = widened_std(std_covariance, std_jackknife)
+    half = math.sqrt(scipy.stats.chi2.ppf(level, len(NAMES))) * sigma
+    return CameraRanges(camera_id, centre, sigma, centre - half, centre + half, std_covariance, std_jackknife)
 
 
-def intrinsics_ranges(bundle: BundleAdjustment, fit: str, level: float = RANGE_LEVEL) -> IntrinsicsRanges:
+def intrinsics_ranges(
+    bundle: BundleAdjustment, fit: str, level: float = RANGE_LEVEL, jackknife: ImageJackknife | None = None,
+) -> IntrinsicsRanges:
     """The ranges of every camera of a bundle adjustment (``bundle.cameras``: K and its 1-sigma).
 
     The 1-sigma are the covariance scaled by the unbiased noise variance
-    (:mod:`colmap_autocal.stratified.uncertainty`); ``fit`` says which fit it is, for the report.
+    (:mod:`colmap_autocal.stratified.uncertainty`), widened to the ``jackknife``'s where that is
+    larger; ``fit`` says which fit it is, for the report.
     """
-    cameras = tuple(camera_ranges(c.camera_id, c.K_after, c.K_std, level) for c in bundle.cameras)
-    return IntrinsicsRanges(cameras, level, fit)
+    cameras = tuple(camera_ranges(c.camera_id, c.K_after, c.K_std, level,
+                                  None if jackknife is None else jackknife.std.get(c.camera_id))
+                    for c in bundle.cameras)
+    return IntrinsicsRanges(cameras, level, fit, jackknife)
 
 
 def fit_function_tolerance(num_observations: int) -> float:
@@ -212,11 +239,23 @@ def ranges_warnings(
     return lines
 
 
+def fitted_start(held: pycolmap.Reconstruction, fit: BundleAdjustment) -> pycolmap.Reconstruction:
+    """A copy of ``held`` with every camera in ``fit``'s model and K (poses and points as they are)."""
+    start = pycolmap.Reconstruction(held)
+    for camera in fit.cameras:
+        K = camera.K_after
+        target = start.cameras[camera.camera_id]
+        target.model = pycolmap.CameraModelId.PINHOLE
+        target.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
+    set_camera_model(start, fit.camera_model)
+    return start
+
+
 def least_squares_ranges(
     reconstruction: pycolmap.Reconstruction, bundle: BundleAdjustment | None, model: str,
     bounds: IntrinsicsBounds | None, first_camera_id: int,
     restarts: Callable[[], list[tuple[str, pycolmap.Reconstruction]]], sizes: dict[int, tuple[int, int]],
-    observations: Observations | None = None,
+    observations: Observations | None = None, jackknife: str = "auto",
 ) -> tuple[BundleAdjustment, IntrinsicsRanges, Restart | None, float | None]:
     """The metric least-squares fit of the tracks, the ranges of the intrinsics it allows, the restart it came
     from, and the RMS of the fit with the written K held (None with ``bundle``).
@@ -230,10 +269,12 @@ def least_squares_ranges(
     needs anyway), and the free fit goes on from there, to a chi^2 resolution: by Gauss-Newton
     with its covariance (stratified/least_squares.py) when ``reconstruction`` is the model of
     ``observations``' tracks, else (or when those steps fail) by pycolmap's bundle adjustment
-    (:func:`fit_function_tolerance`) and covariance.
+    (:func:`fit_function_tolerance`) and covariance.  The ranges are widened by the jackknife over
+    the fit's images (stratified/jackknife.py) in its mode ``jackknife`` ("auto", "on", "off").
     """
     if bundle is not None:
-        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment"), None, None
+        spread = image_jackknife(reconstruction, bundle.camera_model, bool(bundle.distortion), jackknife)
+        return bundle, intrinsics_ranges(bundle, "the written model's bundle adjustment", jackknife=spread), None, None
     tolerance = fit_function_tolerance(reconstruction.compute_num_observations())
 
     def fitted(copy: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, BundleAdjustment]:
@@ -254,5 +295,7 @@ def least_squares_ranges(
         fit = with_uncertainty(copy, fit, False, first_camera_id)  # only the kept fit's covariance
     start = "from its K" if restart is None else f"from the restart at {restart.start}"
     how = "K held, then free by Gauss-Newton" if fit is continued else "by pycolmap"
-    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start} ({how})"), \
-        restart, rms_held
+    # The Gauss-Newton fit leaves the copy at the held fit: its refits start from the fitted K.
+    spread = image_jackknife(fitted_start(copy, fit) if fit is continued else copy, fit.camera_model, False, jackknife)
+    return fit, intrinsics_ranges(fit, f"a bundle adjustment of a copy of the written model, {start} ({how})",
+                                  jackknife=spread), restart, rms_held

@@ -65,6 +65,7 @@ from colmap_autocal.stratified.groups import (
     modulus_pairs,
 )
 from colmap_autocal.stratified.intrinsics import IntrinsicsBounds
+from colmap_autocal.stratified.jackknife import JACKKNIFE_MODES
 from colmap_autocal.stratified.metric import MetricResult, metric_upgrade
 from colmap_autocal.stratified.metric_model import infinite_homographies
 from colmap_autocal.stratified.metric_model import orient_in_front as orient_in_front  # re-exported
@@ -114,7 +115,9 @@ class UpgradeOptions:
     "all" sums the affine stage's modulus constraints over every pair of views of one
     camera instead of the paper's pairs with the first view
     (:func:`colmap_autocal.stratified.groups.modulus_pairs`); the certificate is then for
-    that objective.
+    that objective.  ``jackknife`` widens the ranges of the intrinsics to the spread of the fit
+    with groups of images left out (:mod:`colmap_autocal.stratified.jackknife`): "auto" on
+    models of at most 40 images, "on" at any size, "off" never.
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
@@ -139,6 +142,7 @@ class UpgradeOptions:
     strict: bool = False  # tracks that barely fix K (stratified/ranges.py) are an error, not a warning
     min_track_length: int = MIN_VERIFIED_TRACK_LENGTH  # shorter tracks cannot be verified (projective/tracks.py)
     modulus_pairs: str = "first"  # the affine objective's view pairs: the paper's, or "all" (groups.modulus_pairs)
+    jackknife: str = "auto"  # the ranges' jackknife over images: "auto", "on", "off" (stratified/jackknife.py)
 
     def __post_init__(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -153,6 +157,8 @@ class UpgradeOptions:
         for name in ("affine_max_nodes", "metric_max_nodes"):
             if int(getattr(self, name)) < 1:
                 raise AutocalError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.jackknife not in JACKKNIFE_MODES:
+            raise AutocalError(f"jackknife must be one of {', '.join(JACKKNIFE_MODES)}, got {self.jackknife!r}")
         if self.modulus_pairs not in MODULUS_PAIRS:
             raise AutocalError(f"modulus_pairs must be one of {', '.join(MODULUS_PAIRS)}, got {self.modulus_pairs!r}")
         if int(self.min_track_length) < 2:
@@ -399,7 +405,7 @@ def upgrade_observations(
     clock = time.perf_counter()
     least_squares, ranges, copy_restart, rms_held = least_squares_ranges(
         reconstruction, bundle, metric_camera_model(options.camera_model), options.bounds, groups[0].camera_id,
-        restart_models, sizes, observations)
+        restart_models, sizes, observations, options.jackknife)
     restart = copy_restart or restart  # one of them is None: the copy's fit runs without bundle adjustment only
     if restart is not None and not np.all(ranges.cameras[0].contains(restart.K_certified_start)):  # the start mattered
         warnings.append(restart.message(written=bundle is not None))
