@@ -22,6 +22,7 @@ ours / pycolmap's.
     python bench/bench_scale.py                         # 50, 100, 200, 400 images
     python bench/bench_scale.py --views 50 100 --points-per-view 80
     python bench/bench_scale.py --views 100 --points-per-view 100 --track-lengths 20 37   # long tracks (issue 16)
+    python bench/bench_scale.py --views 50 100 200 --jackknife on   # the cost of the ranges' jackknife (5.10)
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ import pycolmap
 
 from colmap_autocal.checks import upgrade_checks
 from colmap_autocal.io.model import Observations, build_reconstruction, observations_from_reconstruction
+from colmap_autocal.stratified.jackknife import JACKKNIFE_MODES
 from colmap_autocal.stratified.upgrade import UpgradeOptions, bundle_adjustment_options, upgrade_observations
 
 IMAGE_SIZE = (1024, 768)
@@ -138,7 +140,8 @@ def orbit_model(
     return model
 
 
-def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[int, int] = TRACK_LENGTHS) -> dict:
+def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[int, int] = TRACK_LENGTHS,
+        jackknife: str = "auto") -> dict:
     """Time and peak RSS (MB above the start) of pycolmap's BA and of each stage of the upgrade."""
     model = orbit_model(num_views, points_per_view, seed, track_lengths)
     observations = observations_from_reconstruction(model)
@@ -154,7 +157,7 @@ def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[in
     base = _rss_bytes()
     with rss_trace() as trace:
         t0, cpu0 = time.perf_counter(), time.process_time()
-        result = upgrade_observations(observations, UpgradeOptions())
+        result = upgrade_observations(observations, UpgradeOptions(jackknife=jackknife))
         t_checks = time.perf_counter()
         flags = upgrade_checks(result)
         t1, cpu1 = time.perf_counter(), time.process_time()
@@ -173,6 +176,7 @@ def run(num_views: int, points_per_view: int, seed: int, track_lengths: tuple[in
     row["fx_%"] = 100.0 * (result.K_certified[0, 0] / F_TRUE - 1.0)
     row["certified"] = f"{'y' if result.affine.certified else 'n'}/{'y' if result.metric.certified else 'n'}"
     row["free_fit"] = "gauss-newton" if "Gauss-Newton" in result.ranges.fit else "pycolmap"  # stratified/ranges.py
+    row["jackknife_s"] = result.ranges.jackknife.seconds if result.ranges.jackknife.num_groups else 0.0  # in ranges_s
     row["flags"] = ",".join(flag.code for flag in flags) or "-"
     return row
 
@@ -184,11 +188,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--track-lengths", type=int, nargs=2, default=TRACK_LENGTHS, metavar=("MIN", "MAX"),
                         help="each point is seen by a run of MIN-MAX consecutive views (uniform)")
+    parser.add_argument("--jackknife", choices=JACKKNIFE_MODES, default="auto",
+                        help="the ranges' jackknife over images (stratified/jackknife.py; auto: at most 40 images)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     header = None
     for views in args.views:
-        row = run(views, args.points_per_view, args.seed, tuple(args.track_lengths))
+        row = run(views, args.points_per_view, args.seed, tuple(args.track_lengths), args.jackknife)
         if header is None:
             header = list(row)
             print("  ".join(f"{c:>14}" for c in header))

@@ -26,11 +26,11 @@ figures on the castle and down to 0.02 on the 21 degree crop's principal point. 
 left out changes there is the conditioning, and the refit's valley is long: pycolmap's trust
 region gets down it.
 
-Cost: G adjustments started at the fit (5.4 s for the castle's 19 images, 40,000
-observations; 7.4 s at 100 images of bench/bench_scale.py, 3.2 times pycolmap's own adjustment
-of that model).  So by default ("auto") it runs on models of at most MAX_AUTO_IMAGES images,
-where the refits take seconds and a few images can decide K; "on" runs it at any size, "off"
-never.
+Cost: G adjustments started at the fit (4.7 s for the castle's 19 images, 40,000
+observations; 3.3-12.9 s at 50-200 images of bench/bench_scale.py, 1.4-2.3 times pycolmap's own
+adjustment of those models, which takes the whole upgrade from 1.3-1.5 to 2.4-3.6 times it).
+So by default ("auto") it runs on models of at most MAX_AUTO_IMAGES images, where the refits
+take seconds and a few images can decide K; "on" runs it at any size, "off" never.
 """
 
 from __future__ import annotations
