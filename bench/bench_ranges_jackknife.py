@@ -32,6 +32,7 @@ from colmap_autocal.stratified.camera_model import (
     bundle_adjustment_options,
     canonical_from_world,
 )
+from colmap_autocal.stratified.jackknife import jackknife_std
 from colmap_autocal.stratified.uncertainty import intrinsics_uncertainty
 
 NAMES = ("fx", "fy", "cx", "cy")
@@ -73,8 +74,7 @@ def main() -> None:
         refit(model)
         leave_out.append(intrinsics(model))
     leave_out = np.array(leave_out)
-    m = len(leave_out)
-    std_jackknife = np.sqrt((m - 1) / m * np.sum((leave_out - leave_out.mean(axis=0)) ** 2, axis=0))
+    std_jackknife = jackknife_std(leave_out)
 
     print(f"{args.model}: {full.num_reg_images()} images, {full.num_points3D()} points, "
           f"{full.camera(min(full.cameras)).model_name}, noise {uncertainty.sigma:.3f} px")

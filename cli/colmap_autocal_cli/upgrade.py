@@ -276,14 +276,17 @@ def ranges_lines(result: UpgradeResult) -> list[str]:
              f"(pixels): {c.text()}{'  [WEAK]' if c.weak else ''}" for c in ranges.cameras]
     jackknife = ranges.jackknife
     if jackknife is not None and jackknife.num_groups:
-        lines.extend(f"    1-sigma{f' (camera {c.camera_id})' if several else ''}: covariance "
-                     + "  ".join(f"{n} {v:.3g}" for n, v in zip(NAMES, c.std_covariance)) + "; jackknife over "
-                     f"{jackknife.num_groups} groups of images " + "  ".join(f"{n} {v:.3g}" for n, v in
-                                                                           zip(NAMES, c.std_jackknife))
+        lines.extend(f"    1-sigma{f' (camera {c.camera_id})' if several else ''}: covariance {_sigmas(c.std_covariance)}"
+                     f"; jackknife over {jackknife.num_groups} groups of images {_sigmas(c.std_jackknife)}"
                      for c in ranges.cameras)
     elif jackknife is not None:
         lines.append(f"    jackknife over images: {jackknife.reason}")
     return lines
+
+
+def _sigmas(std) -> str:
+    """'fx 0.2  fy 0.2  cx 0.1  cy 0.1' of a (4,) 1-sigma."""
+    return "  ".join(f"{name} {value:.3g}" for name, value in zip(NAMES, std))
 
 
 def failed_checks(command: str, flags: tuple[Flag, ...]) -> int:

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from colmap_autocal.projective.linked_views import MIN_PART_IMAGES
 from colmap_autocal.stratified.camera_model import (
     adjust_in_canonical_gauge,
     bundle_adjustment_options,
@@ -57,9 +58,6 @@ MAX_GROUPS = 10
 # "auto" runs the jackknife up to this many registered images (module docstring, Cost): it keeps
 # the whole upgrade within issue 16's twice pycolmap's adjustment from 50 images up.
 MAX_AUTO_IMAGES = 40
-# Images each refit keeps at the least: the fewest views whose modulus constraints fix a plane at
-# infinity (projective/linked_views.MIN_PART_IMAGES); with fewer a refit says nothing of K.
-MIN_IMAGES_KEPT = 4
 # Ceres' relative cost change at which a refit stops: measured on the castle and its 21 degree crop,
 # every 1-sigma within 6 % of the refits run to the ranges' chi^2 resolution, in 0.8x the time
 # (1e-4 lost up to 80 % on cy).
@@ -116,7 +114,7 @@ def image_jackknife(
     ``model_name``, adjusted as the fit was: poses, points, focal lengths and principal points,
     and the distortion with ``refine_distortion``.  Not run (``num_groups`` 0, every std NaN,
     ``reason``) for ``mode`` "off", above MAX_AUTO_IMAGES for "auto", or when a refit would keep
-    fewer than MIN_IMAGES_KEPT images.
+    fewer than linked_views.MIN_PART_IMAGES images.
     """
     start = time.perf_counter()
     camera_ids = sorted(reconstruction.cameras)
@@ -124,8 +122,8 @@ def image_jackknife(
     images = reconstruction.num_reg_images()
     reason = skipped(mode, images)
     largest = max((sum(len(reconstruction.frame(f).image_ids) for f in g) for g in groups), default=images)
-    if not reason and images - largest < MIN_IMAGES_KEPT:
-        reason = f"too few images ({images}): a refit would keep fewer than {MIN_IMAGES_KEPT}"
+    if not reason and images - largest < MIN_PART_IMAGES:  # fewer views than fix a plane at infinity: K is not fixed
+        reason = f"too few images ({images}): a refit would keep fewer than {MIN_PART_IMAGES}"
     if reason:
         return ImageJackknife(0, {c: np.full(4, np.nan) for c in camera_ids}, time.perf_counter() - start, reason)
     options = bundle_adjustment_options(True, refine_distortion)

@@ -117,7 +117,7 @@ class UpgradeOptions:
     (:func:`colmap_autocal.stratified.groups.modulus_pairs`); the certificate is then for
     that objective.  ``jackknife`` widens the ranges of the intrinsics to the spread of the fit
     with groups of images left out (:mod:`colmap_autocal.stratified.jackknife`): "auto" on
-    models of at most 40 images, "on" at any size, "off" never.
+    models of at most its MAX_AUTO_IMAGES images, "on" at any size, "off" never.
     """
 
     bounds: IntrinsicsBounds = field(default_factory=IntrinsicsBounds)
